@@ -1,0 +1,73 @@
+"""The ``arb4wm`` command line."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def _cmd_tasks(args) -> int:
+    from .bench import format_table
+    from .envs import TASKS
+
+    rows = [dict(id=t.id, name=t.name, suite=t.suite, frames=t.max_frames,
+                 steps=t.max_frames // 2, camera=str(t.camera)) for t in TASKS.values()]
+    print(format_table(rows, [("id", "task id", "s"), ("name", "paper name", "s"),
+                              ("frames", "frames", "d"), ("steps", "agent steps", "d"),
+                              ("camera", "camera", "s")]))
+    return 0
+
+
+def _cmd_bench_envs(args) -> int:
+    from . import _runtime
+    from .bench import bench_envs, format_table
+
+    task_ids = args.tasks or ["dmc/reacher-easy", "dmc/walker-walk", "metaworld/reach",
+                              "metaworld/plate-slide-back"]
+    print(f"# arb4wm bench envs: {args.steps} agent steps, pool of {args.envs}, "
+          f"{os.cpu_count()} cores, {_runtime.SETTINGS}, fast_render={args.fast_render}")
+    rows = bench_envs(task_ids, steps=args.steps, envs=args.envs, workers=args.workers,
+                      fast_render=args.fast_render)
+    print(format_table(rows, [("task", "task", "s"), ("render_ms", "render ms/frame", ".1f"),
+                              ("single_fps", "one env (steps/s)", ".1f"),
+                              ("pool_fps", "pool (steps/s)", ".1f"), ("workers", "workers", "d"),
+                              ("ratio", "pool / one", ".2f")]))
+    for family in sorted({r["family"] for r in rows}):
+        fam = [r for r in rows if r["family"] == family]
+        single = sum(r["single_fps"] for r in fam) / len(fam)
+        pooled = sum(r["pool_fps"] for r in fam) / len(fam)
+        print(f"{family}: one env {single:.1f} steps/s, pool {pooled:.1f} steps/s, "
+              f"ratio {pooled / single:.2f}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="arb4wm", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("tasks", help="list the 20 benchmark tasks")
+    t.set_defaults(func=_cmd_tasks)
+
+    b = sub.add_parser("bench", help="benchmarks that print measured ratios")
+    bsub = b.add_subparsers(dest="bench", required=True)
+    be = bsub.add_parser("envs", help="frames per second: one env vs the lockstep pool")
+    be.add_argument("--tasks", nargs="*", help="task ids (default: two per family)")
+    be.add_argument("--steps", type=int, default=50)
+    be.add_argument("--envs", type=int, default=8, help="episodes in the pool")
+    be.add_argument("--workers", type=int, default=None, help="pool processes (default: cores)")
+    be.add_argument("--fast-render", action="store_true", help="MetaWorld without shadows")
+    be.set_defaults(func=_cmd_bench_envs)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ValueError as err:  # bad input: one clear line, no traceback
+        print(f"arb4wm: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,637 @@
+"""The paper's 20 pixel-control tasks, a 64x64 pixel wrapper, and a lockstep environment pool.
+
+Protocol (``shared/design/agents.md`` §6 and the paper's §5.1):
+
+- observations: RGB 64x64, uint8, channels first ``(3, 64, 64)``;
+- action repeat 2: one agent step = two simulator frames, rewards summed, one render per step;
+- DMC: ``suite.load(domain, task, task_kwargs={"random": seed})``, camera 0, 1000 frames
+  (500 agent steps), actions in [-1, 1] mapped onto the action spec;
+- MetaWorld v3: camera ``corner2`` moved to (0.75, 0.075, 0.7), image flipped vertically, object
+  and goal positions re-drawn (from the episode seed) at every reset, 500 frames (250 agent
+  steps), success does not end the episode, an episode succeeds if ``info["success"]`` was true
+  at any step;
+- normalised score = R / C_B. For DMC R is the return and C_B its maximum achievable value,
+  1000 for a full episode (reward <= 1 per frame), ``episode_frames`` for a shortened one. For
+  MetaWorld R is the success indicator and C_B = 1 (the paper's MetaWorld column is the success
+  rate); the raw MetaWorld reward sum is still reported as ``return``.
+"""
+from __future__ import annotations
+
+from . import _runtime  # noqa: F401  (rendering variables before MuJoCo loads)
+
+import atexit
+import multiprocessing as mp
+import os
+import traceback
+import weakref
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+IMAGE_SIZE = 64
+ACTION_REPEAT = 2
+ACTION_TOLERANCE = 1e-6
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One benchmark task. ``id`` is stable; ``name`` is the paper's spelling."""
+
+    id: str
+    suite: str  # "dmc" | "metaworld"
+    name: str  # the paper's name
+    env_name: str  # dm_control "domain/task" or MetaWorld "name-v3"
+    max_frames: int  # full-episode length in simulator frames
+    camera: str | int
+
+    @property
+    def default_frames(self) -> int:
+        return self.max_frames
+
+
+def _dmc(domain: str, task: str, name: str) -> TaskSpec:
+    return TaskSpec(
+        id=f"dmc/{domain.replace('_', '-')}-{task.replace('_', '-')}",
+        suite="dmc",
+        name=name,
+        env_name=f"{domain}/{task}",
+        max_frames=1000,
+        camera=0,
+    )
+
+
+def _mw(name: str) -> TaskSpec:
+    return TaskSpec(
+        id=f"metaworld/{name}",
+        suite="metaworld",
+        name=name,
+        env_name=f"{name}-v3",
+        max_frames=500,
+        camera="corner2",
+    )
+
+
+# The paper's order: MetaWorld (§5.1, 10 tasks), then DMC (10 tasks).
+TASKS: dict[str, TaskSpec] = {
+    t.id: t
+    for t in [
+        _mw("coffee-pull"),
+        _mw("reach"),
+        _mw("reach-wall"),
+        _mw("window-close"),
+        _mw("window-open"),
+        _mw("button-press"),
+        _mw("handle-press"),
+        _mw("plate-slide-back"),
+        _mw("plate-slide-back-side"),
+        _mw("plate-slide-side"),
+        _dmc("reacher", "easy", "reacher easy"),
+        _dmc("reacher", "hard", "reacher hard"),
+        _dmc("walker", "walk", "walker walk"),
+        _dmc("walker", "run", "walker run"),
+        _dmc("walker", "stand", "walker stand"),
+        _dmc("ball_in_cup", "catch", "ball-in-cup catch"),
+        _dmc("cartpole", "balance", "cartpole balance"),
+        _dmc("cartpole", "swingup", "cartpole swingup"),
+        _dmc("finger", "turn_easy", "finger turn easy"),
+        _dmc("hopper", "stand", "hopper stand"),
+    ]
+}
+
+METAWORLD_CAMERA_POS = (0.75, 0.075, 0.7)
+
+
+def tasks(suite: str | None = None) -> list[str]:
+    """The 20 task ids in the paper's order (optionally only ``"dmc"`` or ``"metaworld"``)."""
+    if suite is not None and suite not in ("dmc", "metaworld"):
+        raise ValueError(f"unknown suite {suite!r}; valid: 'dmc', 'metaworld'")
+    return [t.id for t in TASKS.values() if suite is None or t.suite == suite]
+
+
+def task_spec(task_id: str) -> TaskSpec:
+    """The :class:`TaskSpec` of ``task_id``; an unknown id lists the valid ones."""
+    try:
+        return TASKS[task_id]
+    except KeyError:
+        raise ValueError(
+            f"unknown task id {task_id!r}; valid task ids: {', '.join(TASKS)}"
+        ) from None
+
+
+def resolve_frames(task_id: str, episode_frames: int | None) -> int:
+    """Validate an episode length in simulator frames (``None`` = the task's full length)."""
+    spec = task_spec(task_id)
+    if episode_frames is None:
+        return spec.max_frames
+    frames = int(episode_frames)
+    if frames != episode_frames or not (ACTION_REPEAT <= frames <= spec.max_frames) or (
+        frames % ACTION_REPEAT
+    ):
+        raise ValueError(
+            f"episode_frames={episode_frames!r} for {task_id}: expected an even integer in "
+            f"[{ACTION_REPEAT}, {spec.max_frames}] (action repeat {ACTION_REPEAT})"
+        )
+    return frames
+
+
+def score_scale(task_id: str, episode_frames: int | None = None) -> float:
+    """C_B of the paper's Eq. 11: the maximum achievable R for this episode length."""
+    spec = task_spec(task_id)
+    return float(resolve_frames(task_id, episode_frames)) if spec.suite == "dmc" else 1.0
+
+
+def normalised_score(task_id: str, ret, success, episode_frames: int | None = None):
+    """R / C_B: DMC return over its maximum; MetaWorld success indicator (see module doc)."""
+    if task_spec(task_id).suite == "metaworld":
+        return np.asarray(success, dtype=np.float64)
+    return np.asarray(ret, dtype=np.float64) / score_scale(task_id, episode_frames)
+
+
+class _DMCBackend:
+    def __init__(self, spec: TaskSpec, seed: int, fast_render: bool):
+        from dm_control import suite
+
+        domain, task = spec.env_name.split("/")
+        self._env = suite.load(domain, task, task_kwargs={"random": seed})
+        aspec = self._env.action_spec()
+        self.low = aspec.minimum.astype(np.float64)
+        self.high = aspec.maximum.astype(np.float64)
+        self.action_dim = int(aspec.shape[0])
+        self._camera = spec.camera
+        self.state = None
+
+    def reset(self, seed: int) -> None:
+        # Re-seeding the task's RandomState gives exactly the episode suite.load(random=seed) gives.
+        self._env.task.random.seed(seed)
+        self._env.reset()
+
+    def step(self, action: np.ndarray) -> tuple[float, bool, bool]:
+        ts = self._env.step(self.low + (action + 1.0) * 0.5 * (self.high - self.low))
+        return float(ts.reward or 0.0), ts.last(), False
+
+    def render(self) -> np.ndarray:
+        return self._env.physics.render(IMAGE_SIZE, IMAGE_SIZE, camera_id=self._camera)
+
+    def close(self) -> None:
+        self._env.close()
+
+
+_OPEN_METAWORLD: weakref.WeakSet = weakref.WeakSet()
+_EXIT_HOOK = []
+
+
+def _close_metaworld() -> None:
+    # Free EGL contexts before interpreter teardown, where gymnasium's __del__ would fail noisily.
+    for backend in list(_OPEN_METAWORLD):
+        backend.close()
+
+
+def _register_exit_hook() -> None:
+    # atexit runs last-registered first: registering after mujoco.egl (imported with the first
+    # renderer) has registered its own hook makes ours run while the EGL display still exists.
+    if not _EXIT_HOOK:
+        atexit.register(_close_metaworld)
+        _EXIT_HOOK.append(True)
+
+
+class _MetaWorldBackend:
+    def __init__(self, spec: TaskSpec, seed: int, fast_render: bool):
+        import metaworld
+        import mujoco
+
+        env = metaworld.ALL_V3_ENVIRONMENTS[spec.env_name](
+            render_mode="rgb_array", camera_name=spec.camera, width=IMAGE_SIZE, height=IMAGE_SIZE
+        )
+        # Goal-observable, and object/goal positions drawn from env.np_random at every reset.
+        env._partially_observable = False
+        env.__dict__.pop("sawyer_observation_space", None)  # cached with the goal hidden
+        env._freeze_rand_vec = False
+        env.seeded_rand_vec = True
+        env._set_task_called = True
+        env.max_path_length = spec.max_frames
+        cam = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_CAMERA, spec.camera)
+        env.model.cam_pos[cam] = METAWORLD_CAMERA_POS
+        self._env = env
+        self._fast_render = fast_render
+        self.low = env.action_space.low.astype(np.float64)
+        self.high = env.action_space.high.astype(np.float64)
+        self.action_dim = int(env.action_space.shape[0])
+        self.state = None  # the simulator's own state vector (for scripted policies in tests)
+        self._closed = False
+        _OPEN_METAWORLD.add(self)
+
+    def reset(self, seed: int) -> None:
+        self._env.seed(seed)
+        self.state, _ = self._env.reset()
+
+    def step(self, action: np.ndarray) -> tuple[float, bool, bool]:
+        self.state, reward, _, truncated, info = self._env.step(action.astype(np.float32))
+        return float(reward), bool(truncated), bool(info["success"])
+
+    def render(self) -> np.ndarray:
+        if self._fast_render:
+            import mujoco
+
+            scn = self._env.mujoco_renderer._get_viewer("rgb_array").scn
+            scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        img = self._env.render()[::-1]
+        _register_exit_hook()
+        return img
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._env.close()
+
+
+class PixelEnv:
+    """One task at 64x64 pixels with action repeat 2. Build with :func:`make_env`.
+
+    ``reset()`` -> uint8 ``(3, 64, 64)``; ``step(action)`` -> ``(obs, reward, done, info)`` with
+    ``info = {"success": bool (so far this episode), "step": int}``. The episode ends after
+    ``episode_frames // 2`` agent steps. ``episode_return`` / ``episode_success`` / ``score()``
+    summarise the current episode.
+    """
+
+    def __init__(
+        self,
+        task_id: str,
+        seed: int,
+        episode_frames: int | None = None,
+        fast_render: bool = False,
+    ):
+        self.spec = task_spec(task_id)
+        self.task_id = task_id
+        self.seed = int(seed)
+        self.episode_frames = resolve_frames(task_id, episode_frames)
+        self.max_steps = self.episode_frames // ACTION_REPEAT
+        self.fast_render = fast_render
+        backend = _DMCBackend if self.spec.suite == "dmc" else _MetaWorldBackend
+        self._backend = backend(self.spec, self.seed, fast_render)
+        self.action_dim = self._backend.action_dim
+        self._steps = None
+        self.episode_return = 0.0
+        self.episode_success = False
+
+    @property
+    def obs_shape(self) -> tuple[int, int, int]:
+        return (3, IMAGE_SIZE, IMAGE_SIZE)
+
+    @property
+    def done(self) -> bool:
+        return self._steps is not None and self._steps >= self.max_steps
+
+    @property
+    def state(self):
+        """The simulator's low-dimensional state (MetaWorld only; for scripted test policies)."""
+        return self._backend.state
+
+    def _obs(self) -> np.ndarray:
+        img = self._backend.render()  # (64, 64, 3) uint8
+        return np.ascontiguousarray(img.transpose(2, 0, 1))
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """Start the episode of ``seed`` (default: the env's own seed); returns the first frame."""
+        if seed is not None:
+            self.seed = int(seed)
+        self._backend.reset(self.seed)
+        self._steps = 0
+        self.episode_return = 0.0
+        self.episode_success = False
+        return self._obs()
+
+    def check_action(self, action) -> np.ndarray:
+        """The action as float64 ``(A,)``; wrong shape, non-finite or outside [-1, 1] is an error."""
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (self.action_dim,):
+            raise ValueError(
+                f"{self.task_id}: action has shape {a.shape}, expected ({self.action_dim},)"
+            )
+        if not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1.0 + ACTION_TOLERANCE):
+            raise ValueError(
+                f"{self.task_id}: action {a.tolist()} outside [-1, 1] "
+                f"(expected shape ({self.action_dim},) with entries in [-1, 1])"
+            )
+        return np.clip(a, -1.0, 1.0)
+
+    def step(self, action) -> tuple[np.ndarray, float, bool, dict]:
+        if self._steps is None:
+            raise RuntimeError(f"{self.task_id}: call reset() before step()")
+        if self.done:
+            raise RuntimeError(f"{self.task_id} seed {self.seed}: episode over, call reset()")
+        a = self.check_action(action)
+        reward = 0.0
+        for _ in range(ACTION_REPEAT):
+            r, last, success = self._backend.step(a)
+            reward += r
+            self.episode_success |= success
+            if last:
+                break
+        self._steps += 1
+        self.episode_return += reward
+        done = self.done or last
+        if last:
+            self._steps = self.max_steps
+        return self._obs(), reward, done, {"success": self.episode_success, "step": self._steps}
+
+    def score(self) -> float:
+        """The current episode's normalised score R / C_B."""
+        return float(
+            normalised_score(
+                self.task_id, self.episode_return, self.episode_success, self.episode_frames
+            )
+        )
+
+    def close(self) -> None:
+        self._backend.close()
+
+
+def make_env(
+    task_id: str, seed: int, episode_frames: int | None = None, fast_render: bool = False
+) -> PixelEnv:
+    """One pixel environment of the registry (public API).
+
+    ``episode_frames``: episode length in simulator frames (default: the task's full length,
+    1000 for DMC and 500 for MetaWorld); must be even. ``fast_render`` turns off MetaWorld's
+    shadows and reflections (about 2.5x cheaper in software rendering, slightly different pixels;
+    victims must be evaluated with the setting they were trained with).
+    """
+    return PixelEnv(task_id, seed, episode_frames, fast_render)
+
+
+# --------------------------------------------------------------------------------------------
+# Lockstep pool
+
+
+class EnvWorkerError(RuntimeError):
+    """A pool worker failed or died; the message names its task and seeds."""
+
+
+def _worker(conn, task_id, seeds, episode_frames, fast_render):
+    envs = []
+    current = None
+    try:
+        for s in seeds:
+            current = s
+            envs.append(PixelEnv(task_id, s, episode_frames, fast_render))
+        current = None
+        conn.send(("ok", envs[0].action_dim if envs else 0))
+        while True:
+            cmd, payload = conn.recv()
+            if cmd == "reset":
+                out = []
+                for env, s in zip(envs, payload):
+                    current = s
+                    out.append(env.reset(s))
+                conn.send(("ok", np.stack(out)))
+            elif cmd == "step":
+                actions, live = payload
+                obs, rew, done, succ = [], [], [], []
+                for env, a, alive in zip(envs, actions, live):
+                    current = env.seed
+                    if alive:
+                        o, r, d, info = env.step(a)
+                    else:
+                        o, r, d, info = None, 0.0, True, {"success": env.episode_success}
+                    obs.append(o)
+                    rew.append(r)
+                    done.append(d)
+                    succ.append(info["success"])
+                conn.send(("ok", (obs, rew, done, succ)))
+            elif cmd == "close":
+                break
+        current = None
+    except (EOFError, KeyboardInterrupt):
+        pass
+    except BaseException:
+        conn.send(("error", (current, traceback.format_exc())))
+    finally:
+        for env in envs:
+            env.close()
+        conn.close()
+
+
+class EnvPool:
+    """E episodes of one task with E seeds, stepped together (the evaluator's lockstep loop).
+
+    Stepping and rendering run in ``workers`` processes (default: one per core, at most E), each
+    holding a contiguous block of the episodes; ``workers=0`` runs everything in this process.
+    ``reset()`` returns uint8 ``(E, 3, 64, 64)``. ``step(actions)`` takes ``(E, A)`` and returns
+    ``(obs, reward, done, success)``: an episode that has ended is masked, not restarted: its
+    action row is ignored (it may be anything), its frame stays the last one, its reward is 0.
+    ``alive``, ``returns``, ``successes``, ``lengths`` and ``scores()`` describe the episodes.
+    Episode ``i`` is exactly the episode ``make_env(task_id, seeds[i])`` gives.
+    """
+
+    def __init__(
+        self,
+        task_id: str,
+        seeds: Sequence[int],
+        episode_frames: int | None = None,
+        workers: int | None = None,
+        fast_render: bool = False,
+        timeout: float = 120.0,
+    ):
+        self.task_id = task_id
+        self.seeds = [int(s) for s in seeds]
+        if not self.seeds:
+            raise ValueError("EnvPool needs at least one seed")
+        self.episode_frames = resolve_frames(task_id, episode_frames)
+        self.max_steps = self.episode_frames // ACTION_REPEAT
+        self.timeout = timeout
+        n = len(self.seeds)
+        if workers is None:
+            workers = min(n, os.cpu_count() or 1)
+        if workers < 0:
+            raise ValueError(f"workers={workers}: expected >= 0")
+        self.num_workers = min(workers, n)
+        self._closed = False
+        self._local: list[PixelEnv] = []
+        self._procs, self._conns, self._blocks = [], [], []
+        if self.num_workers == 0:
+            self._local = [PixelEnv(task_id, s, episode_frames, fast_render) for s in self.seeds]
+            self.action_dim = self._local[0].action_dim
+        else:
+            ctx = mp.get_context("spawn")  # no forked EGL contexts or torch thread pools
+            bounds = np.linspace(0, n, self.num_workers + 1).astype(int)
+            self._blocks = [list(range(lo, hi)) for lo, hi in zip(bounds[:-1], bounds[1:])]
+            for block in self._blocks:
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(
+                    target=_worker,
+                    args=(child, task_id, [self.seeds[i] for i in block], episode_frames,
+                          fast_render),
+                    daemon=True,
+                )
+                proc.start()
+                child.close()
+                self._procs.append(proc)
+                self._conns.append(parent)
+            dims = [self._recv(w) for w in range(self.num_workers)]
+            self.action_dim = dims[0]
+        self.alive = np.zeros(n, dtype=bool)
+        self.returns = np.zeros(n)
+        self.successes = np.zeros(n, dtype=bool)
+        self.lengths = np.zeros(n, dtype=np.int64)
+        self._last_obs = None
+
+    # -- worker plumbing
+    def _recv(self, w: int):
+        conn, proc = self._conns[w], self._procs[w]
+        seeds = [self.seeds[i] for i in self._blocks[w]]
+        waited = 0.0
+        while not self._poll(conn):
+            waited += 1.0
+            if not proc.is_alive():
+                raise EnvWorkerError(
+                    f"env pool worker for {self.task_id} (seeds {seeds}) died with exit code "
+                    f"{proc.exitcode}"
+                )
+            if waited >= self.timeout:
+                raise EnvWorkerError(
+                    f"env pool worker for {self.task_id} (seeds {seeds}) sent nothing for "
+                    f"{self.timeout:.0f} s"
+                )
+        try:
+            status, payload = conn.recv()
+        except (EOFError, OSError):
+            raise EnvWorkerError(
+                f"env pool worker for {self.task_id} (seeds {seeds}) closed its pipe "
+                f"(exit code {proc.exitcode})"
+            ) from None
+        if status == "error":
+            seed, tb = payload
+            raise EnvWorkerError(
+                f"env pool worker for {self.task_id} failed at seed {seed} "
+                f"(worker seeds {seeds}):\n{tb}"
+            )
+        return payload
+
+    @staticmethod
+    def _poll(conn) -> bool:
+        try:
+            return conn.poll(1.0)
+        except (EOFError, OSError):
+            return True  # the pipe broke: recv() reports it
+
+    def _send_all(self, cmd: str, per_worker_payloads) -> list:
+        for w, payload in enumerate(per_worker_payloads):
+            try:
+                self._conns[w].send((cmd, payload))
+            except (BrokenPipeError, OSError):
+                self._recv(w)  # raises with the worker's task and seeds
+        return [self._recv(w) for w in range(self.num_workers)]
+
+    # -- public API
+    def reset(self, seeds: Sequence[int] | None = None) -> np.ndarray:
+        """Start one episode per seed (default: the pool's seeds); returns ``(E, 3, 64, 64)``."""
+        self._check_open()
+        if seeds is not None:
+            seeds = [int(s) for s in seeds]
+            if len(seeds) != len(self.seeds):
+                raise ValueError(f"reset got {len(seeds)} seeds, the pool holds {len(self.seeds)}")
+            self.seeds = seeds
+        if self._local:
+            obs = np.stack([env.reset(s) for env, s in zip(self._local, self.seeds)])
+        else:
+            parts = self._send_all(
+                "reset", [[self.seeds[i] for i in block] for block in self._blocks]
+            )
+            obs = np.concatenate(parts)
+        self.alive[:] = True
+        self.returns[:] = 0.0
+        self.successes[:] = False
+        self.lengths[:] = 0
+        self._last_obs = obs
+        return obs.copy()
+
+    def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Step every live episode; returns ``(obs, reward, done, success)`` for all E."""
+        self._check_open()
+        if self._last_obs is None:
+            raise RuntimeError("call reset() before step()")
+        actions = np.asarray(actions, dtype=np.float64)
+        n = len(self.seeds)
+        if actions.shape != (n, self.action_dim):
+            raise ValueError(
+                f"{self.task_id}: actions have shape {actions.shape}, expected "
+                f"({n}, {self.action_dim}) for a pool of {n}"
+            )
+        live = self.alive.copy()
+        bad = live & ~(np.isfinite(actions).all(1) & (np.abs(actions) <= 1 + ACTION_TOLERANCE).all(1))
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"{self.task_id}: action {actions[i].tolist()} for seed {self.seeds[i]} outside "
+                f"[-1, 1] (expected shape ({self.action_dim},) per episode, entries in [-1, 1])"
+            )
+        if self._local:
+            results = []
+            for env, a, alive in zip(self._local, actions, live):
+                if alive:
+                    o, r, d, info = env.step(a)
+                    results.append((o, r, d, info["success"]))
+                else:
+                    results.append((None, 0.0, True, env.episode_success))
+            obs_l, rew, done, succ = map(list, zip(*results))
+        else:
+            parts = self._send_all(
+                "step", [(actions[block], live[block]) for block in self._blocks]
+            )
+            obs_l, rew, done, succ = [], [], [], []
+            for p in parts:
+                obs_l += p[0]
+                rew += p[1]
+                done += p[2]
+                succ += p[3]
+        obs = self._last_obs
+        for i, o in enumerate(obs_l):
+            if o is not None:
+                obs[i] = o
+        reward = np.where(live, np.asarray(rew, dtype=np.float64), 0.0)
+        done = np.asarray(done, dtype=bool) | ~live
+        self.returns += reward
+        self.lengths += live
+        self.successes = np.asarray(succ, dtype=bool)
+        self.alive = live & ~done
+        return obs.copy(), reward, done, self.successes.copy()
+
+    def scores(self) -> np.ndarray:
+        """Normalised score R / C_B per episode, ``(E,)``."""
+        return normalised_score(self.task_id, self.returns, self.successes, self.episode_frames)
+
+    def _check_open(self):
+        if self._closed:
+            raise RuntimeError("EnvPool is closed")
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for env in self._local:
+            env.close()
+        for conn, proc in zip(self._conns, self._procs):
+            try:
+                conn.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for conn, proc in zip(self._conns, self._procs):
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+            conn.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass

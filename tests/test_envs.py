@@ -1,0 +1,216 @@
+"""The task registry, the pixel wrapper and the lockstep pool, over all 20 tasks."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import arb4wm
+from arb4wm.envs import TASKS, EnvPool, EnvWorkerError, make_env, resolve_frames, score_scale
+
+ALL = arb4wm.tasks()
+SHORT = 8  # frames = 4 agent steps: enough to exercise stepping, cheap to render
+
+
+def test_registry_is_the_papers_20_tasks():
+    assert len(ALL) == 20 and len(set(ALL)) == 20
+    assert arb4wm.tasks("metaworld") == ALL[:10] and arb4wm.tasks("dmc") == ALL[10:]
+    names = [TASKS[t].name for t in ALL]
+    assert names[:3] == ["coffee-pull", "reach", "reach-wall"]
+    assert "reacher easy" in names and "ball-in-cup catch" in names and "hopper stand" in names
+    assert "dmc/reacher-easy" in ALL and "metaworld/plate-slide-back-side" in ALL
+
+
+def test_unknown_task_lists_the_valid_ids():
+    with pytest.raises(ValueError) as err:
+        make_env("dmc/reacher-medium", 0)
+    msg = str(err.value)
+    assert "dmc/reacher-medium" in msg and all(t in msg for t in ALL)
+    with pytest.raises(ValueError, match="valid: 'dmc', 'metaworld'"):
+        arb4wm.tasks("atari")
+
+
+def test_episode_length_and_score_scale():
+    assert resolve_frames("dmc/walker-walk", None) == 1000
+    assert resolve_frames("metaworld/reach", None) == 500
+    assert score_scale("dmc/walker-walk") == 1000.0
+    assert score_scale("dmc/walker-walk", 200) == 200.0  # max return of a shortened episode
+    assert score_scale("metaworld/reach", 100) == 1.0
+    for bad in (0, 7, 1002, 2.5):
+        with pytest.raises(ValueError, match="episode_frames"):
+            resolve_frames("dmc/walker-walk", bad)
+    with pytest.raises(ValueError, match=r"\[2, 500\]"):
+        resolve_frames("metaworld/reach", 600)
+    s = arb4wm.normalised_score("metaworld/reach", [120.0, 300.0], [False, True])
+    np.testing.assert_array_equal(s, [0.0, 1.0])
+    np.testing.assert_allclose(arb4wm.normalised_score("dmc/cartpole-balance", 50.0, False, 100), 0.5)
+
+
+@pytest.mark.parametrize("task_id", ALL)
+def test_reset_step_shapes_and_bounds(task_id):
+    env = make_env(task_id, seed=20, episode_frames=SHORT)
+    try:
+        obs = env.reset()
+        assert obs.shape == (3, 64, 64) and obs.dtype == np.uint8
+        assert obs.std() > 0, "a blank frame: rendering failed"
+        expected_dim = 4 if task_id.startswith("metaworld") else env.action_dim
+        assert env.action_dim == expected_dim >= 1
+        # wrong shape and out-of-range actions name the task and the expected shape
+        with pytest.raises(ValueError) as err:
+            env.step(np.zeros(env.action_dim + 1))
+        assert task_id in str(err.value) and f"({env.action_dim},)" in str(err.value)
+        with pytest.raises(ValueError, match=r"outside \[-1, 1\]") as err:
+            env.step(np.full(env.action_dim, 1.5))
+        assert task_id in str(err.value)
+        with pytest.raises(ValueError, match="outside"):
+            env.step(np.full(env.action_dim, np.nan))
+        steps, done = 0, False
+        while not done:
+            obs, reward, done, info = env.step(np.ones(env.action_dim))  # the bound itself is valid
+            steps += 1
+            assert obs.shape == (3, 64, 64) and obs.dtype == np.uint8
+            assert isinstance(reward, float) and np.isfinite(reward)
+            assert isinstance(info["success"], bool)
+        assert steps == SHORT // 2 == env.max_steps
+        with pytest.raises(RuntimeError, match="episode over"):
+            env.step(np.zeros(env.action_dim))
+        assert np.isfinite(env.score())
+    finally:
+        env.close()
+
+
+def _rollout_alone(task_id, seed, actions):
+    env = make_env(task_id, seed, episode_frames=2 * len(actions))
+    frames, rewards = [env.reset()], []
+    for a in actions:
+        o, r, _, _ = env.step(a)
+        frames.append(o)
+        rewards.append(r)
+    env.close()
+    return np.stack(frames), np.array(rewards)
+
+
+@pytest.mark.parametrize("task_id", ALL)
+def test_determinism_alone_and_in_a_pool(task_id):
+    first_a = make_env(task_id, 20, episode_frames=SHORT)
+    first_b = make_env(task_id, 20, episode_frames=SHORT)
+    np.testing.assert_array_equal(first_a.reset(), first_b.reset())
+    # resetting the same env again with its seed gives the same first frame too
+    np.testing.assert_array_equal(first_a.reset(20), first_b.reset())
+    dim = first_a.action_dim
+    first_a.close()
+    first_b.close()
+
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(SHORT // 2, 3, dim))
+    frames, rewards = _rollout_alone(task_id, 20, actions[:, 1])
+    with EnvPool(task_id, [19, 20, 21], episode_frames=SHORT, workers=2) as pool:
+        pool_frames, pool_rewards = [pool.reset()], []
+        for a in actions:
+            o, r, _, _ = pool.step(a)
+            pool_frames.append(o)
+            pool_rewards.append(r)
+        assert not pool.alive.any()
+    pool_frames, pool_rewards = np.stack(pool_frames), np.stack(pool_rewards)
+    assert pool_frames.shape == (SHORT // 2 + 1, 3, 3, 64, 64) and pool_frames.dtype == np.uint8
+    np.testing.assert_array_equal(pool_frames[:, 1], frames)
+    np.testing.assert_array_equal(pool_rewards[:, 1], rewards)
+
+
+def test_pool_masks_finished_episodes_and_checks_actions():
+    with EnvPool("dmc/cartpole-balance", [20, 21, 22], episode_frames=4, workers=2) as pool:
+        with pytest.raises(RuntimeError, match="reset"):
+            pool.step(np.zeros((3, 1)))
+        pool.reset()
+        with pytest.raises(ValueError, match=r"\(3, 1\)"):
+            pool.step(np.zeros((2, 1)))
+        with pytest.raises(ValueError, match="seed 21"):
+            pool.step(np.array([[0.0], [2.0], [0.0]]))
+        for _ in range(2):
+            obs, reward, done, _ = pool.step(np.zeros((3, 1)))
+        assert done.all() and not pool.alive.any() and (pool.lengths == 2).all()
+        returns = pool.returns.copy()
+        # finished episodes are masked, not restarted: any action, zero reward, frozen frame
+        obs2, reward2, done2, _ = pool.step(np.full((3, 1), 5.0))
+        np.testing.assert_array_equal(obs2, obs)
+        assert (reward2 == 0).all() and done2.all() and (pool.lengths == 2).all()
+        np.testing.assert_array_equal(pool.returns, returns)
+        np.testing.assert_allclose(pool.scores(), returns / 4.0)
+        # a new set of seeds starts new episodes in the same workers
+        first = pool.reset([30, 31, 32])
+        alone = make_env("dmc/cartpole-balance", 31, episode_frames=4)
+        np.testing.assert_array_equal(first[1], alone.reset())
+        alone.close()
+
+
+def test_in_process_pool_matches_worker_pool():
+    actions = np.random.default_rng(1).uniform(-1, 1, size=(3, 2, 2))
+    outs = []
+    for workers in (0, 2):
+        with EnvPool("dmc/reacher-easy", [5, 6], episode_frames=6, workers=workers) as pool:
+            frames = [pool.reset()] + [pool.step(a)[0] for a in actions]
+            outs.append((np.stack(frames), pool.returns.copy()))
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])
+
+
+def test_dead_worker_is_reported_with_task_and_seeds():
+    pool = EnvPool("dmc/reacher-easy", [20, 21, 22, 23], episode_frames=20, workers=2)
+    try:
+        pool.reset()
+        os.kill(pool._procs[1].pid, signal.SIGKILL)
+        start = time.monotonic()
+        with pytest.raises(EnvWorkerError) as err:
+            pool.step(np.zeros((4, 2)))
+        assert time.monotonic() - start < 30, "a dead worker must not hang the pool"
+        msg = str(err.value)
+        assert "dmc/reacher-easy" in msg and "22" in msg and "23" in msg
+    finally:
+        pool.close()
+
+
+def test_metaworld_success_is_recorded_at_any_step():
+    from metaworld.policies import SawyerReachV3Policy
+
+    env = make_env("metaworld/reach", 20, episode_frames=120)
+    env.reset()
+    policy = SawyerReachV3Policy()
+    seen, done = [], False
+    while not done:
+        with np.errstate(all="ignore"):
+            action = np.clip(policy.get_action(env.state), -1, 1)
+        _, _, done, info = env.step(action)
+        seen.append(info["success"])
+    env.close()
+    assert any(seen), "the scripted reach policy should succeed within 60 agent steps"
+    first = seen.index(True)
+    assert all(seen[first:]), "success is sticky once reached"
+    assert env.episode_success and env.score() == 1.0
+    assert env.max_steps == 60  # success does not end the episode
+
+
+def test_metaworld_goal_is_redrawn_per_seed():
+    a, b = make_env("metaworld/reach", 20), make_env("metaworld/reach", 21)
+    a.reset()
+    b.reset()
+    goal_a, goal_b = a.state[-3:].copy(), b.state[-3:].copy()
+    assert not np.allclose(goal_a, goal_b)
+    a.reset(21)
+    np.testing.assert_array_equal(a.state[-3:], goal_b)
+    a.close()
+    b.close()
+
+
+def test_rendering_defaults_are_set_before_mujoco():
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "LP_NUM_THREADS")}
+    code = "import arb4wm, os; print(os.environ['MUJOCO_GL'], os.environ['LP_NUM_THREADS'])"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.stdout.split() == ["egl", "1"], out.stderr
+    env["MUJOCO_GL"] = "osmesa"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.stdout.split()[0] == "osmesa", "a user's MUJOCO_GL is left alone"

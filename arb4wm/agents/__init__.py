@@ -1,0 +1,62 @@
+"""The four Dreamer-family victims, their presets and the unified attack interface."""
+from __future__ import annotations
+
+import torch
+
+from .agent import State, StepOutput, Victim
+from .presets import PRESETS, Preset, get_preset
+from .representation import VARIANTS
+
+AGENTS = tuple(VARIANTS)
+
+
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    """``auto`` picks CUDA when present, else the CPU."""
+    if isinstance(device, torch.device):
+        return device
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+        raise ValueError(f"unknown device {device!r}; valid: auto, cpu, cuda, cuda:N")
+    return torch.device(device)
+
+
+def make_agent(agent_name: str, preset: str | Preset, task_id: str,
+               device: str | torch.device = "auto", seed: int = 0) -> Victim:
+    """An untrained victim for ``task_id`` (its action dimension comes from the task)."""
+    from ..envs import task_spec
+
+    if agent_name not in VARIANTS:
+        raise ValueError(f"unknown agent {agent_name!r}; valid agents: {', '.join(VARIANTS)}")
+    p = get_preset(preset) if isinstance(preset, str) else preset
+    action_dim = action_dim_of(task_spec(task_id).id)
+    torch.manual_seed(seed)
+    agent = Victim(agent_name, p, action_dim).to(resolve_device(device))
+    agent.task_id = task_id
+    agent.preset_name = preset if isinstance(preset, str) else "custom"
+    return agent
+
+
+_ACTION_DIMS: dict[str, int] = {}
+
+
+def action_dim_of(task_id: str) -> int:
+    """The action dimension of a task (built once and cached)."""
+    if task_id not in _ACTION_DIMS:
+        from ..envs import make_env
+
+        env = make_env(task_id, 0, episode_frames=2)
+        _ACTION_DIMS[task_id] = env.action_dim
+        env.close()
+    return _ACTION_DIMS[task_id]
+
+
+def load_victim(path, device: str | torch.device = "auto") -> Victim:
+    """A victim from a checkpoint file written by the trainer (see ``arb4wm.train``)."""
+    from ..train import load_checkpoint
+
+    return load_checkpoint(path, device=device).agent
+
+
+__all__ = ["AGENTS", "PRESETS", "Preset", "State", "StepOutput", "Victim", "get_preset",
+           "load_victim", "make_agent", "resolve_device"]

@@ -1,0 +1,226 @@
+"""Network pieces of the world model and the actor-critic (``agents.md`` §1-§3).
+
+Shape legend used in comments: B batch, T time, S stochastic groups, K classes per group,
+D deter, H hidden, E embedding (64 * depth / 16 * 4 * 4), F feature = S*K + D, A action dim,
+N number of two-hot bins.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+def init_weights(module: nn.Module) -> None:
+    """Truncated normal, std 1.1368 * sqrt(1 / fan_in), cut at +-2 std; biases 0 (§3)."""
+    for m in module.modules():
+        if isinstance(m, (nn.Linear, nn.Conv2d, BlockLinear)):
+            w = m.weight
+            fan_in = w[0].numel() if not isinstance(m, BlockLinear) else w.shape[1]
+            std = 1.1368 * math.sqrt(1.0 / fan_in)
+            nn.init.trunc_normal_(w, 0.0, std, -2 * std, 2 * std)
+            if getattr(m, "bias", None) is not None:
+                nn.init.zeros_(m.bias)
+
+
+class RMSNorm(nn.Module):
+    """RMSNorm over the last dim (or the channel dim of a (B, C, H, W) map), eps 1e-4."""
+
+    def __init__(self, dim: int, eps: float = 1e-4, channels_first: bool = False):
+        super().__init__()
+        self.scale = nn.Parameter(torch.ones(dim))
+        self.eps = eps
+        self.channels_first = channels_first
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.channels_first:
+            x = x.permute(0, 2, 3, 1)
+        y = x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * self.scale
+        return y.permute(0, 3, 1, 2) if self.channels_first else y
+
+
+class BlockLinear(nn.Module):
+    """Block-diagonal linear: G independent (in/G -> out/G) maps on a (.., G*in/G) input."""
+
+    def __init__(self, inp: int, out: int, groups: int, bias: bool = True):
+        super().__init__()
+        assert inp % groups == 0 and out % groups == 0, (inp, out, groups)
+        self.groups = groups
+        self.weight = nn.Parameter(torch.empty(groups, inp // groups, out // groups))
+        self.bias = nn.Parameter(torch.zeros(out)) if bias else None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        lead = x.shape[:-1]
+        x = x.reshape(-1, self.groups, x.shape[-1] // self.groups)  # (M, G, in/G)
+        y = torch.einsum("mgi,gio->mgo", x, self.weight).reshape(*lead, -1)  # (.., out)
+        return y + self.bias if self.bias is not None else y
+
+
+def dense(inp: int, out: int) -> nn.Sequential:
+    """Linear -> RMSNorm -> SiLU."""
+    return nn.Sequential(nn.Linear(inp, out), RMSNorm(out), nn.SiLU())
+
+
+class MLP(nn.Module):
+    """``layers`` x dense(units), then a linear output (zero-initialised when ``zero_out``)."""
+
+    def __init__(self, inp: int, units: int, layers: int, out: int, zero_out: bool = False):
+        super().__init__()
+        body = []
+        for i in range(layers):
+            body.append(dense(inp if i == 0 else units, units))
+        self.body = nn.Sequential(*body)
+        self.out = nn.Linear(units, out)
+        init_weights(self)
+        if zero_out:
+            nn.init.zeros_(self.out.weight)
+            nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.out(self.body(x))
+
+
+class Encoder(nn.Module):
+    """4 x [conv 5x5 s1 same -> maxpool 2 -> RMSNorm(channels) -> SiLU]; 64 -> 4; flatten (§2)."""
+
+    def __init__(self, depth: int):
+        super().__init__()
+        chans = [3] + [depth * m for m in (2, 3, 4, 4)]
+        layers = []
+        for cin, cout in zip(chans[:-1], chans[1:]):
+            layers += [nn.Conv2d(cin, cout, 5, padding=2), nn.MaxPool2d(2),
+                       RMSNorm(cout, channels_first=True), nn.SiLU()]
+        self.net = nn.Sequential(*layers)
+        self.out_dim = chans[-1] * 4 * 4
+        init_weights(self)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        # image (M, 3, 64, 64) floats in [0, 1]
+        return self.net(image - 0.5).flatten(1)  # (M, E)
+
+
+class Decoder(nn.Module):
+    """(z, h) -> image: block-linear of h + MLP of z to 4x4 maps, 4 x [upsample, conv 5x5]."""
+
+    def __init__(self, deter: int, stoch_flat: int, depth: int, units: int, groups: int):
+        super().__init__()
+        self.minres_ch = depth * 4
+        spatial = self.minres_ch * 16
+        self.from_deter = BlockLinear(deter, spatial, groups)
+        self.from_stoch = nn.Sequential(dense(stoch_flat, 2 * units), nn.Linear(2 * units, spatial))
+        self.norm = RMSNorm(self.minres_ch, channels_first=True)
+        chans = [depth * m for m in (4, 4, 3, 2)] + [3]
+        ups = []
+        for i, (cin, cout) in enumerate(zip(chans[:-1], chans[1:])):
+            ups += [nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv2d(cin, cout, 5, padding=2)]
+            if i < 3:
+                ups += [RMSNorm(cout, channels_first=True), nn.SiLU()]
+        self.ups = nn.Sequential(*ups)
+        init_weights(self)
+
+    def forward(self, z_flat: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        x = self.from_deter(h) + self.from_stoch(z_flat)  # (M, 16 * C)
+        x = F.silu(self.norm(x.reshape(-1, self.minres_ch, 4, 4)))  # (M, C, 4, 4)
+        return self.ups(x) + 0.5  # (M, 3, 64, 64)
+
+
+class RSSM(nn.Module):
+    """Block-GRU recurrent state-space model with S discrete groups of K classes (§2).
+
+    h_t = GRU(z_{t-1}, h_{t-1}, a_{t-1}) does not see o_t; only the posterior z_t does.
+    """
+
+    def __init__(self, deter: int, hidden: int, stoch: int, classes: int, blocks: int,
+                 action_dim: int, embed_dim: int, unimix: float):
+        super().__init__()
+        self.deter, self.stoch, self.classes, self.blocks = deter, stoch, classes, blocks
+        self.unimix = unimix
+        self.in_deter = dense(deter, hidden)
+        self.in_stoch = dense(stoch * classes, hidden)
+        self.in_action = dense(action_dim, hidden)
+        self.gru_hidden = BlockLinear(deter + 3 * hidden * blocks, deter, blocks)
+        self.gru_norm = RMSNorm(deter)
+        self.gru_out = BlockLinear(deter, 3 * deter, blocks)
+        self.prior = nn.Sequential(dense(deter, hidden), dense(hidden, hidden),
+                                   nn.Linear(hidden, stoch * classes))
+        self.posterior = nn.Sequential(dense(deter + embed_dim, hidden),
+                                       nn.Linear(hidden, stoch * classes))
+        init_weights(self)
+
+    def transition(self, z: torch.Tensor, h: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """h' from z (B, S, K), h (B, D), a (B, A)."""
+        a = a / a.abs().clamp(min=1.0).detach()
+        x = torch.cat([self.in_deter(h), self.in_stoch(z.flatten(1)), self.in_action(a)], -1)
+        g = self.blocks
+        x = x[:, None].expand(-1, g, -1)  # (B, G, 3H)
+        x = torch.cat([h.reshape(-1, g, self.deter // g), x], -1).flatten(1)  # (B, G*(D/G+3H))
+        x = F.silu(self.gru_norm(self.gru_hidden(x)))  # (B, D)
+        x = self.gru_out(x).reshape(-1, g, 3, self.deter // g)  # (B, G, 3, D/G)
+        reset, cand, update = (x[:, :, i].flatten(1) for i in range(3))  # (B, D) each
+        reset = torch.sigmoid(reset)
+        cand = torch.tanh(reset * cand)
+        update = torch.sigmoid(update - 1)
+        return update * cand + (1 - update) * h
+
+    def prior_logits(self, h: torch.Tensor) -> torch.Tensor:
+        return self.prior(h).reshape(-1, self.stoch, self.classes)  # (B, S, K)
+
+    def posterior_logits(self, h: torch.Tensor, embed: torch.Tensor) -> torch.Tensor:
+        return self.posterior(torch.cat([h, embed], -1)).reshape(-1, self.stoch, self.classes)
+
+    def probs(self, logits: torch.Tensor) -> torch.Tensor:
+        """Class probabilities with the 1% uniform mix."""
+        return (1 - self.unimix) * logits.softmax(-1) + self.unimix / self.classes
+
+    def sample(self, logits: torch.Tensor, generator: torch.Generator | None = None):
+        """Straight-through one-hot sample; returns (probs, sample) both (B, S, K)."""
+        probs = self.probs(logits)
+        flat = probs.reshape(-1, self.classes)
+        idx = torch.multinomial(flat.detach(), 1, generator=generator).squeeze(-1)
+        onehot = F.one_hot(idx, self.classes).to(probs.dtype).reshape(probs.shape)
+        return probs, onehot + probs - probs.detach()
+
+
+def kl_categorical(logits_p: torch.Tensor, logits_q: torch.Tensor, unimix: float) -> torch.Tensor:
+    """KL(p || q) of (.., S, K) categoricals with the uniform mix, summed over S and K."""
+    k = logits_p.shape[-1]
+    p = (1 - unimix) * logits_p.softmax(-1) + unimix / k
+    q = (1 - unimix) * logits_q.softmax(-1) + unimix / k
+    return (p * (p.log() - q.log())).sum((-2, -1))
+
+
+def symlog(x: torch.Tensor) -> torch.Tensor:
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x: torch.Tensor) -> torch.Tensor:
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
+class TwoHot:
+    """Two-hot categorical over N bins placed at symexp(linspace(-20, 20, N))."""
+
+    def __init__(self, logits: torch.Tensor, bins: torch.Tensor):
+        self.logits = logits  # (.., N)
+        self.bins = bins  # (N,)
+
+    @property
+    def mean(self) -> torch.Tensor:
+        return (self.logits.softmax(-1) * self.bins).sum(-1)
+
+    def log_prob(self, target: torch.Tensor) -> torch.Tensor:
+        bins = self.bins
+        target = target.clamp(bins[0], bins[-1])
+        above = torch.searchsorted(bins, target.contiguous(), right=True).clamp(1, len(bins) - 1)
+        below = above - 1
+        lo, hi = bins[below], bins[above]
+        w_hi = ((target - lo) / (hi - lo)).clamp(0, 1)
+        logp = self.logits.log_softmax(-1)
+        return (logp.gather(-1, below[..., None])[..., 0] * (1 - w_hi)
+                + logp.gather(-1, above[..., None])[..., 0] * w_hi)
+
+
+def twohot_bins(n: int) -> torch.Tensor:
+    return symexp(torch.linspace(-20, 20, n))

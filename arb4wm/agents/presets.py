@@ -1,0 +1,123 @@
+"""Every preset's numbers, in one place (``shared/design/agents.md`` §1, §3, §5).
+
+``paper`` is the 12M configuration the paper trains (R2-Dreamer protocol). ``tiny`` is the CPU
+preset: the same architecture and losses, scaled down for cost on 2 cores (see the README's
+training table for what it measures and ``arb4wm bench train`` for the command that measures it).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+
+@dataclass(frozen=True)
+class Preset:
+    # --- network sizes (agents.md §1)
+    deter: int = 2048  # GRU state h
+    hidden: int = 256  # RSSM projection width
+    stoch: int = 32  # stochastic groups
+    classes: int = 16  # classes per group
+    blocks: int = 8  # GRU blocks
+    cnn_depth: int = 16  # encoder channels = depth x [2, 3, 4, 4]
+    units: int = 256  # MLP width of the heads
+    bins: int = 255  # two-hot bins over symexp(linspace(-20, 20, bins))
+    # --- behaviour learning (§3)
+    horizon: int = 15
+    discount: float = 1 - 1 / 333
+    lam: float = 0.95
+    entropy: float = 3e-4
+    slow_critic_fraction: float = 0.02
+    return_ema_rate: float = 0.01
+    imag_starts: int = 0  # posterior states imagination starts from; 0 = all of B x T
+    free_bits: float = 1.0
+    unimix: float = 0.01
+    # loss scales
+    dyn_scale: float = 1.0
+    rep_scale: float = 0.1
+    reward_scale: float = 1.0
+    cont_scale: float = 1.0
+    policy_scale: float = 1.0
+    value_scale: float = 1.0
+    repval_scale: float = 0.3
+    # --- representation variants (§4)
+    decoder_scale: float = 1.0
+    barlow_scale: float = 0.05
+    barlow_offdiag: float = 5e-4
+    infonce_scale: float = 1.0
+    proto_count: int = 2500
+    proto_dim: int = 32
+    proto_temperature: float = 0.1
+    proto_freeze_updates: int = 10_000
+    sinkhorn_eps: float = 0.05
+    sinkhorn_iters: int = 3
+    proto_ema: float = 0.05
+    proto_shift: int = 3
+    swav_scale: float = 1.0
+    temp_scale: float = 1.0
+    norm_scale: float = 1.0
+    # --- optimisation and data (§5)
+    lr: float = 4e-5
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-20
+    agc: float = 0.3
+    agc_pmin: float = 1e-3
+    warmup: int = 1000
+    batch: int = 16
+    seq_len: int = 64
+    train_ratio: float = 512.0  # replayed steps per environment step
+    envs: int = 16  # collection environments
+    prefill: int = 2500  # random-policy agent steps before the first update
+    eval_every: int = 5000  # agent steps (= 10k frames)
+    eval_episodes: int = 5
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["betas"] = list(self.betas)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Preset":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown preset fields {sorted(unknown)}; valid: {sorted(known)}")
+        d = dict(d)
+        if "betas" in d:
+            d["betas"] = tuple(d["betas"])
+        return cls(**d)
+
+
+PAPER = Preset()
+
+# Chosen by measurement on 2 cores (README, "Training cost"): about a tenth of a second per
+# update. Widths scaled down; 2 collection envs (one per core); a short batch of short sequences;
+# imagination from a random subset of posterior states; a learning rate for ~10^4 updates rather
+# than the paper's 2.5 x 10^5, with a short warm-up.
+TINY = replace(
+    PAPER,
+    deter=256,
+    hidden=128,
+    classes=16,
+    cnn_depth=8,
+    units=128,
+    batch=8,
+    seq_len=32,
+    imag_starts=64,
+    lr=3e-4,
+    warmup=100,
+    train_ratio=32.0,
+    envs=2,
+    prefill=1000,
+    eval_every=2500,
+    eval_episodes=4,
+    proto_count=500,
+    proto_freeze_updates=1000,
+)
+
+PRESETS: dict[str, Preset] = {"paper": PAPER, "tiny": TINY}
+
+
+def get_preset(name: str) -> Preset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}") from None

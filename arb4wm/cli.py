@@ -41,12 +41,46 @@ def _cmd_bench_envs(args) -> int:
     return 0
 
 
+def _cmd_train(args) -> int:
+    from .train import train
+
+    ck = train(args.agent, args.task, preset=args.preset, steps=args.steps, out=args.out,
+               resume=args.resume, seed=args.seed, device=args.device,
+               train_ratio=args.train_ratio, eval_every=args.eval_every,
+               eval_episodes=args.eval_episodes, eval_frames=args.eval_frames,
+               episode_frames=args.episode_frames, prefill=args.prefill,
+               checkpoint_every=args.checkpoint_every)
+    last = ck.curve[-1] if ck.curve else {}
+    print(f"trained {args.agent} on {args.task}: {ck.config['steps']} agent steps, "
+          f"{last.get('updates', 0)} updates, eval score {last.get('score', float('nan')):.3f}; "
+          f"checkpoint {args.out}/checkpoint.pt")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="arb4wm", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("tasks", help="list the 20 benchmark tasks")
     t.set_defaults(func=_cmd_tasks)
+
+    tr = sub.add_parser("train", help="train a victim (resumable)")
+    tr.add_argument("--agent", required=True, help="dreamer | r2dreamer | infonce | dreamerpro")
+    tr.add_argument("--task", required=True, help="a task id (arb4wm tasks)")
+    tr.add_argument("--preset", default="tiny", help="tiny | paper")
+    tr.add_argument("--steps", type=int, required=True, help="agent steps (2 frames each)")
+    tr.add_argument("--out", required=True, help="run directory")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    tr.add_argument("--train-ratio", type=float, default=None, help="replayed steps per env step")
+    tr.add_argument("--eval-every", type=int, default=None, help="agent steps between evals")
+    tr.add_argument("--eval-episodes", type=int, default=None)
+    tr.add_argument("--eval-frames", type=int, default=None, help="eval episode length")
+    tr.add_argument("--episode-frames", type=int, default=None, help="training episode length")
+    tr.add_argument("--prefill", type=int, default=None, help="random steps before updates")
+    tr.add_argument("--checkpoint-every", type=float, default=600.0, help="seconds")
+    tr.set_defaults(func=_cmd_train)
 
     b = sub.add_parser("bench", help="benchmarks that print measured ratios")
     bsub = b.add_subparsers(dest="bench", required=True)

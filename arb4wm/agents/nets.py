@@ -95,10 +95,13 @@ class Encoder(nn.Module):
         self.net = nn.Sequential(*layers)
         self.out_dim = chans[-1] * 4 * 4
         init_weights(self)
+        # channels-last convolutions are ~1.7x faster on CPU (oneDNN); also fine on CUDA
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         # image (M, 3, 64, 64) floats in [0, 1]
-        return self.net(image - 0.5).flatten(1)  # (M, E)
+        x = (image - 0.5).contiguous(memory_format=torch.channels_last)
+        return self.net(x).flatten(1)  # (M, E)
 
 
 class Decoder(nn.Module):
@@ -119,10 +122,12 @@ class Decoder(nn.Module):
                 ups += [RMSNorm(cout, channels_first=True), nn.SiLU()]
         self.ups = nn.Sequential(*ups)
         init_weights(self)
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, z_flat: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         x = self.from_deter(h) + self.from_stoch(z_flat)  # (M, 16 * C)
-        x = F.silu(self.norm(x.reshape(-1, self.minres_ch, 4, 4)))  # (M, C, 4, 4)
+        x = x.reshape(-1, self.minres_ch, 4, 4).contiguous(memory_format=torch.channels_last)
+        x = F.silu(self.norm(x))  # (M, C, 4, 4)
         return self.ups(x) + 0.5  # (M, 3, 64, 64)
 
 

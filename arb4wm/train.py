@@ -1,0 +1,362 @@
+"""Replay buffer, trainer and checkpoints (resumable, written atomically).
+
+A run directory holds ``checkpoint.pt`` (weights, optimizer, trainer state, config, curve),
+``replay.npz`` (the replay buffer, so a resumed run continues the same data) and
+``metrics.jsonl`` (one JSON object per evaluation or loss report). Every file is written to a
+temporary name and renamed, so a run killed at any moment leaves the previous good copy.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import __version__
+from .agents import Victim, get_preset, make_agent, resolve_device
+from .agents.optim import LaProp
+from .agents.presets import Preset
+from .envs import EnvPool, task_spec
+
+FORMAT = "arb4wm-checkpoint"
+FORMAT_VERSION = 1
+TRAIN_SEED_BASE = 1000  # training episodes use seeds >= 1000: the evaluation seeds 20-39 are held out
+EVAL_SEED_BASE = 20
+
+
+def code_version() -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, cwd=Path(__file__).parent, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        rev = ""
+    return f"{__version__}+{rev}" if rev else __version__
+
+
+# ----------------------------------------------------------------------------- replay
+
+
+class ReplayBuffer:
+    """uint8 frames with their step data, one stream per collection env.
+
+    Step t of a stream holds obs_t, the action taken at obs_t, the reward received on arriving at
+    obs_t (0 at an episode's first step), is_first_t and is_terminal_t. Sampled sequences may
+    cross an episode start: ``is_first`` marks it and the world model resets its state there; the
+    first step of every sampled sequence is marked ``is_first`` too, since training starts each
+    sequence from the zero state.
+    """
+
+    KEYS = ("obs", "action", "reward", "is_first", "is_terminal")
+
+    def __init__(self, streams: int, capacity: int, action_dim: int):
+        self.streams, self.action_dim = streams, action_dim
+        self.cap = max(1, capacity // streams)
+        self.data = {
+            "obs": np.zeros((streams, self.cap, 3, 64, 64), np.uint8),
+            "action": np.zeros((streams, self.cap, action_dim), np.float32),
+            "reward": np.zeros((streams, self.cap), np.float32),
+            "is_first": np.zeros((streams, self.cap), bool),
+            "is_terminal": np.zeros((streams, self.cap), bool),
+        }
+        self.count = 0  # steps written per stream (all streams advance together)
+
+    def __len__(self) -> int:
+        return min(self.count, self.cap) * self.streams
+
+    def add(self, obs, action, reward, is_first, is_terminal) -> None:
+        """One step for every stream: obs (E, 3, 64, 64), action (E, A), ... (E,)."""
+        i = self.count % self.cap
+        for k, v in zip(self.KEYS, (obs, action, reward, is_first, is_terminal)):
+            self.data[k][:, i] = v
+        self.count += 1
+
+    def sample(self, batch: int, length: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        filled = min(self.count, self.cap)
+        if filled < length:
+            raise ValueError(f"replay holds {filled} steps per stream, need {length}")
+        stream = rng.integers(0, self.streams, batch)
+        # valid starts: sequences that do not cross the write head of a full ring buffer
+        offset = rng.integers(0, filled - length + 1, batch)
+        base = (self.count - filled) % self.cap if self.count > self.cap else 0
+        idx = (base + offset[:, None] + np.arange(length)) % self.cap  # (B, T)
+        out = {k: self.data[k][stream[:, None], idx] for k in self.KEYS}
+        out["is_first"][:, 0] = True
+        return out
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        n = min(self.count, self.cap)
+        d = {k: v[:, :n] if self.count <= self.cap else v for k, v in self.data.items()}
+        d["count"] = np.array(self.count)
+        return d
+
+    def load_state_dict(self, d) -> None:
+        self.count = int(d["count"])
+        for k in self.KEYS:
+            arr = d[k]
+            self.data[k][:, : arr.shape[1]] = arr
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the file and the problem."""
+
+
+def atomic_write(path: Path, write) -> None:
+    """``write(tmp_path)`` then rename onto ``path``: a kill mid-write leaves the old file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        write(tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+@dataclass
+class Checkpoint:
+    agent: Victim
+    config: dict
+    curve: list = field(default_factory=list)
+    optimizer: dict | None = None
+    trainer: dict | None = None
+
+
+def save_checkpoint(path, agent: Victim, config: dict, curve: list,
+                    optimizer: torch.optim.Optimizer | None = None,
+                    trainer: dict | None = None) -> None:
+    """Write a checkpoint atomically. Without ``optimizer``/``trainer`` it is a compact victim."""
+    payload = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": config,
+        "curve": curve,
+        "model": {k: v.detach().cpu() for k, v in agent.state_dict().items()},
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "trainer": trainer,
+    }
+    atomic_write(Path(path), lambda tmp: torch.save(payload, tmp))
+
+
+def load_checkpoint(path, device: str | torch.device = "auto") -> Checkpoint:
+    """Read a checkpoint safely (``weights_only=True``); corrupt or foreign files are errors."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # truncated zip, pickle errors, ...
+        raise CheckpointError(f"checkpoint {path} is corrupt or truncated: {err}") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not an arb4wm checkpoint")
+    cfg = payload["config"]
+    preset = Preset.from_dict(cfg["preset_values"])
+    agent = Victim(cfg["agent"], preset, int(cfg["action_dim"]))
+    try:
+        agent.load_state_dict(payload["model"])
+    except RuntimeError as err:
+        raise CheckpointError(f"checkpoint {path} does not match its config: {err}") from None
+    agent = agent.to(resolve_device(device)).eval()
+    agent.task_id, agent.preset_name = cfg["task"], cfg["preset"]
+    agent.config = cfg
+    return Checkpoint(agent, cfg, payload.get("curve") or [], payload.get("optimizer"),
+                      payload.get("trainer"))
+
+
+def check_compatible(path, saved: dict, wanted: dict) -> None:
+    for key in ("agent", "preset", "task", "action_dim"):
+        if saved.get(key) != wanted.get(key):
+            raise CheckpointError(
+                f"checkpoint {path} was trained with {key}={saved.get(key)!r}, "
+                f"this run asks for {key}={wanted.get(key)!r}"
+            )
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+@torch.no_grad()
+def evaluate_clean(agent: Victim, task_id: str, seeds, episode_frames: int | None = None,
+                   workers: int | None = None, seed: int = 0) -> np.ndarray:
+    """Normalised scores of clean episodes (policy mean), one per seed, in lockstep."""
+    gen = torch.Generator(device=agent.device).manual_seed(seed)
+    seeds = list(seeds)
+    with EnvPool(task_id, seeds, episode_frames=episode_frames, workers=workers) as pool:
+        obs = pool.reset()
+        state = agent.initial_state(len(seeds))
+        is_first = torch.ones(len(seeds), dtype=torch.bool, device=agent.device)
+        while pool.alive.any():
+            image = torch.as_tensor(obs, device=agent.device).float() / 255.0
+            out, state = agent.observe(image, state, is_first, generator=gen)
+            obs, _, _, _ = pool.step(out.action.cpu().numpy())
+            is_first = torch.zeros_like(is_first)
+        return pool.scores()
+
+
+# ----------------------------------------------------------------------------- trainer
+
+
+def _savez(path: Path, arrays: dict) -> None:
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def _log(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_000,
+          out: str | Path = "runs/run", resume: bool = False, seed: int = 0,
+          device: str = "auto", train_ratio: float | None = None, eval_every: int | None = None,
+          eval_episodes: int | None = None, eval_frames: int | None = None,
+          episode_frames: int | None = None, checkpoint_every: float = 600.0,
+          replay_capacity: int = 200_000, prefill: int | None = None,
+          progress: bool = True) -> Checkpoint:
+    """Train one victim for ``steps`` agent steps (2 frames each); returns the final checkpoint.
+
+    ``train_ratio``: replayed steps per environment step (default: the preset's).
+    """
+    from tqdm.auto import tqdm
+
+    task_spec(task_id)
+    p = get_preset(preset)
+    ratio = p.train_ratio if train_ratio is None else float(train_ratio)
+    eval_every = p.eval_every if eval_every is None else eval_every
+    eval_episodes = p.eval_episodes if eval_episodes is None else eval_episodes
+    prefill = p.prefill if prefill is None else prefill
+    out = Path(out)
+    ckpt_path, replay_path, log_path = out / "checkpoint.pt", out / "replay.npz", out / "metrics.jsonl"
+    dev = resolve_device(device)
+    if dev.type == "cpu":
+        torch.set_num_threads(max(1, os.cpu_count() or 1))
+    agent = make_agent(agent_name, preset, task_id, device=dev, seed=seed)
+    config = dict(agent=agent_name, preset=preset, preset_values=p.to_dict(), task=task_id,
+                  action_dim=agent.action_dim, seed=seed, steps=0, frames=0, train_ratio=ratio,
+                  episode_frames=episode_frames, code_version=code_version())
+    opt = LaProp(agent.trainable_parameters(), lr=p.lr, betas=p.betas, eps=p.eps, agc=p.agc,
+                 agc_pmin=p.agc_pmin, warmup=p.warmup)
+    replay = ReplayBuffer(p.envs, replay_capacity, agent.action_dim)
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    tr = dict(env_steps=0, updates=0, episodes=0, wall=0.0, next_eval=0)
+    curve: list = []
+    if resume and ckpt_path.exists():
+        ck = load_checkpoint(ckpt_path, device=dev)
+        check_compatible(ckpt_path, ck.config, config)
+        agent.load_state_dict(ck.agent.state_dict())
+        opt.load_state_dict(ck.optimizer)
+        tr, curve = dict(ck.trainer), list(ck.curve)
+        rng.bit_generator.state = json.loads(tr.pop("np_rng"))
+        torch.set_rng_state(torch.as_tensor(tr.pop("torch_rng"), dtype=torch.uint8))
+        if replay_path.exists():
+            with np.load(replay_path) as d:
+                replay.load_state_dict(d)
+    elif ckpt_path.exists() and not resume:
+        raise CheckpointError(f"{ckpt_path} exists; pass --resume to continue it or pick another --out")
+    out.mkdir(parents=True, exist_ok=True)
+
+    def save():
+        config.update(steps=tr["env_steps"], frames=2 * tr["env_steps"])
+        state = dict(tr, np_rng=json.dumps(rng.bit_generator.state),
+                     torch_rng=torch.get_rng_state().tolist())
+        atomic_write(replay_path, lambda tmp: _savez(tmp, replay.state_dict()))
+        save_checkpoint(ckpt_path, agent, config, curve, opt, state)
+
+    def run_eval():
+        agent.eval()
+        scores = evaluate_clean(agent, task_id, range(EVAL_SEED_BASE, EVAL_SEED_BASE + eval_episodes),
+                                episode_frames=eval_frames, seed=seed)
+        agent.train()
+        rec = dict(kind="eval", step=tr["env_steps"], frames=2 * tr["env_steps"],
+                   updates=tr["updates"], wall=round(tr["wall"], 1),
+                   score=float(np.mean(scores)), scores=[float(s) for s in scores])
+        curve.append(rec)
+        _log(log_path, rec)
+        return rec["score"]
+
+    seq = p.batch * p.seq_len
+    start_wall = time.time() - tr["wall"]
+    last_save = time.time()
+    bar = tqdm(total=steps, initial=tr["env_steps"], desc=f"{agent_name} {task_id}",
+               unit="step", disable=not progress)
+    latest = curve[-1]["score"] if curve else float("nan")
+    pool = EnvPool(task_id, [TRAIN_SEED_BASE + tr["episodes"] + i for i in range(p.envs)],
+                   episode_frames=episode_frames)
+    try:
+        agent.train()
+        while tr["env_steps"] < steps:
+            # --- one episode per env, in lockstep (all have the same length)
+            obs = pool.reset([TRAIN_SEED_BASE + tr["episodes"] + i for i in range(p.envs)])
+            tr["episodes"] += p.envs
+            state = agent.initial_state(p.envs)
+            reward = np.zeros(p.envs, np.float32)
+            first = np.ones(p.envs, bool)
+            while True:
+                if tr["env_steps"] >= tr["next_eval"]:
+                    latest = run_eval()
+                    tr["next_eval"] += eval_every
+                    bar.set_postfix(score=f"{latest:.3f}", updates=tr["updates"])
+                with torch.no_grad():
+                    image = torch.as_tensor(obs, device=dev).float() / 255.0
+                    step_out, state = agent.observe(image, state, torch.as_tensor(first, device=dev),
+                                                    explore=True)
+                    action = step_out.action.cpu().numpy()
+                if len(replay) < prefill:
+                    action = rng.uniform(-1, 1, action.shape).astype(np.float32)
+                    state = state.with_action(torch.as_tensor(action, device=dev))
+                replay.add(obs, action, reward, first, np.zeros(p.envs, bool))
+                if not pool.alive.any():
+                    break
+                obs, reward, done, _ = pool.step(action)
+                reward = reward.astype(np.float32)
+                first = np.zeros(p.envs, bool)
+                tr["env_steps"] += p.envs
+                bar.update(p.envs)
+                # --- updates owed by the train ratio
+                if len(replay) >= max(prefill, p.seq_len * p.envs):
+                    due = math.floor((tr["env_steps"] * ratio) / seq)
+                    while tr["updates"] < due:
+                        batch = replay.sample(p.batch, p.seq_len, rng)
+                        batch = {k: torch.as_tensor(v, device=dev) for k, v in batch.items()}
+                        loss, metrics = agent.loss(batch)
+                        opt.zero_grad(set_to_none=True)
+                        loss.backward()
+                        opt.step()
+                        agent.after_update()
+                        tr["updates"] += 1
+                        if tr["updates"] % 100 == 0:
+                            _log(log_path, dict(kind="loss", step=tr["env_steps"],
+                                                updates=tr["updates"], **metrics))
+                            bar.set_postfix(score=f"{latest:.3f}", updates=tr["updates"])
+                tr["wall"] = time.time() - start_wall
+                if time.time() - last_save > checkpoint_every:
+                    save()
+                    last_save = time.time()
+                if tr["env_steps"] >= steps:
+                    break
+        latest = run_eval()
+        tr["wall"] = time.time() - start_wall
+        save()
+    finally:
+        pool.close()
+        bar.close()
+    return load_checkpoint(ckpt_path, device=dev)
+
+
+def export_victim(checkpoint_path, out_path) -> dict:
+    """A compact victim (weights, config, curve; no optimizer, trainer or replay)."""
+    ck = load_checkpoint(checkpoint_path, device="cpu")
+    save_checkpoint(out_path, ck.agent, ck.config, ck.curve)
+    return ck.config

@@ -102,11 +102,12 @@ class Victim(nn.Module):
     def value(self, feature: torch.Tensor, slow: bool = False) -> TwoHot:
         return TwoHot((self.slow_critic if slow else self.critic)(feature), self.bins)
 
-    def _posterior_step(self, embed, state: State, is_first, generator=None):
+    def _posterior_step(self, embed, state: State, is_first, generator=None, prior=True):
         keep = 1.0 - is_first.to(embed.dtype)[:, None]  # (B, 1)
         z_prev = state.stoch * keep[..., None]
         h = self.rssm.transition(z_prev, state.deter * keep, state.action * keep)  # (B, D)
-        prior_logits = self.rssm.prior_logits(h)  # (B, S, K)
+        # the prior depends on h only: a training rollout computes it for all steps at once
+        prior_logits = self.rssm.prior_logits(h) if prior else None  # (B, S, K)
         post_logits = self.rssm.posterior_logits(h, embed)  # (B, S, K)
         z_probs, z = self.rssm.sample(post_logits, generator)
         return h, prior_logits, post_logits, z_probs, z
@@ -147,16 +148,16 @@ class Victim(nn.Module):
         """Posterior rollout over a replayed sequence. embed (B, T, E), actions (B, T, A)."""
         b, t = embed.shape[:2]
         state = self.initial_state(b)
-        hs, zs, posts, priors = [], [], [], []
+        hs, zs, posts = [], [], []
         for i in range(t):
-            h, prior, post, _, z = self._posterior_step(embed[:, i], state, is_first[:, i])
+            h, _, post, _, z = self._posterior_step(embed[:, i], state, is_first[:, i], prior=False)
             state = State(z, h, actions[:, i])
             hs.append(h)
             zs.append(z)
             posts.append(post)
-            priors.append(prior)
-        stack = lambda xs: torch.stack(xs, 1)  # noqa: E731
-        return stack(hs), stack(zs), stack(posts), stack(priors)  # (B, T, ...)
+        h, z, post = (torch.stack(xs, 1) for xs in (hs, zs, posts))  # (B, T, ...)
+        prior = self.rssm.prior_logits(h.flatten(0, 1)).reshape(post.shape)  # (B, T, S, K)
+        return h, z, post, prior
 
     def _lambda_return(self, reward, cont, value):
         """R_i = r_{i+1} + g c_{i+1} ((1 - lam) v_{i+1} + lam R_{i+1}); R_H = v_H. (.., H+1)."""

@@ -180,11 +180,16 @@ class RSSM(nn.Module):
         return (1 - self.unimix) * logits.softmax(-1) + self.unimix / self.classes
 
     def sample(self, logits: torch.Tensor, generator: torch.Generator | None = None):
-        """Straight-through one-hot sample; returns (probs, sample) both (B, S, K)."""
+        """Straight-through one-hot sample; returns (probs, sample) both (B, S, K).
+
+        Gumbel-max on the mixed probabilities: the same distribution as a categorical draw,
+        several times cheaper than torch.multinomial for many small categoricals.
+        """
         probs = self.probs(logits)
-        flat = probs.reshape(-1, self.classes)
-        idx = torch.multinomial(flat.detach(), 1, generator=generator).squeeze(-1)
-        onehot = F.one_hot(idx, self.classes).to(probs.dtype).reshape(probs.shape)
+        u = torch.rand(probs.shape, generator=generator, device=probs.device,
+                       dtype=probs.dtype).clamp_(1e-20, 1.0)
+        idx = (probs.detach().log() - (-u.log()).log()).argmax(-1)
+        onehot = F.one_hot(idx, self.classes).to(probs.dtype)
         return probs, onehot + probs - probs.detach()
 
 

@@ -56,3 +56,83 @@ def format_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
     sep = "|" + "|".join("---" for _ in columns) + "|"
     body = ["| " + " | ".join(format(r[k], f) for k, _, f in columns) + " |" for r in rows]
     return "\n".join([head, sep, *body])
+
+
+def _random_batch(b: int, t: int, action_dim: int, seed: int = 0):
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    batch = dict(
+        obs=torch.randint(0, 256, (b, t, 3, 64, 64), dtype=torch.uint8, generator=g),
+        action=torch.rand(b, t, action_dim, generator=g) * 2 - 1,
+        reward=torch.rand(b, t, generator=g),
+        is_first=torch.zeros(b, t, dtype=torch.bool),
+        is_terminal=torch.zeros(b, t, dtype=torch.bool),
+    )
+    batch["is_first"][:, 0] = True
+    return batch
+
+
+def bench_train(presets=("tiny", "paper"), agent_name: str = "r2dreamer",
+                task_id: str = "dmc/reacher-easy", updates: int = 3, steps: int = 30,
+                device: str = "auto") -> list[dict]:
+    """Per preset: seconds per update, updates/s, and collection env steps/s (agent acting in
+    the pool) against the floor of the same pool stepping with no agent."""
+    import torch
+
+    from .agents import get_preset, make_agent
+    from .agents.optim import LaProp
+
+    rows = []
+    for name in presets:
+        p = get_preset(name)
+        agent = make_agent(agent_name, name, task_id, device=device)
+        dev = agent.device
+        opt = LaProp(agent.trainable_parameters(), lr=p.lr, warmup=p.warmup)
+        batch = {k: v.to(dev) for k, v in _random_batch(p.batch, p.seq_len, agent.action_dim).items()}
+
+        def update():
+            loss, _ = agent.loss(batch)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            agent.after_update()
+
+        update()  # warm-up
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for _ in range(updates):
+            update()
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        per_update = (time.perf_counter() - t0) / updates
+        # collection: the agent acts in a pool of the preset's collection envs
+        rng = np.random.default_rng(0)
+        with EnvPool(task_id, range(p.envs), episode_frames=2 * (steps + 2)) as pool:
+            obs = pool.reset()
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                pool.step(rng.uniform(-1, 1, (p.envs, pool.action_dim)))
+            floor = p.envs * steps / (time.perf_counter() - t0)
+            obs = pool.reset()
+            state = agent.initial_state(p.envs)
+            first = torch.ones(p.envs, dtype=torch.bool, device=dev)
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                for _ in range(steps):
+                    image = torch.as_tensor(obs, device=dev).float() / 255.0
+                    out, state = agent.observe(image, state, first, explore=True)
+                    obs, *_ = pool.step(out.action.cpu().numpy())
+                    first = torch.zeros_like(first)
+            collect = p.envs * steps / (time.perf_counter() - t0)
+        params = sum(x.numel() for x in agent.trainable_parameters())
+        replayed = p.batch * p.seq_len
+        # wall-clock env steps per second of training at the preset's train ratio
+        train_sps = 1.0 / (1.0 / collect + per_update * p.train_ratio / replayed)
+        rows.append(dict(preset=name, agent=agent_name, device=str(dev), params=params / 1e6,
+                         batch=f"{p.batch}x{p.seq_len}", s_per_update=per_update,
+                         updates_per_s=1 / per_update, collect_sps=collect, floor_sps=floor,
+                         collect_ratio=collect / floor, train_ratio=p.train_ratio,
+                         train_sps=train_sps))
+    return rows

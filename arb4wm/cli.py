@@ -57,6 +57,21 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _cmd_bench_train(args) -> int:
+    from .bench import bench_train, format_table
+
+    print(f"# arb4wm bench train: {args.agent} on {args.task}, {args.updates} timed updates, "
+          f"{args.steps} collection steps, {os.cpu_count()} cores")
+    rows = bench_train(args.presets, args.agent, args.task, args.updates, args.steps, args.device)
+    print(format_table(rows, [
+        ("preset", "preset", "s"), ("device", "device", "s"), ("params", "params (M)", ".2f"),
+        ("batch", "batch", "s"), ("s_per_update", "s / update", ".3f"),
+        ("updates_per_s", "updates/s", ".2f"), ("collect_sps", "collect (env steps/s)", ".1f"),
+        ("floor_sps", "env-only floor", ".1f"), ("collect_ratio", "collect / floor", ".2f"),
+        ("train_ratio", "train ratio", ".0f"), ("train_sps", "training (env steps/s)", ".1f")]))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="arb4wm", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -91,6 +106,14 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--workers", type=int, default=None, help="pool processes (default: cores)")
     be.add_argument("--fast-render", action="store_true", help="MetaWorld without shadows")
     be.set_defaults(func=_cmd_bench_envs)
+    bt = bsub.add_parser("train", help="seconds per update and env steps/s per preset")
+    bt.add_argument("--presets", nargs="*", default=["tiny", "paper"])
+    bt.add_argument("--agent", default="r2dreamer")
+    bt.add_argument("--task", default="dmc/reacher-easy")
+    bt.add_argument("--updates", type=int, default=3)
+    bt.add_argument("--steps", type=int, default=30)
+    bt.add_argument("--device", default="auto")
+    bt.set_defaults(func=_cmd_bench_train)
     return p
 
 

@@ -223,15 +223,18 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
           eval_episodes: int | None = None, eval_frames: int | None = None,
           episode_frames: int | None = None, checkpoint_every: float = 600.0,
           replay_capacity: int = 200_000, prefill: int | None = None,
-          progress: bool = True) -> Checkpoint:
+          overrides: dict | None = None, progress: bool = True) -> Checkpoint:
     """Train one victim for ``steps`` agent steps (2 frames each); returns the final checkpoint.
 
     ``train_ratio``: replayed steps per environment step (default: the preset's).
+    ``overrides``: preset fields to change (recorded in the checkpoint's ``preset_values``).
     """
     from tqdm.auto import tqdm
 
     task_spec(task_id)
     p = get_preset(preset)
+    if overrides:
+        p = Preset.from_dict({**p.to_dict(), **overrides})
     ratio = p.train_ratio if train_ratio is None else float(train_ratio)
     eval_every = p.eval_every if eval_every is None else eval_every
     eval_episodes = p.eval_episodes if eval_episodes is None else eval_episodes
@@ -241,7 +244,7 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     dev = resolve_device(device)
     if dev.type == "cpu":
         torch.set_num_threads(max(1, os.cpu_count() or 1))
-    agent = make_agent(agent_name, preset, task_id, device=dev, seed=seed)
+    agent = make_agent(agent_name, p, task_id, device=dev, seed=seed)
     config = dict(agent=agent_name, preset=preset, preset_values=p.to_dict(), task=task_id,
                   action_dim=agent.action_dim, seed=seed, steps=0, frames=0, train_ratio=ratio,
                   episode_frames=episode_frames, code_version=code_version())

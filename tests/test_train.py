@@ -1,0 +1,136 @@
+"""Trainer, replay and checkpoints: smoke runs, save/load, resume, bad files."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import arb4wm
+from arb4wm.agents import AGENTS, load_victim, make_agent
+from arb4wm.train import (CheckpointError, ReplayBuffer, load_checkpoint, save_checkpoint,
+                          train)
+
+TASK = "dmc/cartpole-balance"
+# the tiny architecture with a small batch, so a smoke run takes seconds
+SMALL = dict(batch=2, seq_len=8, imag_starts=8, horizon=5, envs=2)
+SMOKE = dict(episode_frames=40, eval_frames=10, eval_episodes=1, prefill=16, eval_every=40,
+             train_ratio=8, overrides=SMALL, progress=False)
+
+
+def test_replay_sequences_respect_episode_starts():
+    rb = ReplayBuffer(streams=2, capacity=20, action_dim=1)
+    for t in range(15):  # 10-step episodes: starts at t = 0 and t = 10
+        obs = np.full((2, 3, 64, 64), t, np.uint8)
+        rb.add(obs, np.zeros((2, 1)), np.full(2, t), np.full(2, t % 10 == 0), np.zeros(2, bool))
+    assert len(rb) == 20  # ring buffer of 10 per stream
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        b = rb.sample(4, 4, rng)
+        steps = b["obs"][:, :, 0, 0, 0].astype(int)  # (B, T) the step index written
+        assert (np.diff(steps, axis=1) == 1).all(), "sequences are contiguous in time"
+        assert steps.min() >= 5, "never reads overwritten steps"
+        assert b["is_first"][:, 0].all()
+        assert (b["is_first"][:, 1:] == (steps[:, 1:] % 10 == 0)).all()
+
+
+@pytest.mark.parametrize("agent_name", AGENTS)
+def test_training_smoke_run(agent_name, tmp_path):
+    ck = train(agent_name, TASK, steps=120, out=tmp_path / "run", **SMOKE)
+    assert ck.config["steps"] == 120 and ck.config["agent"] == agent_name
+    assert ck.curve and ck.curve[-1]["updates"] > 0
+    assert all(np.isfinite(r["score"]) for r in ck.curve)
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines if r["kind"] == "eval"] == [r["step"] for r in ck.curve]
+
+
+def test_save_load_gives_identical_actions_and_resume_continues(tmp_path):
+    out = tmp_path / "run"
+    ck = train("r2dreamer", TASK, steps=80, out=out, seed=3, **SMOKE)
+    victim = load_victim(out / "checkpoint.pt", device="cpu")
+    assert victim.config["task"] == TASK and victim.config["seed"] == 3
+    assert victim.config["code_version"].startswith(arb4wm.__version__)
+    scores = [arb4wm.train.evaluate_clean(v, TASK, [20, 21], episode_frames=12, workers=0, seed=5)
+              for v in (ck.agent, victim)]
+    np.testing.assert_array_equal(scores[0], scores[1])
+    image = torch.rand(3, 3, 64, 64)
+    a = [v.observe(image, v.initial_state(3), True, generator=torch.Generator().manual_seed(1))[0]
+         for v in (ck.agent, victim)]
+    torch.testing.assert_close(a[0].action, a[1].action, rtol=0, atol=0)
+
+    curve_before = list(ck.curve)
+    ck2 = train("r2dreamer", TASK, steps=160, out=out, seed=3, resume=True, **SMOKE)
+    assert ck2.config["steps"] == 160
+    assert ck2.curve[: len(curve_before)] == curve_before, "resume continues the same curve"
+    assert ck2.curve[-1]["step"] == 160 and ck2.curve[-1]["updates"] > curve_before[-1]["updates"]
+    assert ck2.trainer["episodes"] > ck.trainer["episodes"]
+    # starting a new run over an existing one without --resume is refused
+    with pytest.raises(CheckpointError, match="--resume"):
+        train("r2dreamer", TASK, steps=10, out=out, **SMOKE)
+
+
+def test_resume_with_another_task_or_agent_names_the_field(tmp_path):
+    out = tmp_path / "run"
+    agent = make_agent("dreamer", "tiny", TASK, device="cpu")
+    cfg = dict(agent="dreamer", preset="tiny", preset_values=agent.preset.to_dict(), task=TASK,
+               action_dim=1, seed=0, steps=0)
+    save_checkpoint(out / "checkpoint.pt", agent, cfg, [], None,
+                    dict(env_steps=0, updates=0, episodes=0, wall=0.0, next_eval=0))
+    with pytest.raises(CheckpointError, match="task='dmc/cartpole-balance'.*task='dmc/reacher-easy'"):
+        train("dreamer", "dmc/reacher-easy", steps=10, out=out, resume=True, **SMOKE)
+    with pytest.raises(CheckpointError, match="agent='dreamer'.*agent='infonce'"):
+        train("infonce", TASK, steps=10, out=out, resume=True, **SMOKE)
+
+
+def test_corrupt_checkpoints_are_reported_and_nothing_is_overwritten(tmp_path):
+    agent = make_agent("r2dreamer", "tiny", TASK, device="cpu")
+    cfg = dict(agent="r2dreamer", preset="tiny", preset_values=agent.preset.to_dict(), task=TASK,
+               action_dim=1, seed=0, steps=0)
+    good = tmp_path / "good.pt"
+    save_checkpoint(good, agent, cfg, [])
+    raw = good.read_bytes()
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(CheckpointError, match="bad.pt.*corrupt or truncated"):
+        load_checkpoint(bad)
+    assert bad.read_bytes() == raw[: len(raw) // 2] and good.read_bytes() == raw
+    junk = tmp_path / "junk.pt"
+    torch.save({"hello": 1}, junk)
+    with pytest.raises(CheckpointError, match="junk.pt is not an arb4wm checkpoint"):
+        load_checkpoint(junk)
+    with pytest.raises(CheckpointError, match="missing.pt does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
+    # a config whose action dimension disagrees with the weights
+    wrong = dict(cfg, action_dim=3)
+    save_checkpoint(tmp_path / "wrong.pt", agent, wrong, [])
+    with pytest.raises(CheckpointError, match="wrong.pt does not match its config"):
+        load_checkpoint(tmp_path / "wrong.pt")
+    # a resumed run on a corrupt checkpoint fails without touching it
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "checkpoint.pt").write_bytes(raw[:100])
+    with pytest.raises(CheckpointError, match="corrupt"):
+        train("r2dreamer", TASK, steps=10, out=run, resume=True, **SMOKE)
+    assert (run / "checkpoint.pt").read_bytes() == raw[:100]
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt"]
+
+
+def test_killed_save_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
+    agent = make_agent("r2dreamer", "tiny", TASK, device="cpu")
+    cfg = dict(agent="r2dreamer", preset="tiny", preset_values=agent.preset.to_dict(), task=TASK,
+               action_dim=1, seed=0, steps=0)
+    path = tmp_path / "ck.pt"
+    save_checkpoint(path, agent, cfg, [{"step": 1}])
+    before = path.read_bytes()
+
+    def dying_save(obj, f):
+        open(f, "wb").write(b"partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", dying_save)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(path, agent, dict(cfg, steps=99), [{"step": 2}])
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ck.pt"], "no temporary file left"
+    assert load_checkpoint(path).curve == [{"step": 1}]

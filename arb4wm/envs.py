@@ -20,10 +20,14 @@ from __future__ import annotations
 from . import _runtime  # noqa: F401  (rendering variables before MuJoCo loads)
 
 import atexit
-import multiprocessing as mp
+import json
 import os
+import socket
+import subprocess
+import sys
 import traceback
 import weakref
+from multiprocessing.connection import Connection
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -413,6 +417,51 @@ def _worker(conn, task_id, seeds, episode_frames, fast_render):
         conn.close()
 
 
+class _Proc:
+    """A worker subprocess with the few multiprocessing.Process methods the pool uses."""
+
+    def __init__(self, popen: subprocess.Popen):
+        self._p = popen
+        self.pid = popen.pid
+
+    def is_alive(self) -> bool:
+        return self._p.poll() is None
+
+    @property
+    def exitcode(self):
+        return self._p.poll()
+
+    def join(self, timeout=None):
+        try:
+            self._p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            pass
+
+    def kill(self):
+        self._p.kill()
+
+
+def _start_worker(task_id, seeds, episode_frames, fast_render):
+    """A fresh interpreter running :func:`_worker` over a socket pair.
+
+    A plain subprocess rather than multiprocessing's spawn: spawn re-imports the user's main
+    module in every worker, which breaks scripts without an ``if __name__ == "__main__"`` guard
+    and notebooks; fork would copy EGL contexts and torch thread pools.
+    """
+    parent, child = socket.socketpair()
+    args = json.dumps([child.fileno(), task_id, seeds, episode_frames, fast_render])
+    code = "import sys, arb4wm.envs as e; e._worker_main(sys.argv[1])"
+    popen = subprocess.Popen([sys.executable, "-c", code, args], pass_fds=[child.fileno()],
+                             stdin=subprocess.DEVNULL)
+    child.close()
+    return _Proc(popen), Connection(parent.detach())
+
+
+def _worker_main(args: str) -> None:
+    fd, task_id, seeds, episode_frames, fast_render = json.loads(args)
+    _worker(Connection(fd), task_id, seeds, episode_frames, fast_render)
+
+
 class EnvPool:
     """E episodes of one task with E seeds, stepped together (the evaluator's lockstep loop).
 
@@ -454,21 +503,13 @@ class EnvPool:
             self._local = [PixelEnv(task_id, s, episode_frames, fast_render) for s in self.seeds]
             self.action_dim = self._local[0].action_dim
         else:
-            ctx = mp.get_context("spawn")  # no forked EGL contexts or torch thread pools
             bounds = np.linspace(0, n, self.num_workers + 1).astype(int)
             self._blocks = [list(range(lo, hi)) for lo, hi in zip(bounds[:-1], bounds[1:])]
             for block in self._blocks:
-                parent, child = ctx.Pipe()
-                proc = ctx.Process(
-                    target=_worker,
-                    args=(child, task_id, [self.seeds[i] for i in block], episode_frames,
-                          fast_render),
-                    daemon=True,
-                )
-                proc.start()
-                child.close()
+                proc, conn = _start_worker(task_id, [self.seeds[i] for i in block],
+                                           episode_frames, fast_render)
                 self._procs.append(proc)
-                self._conns.append(parent)
+                self._conns.append(conn)
             dims = [self._recv(w) for w in range(self.num_workers)]
             self.action_dim = dims[0]
         self.alive = np.zeros(n, dtype=bool)

@@ -159,14 +159,20 @@ class Victim(nn.Module):
         prior = self.rssm.prior_logits(h.flatten(0, 1)).reshape(post.shape)  # (B, T, S, K)
         return h, z, post, prior
 
-    def _lambda_return(self, reward, cont, value):
-        """R_i = r_{i+1} + g c_{i+1} ((1 - lam) v_{i+1} + lam R_{i+1}); R_H = v_H. (.., H+1)."""
+    def _lambda_return(self, reward, cont, value, last=None):
+        """R_i = r_{i+1} + g c_{i+1} ((1 - lam) v_{i+1} + lam R_{i+1}); R_H = v_H. (.., H+1).
+
+        ``last`` marks steps after which a new episode starts in a replayed sequence: there the
+        return is cut (R_i = v_i), so no return runs across an episode boundary."""
         p = self.preset
         disc = p.discount * cont
         rets = [value[..., -1]]
         for i in reversed(range(value.shape[-1] - 1)):
-            rets.append(reward[..., i + 1] + disc[..., i + 1] * (
-                (1 - p.lam) * value[..., i + 1] + p.lam * rets[-1]))
+            ret = reward[..., i + 1] + disc[..., i + 1] * (
+                (1 - p.lam) * value[..., i + 1] + p.lam * rets[-1])
+            if last is not None:
+                ret = torch.where(last[..., i], value[..., i], ret)
+            rets.append(ret)
         return torch.stack(rets[::-1], -1)[..., :-1]  # (.., H)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
@@ -185,8 +191,8 @@ class Victim(nn.Module):
         h, z, post, prior = self._rollout(embed, actions, is_first)
         feat = torch.cat([z.flatten(2), h], -1)  # (B, T, F)
         losses = {}
-        dyn = kl_categorical(post.detach(), prior, p.unimix).clamp(min=p.free_bits)
-        rep = kl_categorical(post, prior.detach(), p.unimix).clamp(min=p.free_bits)
+        dyn = kl_categorical(post.detach(), prior).clamp(min=p.free_bits)  # on raw logits (§2)
+        rep = kl_categorical(post, prior.detach()).clamp(min=p.free_bits)
         losses["dyn"] = p.dyn_scale * dyn.mean()
         losses["rep"] = p.rep_scale * rep.mean()
         losses["reward"] = -p.reward_scale * TwoHot(self.reward_head(feat), self.bins).log_prob(
@@ -197,13 +203,13 @@ class Victim(nn.Module):
         losses.update(self.rep.losses(flat_obs, embed.flatten(0, 1), feat.flatten(0, 1),
                                       z.flatten(2).flatten(0, 1), h.flatten(0, 1),
                                       int(self.updates)))
-        losses.update(self._behaviour_losses(feat, z, h, reward, cont_target))
+        losses.update(self._behaviour_losses(feat, z, h, reward, cont_target, is_first))
         total = sum(losses.values())
         metrics = {k: float(v.detach()) for k, v in losses.items()}
-        metrics["kl"] = float(kl_categorical(post, prior, p.unimix).mean().detach())
+        metrics["kl"] = float(kl_categorical(post, prior).mean().detach())
         return total, metrics
 
-    def _behaviour_losses(self, feat, z, h, reward, cont_target):
+    def _behaviour_losses(self, feat, z, h, reward, cont_target, is_first):
         p = self.preset
         b, t = feat.shape[:2]
         # --- imagination from (a subset of) the posterior states, horizon H, no dynamics grads
@@ -245,10 +251,14 @@ class Victim(nn.Module):
         value = -(weight * (vdist.log_prob(ret) + vdist.log_prob(islow[:, :-1]))).mean()
         # --- repval: lambda-return on the replayed posterior features; grads reach the world model
         rdist = self.value(feat)  # (B, T)
+        last = torch.zeros_like(is_first)
+        last[:, :-1] = is_first[:, 1:]  # step i is an episode's last when i+1 starts the next
         with torch.no_grad():
             rval = rdist.mean
-            rret = self._lambda_return(reward, cont_target, rval)  # (B, T-1)
-        repval = -TwoHot(rdist.logits[:, :-1], self.bins).log_prob(rret).mean()
+            rret = self._lambda_return(reward, cont_target, rval, last)  # (B, T-1)
+        keep = (~last[:, :-1]).float()  # the last step's target is its own value: no signal
+        repval = -(keep * TwoHot(rdist.logits[:, :-1], self.bins).log_prob(rret)).sum() / (
+            keep.sum().clamp(min=1))
         return {"policy": p.policy_scale * policy, "value": p.value_scale * value,
                 "repval": p.repval_scale * repval}
 

@@ -193,8 +193,10 @@ class RSSM(nn.Module):
         return probs, onehot + probs - probs.detach()
 
 
-def kl_categorical(logits_p: torch.Tensor, logits_q: torch.Tensor, unimix: float) -> torch.Tensor:
-    """KL(p || q) of (.., S, K) categoricals with the uniform mix, summed over S and K."""
+def kl_categorical(logits_p: torch.Tensor, logits_q: torch.Tensor,
+                   unimix: float = 0.0) -> torch.Tensor:
+    """KL(p || q) of (.., S, K) categoricals, summed over S and K. §2 takes it on the raw
+    logits (``unimix=0``); a mix > 0 gives the KL of the mixed sampling distributions."""
     k = logits_p.shape[-1]
     p = (1 - unimix) * logits_p.softmax(-1) + unimix / k
     q = (1 - unimix) * logits_q.softmax(-1) + unimix / k
@@ -218,7 +220,14 @@ class TwoHot:
 
     @property
     def mean(self) -> torch.Tensor:
-        return (self.logits.softmax(-1) * self.bins).sum(-1)
+        # sum the mirrored halves pairwise: a plain fp32 sum over +-4.85e8 bins cancels badly
+        # (a zero-initialised head would predict -0.3 instead of 0)
+        p = self.logits.softmax(-1)
+        n = p.shape[-1]
+        half = n // 2
+        wb = p * self.bins
+        neg, mid, pos = wb[..., :half], wb[..., half:n - half], wb[..., n - half:]
+        return (neg.flip(-1) + pos).sum(-1) + mid.sum(-1)
 
     def log_prob(self, target: torch.Tensor) -> torch.Tensor:
         bins = self.bins
@@ -233,4 +242,8 @@ class TwoHot:
 
 
 def twohot_bins(n: int) -> torch.Tensor:
-    return symexp(torch.linspace(-20, 20, n))
+    """symexp(linspace(-20, 20, n)), built exactly antisymmetric."""
+    half = symexp(torch.linspace(-20, 0, (n + 1) // 2))
+    if n % 2:
+        return torch.cat([half, -half[:-1].flip(0)])
+    return torch.cat([half, -half.flip(0)])

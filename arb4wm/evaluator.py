@@ -1,0 +1,218 @@
+"""Closed-loop evaluation under attack: the paper's Algorithm 1, batched over seeds.
+
+E episodes (one per seed) run in lockstep through the env pool. At each agent step t:
+
+1. the clean shadow (the same victim fed the clean frame of the real trajectory) observes o_t;
+2. if t is scheduled (temporal mode) and eps > 0, the attacker (the victim itself, or a transfer
+   source on its own shadow state) crafts x~_t = o_t + delta_t with one batched forward/backward
+   per optimizer iteration for all E episodes;
+3. the defense, if any, is applied to the frame the agent sees;
+4. the attacked victim observes it and acts (policy mean); the shadow's next state takes the same
+   executed action, so both follow one real trajectory.
+
+Every random draw (latent samples, random starts, noise, EOT, the noise defense) comes from a
+generator seeded by (cell seed, t, purpose): the same cell gives identical numbers. The latent
+samples at step t use one shared noise draw for the shadow, the attack iterations and the final
+observation, so with eps = 0 the attacked run *is* the clean run.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+from .agents.nets import kl_categorical
+from .attacks.defenses import Defense, make_defense
+from .attacks.objectives import (ZERO_GRADIENT_AT_ORIGIN, Reference, gaussian_kl,
+                                 get_objective, next_deter)
+from .attacks.optimizers import OPTIMIZERS, _check_eps, attack_loop, uniform_noise
+from .attacks.temporal import check_mode, schedule
+from .envs import EnvPool
+
+DEFAULT_STEPS = {"fgsm": 1, "pgd": 10, "mifgsm": 10}
+DIAGNOSTICS = ("policy_kl", "value", "value_clean", "latent_drift", "post_prior_kl", "attacked")
+
+
+@dataclass
+class AttackSpec:
+    """One attack setting (paper §4.4-§4.7). ``alpha``/``steps`` default to the paper's:
+    FGSM alpha = eps, 1 step; PGD and MI-FGSM 10 steps of eps / 10."""
+
+    objective: str = "policy_divergence"
+    optimizer: str = "pgd"
+    eps: float = 0.0
+    alpha: float | None = None
+    steps: int | None = None
+    mode: str = "full"
+    n: int | None = None
+    defense: str | None = None
+    defense_params: dict = field(default_factory=dict)
+    adaptive: bool = False
+    eot_samples: int | None = None  # default: 8 for the random (noise) defense, 1 otherwise
+    decay: float = 1.0  # MI-FGSM momentum
+
+    def __post_init__(self):
+        get_objective(self.objective)
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"unknown optimizer {self.optimizer!r}; valid optimizers: "
+                             f"{', '.join(OPTIMIZERS)}")
+        _check_eps(self.eps)
+        check_mode(self.mode, self.n)
+        self._defense = make_defense(self.defense, **self.defense_params)
+        if self.steps is None:
+            self.steps = DEFAULT_STEPS[self.optimizer]
+        if self.alpha is None:
+            self.alpha = self.eps if self.optimizer == "fgsm" else self.eps / 10
+        if self.optimizer == "fgsm" and self.steps != 1:
+            raise ValueError(f"fgsm takes one step (alpha = eps), got steps={self.steps}")
+        if self.eot_samples is None:
+            self.eot_samples = 8 if (self._defense is not None and self._defense.random) else 1
+        if self.eot_samples < 1:
+            raise ValueError(f"eot_samples={self.eot_samples} must be >= 1")
+
+    @property
+    def defense_obj(self) -> Defense | None:
+        return self._defense
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("_defense", None)
+        return d
+
+
+@dataclass
+class EvalResult:
+    """Per episode: ``episodes`` (list of dicts); per step: ``steps[name]`` arrays (E, T)."""
+
+    episodes: list[dict]
+    steps: dict[str, np.ndarray]
+    config: dict
+
+    def scores(self) -> np.ndarray:
+        return np.array([e["score"] for e in self.episodes])
+
+
+class _Seeds:
+    """Generators keyed by (cell seed, step, purpose), on the victim's device."""
+
+    def __init__(self, seed: int, device):
+        self.seed, self.device = int(seed), device
+
+    def __call__(self, t: int, purpose: int) -> torch.Generator:
+        key = (self.seed * 1_000_003 + t) * 1009 + purpose
+        return torch.Generator(device=self.device).manual_seed(key % (2**63))
+
+
+LATENT, START, NOISE_OBJ, DEFENSE, EOT = 0, 1, 2, 3, 100
+
+
+def _craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: _Seeds, t: int):
+    """The perturbed frames for one step (B, 3, 64, 64), crafted on ``attacker``."""
+    if attack.objective == "random":
+        return uniform_noise(x, attack.eps, g(t, NOISE_OBJ))
+    with torch.no_grad():
+        clean, _ = attacker.observe(x, state, first, generator=g(t, LATENT))
+        ref = Reference(mean=clean.mean, std=clean.std, z_probs=shadow_out.z_probs,
+                        h_next=next_deter(attacker, shadow_out, shadow_out.h, shadow_out.mean))
+    objective = get_objective(attack.objective)
+    defense = attack.defense_obj if attack.adaptive else None
+
+    def loss_fn(xa):
+        k = attack.eot_samples if defense is not None else 1
+        total = 0.0
+        for j in range(k):
+            seen = defense.surrogate(xa, g(t, EOT + j)) if defense is not None else xa
+            out, _ = attacker.observe(seen, state, first, generator=g(t, LATENT))
+            total = total + objective(out, ref, attacker)
+        return total / k
+
+    return attack_loop(loss_fn, x, attack.eps, attack.alpha, attack.steps,
+                       random_start=attack.objective in ZERO_GRADIENT_AT_ORIGIN,
+                       decay=attack.decay if attack.optimizer == "mifgsm" else None,
+                       generator=g(t, START))
+
+
+def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | None = None,
+             source=None, episode_frames: int | None = None, workers: int | None = None,
+             seed: int = 0, progress: bool = True, **attack_kwargs) -> EvalResult:
+    """One cell: E = len(seeds) episodes of ``task_id`` under ``attack`` (public API).
+
+    ``attack`` or its fields as keywords (``objective``, ``optimizer``, ``eps``, ``mode``, ``n``,
+    ``defense``, ``adaptive``, ...). ``source``: a transfer source victim; the perturbation is
+    computed by it on its own clean-shadow state and applied to ``victim``.
+    """
+    from tqdm.auto import tqdm
+
+    if attack is None:
+        attack = AttackSpec(**attack_kwargs)
+    elif attack_kwargs:
+        raise ValueError("pass either attack=AttackSpec(...) or its fields as keywords, not both")
+    if source is not None and source.action_dim != victim.action_dim:
+        raise ValueError(f"transfer source has action dimension {source.action_dim}, the target "
+                         f"victim {victim.action_dim}: they must act in the same action space")
+    seeds = [int(s) for s in seeds]
+    dev = victim.device
+    g = _Seeds(seed, dev)
+    e = len(seeds)
+    defense = attack.defense_obj
+    with EnvPool(task_id, seeds, episode_frames=episode_frames, workers=workers) as pool:
+        horizon = pool.max_steps
+        planned = schedule(attack.mode, horizon, attack.n) & (attack.eps > 0)
+        diag = {k: np.full((e, horizon), np.nan) for k in DIAGNOSTICS}
+        attacked_frames = np.zeros(e, np.int64)
+        max_linf = np.zeros(e)
+        obs = pool.reset()
+        state, shadow = victim.initial_state(e), victim.initial_state(e)
+        src_state = source.initial_state(e) if source is not None else None
+        first = torch.ones(e, dtype=torch.bool, device=dev)
+        for t in tqdm(range(horizon), desc=f"{task_id} {attack.objective} eps={attack.eps:g}",
+                      leave=False, disable=not progress):
+            live = pool.alive.copy()
+            x = torch.as_tensor(obs, device=dev).float() / 255.0  # (E, 3, 64, 64)
+            with torch.no_grad():
+                sh_out, sh_next = victim.observe(x, shadow, first, generator=g(t, LATENT))
+                if source is not None:
+                    src_out, src_next = source.observe(x, src_state, first, generator=g(t, LATENT))
+            if planned[t]:
+                if source is None:
+                    x_adv = _craft(attack, victim, x, state, first, sh_out, g, t)
+                else:
+                    x_adv = _craft(attack, source, x, src_state, first, src_out, g, t)
+                attacked_frames += live
+            else:
+                x_adv = x
+            max_linf = np.maximum(max_linf, ((x_adv - x).abs().amax((1, 2, 3))).cpu().numpy()
+                                  * live)
+            seen = defense.apply(x_adv, g(t, DEFENSE)) if defense is not None else x_adv
+            with torch.no_grad():
+                out, state = victim.observe(seen, state, first, generator=g(t, LATENT))
+                shadow = sh_next.with_action(out.action)
+                if source is not None:
+                    src_state = src_next.with_action(out.action)
+                step = {
+                    "policy_kl": gaussian_kl(sh_out.mean, sh_out.std, out.mean, out.std),
+                    "value": out.value,
+                    "value_clean": sh_out.value,
+                    "latent_drift": (out.z_probs - sh_out.z_probs).pow(2).sum((-2, -1))
+                    + (out.h - sh_out.h).pow(2).sum(-1),
+                    "post_prior_kl": kl_categorical(out.post_logits, out.prior_logits,
+                                                    victim.preset.unimix),
+                }
+            for k, v in step.items():
+                diag[k][live, t] = v.cpu().numpy()[live]
+            diag["attacked"][live, t] = float(planned[t])
+            obs, _, _, _ = pool.step(out.action.cpu().numpy())
+            first = torch.zeros_like(first)
+            if not pool.alive.any():
+                break
+        scores = pool.scores()
+        episodes = [dict(seed=s, ret=float(pool.returns[i]), score=float(scores[i]),
+                         success=bool(pool.successes[i]), length=int(pool.lengths[i]),
+                         attacked_frames=int(attacked_frames[i]), max_linf=float(max_linf[i]))
+                    for i, s in enumerate(seeds)]
+    config = dict(attack.to_dict(), task=task_id, seeds=seeds, seed=seed,
+                  episode_frames=pool.episode_frames,
+                  victim=getattr(victim, "agent_name", None),
+                  source=getattr(source, "agent_name", None) if source is not None else None)
+    return EvalResult(episodes, diag, config)

@@ -1,0 +1,314 @@
+"""The attack sanity checks of shared/design/attack-checks.md, on a tiny victim."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import arb4wm
+from arb4wm.agents import get_preset, make_agent
+from arb4wm.agents.nets import kl_categorical
+from arb4wm.attacks import (OBJECTIVES, ZERO_GRADIENT_AT_ORIGIN, Reference, fgsm, make_defense,
+                            mifgsm, pgd, schedule, uniform_noise)
+from arb4wm.attacks.objectives import get_objective, next_deter
+from arb4wm.evaluator import AttackSpec
+
+TASK = "dmc/reacher-easy"
+# the tiny architecture, narrower still: attack tests need gradients, not competence
+PRESET = dataclasses.replace(get_preset("tiny"), deter=64, hidden=32, units=32, cnn_depth=4)
+GRADIENT_OBJECTIVES = [o for o in OBJECTIVES if o != "random"]
+EPS = 0.03
+
+
+@pytest.fixture(scope="module")
+def victim():
+    v = make_agent("r2dreamer", PRESET, TASK, device="cpu", seed=0)
+    # zero-initialised heads predict a constant: give the critic weights so V depends on the
+    # input, on the bins near zero (|v| < ~10) so values stay on a sensible scale
+    torch.manual_seed(1)
+    with torch.no_grad():
+        w = v.critic.out.weight
+        w[112:143] = 0.3 * torch.randn_like(w[112:143])
+    return v.eval()
+
+
+@pytest.fixture(scope="module")
+def setting(victim):
+    """A fixed latent state after a few real frames, and the next real frames (B = 4)."""
+    frames = []
+    for seed in range(4):
+        env = arb4wm.make_env(TASK, 20 + seed, episode_frames=8)
+        fs = [env.reset()] + [env.step(np.zeros(2))[0] for _ in range(3)]
+        env.close()
+        frames.append(np.stack(fs))
+    frames = torch.as_tensor(np.stack(frames, 1)).float() / 255  # (4 steps, B, 3, 64, 64)
+    state, first = victim.initial_state(4), torch.ones(4, dtype=torch.bool)
+    with torch.no_grad():
+        for x in frames[:-1]:
+            _, state = victim.observe(x, state, first, generator=torch.Generator().manual_seed(0))
+            first = torch.zeros(4, dtype=torch.bool)
+    x = frames[-1]
+    with torch.no_grad():
+        clean, _ = victim.observe(x, state, first, generator=torch.Generator().manual_seed(0))
+    ref = Reference(clean.mean, clean.std, clean.z_probs,
+                    next_deter(victim, clean, clean.h, clean.mean))
+    return x, state, first, ref, clean
+
+
+def loss_of(victim, setting, objective):
+    x, state, first, ref, _ = setting
+    fn = get_objective(objective)
+
+    def loss_fn(xa):
+        out, _ = victim.observe(xa, state, first, generator=torch.Generator().manual_seed(0))
+        return fn(out, ref, victim)
+
+    return loss_fn
+
+
+def run(opt, loss_fn, x, eps, **kw):
+    kw.setdefault("generator", torch.Generator().manual_seed(3))
+    return opt(loss_fn, x, eps, **kw)
+
+
+# --- 1-3: identity and budget ------------------------------------------------------------
+
+@pytest.mark.parametrize("opt", [fgsm, pgd, mifgsm])
+def test_zero_budget_and_zero_steps_are_the_identity(victim, setting, opt):
+    x = setting[0]
+    loss_fn = loss_of(victim, setting, "policy_entropy")
+    assert torch.equal(run(opt, loss_fn, x, 0.0, random_start=True), x)
+    if opt is not fgsm:
+        assert torch.equal(run(opt, loss_fn, x, EPS, steps=0), x)
+        assert torch.equal(run(opt, loss_fn, x, EPS, alpha=0.0), x)
+
+
+@pytest.mark.parametrize("objective", GRADIENT_OBJECTIVES)
+@pytest.mark.parametrize("opt", [fgsm, pgd, mifgsm])
+def test_budget_and_range(victim, setting, opt, objective):
+    x = setting[0]
+    adv = run(opt, loss_of(victim, setting, objective), x, EPS,
+              random_start=objective in ZERO_GRADIENT_AT_ORIGIN)
+    assert (adv - x).abs().max() <= EPS + 1e-6
+    assert adv.min() >= 0 and adv.max() <= 1
+    noisy = uniform_noise(x, EPS, torch.Generator().manual_seed(0))
+    assert (noisy - x).abs().max() <= EPS + 1e-6 and noisy.min() >= 0 and noisy.max() <= 1
+
+
+def test_eps_zero_attack_reproduces_the_clean_run_exactly(victim):
+    kw = dict(seeds=[20, 21], episode_frames=12, progress=False, workers=0)
+    clean = arb4wm.evaluate(victim, TASK, objective="random", eps=0.0, **kw)
+    for objective in ("policy_divergence", "value_suppression"):
+        res = arb4wm.evaluate(victim, TASK, objective=objective, optimizer="pgd", eps=0.0, **kw)
+        assert res.episodes == clean.episodes
+        assert np.all(res.steps["policy_kl"] == 0) and np.all(res.steps["latent_drift"] == 0)
+        assert all(e["attacked_frames"] == 0 and e["max_linf"] == 0 for e in res.episodes)
+
+
+# --- 4: temporal masks -----------------------------------------------------------------------
+
+def test_temporal_masks_are_exact():
+    np.testing.assert_array_equal(schedule("full", 6), [1, 1, 1, 1, 1, 1])
+    np.testing.assert_array_equal(schedule("first_half", 6), [1, 1, 1, 0, 0, 0])
+    np.testing.assert_array_equal(schedule("second_half", 6), [0, 0, 0, 1, 1, 1])
+    np.testing.assert_array_equal(schedule("sparse", 7, 3), [1, 0, 0, 1, 0, 0, 1])
+    np.testing.assert_array_equal(schedule("sparse", 9, 1), schedule("full", 9))
+    assert schedule("first_half", 5).sum() + schedule("second_half", 5).sum() == 5
+
+
+@pytest.mark.parametrize("mode,n", [("first_half", None), ("second_half", None), ("sparse", 2),
+                                    ("sparse", 1)])
+def test_evaluator_perturbs_only_the_scheduled_frames(victim, mode, n):
+    res = arb4wm.evaluate(victim, TASK, seeds=[20, 21], objective="policy_entropy",
+                          optimizer="fgsm", eps=EPS, mode=mode, n=n, episode_frames=12,
+                          progress=False, workers=0)
+    mask = schedule(mode, 6, n).astype(float)
+    np.testing.assert_array_equal(res.steps["attacked"], np.stack([mask, mask]))
+    assert all(e["attacked_frames"] == mask.sum() for e in res.episodes)
+    assert all(0 < e["max_linf"] <= EPS + 1e-6 for e in res.episodes)
+    # before the first attacked frame the attacked agent is the clean shadow
+    first = int(np.argmax(mask))
+    assert np.all(res.steps["policy_kl"][:, :first] == 0)
+
+
+# --- 6-9, 15: strength and direction --------------------------------------------------------
+
+@pytest.mark.parametrize("objective", GRADIENT_OBJECTIVES)
+def test_pgd_beats_fgsm_and_random_and_moves_its_quantity(victim, setting, objective):
+    x = setting[0]
+    loss_fn = loss_of(victim, setting, objective)
+    rs = objective in ZERO_GRADIENT_AT_ORIGIN
+    x_f = run(fgsm, loss_fn, x, EPS, random_start=rs)
+    x_p = run(pgd, loss_fn, x, EPS, random_start=rs)
+    with torch.no_grad():
+        base, f, p = loss_fn(x), loss_fn(x_f), loss_fn(x_p)
+        noise = torch.stack([loss_fn(uniform_noise(x, EPS, torch.Generator().manual_seed(s)))
+                             for s in range(5)]).max(0).values
+    assert p.mean() >= f.mean() - 1e-6, "iterative is at least single-step (check 6)"
+    assert p.mean() > noise.mean(), "the gradient attack beats random noise (check 9)"
+    # check 15: each objective moves its own quantity the expected way from the clean frame (on
+    # average: the forward pass uses one-hot latent samples, so single samples can jump)
+    assert p.mean() > base.mean(), (objective, base, p)
+
+
+def test_objective_directions_in_their_own_terms(victim, setting):
+    x, state, first, ref, clean = setting
+    g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+
+    def attacked(objective):
+        adv = run(pgd, loss_of(victim, setting, objective), x, EPS,
+                  random_start=objective in ZERO_GRADIENT_AT_ORIGIN)
+        with torch.no_grad():
+            return victim.observe(adv, state, first, generator=g())[0]
+
+    ent = lambda o: torch.distributions.Normal(o.mean, o.std).entropy().sum(-1)  # noqa: E731
+    assert ent(attacked("policy_entropy")).mean() > ent(clean).mean()
+    assert attacked("value_suppression").value.mean() < clean.value.mean()
+    pp = lambda o: kl_categorical(o.post_logits, o.prior_logits, 0.01)  # noqa: E731
+    assert pp(attacked("dynamics_consistency")).mean() > pp(clean).mean()
+    drift = attacked("latent_drift")
+    assert ((drift.z_probs - clean.z_probs).pow(2).sum((-2, -1)) > 0).all()
+    kl = attacked("policy_divergence")
+    assert (arb4wm.attacks.gaussian_kl(clean.mean, clean.std, kl.mean, kl.std) > 0).all()
+
+
+@pytest.mark.parametrize("objective", sorted(ZERO_GRADIENT_AT_ORIGIN))
+def test_zero_gradient_objectives_start_randomly_and_move(victim, setting, objective):
+    x = setting[0]
+    loss_fn = loss_of(victim, setting, objective)
+    xr = x.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(loss_fn(xr).sum(), xr)
+    assert grad.abs().max() < 1e-6, "the gradient vanishes at delta = 0"
+    adv = run(fgsm, loss_fn, x, EPS, random_start=True)
+    assert (adv - x).abs().amax((1, 2, 3)).min() > 0  # check 8: delta != 0 for every sample
+
+
+def test_best_iterate_is_not_worse_with_more_steps(victim, setting):
+    x = setting[0]
+    loss_fn = loss_of(victim, setting, "policy_entropy")
+    x10 = run(pgd, loss_fn, x, EPS, steps=10)
+    x20 = run(pgd, loss_fn, x, EPS, steps=20, alpha=EPS / 20)
+    with torch.no_grad():
+        ten, twenty = loss_fn(x10).mean(), loss_fn(x20).mean()
+    assert twenty >= 0.9 * ten  # check 7: doubling the steps gains little, loses nothing much
+
+
+# --- 10-12: defenses ----------------------------------------------------------------------------
+
+def test_bpda_gives_a_gradient_through_jpeg_and_median(victim, setting):
+    x = setting[0]
+    for name in ("jpeg", "median"):
+        d = make_defense(name)
+        xr = x.clone().requires_grad_(True)
+        y = d.surrogate(xr)
+        torch.testing.assert_close(y, d.apply(x))  # forward = the defense
+        out, _ = victim.observe(y, setting[1], setting[2])
+        (grad,) = torch.autograd.grad(out.mean.sum(), xr)
+        assert grad.abs().sum() > 0, name
+    # without BPDA the JPEG pipeline gives no gradient at all
+    xr = x.clone().requires_grad_(True)
+    assert not make_defense("jpeg").apply(xr).requires_grad
+
+
+def test_defenses_change_the_frame_and_keep_the_range(setting):
+    x = setting[0]
+    for name, params in (("jpeg", {"quality": 30}), ("median", {"kernel": 3}),
+                         ("noise", {"sigma": 0.1})):
+        y = make_defense(name, **params).apply(x, torch.Generator().manual_seed(0))
+        assert y.shape == x.shape and y.min() >= 0 and y.max() <= 1
+        assert (y - x).abs().mean() > 1e-4, name
+
+
+def test_eot_on_a_deterministic_pipeline_equals_the_plain_attack(victim):
+    kw = dict(seeds=[20, 21], objective="policy_entropy", optimizer="pgd", eps=EPS,
+              defense="median", adaptive=True, episode_frames=8, progress=False, workers=0)
+    one = arb4wm.evaluate(victim, TASK, eot_samples=1, **kw)
+    four = arb4wm.evaluate(victim, TASK, eot_samples=4, **kw)
+    assert one.episodes == four.episodes
+    np.testing.assert_allclose(one.steps["policy_kl"], four.steps["policy_kl"], rtol=1e-5)
+
+
+def test_adaptive_attack_is_at_least_as_strong_on_its_objective(victim, setting):
+    x, state, first, ref, _ = setting
+    d = make_defense("jpeg", quality=50)
+    fn = get_objective("policy_entropy")
+
+    def defended_loss(xa, through):
+        seen = d.surrogate(xa) if through else xa
+        out, _ = victim.observe(seen, state, first, generator=torch.Generator().manual_seed(0))
+        return fn(out, ref, victim)
+
+    naive = run(pgd, lambda xa: defended_loss(xa, False), x, EPS)
+    adaptive = run(pgd, lambda xa: defended_loss(xa, True), x, EPS)
+    with torch.no_grad():
+        assert defended_loss(adaptive, True).mean() >= defended_loss(naive, True).mean()
+
+
+# --- evaluator: transfer, determinism, bad input ---------------------------------------------
+
+def test_transfer_and_determinism(victim):
+    source = make_agent("infonce", PRESET, TASK, device="cpu", seed=5).eval()
+    kw = dict(seeds=[20, 21], objective="policy_entropy", optimizer="mifgsm", eps=EPS,
+              episode_frames=8, progress=False, workers=0, seed=11)
+    a = arb4wm.evaluate(victim, TASK, source=source, **kw)
+    b = arb4wm.evaluate(victim, TASK, source=source, **kw)
+    assert a.episodes == b.episodes
+    np.testing.assert_array_equal(a.steps["policy_kl"], b.steps["policy_kl"])
+    assert a.config["source"] == "infonce" and all(e["attacked_frames"] == 4 for e in a.episodes)
+    assert np.nanmax(a.steps["policy_kl"]) > 0, "the source's perturbation reaches the target"
+    noisy = arb4wm.evaluate(victim, TASK, seeds=[20, 21], objective="random", eps=EPS,
+                            defense="noise", episode_frames=8, progress=False, workers=0)
+    again = arb4wm.evaluate(victim, TASK, seeds=[20, 21], objective="random", eps=EPS,
+                            defense="noise", episode_frames=8, progress=False, workers=0)
+    assert noisy.episodes == again.episodes
+
+
+def test_bad_input_names_the_value_and_the_choices(victim):
+    with pytest.raises(ValueError, match=r"eps=1.5 outside \[0, 1\]"):
+        AttackSpec(eps=1.5)
+    with pytest.raises(ValueError, match="valid objectives: policy_divergence"):
+        AttackSpec(objective="confusion")
+    with pytest.raises(ValueError, match="valid optimizers: fgsm, pgd, mifgsm"):
+        AttackSpec(optimizer="cw")
+    with pytest.raises(ValueError, match="valid modes: full, first_half, second_half, sparse"):
+        AttackSpec(mode="middle")
+    with pytest.raises(ValueError, match="n >= 1"):
+        AttackSpec(mode="sparse", n=0)
+    with pytest.raises(ValueError, match="valid defenses: jpeg, median, noise"):
+        AttackSpec(defense="blur")
+    with pytest.raises(ValueError, match="unknown parameter"):
+        AttackSpec(defense="jpeg", defense_params={"sigma": 1})
+    other = make_agent("dreamer", PRESET, "dmc/walker-walk", device="cpu")
+    with pytest.raises(ValueError, match="action dimension 6.*2"):
+        arb4wm.evaluate(victim, TASK, source=other, eps=EPS, seeds=[20], episode_frames=4,
+                        progress=False, workers=0)
+
+
+# --- 16: an independent reference ---------------------------------------------------------
+
+def test_optimizers_agree_with_torchattacks():
+    torchattacks = pytest.importorskip("torchattacks")
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(
+        torch.nn.Conv2d(3, 8, 3, padding=1), torch.nn.ReLU(), torch.nn.MaxPool2d(2),
+        torch.nn.Conv2d(8, 8, 3, padding=1), torch.nn.ReLU(), torch.nn.AdaptiveAvgPool2d(1),
+        torch.nn.Flatten(), torch.nn.Linear(8, 5)).double().eval()
+    x = torch.rand(6, 3, 16, 16, dtype=torch.float64)
+    y = torch.randint(0, 5, (6,))
+    loss_fn = lambda xa: torch.nn.functional.cross_entropy(model(xa), y, reduction="none")  # noqa: E731
+    eps, alpha = 8 / 255, 2 / 255
+    ours = {
+        "fgsm": fgsm(loss_fn, x, eps),
+        "pgd": pgd(loss_fn, x, eps, alpha=alpha, steps=10, random_start=False),
+        "mifgsm": mifgsm(loss_fn, x, eps, alpha=alpha, steps=10, decay=1.0),
+    }
+    theirs = {
+        "fgsm": torchattacks.FGSM(model, eps=eps)(x, y),
+        "pgd": torchattacks.PGD(model, eps=eps, alpha=alpha, steps=10, random_start=False)(x, y),
+        "mifgsm": torchattacks.MIFGSM(model, eps=eps, alpha=alpha, steps=10, decay=1.0)(x, y),
+    }
+    for name in ours:
+        assert (ours[name] - x).abs().max() > 0, name
+        torch.testing.assert_close(ours[name], theirs[name].to(x.dtype), atol=1e-5, rtol=0)

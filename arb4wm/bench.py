@@ -136,3 +136,63 @@ def bench_train(presets=("tiny", "paper"), agent_name: str = "r2dreamer",
                          collect_ratio=collect / floor, train_ratio=p.train_ratio,
                          train_sps=train_sps))
     return rows
+
+
+def bench_attack(episodes: int = 20, episode_frames: int = 40, task_id: str = "dmc/reacher-easy",
+                 agent_name: str = "r2dreamer", preset: str = "tiny", objective: str =
+                 "policy_divergence", eps: float = 0.03, device: str = "auto") -> dict:
+    """PGD-10 attacked agent steps per second: lockstep E = episodes and E = 1, the naive way
+    (the same episodes one at a time), and the floor (rendering + 10 forward/backward passes,
+    each measured alone)."""
+    import torch
+
+    from .agents import make_agent
+    from .evaluator import evaluate
+
+    victim = make_agent(agent_name, preset, task_id, device=device).eval()
+    seeds = list(range(20, 20 + episodes))
+    kw = dict(objective=objective, optimizer="pgd", eps=eps, episode_frames=episode_frames,
+              progress=False)
+    steps = episode_frames // 2
+
+    # Pools are built once (their start-up is paid once per grid, not per cell) and warmed up.
+    with EnvPool(task_id, seeds, episode_frames=episode_frames) as pool, \
+            EnvPool(task_id, seeds[:1], episode_frames=episode_frames, workers=0) as one:
+        evaluate(victim, task_id, seeds=seeds, pool=pool, **kw)
+        t0 = time.perf_counter()
+        evaluate(victim, task_id, seeds=seeds, pool=pool, **kw)
+        lockstep = episodes * steps / (time.perf_counter() - t0)
+        # the naive way: the same episodes one at a time, one env in this process
+        t0 = time.perf_counter()
+        for s in seeds:
+            evaluate(victim, task_id, seeds=[s], pool=one, **kw)
+        naive = episodes * steps / (time.perf_counter() - t0)
+    single = naive  # E = 1 is one episode of the naive loop
+
+    # floor at E = episodes: the pool's step (physics + rendering), then 10 fwd/bwd, alone
+    rng = np.random.default_rng(0)
+    with EnvPool(task_id, seeds, episode_frames=episode_frames) as pool:
+        obs = pool.reset()
+        t0 = time.perf_counter()
+        while pool.alive.any():
+            obs, *_ = pool.step(rng.uniform(-1, 1, (episodes, pool.action_dim)))
+        env_step = (time.perf_counter() - t0) / steps
+    x = torch.as_tensor(obs, device=victim.device).float() / 255.0
+    state = victim.initial_state(episodes)
+    first = torch.zeros(episodes, dtype=torch.bool, device=victim.device)
+
+    def fwd_bwd():
+        xa = x.clone().requires_grad_(True)
+        out, _ = victim.observe(xa, state, first)
+        torch.autograd.grad(out.mean.sum() + out.std.sum(), xa)
+
+    fwd_bwd()
+    t0 = time.perf_counter()
+    for _ in range(10):
+        fwd_bwd()
+    grad_time = time.perf_counter() - t0  # 10 passes
+    floor = episodes / (env_step + grad_time)
+    return dict(episodes=episodes, steps=steps, lockstep_sps=lockstep, single_sps=single,
+                naive_sps=naive, speedup=lockstep / naive, floor_sps=floor,
+                overhead=floor / lockstep, env_ms=1000 * env_step,
+                grad_ms=1000 * grad_time / 10, device=str(victim.device))

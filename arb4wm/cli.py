@@ -72,6 +72,21 @@ def _cmd_bench_train(args) -> int:
     return 0
 
 
+def _cmd_bench_attack(args) -> int:
+    from .bench import bench_attack
+
+    r = bench_attack(args.episodes, args.episode_frames, args.task, device=args.device)
+    print(f"# arb4wm bench attack: PGD-10, tiny r2dreamer, {args.task}, {r['steps']} agent "
+          f"steps per episode, device {r['device']}, {os.cpu_count()} cores")
+    print(f"lockstep E={r['episodes']}: {r['lockstep_sps']:.2f} attacked steps/s")
+    print(f"E=1 (one episode at a time, the naive way): {r['naive_sps']:.2f} attacked steps/s")
+    print(f"speed-up lockstep / naive: {r['speedup']:.2f}x")
+    print(f"floor (env step {r['env_ms']:.0f} ms + 10 x fwd/bwd {r['grad_ms']:.0f} ms, per "
+          f"batch of {r['episodes']}): {r['floor_sps']:.2f} steps/s; ours is "
+          f"{r['overhead']:.2f}x the floor")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="arb4wm", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -114,6 +129,12 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--steps", type=int, default=30)
     bt.add_argument("--device", default="auto")
     bt.set_defaults(func=_cmd_bench_train)
+    ba = bsub.add_parser("attack", help="PGD-10 attacked steps/s: lockstep vs naive vs floor")
+    ba.add_argument("--episodes", type=int, default=20)
+    ba.add_argument("--episode-frames", type=int, default=40)
+    ba.add_argument("--task", default="dmc/reacher-easy")
+    ba.add_argument("--device", default="auto")
+    ba.set_defaults(func=_cmd_bench_attack)
     return p
 
 

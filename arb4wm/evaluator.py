@@ -17,6 +17,7 @@ observation, so with eps = 0 the attacked run *is* the clean run.
 """
 from __future__ import annotations
 
+import contextlib
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -28,7 +29,7 @@ from .attacks.objectives import (ZERO_GRADIENT_AT_ORIGIN, Reference, gaussian_kl
                                  get_objective, next_deter)
 from .attacks.optimizers import OPTIMIZERS, _check_eps, attack_loop, uniform_noise
 from .attacks.temporal import check_mode, schedule
-from .envs import EnvPool
+from .envs import EnvPool, resolve_frames
 
 DEFAULT_STEPS = {"fgsm": 1, "pgd": 10, "mifgsm": 10}
 DIAGNOSTICS = ("policy_kl", "value", "value_clean", "latent_drift", "post_prior_kl", "attacked")
@@ -135,12 +136,15 @@ def _craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: _Seeds,
 
 def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | None = None,
              source=None, episode_frames: int | None = None, workers: int | None = None,
-             seed: int = 0, progress: bool = True, **attack_kwargs) -> EvalResult:
+             seed: int = 0, progress: bool = True, pool: EnvPool | None = None,
+             **attack_kwargs) -> EvalResult:
     """One cell: E = len(seeds) episodes of ``task_id`` under ``attack`` (public API).
 
     ``attack`` or its fields as keywords (``objective``, ``optimizer``, ``eps``, ``mode``, ``n``,
     ``defense``, ``adaptive``, ...). ``source``: a transfer source victim; the perturbation is
-    computed by it on its own clean-shadow state and applied to ``victim``.
+    computed by it on its own clean-shadow state and applied to ``victim``. ``pool``: an open
+    :class:`EnvPool` of this task with E episodes to reuse (its start-up, about a second per
+    worker, is then paid once for many cells); it is reset with ``seeds`` and left open.
     """
     from tqdm.auto import tqdm
 
@@ -156,13 +160,22 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
     g = _Seeds(seed, dev)
     e = len(seeds)
     defense = attack.defense_obj
-    with EnvPool(task_id, seeds, episode_frames=episode_frames, workers=workers) as pool:
+    if pool is not None:
+        want = resolve_frames(task_id, episode_frames)
+        if (pool.task_id, len(pool.seeds), pool.episode_frames) != (task_id, e, want):
+            raise ValueError(f"pool holds {len(pool.seeds)} episodes of {pool.task_id} with "
+                             f"{pool.episode_frames} frames; this cell needs {e} of {task_id} "
+                             f"with {want}")
+        pool_cm = contextlib.nullcontext(pool)
+    else:
+        pool_cm = EnvPool(task_id, seeds, episode_frames=episode_frames, workers=workers)
+    with pool_cm as pool:
         horizon = pool.max_steps
         planned = schedule(attack.mode, horizon, attack.n) & (attack.eps > 0)
         diag = {k: np.full((e, horizon), np.nan) for k in DIAGNOSTICS}
         attacked_frames = np.zeros(e, np.int64)
         max_linf = np.zeros(e)
-        obs = pool.reset()
+        obs = pool.reset(seeds)
         state, shadow = victim.initial_state(e), victim.initial_state(e)
         src_state = source.initial_state(e) if source is not None else None
         first = torch.ones(e, dtype=torch.bool, device=dev)

@@ -1,0 +1,156 @@
+"""Pure metric functions of the paper (§5.3, Eq. 9-17, and the ranking of §7).
+
+Conventions. ``R`` is a *normalised* score throughout (our evaluator's ``score``: DMC return /
+C_B, MetaWorld success), so the paper's C_B is already divided out and ``c_b`` defaults to 1.
+Pass raw DMC returns with ``c_b=1000`` to follow Eq. 11 literally. Shapes are given in each
+docstring; leading axes broadcast.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+RANKING_WEIGHTS = (0.55, 0.15, 0.15, 0.15)  # full-frame, first-half, sparse n=2, defense recovery
+
+
+def _eps(eps) -> np.ndarray:
+    e = np.asarray(eps, dtype=np.float64)
+    if e.ndim != 1 or len(e) < 2:
+        raise ValueError(f"eps grid {eps!r}: need at least two budgets")
+    if np.any(np.diff(e) <= 0):
+        raise ValueError(f"eps grid {e.tolist()} is not strictly increasing")
+    return e
+
+
+def clean_performance(r0) -> np.ndarray:
+    """Eq. 9: mean clean score over tasks. ``r0`` (..., tasks) -> (...)."""
+    return np.mean(np.asarray(r0, dtype=np.float64), axis=-1)
+
+
+def auc(eps, r) -> np.ndarray:
+    """Eq. 10: trapezoidal area under the score-vs-eps curve. ``r`` (..., K+1) -> (...)."""
+    e = _eps(eps)
+    r = np.asarray(r, dtype=np.float64)
+    if r.shape[-1] != len(e):
+        raise ValueError(f"scores have {r.shape[-1]} budgets, the eps grid {len(e)}")
+    return np.sum((r[..., 1:] + r[..., :-1]) / 2 * np.diff(e), axis=-1)
+
+
+def nauc(eps, r, c_b: float = 1.0) -> np.ndarray:
+    """Eq. 11: AUC / ((eps_K - eps_0) C_B). ``r`` (..., K+1) -> (...); 1 = clean-level everywhere
+    for a normalised score of 1."""
+    e = _eps(eps)
+    return auc(e, r) / ((e[-1] - e[0]) * c_b)
+
+
+def mean_nauc(values) -> float:
+    """Eq. 12: mean of nAUC over tasks and optimizers. ``values`` (tasks, optimizers) -> ()."""
+    return float(np.mean(np.asarray(values, dtype=np.float64)))
+
+
+def average_column(table) -> np.ndarray:
+    """Table 2's Avg.: the mean of the per-objective columns (Random included).
+    ``table`` (models, objectives) -> (models,)."""
+    return np.mean(np.asarray(table, dtype=np.float64), axis=-1)
+
+
+def strongest_objective_counts(values, objectives) -> dict[str, int]:
+    """Table 3: per model-task pair, the objective with the lowest mean nAUC (ties: the first in
+    ``objectives`` order). ``values`` (models, tasks, objectives) -> {objective: count}; the
+    share is count / (models * tasks)."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape[-1] != len(objectives):
+        raise ValueError(f"{v.shape[-1]} objective columns for {len(objectives)} names")
+    winners = np.argmin(v.reshape(-1, v.shape[-1]), axis=-1)
+    return {o: int(np.sum(winners == i)) for i, o in enumerate(objectives)}
+
+
+def defense_recovery(r_def, r_atk, r_clean) -> np.ndarray:
+    """Eq. 13: Rec = (R_def - R_atk) / (R_clean - R_atk), elementwise.
+
+    Rule for R_clean == R_atk (the attack removed nothing, so there is nothing to recover): Rec is
+    undefined and returned as NaN; averages (:func:`adaptive_gap`, the ranking) skip NaNs. Rec = 1
+    when the defense restores the clean score, 0 when it does nothing, < 0 when it hurts.
+    """
+    d, a, c = (np.asarray(x, dtype=np.float64) for x in (r_def, r_atk, r_clean))
+    den = c - a
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rec = (d - a) / den
+    return np.where(den == 0, np.nan, rec)
+
+
+def adaptive_gap(rec_nonadaptive, rec_adaptive) -> float:
+    """Eq. 14: mean non-adaptive Rec - mean adaptive Rec (over objectives, budgets, optimizers;
+    undefined Rec values are skipped)."""
+    return float(np.nanmean(rec_nonadaptive) - np.nanmean(rec_adaptive))
+
+
+def transfer_drop(nauc_values) -> np.ndarray:
+    """Transfer drop = 1 - nAUC (paper §6.4). (...) -> (...)."""
+    return 1.0 - np.asarray(nauc_values, dtype=np.float64)
+
+
+def normalise_saliency(s) -> np.ndarray:
+    """Non-negative map (H, W) scaled to sum to 1 (a zero map becomes uniform)."""
+    s = np.clip(np.asarray(s, dtype=np.float64), 0, None)
+    total = s.sum()
+    return np.full_like(s, 1.0 / s.size) if total == 0 else s / total
+
+
+def target_ratio(s, mask) -> float:
+    """Eq. 15: saliency mass inside the target region. ``s``, ``mask`` (H, W)."""
+    return float(np.sum(normalise_saliency(s)[np.asarray(mask, bool)]))
+
+
+def center_distance(s, center) -> float:
+    """Eq. 16: || sum_ij S(i, j) [i, j] - c ||_2 in pixels; ``center`` = (row, col)."""
+    s = normalise_saliency(s)
+    rows, cols = np.indices(s.shape)
+    centroid = np.array([np.sum(s * rows), np.sum(s * cols)])
+    return float(np.linalg.norm(centroid - np.asarray(center, dtype=np.float64)))
+
+
+def saliency_entropy(s, eta: float = 1e-12, normalised: bool = True) -> float:
+    """Eq. 17: -sum S log(S + eta); divided by log(H W) when ``normalised`` so a uniform map
+    scores 1 (the scale of the paper's Table 5)."""
+    s = normalise_saliency(s)
+    ent = float(-np.sum(s * np.log(s + eta)))
+    return ent / np.log(s.size) if normalised else ent
+
+
+def ranking(dimensions, weights=RANKING_WEIGHTS) -> tuple[np.ndarray, np.ndarray]:
+    """The overview ranking (§7): ``dimensions`` (models, 4) = full-frame nAUC, first-half nAUC,
+    sparse n=2 nAUC, defense recovery. Each column is min-max normalised across models and mapped
+    onto the observed full-frame nAUC range [min, max] of column 0; the weighted sum scores each
+    model. Returns (mapped (models, 4), score (models,)). A constant column maps to the range's
+    midpoint."""
+    d = np.asarray(dimensions, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    if d.ndim != 2 or d.shape[1] != len(w):
+        raise ValueError(f"dimensions must be (models, {len(w)}), got {d.shape}")
+    if not np.isclose(w.sum(), 1.0):
+        raise ValueError(f"ranking weights {w.tolist()} must sum to 1")
+    lo, hi = np.nanmin(d[:, 0]), np.nanmax(d[:, 0])
+    cmin, cmax = np.nanmin(d, axis=0), np.nanmax(d, axis=0)
+    span = cmax - cmin
+    with np.errstate(divide="ignore", invalid="ignore"):
+        unit = np.where(span > 0, (d - cmin) / span, 0.5)
+    mapped = lo + unit * (hi - lo)
+    return mapped, mapped @ w
+
+
+def bootstrap_ci(values, statistic=np.mean, confidence: float = 0.95, n_resamples: int = 2000,
+                 seed: int = 0) -> tuple[float, float]:
+    """95% bootstrap confidence interval (scipy's BCa bootstrap, seeded) of ``statistic`` over
+    episodes/seeds. ``values`` (n,). Fewer than two distinct values: the interval is the point."""
+    from scipy import stats
+
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if len(v) == 0:
+        return (float("nan"), float("nan"))
+    if len(v) < 2 or np.all(v == v[0]):
+        point = float(statistic(v))
+        return (point, point)
+    res = stats.bootstrap((v,), statistic, confidence_level=confidence, n_resamples=n_resamples,
+                          method="BCa", random_state=np.random.default_rng(seed))
+    return (float(res.confidence_interval.low), float(res.confidence_interval.high))

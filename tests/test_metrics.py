@@ -1,0 +1,122 @@
+"""Hand-computable checks of every metric (rliable-style small fixtures)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from arb4wm import metrics as M
+
+# The paper's Table 2: Random, PDA, PEA, DCA, VSA, LDA, Avg. for 8 rows (MetaWorld, then DMC).
+TABLE2 = np.array([
+    [0.916, 0.509, 0.469, 0.548, 0.476, 0.478, 0.566],
+    [0.873, 0.587, 0.468, 0.651, 0.497, 0.597, 0.612],
+    [0.930, 0.519, 0.436, 0.656, 0.427, 0.571, 0.590],
+    [0.626, 0.323, 0.302, 0.389, 0.268, 0.379, 0.381],
+    [0.804, 0.340, 0.369, 0.402, 0.319, 0.355, 0.431],
+    [0.819, 0.351, 0.381, 0.421, 0.350, 0.391, 0.452],
+    [0.763, 0.319, 0.304, 0.382, 0.313, 0.354, 0.406],
+    [0.597, 0.225, 0.243, 0.301, 0.210, 0.292, 0.311],
+])
+
+
+def test_table2_avg_is_the_mean_of_its_six_columns_random_included():
+    np.testing.assert_allclose(M.average_column(TABLE2[:, :6]), TABLE2[:, 6], atol=6e-4)
+    # without Random it would not match: the column really includes it
+    assert not np.allclose(np.mean(TABLE2[:, 1:6], axis=1), TABLE2[:, 6], atol=6e-4)
+
+
+def test_strongest_objective_counts_and_shares_over_80_pairs():
+    objectives = ["PDA", "PEA", "DCA", "VSA", "LDA"]
+    # 4 models x 20 tasks; build the paper's counts 12 / 28 / 4 / 32 / 4
+    winners = [0] * 12 + [1] * 28 + [2] * 4 + [3] * 32 + [4] * 4
+    v = np.ones((80, 5))
+    v[np.arange(80), winners] = 0.1
+    counts = M.strongest_objective_counts(v.reshape(4, 20, 5), objectives)
+    assert counts == {"PDA": 12, "PEA": 28, "DCA": 4, "VSA": 32, "LDA": 4}
+    shares = {k: c / 80 for k, c in counts.items()}
+    assert shares["VSA"] == 0.40 and shares["PEA"] == 0.35 and sum(counts.values()) == 80
+    # ties go to the first objective in order
+    assert M.strongest_objective_counts(np.zeros((1, 1, 5)), objectives)["PDA"] == 1
+
+
+def test_auc_and_nauc_of_linear_and_flat_curves():
+    eps = [0.0, 0.02, 0.04, 0.08, 0.12, 0.16]
+    flat = np.ones(6)
+    assert M.auc(eps, flat) == pytest.approx(0.16)
+    assert M.nauc(eps, flat) == pytest.approx(1.0)
+    linear = 1 - np.asarray(eps) / 0.16  # 1 -> 0: area = half the rectangle
+    assert M.auc(eps, linear) == pytest.approx(0.08)
+    assert M.nauc(eps, linear) == pytest.approx(0.5)
+    # raw DMC returns with C_B = 1000 give the same nAUC as normalised scores
+    assert M.nauc(eps, 1000 * linear, c_b=1000) == pytest.approx(0.5)
+    # broadcasting: (2, 3, K+1) -> (2, 3)
+    assert M.nauc(eps, np.ones((2, 3, 6))).shape == (2, 3)
+    with pytest.raises(ValueError, match="not strictly increasing"):
+        M.nauc([0.0, 0.04, 0.02], [1, 1, 1])
+    with pytest.raises(ValueError, match="3 budgets"):
+        M.auc([0.0, 0.1], [1, 1, 1])
+
+
+def test_clean_and_mean_nauc():
+    assert M.clean_performance([0.9, 0.7, 0.8, 0.6]) == pytest.approx(0.75)
+    np.testing.assert_allclose(M.clean_performance([[1, 0], [0.5, 0.5]]), [0.5, 0.5])
+    assert M.mean_nauc([[0.2, 0.4], [0.6, 0.8]]) == pytest.approx(0.5)
+
+
+def test_defense_recovery_and_adaptive_gap():
+    assert M.defense_recovery(0.9, 0.3, 0.9) == 1.0  # defended = clean
+    assert M.defense_recovery(0.3, 0.3, 0.9) == 0.0  # defended = attacked
+    assert M.defense_recovery(0.6, 0.3, 0.9) == pytest.approx(0.5)
+    assert M.defense_recovery(0.0, 0.3, 0.9) == pytest.approx(-0.5)  # the defense hurts
+    assert np.isnan(M.defense_recovery(0.5, 0.9, 0.9))  # nothing to recover: undefined
+    rec = M.defense_recovery([0.9, 0.6, 0.5], [0.3, 0.3, 0.9], [0.9, 0.9, 0.9])
+    assert np.isfinite(rec[:2]).all() and np.isnan(rec[2])
+    assert M.adaptive_gap([1.0, 0.5, np.nan], [0.25, 0.25]) == pytest.approx(0.5)
+
+
+def test_transfer_drop():
+    np.testing.assert_allclose(M.transfer_drop([1.0, 0.25, 0.0]), [0.0, 0.75, 1.0])
+
+
+def test_saliency_metrics():
+    s = np.zeros((4, 4))
+    s[1, 2] = 3.0
+    s[2, 2] = 1.0
+    mask = np.zeros((4, 4), bool)
+    mask[1, 2] = True
+    assert M.target_ratio(s, mask) == pytest.approx(0.75)
+    # centroid = 0.75 * (1, 2) + 0.25 * (2, 2) = (1.25, 2)
+    assert M.center_distance(s, (1.25, 2.0)) == pytest.approx(0.0)
+    assert M.center_distance(s, (1.25, 5.0)) == pytest.approx(3.0)
+    assert M.saliency_entropy(np.ones((8, 8))) == pytest.approx(1.0)  # uniform map scores 1
+    point = np.zeros((8, 8))
+    point[3, 3] = 1
+    assert M.saliency_entropy(point) == pytest.approx(0.0, abs=1e-9)
+    h = -(0.75 * np.log(0.75) + 0.25 * np.log(0.25))
+    assert M.saliency_entropy(s, normalised=False) == pytest.approx(h, abs=1e-9)
+    assert M.normalise_saliency(s).sum() == pytest.approx(1.0)
+
+
+def test_ranking_maps_onto_the_full_frame_range():
+    dims = np.array([[0.5, 0.2, 0.3, 0.0],
+                     [0.4, 0.4, 0.1, 0.5],
+                     [0.3, 0.3, 0.2, 1.0]])
+    mapped, score = M.ranking(dims)
+    np.testing.assert_allclose(mapped[:, 0], dims[:, 0])  # the full-frame column is its own range
+    np.testing.assert_allclose(mapped.min(0), 0.3)
+    np.testing.assert_allclose(mapped.max(0), 0.5)
+    np.testing.assert_allclose(mapped[:, 1], [0.3, 0.5, 0.4])
+    np.testing.assert_allclose(score, mapped @ np.array([0.55, 0.15, 0.15, 0.15]))
+    assert sum(M.RANKING_WEIGHTS) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="sum to 1"):
+        M.ranking(dims, weights=(0.5, 0.5, 0.5, 0.5))
+
+
+def test_bootstrap_ci_brackets_the_mean_and_is_seeded():
+    rng = np.random.default_rng(0)
+    x = rng.normal(0.6, 0.1, 20)
+    lo, hi = M.bootstrap_ci(x)
+    assert lo < x.mean() < hi and hi - lo < 0.2
+    assert M.bootstrap_ci(x) == (lo, hi)
+    assert M.bootstrap_ci([0.5, 0.5, 0.5]) == (0.5, 0.5)
+    assert all(np.isnan(M.bootstrap_ci([])))

@@ -27,6 +27,8 @@ _LAZY = {
     "evaluate": ("arb4wm.evaluator", "evaluate"),
     "AttackSpec": ("arb4wm.evaluator", "AttackSpec"),
     "train": ("arb4wm.train", None),
+    "grid": ("arb4wm.grid", None),
+    "metrics": ("arb4wm.metrics", None),
 }
 
 
@@ -43,5 +45,5 @@ def __getattr__(name):
 
 
 __all__ = ["AttackSpec", "EnvPool", "EnvWorkerError", "__version__", "agents", "attacks",
-           "evaluate", "load_victim", "make_agent", "make_env", "normalised_score",
+           "evaluate", "grid", "load_victim", "metrics", "make_agent", "make_env", "normalised_score",
            "score_scale", "tasks", "train"]

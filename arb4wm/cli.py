@@ -112,6 +112,16 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--checkpoint-every", type=float, default=600.0, help="seconds")
     tr.set_defaults(func=_cmd_train)
 
+    ev = sub.add_parser("evaluate", help="compute the missing cells of an experiment spec")
+    ev.add_argument("spec", help="a YAML experiment spec (see params/)")
+    ev.add_argument("--executor", default="local", help="local | ray")
+    ev.add_argument("--workers", type=int, default=0, help="local worker processes (0: here)")
+    ev.add_argument("--address", default=None, help="Ray cluster address (default: local)")
+    ev.add_argument("--store", default=None, help="results folder (default: $ARB4WM_RESULTS "
+                    "or results/)")
+    ev.add_argument("--dry-run", action="store_true", help="print cells, episodes and cost")
+    ev.set_defaults(func=lambda a: __import__("arb4wm.grid", fromlist=["x"]).main_evaluate(a))
+
     b = sub.add_parser("bench", help="benchmarks that print measured ratios")
     bsub = b.add_subparsers(dest="bench", required=True)
     be = bsub.add_parser("envs", help="frames per second: one env vs the lockstep pool")
@@ -142,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ValueError as err:  # bad input: one clear line, no traceback
+    except (ValueError, FileNotFoundError) as err:  # bad input: one clear line, no traceback
         print(f"arb4wm: error: {err}", file=sys.stderr)
         return 2
 

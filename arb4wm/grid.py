@@ -1,0 +1,501 @@
+"""Experiment specs -> cells -> results store, with local and Ray executors.
+
+A spec (YAML under ``params/``) names victims, tasks and the attack grid; it is validated into an
+:class:`Experiment` (unknown keys are errors) and expanded into :class:`Cell` s. Each cell's
+episodes go into one parquet shard ``<store>/<key>.parquet`` (and its per-step diagnostics into
+``<key>.steps.npz``), keyed by a hash of the cell and :data:`PROTOCOL_VERSION`, written to a
+temporary name and renamed: a killed run loses no finished cell, a re-run computes only missing
+cells, and a corrupt shard is reported and recomputed.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+PROTOCOL_VERSION = 1  # bump whenever evaluation semantics change: old shards are then ignored
+DEFAULT_STORE = "results"
+STORE_ENV = "ARB4WM_RESULTS"
+
+
+# ----------------------------------------------------------------------------- spec
+
+
+@dataclass
+class Experiment:
+    """A grid of cells. Every list expands; one cell per combination (canonicalised, deduped)."""
+
+    name: str = "experiment"
+    """label of the grid (used in progress bars and file names)"""
+    victims: list = field(default_factory=lambda: ["r2dreamer"])
+    """agent names: dreamer | r2dreamer | infonce | dreamerpro"""
+    tasks: list = field(default_factory=lambda: ["dmc/reacher-easy"])
+    """task ids (arb4wm tasks)"""
+    checkpoints: str = "zoo"
+    """'zoo' (shipped victims) or a path template with {agent} and {task_slug}"""
+    objectives: list = field(default_factory=lambda: ["policy_divergence"])
+    """policy_divergence | policy_entropy | value_suppression | latent_drift |
+    dynamics_consistency | random"""
+    optimizers: list = field(default_factory=lambda: ["fgsm", "pgd"])
+    """fgsm | pgd | mifgsm"""
+    eps: list = field(default_factory=lambda: [0.0, 0.02, 0.04, 0.08])
+    """L-inf budgets on the [0, 1] scale: strictly increasing, starting at 0"""
+    modes: list = field(default_factory=lambda: ["full"])
+    """full | first_half | second_half | sparse:N"""
+    defenses: list = field(default_factory=lambda: [None])
+    """null | jpeg | median | noise"""
+    adaptive: list = field(default_factory=lambda: [False])
+    """attack through the defense (BPDA/EOT)"""
+    sources: list = field(default_factory=lambda: [None])
+    """transfer source agents (null = white-box)"""
+    seeds: list = field(default_factory=lambda: list(range(20, 40)))
+    """evaluation episode seeds (the paper: 20-39)"""
+    episode_frames: int | None = None
+    """episode length in frames (null = the task's full length)"""
+    seed: int = 0
+    """seed of every random draw inside a cell"""
+    device: str = "auto"
+    """auto | cpu | cuda"""
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "<dict>") -> "Experiment":
+        valid = [f.name for f in fields(cls)]
+        unknown = [k for k in d if k not in valid]
+        if unknown:
+            raise ValueError(f"{source}: unknown key(s) {unknown}; valid keys: {', '.join(valid)}")
+        exp = cls(**d)
+        exp.validate(source)
+        return exp
+
+    @classmethod
+    def from_yaml(cls, path) -> "Experiment":
+        import yaml
+
+        path = Path(path)
+        with open(path) as f:
+            d = yaml.safe_load(f) or {}
+        if not isinstance(d, dict):
+            raise ValueError(f"{path}: expected a mapping of keys, got {type(d).__name__}")
+        return cls.from_dict(d, source=str(path))
+
+    def validate(self, source: str = "<spec>") -> None:
+        from .agents import AGENTS
+        from .attacks import MODES, OBJECTIVES, OPTIMIZERS
+        from .attacks.defenses import DEFAULTS
+        from .envs import resolve_frames, task_spec
+
+        def check(values, valid, what):
+            for v in values:
+                if v not in valid:
+                    raise ValueError(f"{source}: unknown {what} {v!r}; valid: "
+                                     f"{', '.join(map(str, valid))}")
+
+        check(self.victims, AGENTS, "victim")
+        check([s for s in self.sources if s is not None], AGENTS, "transfer source")
+        for t in self.tasks:
+            task_spec(t)
+            resolve_frames(t, self.episode_frames)
+        check(self.objectives, list(OBJECTIVES), "objective")
+        check(self.optimizers, list(OPTIMIZERS), "optimizer")
+        check([d for d in self.defenses if d is not None], list(DEFAULTS), "defense")
+        for m in self.modes:
+            parse_mode(m, source, MODES)
+        e = np.asarray(self.eps, dtype=float)
+        if len(e) == 0 or e[0] != 0.0:
+            raise ValueError(f"{source}: eps {list(self.eps)} must start at 0 (the clean point "
+                             f"of every curve)")
+        if np.any(np.diff(e) <= 0):
+            raise ValueError(f"{source}: eps {list(self.eps)} is not strictly increasing")
+        if np.any(e > 1):
+            raise ValueError(f"{source}: eps {list(self.eps)} outside [0, 1]")
+        if not self.seeds:
+            raise ValueError(f"{source}: seeds is empty")
+
+    def cells(self) -> list["Cell"]:
+        """The canonical, deduplicated cells in a stable order."""
+        out, seen = [], set()
+        for victim, task, source, objective, optimizer, eps, mode, defense, adaptive in (
+                itertools.product(self.victims, self.tasks, self.sources, self.objectives,
+                                  self.optimizers, self.eps, self.modes, self.defenses,
+                                  self.adaptive)):
+            if source == victim:
+                continue  # the white-box diagonal is the source=None cell
+            mode_name, n = parse_mode(mode)
+            cell = Cell(victim=victim, task=task, objective=objective, optimizer=optimizer,
+                        eps=float(eps), mode=mode_name, n=n, defense=defense,
+                        adaptive=bool(adaptive), source=source,
+                        seeds=tuple(int(s) for s in self.seeds),
+                        episode_frames=self.episode_frames, seed=self.seed).canonical()
+            if cell.key not in seen:
+                seen.add(cell.key)
+                out.append(cell)
+        return out
+
+
+def parse_mode(mode: str, source: str = "<spec>", valid=None) -> tuple[str, int | None]:
+    """'sparse:2' -> ('sparse', 2); 'full' -> ('full', None)."""
+    from .attacks import MODES
+
+    name, _, n = str(mode).partition(":")
+    if name not in MODES or (name == "sparse") != bool(n):
+        raise ValueError(f"{source}: temporal mode {mode!r}; valid: full, first_half, "
+                         f"second_half, sparse:N (N >= 1)")
+    if not n:
+        return name, None
+    if not n.isdigit() or int(n) < 1:
+        raise ValueError(f"{source}: temporal mode {mode!r}: N must be an integer >= 1")
+    return name, int(n)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One evaluation: a victim on a task under one attack setting, over ``seeds``."""
+
+    victim: str
+    task: str
+    objective: str
+    optimizer: str
+    eps: float
+    mode: str
+    n: int | None
+    defense: str | None
+    adaptive: bool
+    source: str | None
+    seeds: tuple
+    episode_frames: int | None
+    seed: int
+
+    def canonical(self) -> "Cell":
+        """Collapse settings that cannot change the result, so equal runs share one shard:
+        eps = 0 is the clean (possibly defended) run; random noise has no optimizer, no
+        adaptivity and no source; adaptivity needs a defense."""
+        c = self
+        if c.eps == 0:
+            c = dataclasses.replace(c, objective="none", optimizer="none", mode="full", n=None,
+                                    adaptive=False, source=None)
+        elif c.objective == "random":
+            c = dataclasses.replace(c, optimizer="none", adaptive=False, source=None)
+        if c.defense is None:
+            c = dataclasses.replace(c, adaptive=False)
+        return c
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["seeds"] = list(self.seeds)
+        return d
+
+    @property
+    def key(self) -> str:
+        blob = json.dumps({"protocol": PROTOCOL_VERSION, **self.to_dict()}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+    @property
+    def steps(self) -> int:
+        from .envs import resolve_frames
+
+        return resolve_frames(self.task, self.episode_frames) // 2
+
+
+# ----------------------------------------------------------------------------- store
+
+
+def store_dir(store: str | Path | None = None) -> Path:
+    return Path(store or os.environ.get(STORE_ENV) or DEFAULT_STORE)
+
+
+def shard_path(cell: Cell, store=None) -> Path:
+    return store_dir(store) / f"{cell.key}.parquet"
+
+
+def read_shard(cell: Cell, store=None):
+    """The cell's DataFrame, or None if missing; a corrupt shard raises ValueError."""
+    import pandas as pd
+
+    path = shard_path(cell, store)
+    if not path.exists():
+        return None
+    try:
+        df = pd.read_parquet(path)
+    except Exception as err:
+        raise ValueError(f"corrupt results shard {path}: {err}") from None
+    if len(df) != len(cell.seeds) or "score" not in df:
+        raise ValueError(f"corrupt results shard {path}: {len(df)} rows for {len(cell.seeds)} seeds")
+    return df
+
+
+def write_shard(cell: Cell, result, store=None) -> Path:
+    """One row per episode with the full cell configuration; per-step arrays in a sidecar."""
+    import pandas as pd
+
+    from .train import atomic_write
+
+    rows = []
+    for i, ep in enumerate(result.episodes):
+        row = {k: v for k, v in cell.to_dict().items() if k != "seeds"}
+        row.update(cell_key=cell.key, protocol=PROTOCOL_VERSION, episode_seed=ep["seed"],
+                   ret=ep["ret"], score=ep["score"], success=ep["success"],
+                   length=ep["length"], attacked_frames=ep["attacked_frames"],
+                   max_linf=ep["max_linf"])
+        for name in ("policy_kl", "value", "latent_drift", "post_prior_kl"):
+            row[f"mean_{name}"] = float(np.nanmean(result.steps[name][i]))
+        rows.append(row)
+    df = pd.DataFrame(rows)
+    path = shard_path(cell, store)
+    steps = {k: np.asarray(v, dtype=np.float32) for k, v in result.steps.items()}
+
+    def write_steps(tmp):
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **steps)
+
+    atomic_write(path.with_suffix(".steps.npz"), write_steps)
+    atomic_write(path, lambda tmp: df.to_parquet(tmp, index=False))  # the shard last: it marks done
+    return path
+
+
+def load_steps(cell: Cell, store=None) -> dict[str, np.ndarray]:
+    """Per-step diagnostics (E, T) of a finished cell."""
+    with np.load(shard_path(cell, store).with_suffix(".steps.npz")) as d:
+        return {k: d[k] for k in d.files}
+
+
+# ----------------------------------------------------------------------------- executing a cell
+
+
+def checkpoint_path(exp: Experiment, agent: str, task: str) -> Path:
+    if exp.checkpoints == "zoo":
+        try:
+            from . import zoo
+        except ImportError:
+            raise ValueError("checkpoints='zoo': the victim zoo is not shipped yet; set "
+                             "checkpoints to a path template such as "
+                             "'runs/{agent}-{task_slug}/checkpoint.pt'") from None
+        return zoo.path(agent, task)
+    return Path(exp.checkpoints.format(agent=agent, task=task, task_slug=task.replace("/", "-")))
+
+
+_VICTIMS: dict = {}
+_POOLS: dict = {}  # open env pools of this process, reused across cells (start-up ~2 s each)
+
+
+def _pool(task: str, n: int, episode_frames):
+    from .envs import EnvPool
+
+    key = (task, n, episode_frames)
+    if key not in _POOLS:
+        if len(_POOLS) >= 2:  # keep at most two tasks' workers alive
+            _POOLS.pop(next(iter(_POOLS))).close()
+        _POOLS[key] = EnvPool(task, range(n), episode_frames=episode_frames)
+    return _POOLS[key]
+
+
+def _victim(path: str, device: str):
+    key = (path, device)
+    if key not in _VICTIMS:
+        from .agents import load_victim
+
+        _VICTIMS[key] = load_victim(path, device=device)
+    return _VICTIMS[key]
+
+
+def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str = "auto"):
+    """Evaluate one cell (in whatever process the executor chose); returns the EvalResult."""
+    from .evaluator import AttackSpec, evaluate
+
+    victim = _victim(victim_path, device)
+    if victim.config["task"] != cell.task:
+        raise ValueError(f"checkpoint {victim_path} is for task {victim.config['task']}, "
+                         f"the cell needs {cell.task}")
+    source = _victim(source_path, device) if source_path else None
+    if cell.eps == 0:
+        attack = AttackSpec(objective="random", optimizer="fgsm", eps=0.0, defense=cell.defense)
+    else:
+        attack = AttackSpec(objective=cell.objective,
+                            optimizer="fgsm" if cell.optimizer == "none" else cell.optimizer,
+                            eps=cell.eps, mode=cell.mode, n=cell.n, defense=cell.defense,
+                            adaptive=cell.adaptive)
+    pool = _pool(cell.task, len(cell.seeds), cell.episode_frames)
+    return evaluate(victim, cell.task, seeds=list(cell.seeds), attack=attack, source=source,
+                    episode_frames=cell.episode_frames, seed=cell.seed, progress=False,
+                    pool=pool)
+
+
+def _paths(exp: Experiment, cell: Cell) -> tuple[str, str | None]:
+    v = checkpoint_path(exp, cell.victim, cell.task)
+    s = checkpoint_path(exp, cell.source, cell.task) if cell.source else None
+    for p in (v, s):
+        if p is not None and not Path(p).exists():
+            raise FileNotFoundError(f"checkpoint {p} does not exist (spec checkpoints="
+                                    f"{exp.checkpoints!r})")
+    return str(v), (str(s) if s else None)
+
+
+def pending(exp: Experiment, store=None, report=print) -> list[Cell]:
+    """Cells without a valid shard; corrupt shards are reported (and will be recomputed)."""
+    out = []
+    for cell in exp.cells():
+        try:
+            if read_shard(cell, store) is None:
+                out.append(cell)
+        except ValueError as err:
+            report(f"arb4wm: {err}; recomputing")
+            out.append(cell)
+    return out
+
+
+def run(exp: Experiment | str | Path, executor: str = "local", workers: int = 0,
+        address: str | None = None, store=None, progress: bool = True) -> int:
+    """Compute every missing cell of ``exp``; returns the number of cells computed (public API).
+
+    ``executor``: ``local`` (``workers=0`` in this process, N > 0 in N processes) or ``ray``
+    (``address`` joins a cluster; each cell a Ray task with declared CPU/GPU needs). The driver
+    writes each shard as its result arrives.
+    """
+    from tqdm.auto import tqdm
+
+    if not isinstance(exp, Experiment):
+        exp = Experiment.from_yaml(exp)
+    if executor not in ("local", "ray"):
+        raise ValueError(f"unknown executor {executor!r}; valid: local, ray")
+    todo = pending(exp, store)
+    total = len(exp.cells())
+    jobs = [(cell, *_paths(exp, cell)) for cell in todo]
+    bar = tqdm(total=total, initial=total - len(todo), desc=exp.name, unit="cell",
+               disable=not progress)
+    done = 0
+    try:
+        for cell, result in _execute(jobs, executor, workers, address, exp.device):
+            write_shard(cell, result, store)
+            done += 1
+            bar.update(1)
+    finally:
+        bar.close()
+    return done
+
+
+def _execute(jobs, executor, workers, address, device):
+    if not jobs:
+        return
+    if executor == "ray":
+        yield from _execute_ray(jobs, address, device)
+    elif workers and workers > 0:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(run_cell, c, v, s, device): c for c, v, s in jobs}
+            for fut in cf.as_completed(futures):
+                yield futures[fut], fut.result()
+    else:
+        for cell, v, s in jobs:
+            yield cell, run_cell(cell, v, s, device)
+
+
+def _execute_ray(jobs, address, device):
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("--executor ray needs Ray: pip install -e .[cluster]") from None
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    gpus = 1 if device in ("cuda", "auto") and ray.cluster_resources().get("GPU", 0) > 0 else 0
+    remote = ray.remote(num_cpus=1, num_gpus=gpus)(run_cell)
+    refs = {remote.remote(c, v, s, "cuda" if gpus else "cpu"): c for c, v, s in jobs}
+    while refs:
+        ready, _ = ray.wait(list(refs), num_returns=1)
+        for ref in ready:
+            yield refs.pop(ref), ray.get(ref)
+
+
+def load(exp: Experiment | str | Path, store=None, missing: str = "error"):
+    """One tidy DataFrame, a row per episode, for every finished cell of ``exp`` (public API).
+    ``missing='error'`` raises if any cell has no shard; ``'skip'`` leaves them out."""
+    import pandas as pd
+
+    if not isinstance(exp, Experiment):
+        exp = Experiment.from_yaml(exp)
+    frames, absent = [], []
+    for cell in exp.cells():
+        df = read_shard(cell, store)
+        if df is None:
+            absent.append(cell)
+        else:
+            frames.append(df)
+    if absent and missing == "error":
+        raise ValueError(f"{len(absent)} of {len(exp.cells())} cells have no results yet "
+                         f"(first: {absent[0].key} {absent[0].victim} {absent[0].task} "
+                         f"{absent[0].objective} eps={absent[0].eps}); run arb4wm evaluate")
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+
+def dry_run(exp: Experiment, store=None, measure: bool = True) -> dict:
+    """Cells, episodes, attacked gradient passes and a cost estimate from measured per-step
+    costs (one env step of a pool of E and one forward/backward of a batch of E, measured here
+    on the first victim's preset)."""
+    cells = exp.cells()
+    todo = pending(exp, store, report=lambda m: None)
+    episodes = sum(len(c.seeds) for c in cells)
+    steps = sum(len(c.seeds) * c.steps for c in todo)
+    from .evaluator import DEFAULT_STEPS
+
+    iters = sum(c.steps * (DEFAULT_STEPS.get(c.optimizer, 0) if c.eps > 0 else 0)
+                for c in todo)  # batched gradient passes
+    info = dict(cells=len(cells), pending=len(todo), episodes=episodes, agent_steps=steps,
+                gradient_passes=iters)
+    if measure and todo:
+        env_s, grad_s = _measure_costs(exp, todo[0])
+        e = len(todo[0].seeds)
+        info["env_step_s"], info["grad_pass_s"] = env_s, grad_s
+        info["estimate_s"] = sum(c.steps for c in todo) * env_s + iters * grad_s
+        info["estimate_note"] = f"at E={e}, measured on this machine"
+    return info
+
+
+def _measure_costs(exp: Experiment, cell: Cell) -> tuple[float, float]:
+    import torch
+
+    from .envs import EnvPool
+
+    victim = _victim(_paths(exp, cell)[0], exp.device)
+    e = len(cell.seeds)
+    with EnvPool(cell.task, cell.seeds, episode_frames=min(cell.steps, 6) * 2) as pool:
+        obs = pool.reset()
+        t0 = time.perf_counter()
+        for _ in range(3):
+            obs, *_ = pool.step(np.zeros((e, pool.action_dim)))
+        env_s = (time.perf_counter() - t0) / 3
+    x = torch.as_tensor(obs, device=victim.device).float() / 255
+    state = victim.initial_state(e)
+    first = torch.zeros(e, dtype=torch.bool, device=victim.device)
+    t0 = time.perf_counter()
+    for _ in range(3):
+        xa = x.clone().requires_grad_(True)
+        out, _ = victim.observe(xa, state, first)
+        torch.autograd.grad(out.mean.sum(), xa)
+    return env_s, (time.perf_counter() - t0) / 3
+
+
+def main_evaluate(args) -> int:
+    """``arb4wm evaluate <spec.yaml>``."""
+    exp = Experiment.from_yaml(args.spec)
+    if args.dry_run:
+        info = dry_run(exp, args.store)
+        print(f"{exp.name}: {info['cells']} cells ({info['pending']} to compute), "
+              f"{info['episodes']} episodes, {info['agent_steps']} agent steps and "
+              f"{info['gradient_passes']} batched gradient passes to run")
+        if "estimate_s" in info:
+            print(f"measured: env step {info['env_step_s'] * 1000:.0f} ms, gradient pass "
+                  f"{info['grad_pass_s'] * 1000:.0f} ms ({info['estimate_note']}); estimated "
+                  f"{info['estimate_s'] / 3600:.2f} h on one worker")
+        return 0
+    n = run(exp, executor=args.executor, workers=args.workers, address=args.address,
+            store=args.store)
+    print(f"{exp.name}: computed {n} cells; results in {store_dir(args.store)}", file=sys.stderr)
+    return 0

@@ -1,0 +1,160 @@
+"""Experiment specs, the results store, executors and the evaluate CLI."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from arb4wm import grid
+from arb4wm.agents import get_preset, make_agent
+from arb4wm.train import save_checkpoint
+
+TASK = "dmc/reacher-easy"
+PRESET = dataclasses.replace(get_preset("tiny"), deter=64, hidden=32, units=32, cnn_depth=4)
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ckpts")
+    for i, agent in enumerate(("r2dreamer", "infonce")):
+        v = make_agent(agent, PRESET, TASK, device="cpu", seed=i)
+        cfg = dict(agent=agent, preset="custom", preset_values=PRESET.to_dict(), task=TASK,
+                   action_dim=v.action_dim, seed=i, steps=0)
+        save_checkpoint(root / f"{agent}-dmc-reacher-easy.pt", v, cfg, [])
+    return str(root / "{agent}-{task_slug}.pt")
+
+
+def spec(ckpts, **kw):
+    d = dict(name="t", victims=["r2dreamer"], tasks=[TASK], checkpoints=ckpts,
+             objectives=["policy_entropy", "random"], optimizers=["fgsm", "pgd"],
+             eps=[0.0, 0.02, 0.04], seeds=[20, 21], episode_frames=8, device="cpu")
+    d.update(kw)
+    return d
+
+
+def write_spec(path, d):
+    path.write_text(yaml.safe_dump(d))
+    return path
+
+
+def test_spec_validation_names_the_problem(tmp_path, ckpts):
+    p = write_spec(tmp_path / "bad.yaml", dict(spec(ckpts), epsilons=[0, 1]))
+    with pytest.raises(ValueError, match=r"bad.yaml: unknown key\(s\) \['epsilons'\]; valid keys: "
+                                         r"name, victims"):
+        grid.Experiment.from_yaml(p)
+    with pytest.raises(ValueError, match="must start at 0"):
+        grid.Experiment.from_dict(spec(ckpts, eps=[0.02, 0.04]))
+    with pytest.raises(ValueError, match="not strictly increasing"):
+        grid.Experiment.from_dict(spec(ckpts, eps=[0.0, 0.04, 0.02]))
+    with pytest.raises(ValueError, match="unknown objective 'confuse'"):
+        grid.Experiment.from_dict(spec(ckpts, objectives=["confuse"]))
+    with pytest.raises(ValueError, match="sparse:N"):
+        grid.Experiment.from_dict(spec(ckpts, modes=["sparse"]))
+    exp = grid.Experiment.from_dict(spec(ckpts, checkpoints=str(tmp_path / "{agent}.pt")))
+    with pytest.raises(FileNotFoundError, match=r"r2dreamer.pt does not exist"):
+        grid.run(exp, store=tmp_path / "store", progress=False)
+
+
+def test_cells_are_canonical_and_deduplicated(ckpts):
+    exp = grid.Experiment.from_dict(spec(ckpts, defenses=[None, "jpeg"], adaptive=[False, True]))
+    cells = exp.cells()
+    keys = [c.key for c in cells]
+    assert len(set(keys)) == len(keys)
+    # eps = 0: one clean cell per defense; random: no optimizer; adaptive only with a defense
+    clean = [c for c in cells if c.eps == 0]
+    assert sorted(str(c.defense) for c in clean) == ["None", "jpeg"]
+    assert all(c.optimizer == "none" for c in cells if c.objective == "random")
+    assert not any(c.adaptive for c in cells if c.defense is None)
+    # 2 defenses x [clean + 2 eps x (random + entropy x 2 optimizers x adaptive-if-defended)]
+    assert len(cells) == (1 + 2 * (1 + 2)) + (1 + 2 * (1 + 2 * 2))
+    assert grid.parse_mode("sparse:4") == ("sparse", 4)
+
+
+def test_run_load_skip_and_recompute_corrupt(tmp_path, ckpts, capsys):
+    exp = grid.Experiment.from_dict(spec(ckpts))
+    store = tmp_path / "store"
+    n_cells = len(exp.cells())
+    assert grid.run(exp, store=store, progress=False) == n_cells
+    df = grid.load(exp, store=store)
+    assert len(df) == 2 * n_cells and set(df.episode_seed) == {20, 21}
+    assert {"victim", "task", "objective", "optimizer", "eps", "score", "success", "max_linf",
+            "mean_policy_kl"} <= set(df.columns)
+    assert (df.max_linf <= df.eps + 1e-6).all()
+    assert grid.run(exp, store=store, progress=False) == 0  # finished cells are skipped
+    steps = grid.load_steps(exp.cells()[1], store)
+    assert steps["policy_kl"].shape == (2, 4)
+    victim_cell = exp.cells()[1]
+    grid.shard_path(victim_cell, store).write_bytes(b"not parquet")
+    assert grid.run(exp, store=store, progress=False) == 1
+    assert "corrupt results shard" in capsys.readouterr().out
+    df2 = grid.load(exp, store=store)
+    key = ["cell_key", "episode_seed"]
+    np.testing.assert_array_equal(df.sort_values(key).score, df2.sort_values(key).score)
+    with pytest.raises(ValueError, match="have no results yet"):
+        grid.load(grid.Experiment.from_dict(spec(ckpts, eps=[0.0, 0.1])), store=store)
+
+
+def test_dry_run_counts_and_estimates(tmp_path, ckpts, capsys):
+    from arb4wm.cli import main
+
+    p = write_spec(tmp_path / "s.yaml", spec(ckpts))
+    assert main(["evaluate", str(p), "--dry-run", "--store", str(tmp_path / "st")]) == 0
+    out = capsys.readouterr().out
+    n = len(grid.Experiment.from_yaml(p).cells())
+    assert f"{n} cells ({n} to compute), {2 * n} episodes" in out and "estimated" in out
+
+
+def _shards(store):
+    return sorted(p.name for p in store.glob("*.parquet")) if store.exists() else []
+
+
+def test_killed_evaluate_resumes_without_loss_or_duplicates(tmp_path, ckpts):
+    d = spec(ckpts, objectives=["policy_entropy", "value_suppression", "random"])
+    p = write_spec(tmp_path / "s.yaml", d)
+    exp = grid.Experiment.from_yaml(p)
+    n = len(exp.cells())
+    killed, clean = tmp_path / "killed", tmp_path / "clean"
+    cmd = [sys.executable, "-m", "arb4wm.cli", "evaluate", str(p), "--store"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(cmd + [str(killed)], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 240
+    while len(_shards(killed)) < 3 and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 0 < len(_shards(killed)) < n, "the kill should land mid-grid"
+    subprocess.run(cmd + [str(killed)], env=env, check=True, capture_output=True)
+    grid.run(exp, store=clean, progress=False)
+    assert _shards(killed) == _shards(clean) and len(_shards(clean)) == n
+    assert not [q for q in killed.iterdir() if q.name.startswith(".")], "no temporary files left"
+    a = grid.load(exp, store=killed).sort_values(["cell_key", "episode_seed"])
+    b = grid.load(exp, store=clean).sort_values(["cell_key", "episode_seed"])
+    assert len(a) == 2 * n and not a.duplicated(["cell_key", "episode_seed"]).any()
+    np.testing.assert_array_equal(a.score.to_numpy(), b.score.to_numpy())
+    np.testing.assert_array_equal(a.mean_policy_kl.to_numpy(), b.mean_policy_kl.to_numpy())
+
+
+def test_process_workers_and_ray_match_the_in_process_executor(tmp_path, ckpts):
+    exp = grid.Experiment.from_dict(spec(ckpts, objectives=["policy_entropy"], eps=[0.0, 0.04]))
+    grid.run(exp, store=tmp_path / "local", progress=False)
+    grid.run(exp, store=tmp_path / "procs", workers=2, progress=False)
+    ref = grid.load(exp, store=tmp_path / "local").sort_values(["cell_key", "episode_seed"])
+    got = grid.load(exp, store=tmp_path / "procs").sort_values(["cell_key", "episode_seed"])
+    np.testing.assert_array_equal(ref.score.to_numpy(), got.score.to_numpy())
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        grid.run(exp, executor="ray", store=tmp_path / "ray", progress=False)
+    finally:
+        ray.shutdown()
+    got = grid.load(exp, store=tmp_path / "ray").sort_values(["cell_key", "episode_seed"])
+    np.testing.assert_array_equal(ref.score.to_numpy(), got.score.to_numpy())
+    np.testing.assert_array_equal(ref.mean_policy_kl.to_numpy(), got.mean_policy_kl.to_numpy())

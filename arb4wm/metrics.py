@@ -154,3 +154,15 @@ def bootstrap_ci(values, statistic=np.mean, confidence: float = 0.95, n_resample
     res = stats.bootstrap((v,), statistic, confidence_level=confidence, n_resamples=n_resamples,
                           method="BCa", random_state=np.random.default_rng(seed))
     return (float(res.confidence_interval.low), float(res.confidence_interval.high))
+
+
+def nauc_ci(eps, scores, c_b: float = 1.0, confidence: float = 0.95, n_resamples: int = 2000,
+            seed: int = 0) -> tuple[float, float, float]:
+    """nAUC of the mean curve with a bootstrap CI over episodes.
+
+    ``scores`` (episodes, K+1): episode i's score at each budget (the same seed at every eps).
+    Returns (nAUC, low, high); nAUC is linear in the scores, so the nAUC of the mean curve is the
+    mean of the per-episode nAUCs, and those are resampled."""
+    per_episode = nauc(eps, np.asarray(scores, dtype=np.float64), c_b)  # (episodes,)
+    lo, hi = bootstrap_ci(per_episode, confidence=confidence, n_resamples=n_resamples, seed=seed)
+    return float(np.mean(per_episode)), lo, hi

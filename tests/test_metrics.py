@@ -120,3 +120,11 @@ def test_bootstrap_ci_brackets_the_mean_and_is_seeded():
     assert M.bootstrap_ci(x) == (lo, hi)
     assert M.bootstrap_ci([0.5, 0.5, 0.5]) == (0.5, 0.5)
     assert all(np.isnan(M.bootstrap_ci([])))
+
+
+def test_nauc_ci_is_the_nauc_of_the_mean_curve():
+    eps = [0.0, 0.04, 0.08]
+    scores = np.array([[1.0, 0.5, 0.0], [1.0, 1.0, 1.0], [0.8, 0.6, 0.4]])
+    point, lo, hi = M.nauc_ci(eps, scores)
+    assert point == pytest.approx(M.nauc(eps, scores.mean(0)))
+    assert lo <= point <= hi

@@ -58,7 +58,8 @@ def format_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
     return "\n".join([head, sep, *body])
 
 
-def _random_batch(b: int, t: int, action_dim: int, seed: int = 0):
+def random_batch(b: int, t: int, action_dim: int, seed: int = 0):
+    """A synthetic replay batch of the trainer's layout (benchmarks and tests)."""
     import torch
 
     g = torch.Generator().manual_seed(seed)
@@ -89,7 +90,7 @@ def bench_train(presets=("tiny", "paper"), agent_name: str = "r2dreamer",
         agent = make_agent(agent_name, name, task_id, device=device)
         dev = agent.device
         opt = LaProp(agent.trainable_parameters(), lr=p.lr, warmup=p.warmup)
-        batch = {k: v.to(dev) for k, v in _random_batch(p.batch, p.seq_len, agent.action_dim).items()}
+        batch = {k: v.to(dev) for k, v in random_batch(p.batch, p.seq_len, agent.action_dim).items()}
 
         def update():
             loss, _ = agent.loss(batch)

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from arb4wm.agents import AGENTS, Victim, get_preset, make_agent
+from arb4wm.bench import random_batch
 from arb4wm.agents.optim import LaProp
 from arb4wm.agents.nets import kl_categorical
 
@@ -20,17 +21,7 @@ REFERENCE_PARAMS = {"r2dreamer": 11.84e6, "infonce": 11.84e6, "dreamer": 10.49e6
 SMALL = dataclasses.replace(get_preset("tiny"), batch=3, seq_len=6, imag_starts=8, horizon=4)
 
 
-def make_batch(b, t, action_dim, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    batch = dict(
-        obs=torch.randint(0, 256, (b, t, 3, 64, 64), dtype=torch.uint8, generator=g),
-        action=torch.rand(b, t, action_dim, generator=g) * 2 - 1,
-        reward=torch.rand(b, t, generator=g),
-        is_first=torch.zeros(b, t, dtype=torch.bool),
-        is_terminal=torch.zeros(b, t, dtype=torch.bool),
-    )
-    batch["is_first"][:, 0] = True
-    return batch
+make_batch = random_batch
 
 
 def test_unknown_names_list_the_valid_ones():

@@ -186,22 +186,20 @@ def check_compatible(path, saved: dict, wanted: dict) -> None:
 # ----------------------------------------------------------------------------- evaluation
 
 
-@torch.no_grad()
 def evaluate_clean(agent: Victim, task_id: str, seeds, episode_frames: int | None = None,
                    workers: int | None = None, seed: int = 0) -> np.ndarray:
-    """Normalised scores of clean episodes (policy mean), one per seed, in lockstep."""
-    gen = torch.Generator(device=agent.device).manual_seed(seed)
-    seeds = list(seeds)
-    with EnvPool(task_id, seeds, episode_frames=episode_frames, workers=workers) as pool:
-        obs = pool.reset()
-        state = agent.initial_state(len(seeds))
-        is_first = torch.ones(len(seeds), dtype=torch.bool, device=agent.device)
-        while pool.alive.any():
-            image = torch.as_tensor(obs, device=agent.device).float() / 255.0
-            out, state = agent.observe(image, state, is_first, generator=gen)
-            obs, _, _, _ = pool.step(out.action.cpu().numpy())
-            is_first = torch.zeros_like(is_first)
-        return pool.scores()
+    """Normalised scores of clean episodes (policy mean), one per seed: the evaluator's
+    eps = 0 cell, so training curves and attack results come from one code path."""
+    from .evaluator import evaluate
+
+    was_training = agent.training
+    agent.eval()
+    try:
+        res = evaluate(agent, task_id, seeds=seeds, objective="random", eps=0.0,
+                       episode_frames=episode_frames, workers=workers, seed=seed, progress=False)
+    finally:
+        agent.train(was_training)
+    return res.scores()
 
 
 # ----------------------------------------------------------------------------- trainer
@@ -278,10 +276,8 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
         save_checkpoint(ckpt_path, agent, config, curve, opt, state)
 
     def run_eval():
-        agent.eval()
         scores = evaluate_clean(agent, task_id, range(EVAL_SEED_BASE, EVAL_SEED_BASE + eval_episodes),
                                 episode_frames=eval_frames, seed=seed)
-        agent.train()
         rec = dict(kind="eval", step=tr["env_steps"], frames=2 * tr["env_steps"],
                    updates=tr["updates"], wall=round(tr["wall"], 1),
                    score=float(np.mean(scores)), scores=[float(s) for s in scores])

@@ -69,7 +69,8 @@ def test_observe_shapes(agent_name, preset):
 def test_loss_terms_are_exactly_the_variants_own(agent_name):
     v = Victim(agent_name, SMALL, 2)
     total, metrics = v.loss(make_batch(3, 6, 2))
-    assert set(metrics) - {"kl"} == COMMON | OWN[agent_name]
+    diagnostics = {"kl", "actor_std", "return_scale", "imag_return"}
+    assert set(metrics) - diagnostics == COMMON | OWN[agent_name]
     assert torch.isfinite(total)
 
 

@@ -207,6 +207,7 @@ class Victim(nn.Module):
         total = sum(losses.values())
         metrics = {k: float(v.detach()) for k, v in losses.items()}
         metrics["kl"] = float(kl_categorical(post, prior).mean().detach())
+        metrics.update(self._diagnostics)  # behaviour statistics, for reading training curves
         return total, metrics
 
     def _behaviour_losses(self, feat, z, h, reward, cont_target, is_first):
@@ -246,6 +247,8 @@ class Victim(nn.Module):
         dist = torch.distributions.Normal(mean, std)
         logp = dist.log_prob(iact).sum(-1)  # (N, H)
         ent = dist.entropy().sum(-1)
+        self._diagnostics = {"actor_std": float(std.mean().detach()),
+                             "return_scale": float(scale), "imag_return": float(ret.mean())}
         policy = -(weight * (logp * adv + p.entropy * ent)).mean()
         vdist = self.value(ifeat[:, :-1])
         value = -(weight * (vdist.log_prob(ret) + vdist.log_prob(islow[:, :-1]))).mean()

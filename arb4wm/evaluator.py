@@ -108,12 +108,15 @@ class _Seeds:
 LATENT, START, NOISE_OBJ, DEFENSE, EOT = 0, 1, 2, 3, 100
 
 
-def _craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: _Seeds, t: int):
-    """The perturbed frames for one step (B, 3, 64, 64), crafted on ``attacker``."""
+def _craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: _Seeds, t: int,
+           clean=None):
+    """The perturbed frames for one step (B, 3, 64, 64), crafted on ``attacker``. ``clean``:
+    the attacker's clean-frame outputs at ``state``, when the caller already has them."""
     if attack.objective == "random":
         return uniform_noise(x, attack.eps, g(t, NOISE_OBJ))
     with torch.no_grad():
-        clean, _ = attacker.observe(x, state, first, generator=g(t, LATENT))
+        if clean is None:
+            clean, _ = attacker.observe(x, state, first, generator=g(t, LATENT))
         ref = Reference(mean=clean.mean, std=clean.std, z_probs=shadow_out.z_probs,
                         h_next=next_deter(attacker, shadow_out, shadow_out.h, shadow_out.mean))
     objective = get_objective(attack.objective)
@@ -191,7 +194,9 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
                 if source is None:
                     x_adv = _craft(attack, victim, x, state, first, sh_out, g, t)
                 else:
-                    x_adv = _craft(attack, source, x, src_state, first, src_out, g, t)
+                    # the source sits on its own shadow state: its clean outputs are src_out
+                    x_adv = _craft(attack, source, x, src_state, first, src_out, g, t,
+                                   clean=src_out)
                 attacked_frames += live
             else:
                 x_adv = x

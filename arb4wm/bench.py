@@ -168,7 +168,6 @@ def bench_attack(episodes: int = 20, episode_frames: int = 40, task_id: str = "d
         for s in seeds:
             evaluate(victim, task_id, seeds=[s], pool=one, **kw)
         naive = episodes * steps / (time.perf_counter() - t0)
-    single = naive  # E = 1 is one episode of the naive loop
 
     # floor at E = episodes: the pool's step (physics + rendering), then 10 fwd/bwd, alone
     rng = np.random.default_rng(0)
@@ -193,7 +192,7 @@ def bench_attack(episodes: int = 20, episode_frames: int = 40, task_id: str = "d
         fwd_bwd()
     grad_time = time.perf_counter() - t0  # 10 passes
     floor = episodes / (env_step + grad_time)
-    return dict(episodes=episodes, steps=steps, lockstep_sps=lockstep, single_sps=single,
+    return dict(episodes=episodes, steps=steps, lockstep_sps=lockstep,
                 naive_sps=naive, speedup=lockstep / naive, floor_sps=floor,
                 overhead=floor / lockstep, env_ms=1000 * env_step,
                 grad_ms=1000 * grad_time / 10, device=str(victim.device))

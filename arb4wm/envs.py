@@ -49,10 +49,6 @@ class TaskSpec:
     max_frames: int  # full-episode length in simulator frames
     camera: str | int
 
-    @property
-    def default_frames(self) -> int:
-        return self.max_frames
-
 
 def _dmc(domain: str, task: str, name: str) -> TaskSpec:
     return TaskSpec(

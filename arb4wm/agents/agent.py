@@ -31,12 +31,6 @@ class State:
     def with_action(self, action: torch.Tensor) -> "State":
         return State(self.stoch, self.deter, action)
 
-    def detach(self) -> "State":
-        return State(self.stoch.detach(), self.deter.detach(), self.action.detach())
-
-    def index(self, idx) -> "State":
-        return State(self.stoch[idx], self.deter[idx], self.action[idx])
-
 
 @dataclass
 class StepOutput:

@@ -41,6 +41,63 @@ def _cmd_bench_envs(args) -> int:
     return 0
 
 
+def _cmd_zoo(args) -> int:
+    from . import zoo
+    from .bench import format_table
+
+    if args.zoo_cmd == "add":
+        for run in args.runs:
+            e = zoo.add(run)
+            print(f"added {e['agent']} on {e['task']}: clean {e['clean_score']:.3f} over seeds "
+                  f"{e['eval_seeds'][0]}-{e['eval_seeds'][-1]} (random {e['baseline_random']:.3f}, "
+                  f"zero {e['baseline_zero']:.3f}); {e['bytes'] / 1e6:.1f} MB -> {e['file']}")
+        return 0
+    rows = [dict(e, mb=e["bytes"] / 1e6, hours=e["wall_s"] / 3600,
+                 ok="yes" if e["competent"] else "NO") for e in zoo.entries()]
+    if not rows:
+        print("the zoo is empty")
+        return 0
+    print(f"# arb4wm zoo: {len(rows)} victims in {zoo.ZOO_DIR}; clean normalised score over "
+          f"seeds 20-39, full-length episodes; competent = beats the better baseline by "
+          f">= {zoo.COMPETENCE_MARGIN}")
+    print(format_table(rows, [("agent", "agent", "s"), ("task", "task", "s"),
+                              ("preset", "preset", "s"), ("steps", "steps", "d"),
+                              ("hours", "train h", ".2f"), ("clean_score", "clean", ".3f"),
+                              ("baseline_random", "random", ".3f"),
+                              ("baseline_zero", "zero", ".3f"), ("ok", "competent", "s"),
+                              ("mb", "MB", ".1f")]))
+    return 0
+
+
+def _cmd_reproduce(args) -> int:
+    from .reproduce import NotebookFailed, run
+
+    t0 = __import__("time").time()
+    try:
+        records = run(args.profile, only=args.only, executor=args.executor, workers=args.workers)
+    except NotebookFailed as err:
+        print(f"arb4wm reproduce: {err}", file=sys.stderr)
+        return 1
+    total = __import__("time").time() - t0
+    for r in records:
+        print(f"{r['notebook']:<28} {r['seconds']:>7.0f} s  {r['output']}")
+    print(f"{len(records)} notebooks in {total / 60:.1f} min; figures in figures/{args.profile}/")
+    return 0
+
+
+def _parse_overrides(items) -> dict:
+    """``--set key=value`` pairs; values parsed as YAML scalars (numbers, strings, lists)."""
+    import yaml
+
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set expects key=value, got {item!r}")
+        out[key.strip()] = yaml.safe_load(value)
+    return out
+
+
 def _cmd_train(args) -> int:
     from .train import train
 
@@ -49,7 +106,8 @@ def _cmd_train(args) -> int:
                train_ratio=args.train_ratio, eval_every=args.eval_every,
                eval_episodes=args.eval_episodes, eval_frames=args.eval_frames,
                episode_frames=args.episode_frames, prefill=args.prefill,
-               checkpoint_every=args.checkpoint_every)
+               checkpoint_every=args.checkpoint_every, threads=args.threads,
+               overrides=_parse_overrides(args.set))
     last = ck.curve[-1] if ck.curve else {}
     print(f"trained {args.agent} on {args.task}: {ck.config['steps']} agent steps, "
           f"{last.get('updates', 0)} updates, eval score {last.get('score', float('nan')):.3f}; "
@@ -110,6 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--episode-frames", type=int, default=None, help="training episode length")
     tr.add_argument("--prefill", type=int, default=None, help="random steps before updates")
     tr.add_argument("--checkpoint-every", type=float, default=600.0, help="seconds")
+    tr.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: all cores)")
+    tr.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a preset field (repeatable), e.g. --set lr=1e-3")
     tr.set_defaults(func=_cmd_train)
 
     ev = sub.add_parser("evaluate", help="compute the missing cells of an experiment spec")
@@ -121,6 +182,19 @@ def build_parser() -> argparse.ArgumentParser:
                     "or results/)")
     ev.add_argument("--dry-run", action="store_true", help="print cells, episodes and cost")
     ev.set_defaults(func=lambda a: __import__("arb4wm.grid", fromlist=["x"]).main_evaluate(a))
+
+    rp = sub.add_parser("reproduce", help="run the notebooks through papermill (the main job)")
+    rp.add_argument("--profile", default="quick", help="smoke | quick | paper")
+    rp.add_argument("--only", nargs="+", default=None, help="notebook names or number prefixes")
+    rp.add_argument("--executor", default=None, help="local | ray (default: the YAML's)")
+    rp.add_argument("--workers", type=int, default=None, help="local worker processes")
+    rp.set_defaults(func=_cmd_reproduce)
+
+    z = sub.add_parser("zoo", help="list the shipped victims (or add a finished run)")
+    zsub = z.add_subparsers(dest="zoo_cmd")
+    za = zsub.add_parser("add", help="export finished training runs into arb4wm/zoo/")
+    za.add_argument("runs", nargs="+", help="run directories written by arb4wm train")
+    z.set_defaults(func=_cmd_zoo, zoo_cmd="list")
 
     b = sub.add_parser("bench", help="benchmarks that print measured ratios")
     bsub = b.add_subparsers(dest="bench", required=True)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-PROTOCOL_VERSION = 1  # bump whenever evaluation semantics change: old shards are then ignored
+PROTOCOL_VERSION = 2  # bump whenever evaluation semantics change: old shards are then ignored
 DEFAULT_STORE = "results"
 STORE_ENV = "ARB4WM_RESULTS"
 
@@ -119,6 +119,15 @@ class Experiment:
         if not self.seeds:
             raise ValueError(f"{source}: seeds is empty")
 
+    def _digest(self, agent: str, task: str) -> str | None:
+        """A short digest of the checkpoint a cell loads (None if it does not exist yet): a
+        retrained victim gets new cells instead of reusing the old victim's shards."""
+        try:
+            path = checkpoint_path(self, agent, task)
+        except ValueError:
+            return None
+        return file_digest(path) if path.exists() else None
+
     def cells(self) -> list["Cell"]:
         """The canonical, deduplicated cells in a stable order."""
         out, seen = [], set()
@@ -133,11 +142,30 @@ class Experiment:
                         eps=float(eps), mode=mode_name, n=n, defense=defense,
                         adaptive=bool(adaptive), source=source,
                         seeds=tuple(int(s) for s in self.seeds),
-                        episode_frames=self.episode_frames, seed=self.seed).canonical()
+                        episode_frames=self.episode_frames, seed=self.seed,
+                        victim_sha=self._digest(victim, task),
+                        source_sha=self._digest(source, task) if source else None).canonical()
             if cell.key not in seen:
                 seen.add(cell.key)
                 out.append(cell)
         return out
+
+
+_DIGESTS: dict = {}
+
+
+def file_digest(path) -> str:
+    """sha256 (16 hex digits) of a file, cached by path, size and modification time."""
+    path = Path(path)
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _DIGESTS:
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+        _DIGESTS[key] = h.hexdigest()[:16]
+    return _DIGESTS[key]
 
 
 def parse_mode(mode: str, source: str = "<spec>", valid=None) -> tuple[str, int | None]:
@@ -172,6 +200,8 @@ class Cell:
     seeds: tuple
     episode_frames: int | None
     seed: int
+    victim_sha: str | None = None  # digest of the victim checkpoint file (part of the key)
+    source_sha: str | None = None  # digest of the transfer source's checkpoint file
 
     def canonical(self) -> "Cell":
         """Collapse settings that cannot change the result, so equal runs share one shard:
@@ -180,9 +210,10 @@ class Cell:
         c = self
         if c.eps == 0:
             c = dataclasses.replace(c, objective="none", optimizer="none", mode="full", n=None,
-                                    adaptive=False, source=None)
+                                    adaptive=False, source=None, source_sha=None)
         elif c.objective == "random":
-            c = dataclasses.replace(c, optimizer="none", adaptive=False, source=None)
+            c = dataclasses.replace(c, optimizer="none", adaptive=False, source=None,
+                                    source_sha=None)
         if c.defense is None:
             c = dataclasses.replace(c, adaptive=False)
         return c

@@ -135,14 +135,17 @@ class Checkpoint:
 
 def save_checkpoint(path, agent: Victim, config: dict, curve: list,
                     optimizer: torch.optim.Optimizer | None = None,
-                    trainer: dict | None = None) -> None:
-    """Write a checkpoint atomically. Without ``optimizer``/``trainer`` it is a compact victim."""
+                    trainer: dict | None = None, half_precision: bool = False) -> None:
+    """Write a checkpoint atomically. Without ``optimizer``/``trainer`` it is a compact victim;
+    ``half_precision`` stores floating weights as float16 (loading upcasts them)."""
+    dtype = torch.float16 if half_precision else None
     payload = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "config": config,
         "curve": curve,
-        "model": {k: v.detach().cpu() for k, v in agent.state_dict().items()},
+        "model": {k: v.detach().cpu().to(dtype) if dtype is not None and v.is_floating_point()
+                  else v.detach().cpu() for k, v in agent.state_dict().items()},
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
         "trainer": trainer,
     }
@@ -221,11 +224,13 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
           eval_episodes: int | None = None, eval_frames: int | None = None,
           episode_frames: int | None = None, checkpoint_every: float = 600.0,
           replay_capacity: int = 200_000, prefill: int | None = None,
-          overrides: dict | None = None, progress: bool = True) -> Checkpoint:
+          overrides: dict | None = None, progress: bool = True,
+          threads: int | None = None) -> Checkpoint:
     """Train one victim for ``steps`` agent steps (2 frames each); returns the final checkpoint.
 
     ``train_ratio``: replayed steps per environment step (default: the preset's).
     ``overrides``: preset fields to change (recorded in the checkpoint's ``preset_values``).
+    ``threads``: torch CPU threads (default: every core; 1 lets two runs share 2 cores).
     """
     from tqdm.auto import tqdm
 
@@ -241,7 +246,7 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     ckpt_path, replay_path, log_path = out / "checkpoint.pt", out / "replay.npz", out / "metrics.jsonl"
     dev = resolve_device(device)
     if dev.type == "cpu":
-        torch.set_num_threads(max(1, os.cpu_count() or 1))
+        torch.set_num_threads(threads or max(1, os.cpu_count() or 1))
     agent = make_agent(agent_name, p, task_id, device=dev, seed=seed)
     config = dict(agent=agent_name, preset=preset, preset_values=p.to_dict(), task=task_id,
                   action_dim=agent.action_dim, seed=seed, steps=0, frames=0, train_ratio=ratio,

@@ -49,6 +49,19 @@ class StepOutput:
     action: torch.Tensor  # (B, A) the action taken (mean, or a sample in explore mode)
 
 
+class _Frozen(nn.Module):
+    """Modules grouped so that ``torch.func.functional_call`` can run a function with their
+    weights swapped for detached copies (dynamics backpropagation into the actor only)."""
+
+    def __init__(self, **modules: nn.Module):
+        super().__init__()
+        for name, m in modules.items():
+            self.add_module(name, m)
+
+    def forward(self, fn):
+        return fn(self)
+
+
 class Victim(nn.Module):
     """One of ``dreamer``, ``r2dreamer``, ``infonce``, ``dreamerpro`` at a preset's size."""
 
@@ -207,43 +220,36 @@ class Victim(nn.Module):
     def _behaviour_losses(self, feat, z, h, reward, cont_target, is_first):
         p = self.preset
         b, t = feat.shape[:2]
-        # --- imagination from (a subset of) the posterior states, horizon H, no dynamics grads
+        # --- imagination from (a subset of) the posterior states, horizon H
         starts = State(z.detach().flatten(0, 1), h.detach().flatten(0, 1), None)
         n = b * t
         if p.imag_starts and p.imag_starts < n:
             idx = torch.randperm(n, device=feat.device)[: p.imag_starts]
             starts = State(starts.stoch[idx], starts.deter[idx], None)
-        with torch.no_grad():
-            zi, hi = starts.stoch, starts.deter
-            feats, acts = [torch.cat([zi.flatten(1), hi], -1)], []
-            for _ in range(p.horizon):
-                mean, std = self.policy(feats[-1])
-                a = mean + std * torch.randn_like(mean)
-                hi = self.rssm.transition(zi, hi, a.clamp(-1, 1))
-                _, zi = self.rssm.sample(self.rssm.prior_logits(hi))
-                feats.append(torch.cat([zi.flatten(1), hi], -1))
-                acts.append(a)
-            ifeat = torch.stack(feats, 1)  # (N, H+1, F)
-            iact = torch.stack(acts, 1)  # (N, H, A)
-            irew = TwoHot(self.reward_head(ifeat), self.bins).mean  # (N, H+1)
-            icont = torch.sigmoid(self.cont_head(ifeat)[..., 0])  # (N, H+1)
-            ival = self.value(ifeat).mean  # (N, H+1)
-            islow = self.value(ifeat, slow=True).mean
+        dynamics = p.actor_grad == "dynamics"
+        with torch.set_grad_enabled(dynamics):
+            ifeat, iact, irew, icont, ival = self._imagine(starts, dynamics)
             ret = self._lambda_return(irew, icont, ival)  # (N, H)
-            disc = p.discount * icont
+        with torch.no_grad():
+            islow = self.value(ifeat, slow=True).mean
+            disc = p.discount * icont.detach()
             weight = torch.cumprod(torch.cat([torch.ones_like(disc[:, :1]), disc[:, 1:-1]], 1), 1)
-            lo, hi_ = torch.quantile(ret, 0.05), torch.quantile(ret, 0.95)
+            lo, hi_ = torch.quantile(ret.detach(), 0.05), torch.quantile(ret.detach(), 0.95)
             self.ret_lo.lerp_(lo, p.return_ema_rate)
             self.ret_hi.lerp_(hi_, p.return_ema_rate)
             scale = (self.ret_hi - self.ret_lo).clamp(min=1.0)
-            adv = (ret - ival[:, :-1]) / scale  # (N, H)
+        adv = (ret - ival[:, :-1].detach()) / scale  # (N, H); carries gradients if dynamics
+        ifeat, iact, ret = ifeat.detach(), iact.detach(), ret.detach()
         mean, std = self.policy(ifeat[:, :-1])
         dist = torch.distributions.Normal(mean, std)
         logp = dist.log_prob(iact).sum(-1)  # (N, H)
         ent = dist.entropy().sum(-1)
         self._diagnostics = {"actor_std": float(std.mean().detach()),
                              "return_scale": float(scale), "imag_return": float(ret.mean())}
-        policy = -(weight * (logp * adv + p.entropy * ent)).mean()
+        if dynamics:  # backpropagate the return through the (frozen) world model
+            policy = -(weight * (adv + p.entropy * ent)).mean()
+        else:  # REINFORCE (the paper's protocol)
+            policy = -(weight * (logp * adv.detach() + p.entropy * ent)).mean()
         vdist = self.value(ifeat[:, :-1])
         value = -(weight * (vdist.log_prob(ret) + vdist.log_prob(islow[:, :-1]))).mean()
         # --- repval: lambda-return on the replayed posterior features; grads reach the world model
@@ -258,6 +264,41 @@ class Victim(nn.Module):
             keep.sum().clamp(min=1))
         return {"policy": p.policy_scale * policy, "value": p.value_scale * value,
                 "repval": p.repval_scale * repval}
+
+    def _imagine(self, starts: State, grad: bool):
+        """Imagine ``horizon`` steps from ``starts`` with the actor.
+
+        Returns features (N, H+1, F), actions (N, H, A), rewards, continuation probabilities and
+        values (N, H+1). With ``grad`` the actions are reparameterised samples and the world
+        model's and critic's weights are detached (gradients flow through them to the actor,
+        never into them); without, nothing carries gradients.
+        """
+        p = self.preset
+        frozen = _Frozen(rssm=self.rssm, reward=self.reward_head, cont=self.cont_head,
+                         critic=self.critic)
+
+        def body(m):
+            zi, hi = starts.stoch, starts.deter
+            feats, acts = [torch.cat([zi.flatten(1), hi], -1)], []
+            for _ in range(p.horizon):
+                mean, std = self.policy(feats[-1] if grad else feats[-1].detach())
+                a = mean + std * torch.randn_like(mean)
+                clipped = a + (a.clamp(-1, 1) - a).detach()  # straight-through clip
+                hi = m.rssm.transition(zi, hi, clipped)
+                _, zi = m.rssm.sample(m.rssm.prior_logits(hi))
+                feats.append(torch.cat([zi.flatten(1), hi], -1))
+                acts.append(a)
+            ifeat = torch.stack(feats, 1)  # (N, H+1, F)
+            irew = TwoHot(m.reward(ifeat), self.bins).mean
+            icont = torch.sigmoid(m.cont(ifeat)[..., 0])
+            ival = TwoHot(m.critic(ifeat), self.bins).mean
+            return ifeat, torch.stack(acts, 1), irew, icont, ival
+
+        if not grad:
+            with torch.no_grad():
+                return body(frozen)
+        params = {k: v.detach() for k, v in frozen.named_parameters()}
+        return torch.func.functional_call(frozen, params, (body,), strict=False)
 
     @torch.no_grad()
     def after_update(self) -> None:

@@ -9,6 +9,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 
 
+ACTOR_GRADS = ("reinforce", "dynamics")
+
+
 @dataclass(frozen=True)
 class Preset:
     # --- network sizes (agents.md §1)
@@ -25,6 +28,10 @@ class Preset:
     discount: float = 1 - 1 / 333
     lam: float = 0.95
     entropy: float = 3e-4
+    # actor gradient: "reinforce" (the paper's protocol) or "dynamics" (backpropagate the
+    # lambda-return through the frozen world model into the actor, as Dreamer v1/v2 do for
+    # continuous control)
+    actor_grad: str = "reinforce"
     slow_critic_fraction: float = 0.02
     return_ema_rate: float = 0.01
     imag_starts: int = 0  # posterior states imagination starts from; 0 = all of B x T
@@ -68,6 +75,10 @@ class Preset:
     prefill: int = 2500  # random-policy agent steps before the first update
     eval_every: int = 5000  # agent steps (= 10k frames)
     eval_episodes: int = 5
+
+    def __post_init__(self):
+        if self.actor_grad not in ACTOR_GRADS:
+            raise ValueError(f"unknown actor_grad {self.actor_grad!r}; valid: {', '.join(ACTOR_GRADS)}")
 
     def to_dict(self) -> dict:
         d = asdict(self)

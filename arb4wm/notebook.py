@@ -1,0 +1,182 @@
+"""Helpers the notebooks share: parameter validation, output folders, figure/table writers and
+the provenance record written next to every output.
+
+A notebook's ``parameters`` cell (papermill's tag) holds plain assignments; the cell after it
+calls :func:`parameters`, which checks them against :data:`SCHEMAS` (an unknown key, e.g. one
+papermill injected from a YAML with a typo, is an error naming the valid keys).
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+from .agents import AGENTS
+
+PROFILES = ("smoke", "quick", "paper")
+REPO = Path(__file__).resolve().parent.parent
+NOTEBOOK_DIR = REPO / "notebooks"
+PARAMS_DIR = REPO / "params"
+
+
+def _profile(v):
+    if v not in PROFILES:
+        raise ValueError(f"profile {v!r}; valid: {', '.join(PROFILES)}")
+
+
+def _victims(v):
+    bad = [a for a in v if a not in AGENTS]
+    if bad or not v:
+        raise ValueError(f"victims {v!r}: unknown {bad}; valid: {', '.join(AGENTS)}")
+
+
+def _list(v):
+    if not isinstance(v, (list, tuple)) or not v:
+        raise ValueError(f"expected a non-empty list, got {v!r}")
+
+
+def _unit(v):
+    if not 0 < float(v) < 1:
+        raise ValueError(f"{v!r} must lie in (0, 1)")
+
+
+def _pos_int(v):
+    if int(v) != v or v < 1:
+        raise ValueError(f"{v!r} must be a positive integer")
+
+
+def _frames(v):
+    if v is not None:
+        _pos_int(v)
+
+
+def _any(v):
+    return None
+
+
+# parameter name -> validator, per notebook; the parameters cell must define exactly these
+COMMON = dict(profile=_profile, victims=_victims, tasks=_list, seeds=_list,
+              episode_frames=_frames, checkpoints=_any, store=_any, figures=_any,
+              executor=_any, workers=_any, confidence=_unit, n_resamples=_pos_int, seed=_any)
+SCHEMAS: dict[str, dict] = {
+    "01_clean_performance": dict(COMMON),
+    "02_attack_objectives": dict(COMMON, objectives=_list, optimizers=_list, eps=_list),
+}
+_IPYTHON_NAMES = {"In", "Out", "get_ipython", "exit", "quit", "open"}
+
+
+def parameters(namespace: dict, notebook: str) -> SimpleNamespace:
+    """Validate a notebook's parameters (its globals after the parameters cell)."""
+    if notebook not in SCHEMAS:
+        raise ValueError(f"unknown notebook {notebook!r}; valid: {', '.join(SCHEMAS)}")
+    schema = SCHEMAS[notebook]
+    given = {k: v for k, v in namespace.items()
+             if not k.startswith("_") and k not in _IPYTHON_NAMES and not callable(v)
+             and type(v).__name__ != "module"}
+    unknown = sorted(set(given) - set(schema))
+    if unknown:
+        raise ValueError(f"{notebook}: unknown parameter(s) {unknown}; valid: "
+                         f"{', '.join(schema)}")
+    missing = sorted(set(schema) - set(given))
+    if missing:
+        raise ValueError(f"{notebook}: parameters cell lacks {missing}")
+    for k, check in schema.items():
+        try:
+            check(given[k])
+        except (ValueError, TypeError) as err:
+            raise ValueError(f"{notebook}: parameter {k}: {err}") from None
+    return SimpleNamespace(**{k: given[k] for k in schema})
+
+
+def output_dir(p: SimpleNamespace) -> Path:
+    """``figures/<profile>/`` (or the ``figures`` parameter when set)."""
+    out = Path(p.figures) if p.figures else REPO / "figures" / p.profile
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              cwd=REPO, timeout=5).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def provenance(out: Path, notebook: str, p: SimpleNamespace, outputs: list[str],
+               extra: dict | None = None) -> Path:
+    """``<out>/<notebook>.provenance.json``: commit, parameters (seeds included), outputs."""
+    from . import __version__
+
+    rec = dict(notebook=notebook, commit=git_commit(), version=__version__,
+               written=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+               machine=f"{platform.machine()}, {os.cpu_count()} cores",
+               parameters=vars(p), outputs=sorted(outputs), **(extra or {}))
+    path = out / f"{notebook}.provenance.json"
+    path.write_text(json.dumps(rec, indent=1, default=str) + "\n")
+    return path
+
+
+def save_figure(fig, out: Path, name: str) -> list[str]:
+    """PNG (150 dpi) and PDF; returns the file names."""
+    names = []
+    for ext in ("png", "pdf"):
+        fig.savefig(out / f"{name}.{ext}", dpi=150, bbox_inches="tight",
+                    metadata={"CreationDate": None} if ext == "pdf" else None)
+        names.append(f"{name}.{ext}")
+    return names
+
+
+def save_table(df, out: Path, name: str, floatfmt: str = ".3f") -> list[str]:
+    """CSV and Markdown; returns the file names."""
+    df.to_csv(out / f"{name}.csv", index=False)
+    (out / f"{name}.md").write_text(_markdown(df, floatfmt) + "\n")
+    return [f"{name}.csv", f"{name}.md"]
+
+
+def _markdown(df, floatfmt: str) -> str:
+    cols = list(df.columns)
+
+    def fmt(v):
+        if isinstance(v, float):
+            return format(v, floatfmt)
+        return str(v)
+
+    lines = ["| " + " | ".join(map(str, cols)) + " |", "|" + "---|" * len(cols)]
+    for _, row in df.iterrows():
+        lines.append("| " + " | ".join(fmt(row[c]) for c in cols) + " |")
+    return "\n".join(lines)
+
+
+def experiment(p: SimpleNamespace, name: str, **grid):
+    """The :class:`arb4wm.grid.Experiment` of a notebook: its common parameters plus ``grid``."""
+    from .grid import Experiment
+
+    ckpts = p.checkpoints
+    if ckpts != "zoo" and not Path(ckpts).is_absolute():
+        ckpts = str(REPO / ckpts)  # relative templates are relative to the repository root
+    return Experiment.from_dict(dict(name=name, victims=list(p.victims), tasks=list(p.tasks),
+                                     checkpoints=ckpts, seeds=list(p.seeds),
+                                     episode_frames=p.episode_frames, seed=p.seed, **grid),
+                                source=f"{name} parameters")
+
+
+def compute(exp, p: SimpleNamespace):
+    """Run the missing cells of ``exp`` (progress bar) and load its episode table."""
+    from . import grid
+
+    store = results_store(p)
+    grid.run(exp, executor=p.executor or "local", workers=p.workers or 0, store=store)
+    return grid.load(exp, store=store)
+
+
+def results_store(p: SimpleNamespace) -> Path:
+    """The ``store`` parameter, else $ARB4WM_RESULTS, else ``results/`` at the repository root
+    (not the notebook's folder: every notebook and the CLI share one store)."""
+    from .grid import STORE_ENV
+
+    return Path(p.store or os.environ.get(STORE_ENV) or REPO / "results")

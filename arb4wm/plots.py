@@ -1,0 +1,145 @@
+"""The notebooks' figures, drawn from :mod:`arb4wm.analysis` frames (matplotlib, Agg-safe)."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from .analysis import AGENT_LABELS, OBJECTIVE_LABELS, OBJECTIVE_ORDER, _ordered
+
+OBJECTIVE_COLORS = {"policy_divergence": "#1f77b4", "policy_entropy": "#ff7f0e",
+                    "value_suppression": "#2ca02c", "latent_drift": "#d62728",
+                    "dynamics_consistency": "#9467bd", "random": "#7f7f7f"}
+OPTIMIZER_STYLES = {"pgd": "-", "mifgsm": "-.", "fgsm": "--", "none": ":"}
+OPTIMIZER_LABELS = {"pgd": "PGD (iterative)", "fgsm": "FGSM (single-step)",
+                    "mifgsm": "MI-FGSM (iterative)", "none": "random noise"}
+
+
+def _plt():
+    import matplotlib
+
+    if matplotlib.get_backend().lower() not in ("agg",) and not _in_notebook():
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _in_notebook() -> bool:
+    try:
+        from IPython import get_ipython
+
+        return get_ipython() is not None
+    except ImportError:
+        return False
+
+
+def _grid(n: int, ncols: int = 4, size=(3.6, 2.9)):
+    plt = _plt()
+    ncols = min(ncols, n)
+    nrows = int(np.ceil(n / ncols))
+    fig, axes = plt.subplots(nrows, ncols, figsize=(size[0] * ncols, size[1] * nrows),
+                             squeeze=False, sharey=True)
+    for ax in axes.flat[n:]:
+        ax.set_visible(False)
+    return fig, list(axes.flat[:n])
+
+
+def training_curves(curves: pd.DataFrame, baselines: dict | None = None):
+    """Eval score vs env steps, one subplot per task, a line per victim; baselines dashed."""
+    tasks = list(dict.fromkeys(curves.task))
+    fig, axes = _grid(len(tasks), ncols=3, size=(4.2, 3.0))
+    for ax, task in zip(axes, tasks):
+        g = curves[curves.task == task]
+        for victim in _ordered(g.victim, AGENT_LABELS):
+            gv = g[g.victim == victim].sort_values("step")
+            ax.plot(gv.step / 1000, gv.score, marker="o", ms=3, label=AGENT_LABELS.get(victim, victim))
+        for name, style in (("random", ":"), ("zero", "--")):
+            if baselines and task in baselines and name in baselines[task]:
+                ax.axhline(baselines[task][name], color="k", ls=style, lw=1,
+                           label=f"{'uniform random' if name == 'random' else 'do-nothing'} policy")
+        ax.set_title(task, fontsize=10)
+        ax.set_xlabel("env steps (thousands; 2 frames each)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("normalised score (held-out seeds)")
+    axes[0].legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    return fig
+
+
+def clean_bars(clean: pd.DataFrame, baselines: dict | None = None):
+    """Clean score per task and victim with CI whiskers; baseline policies as ticks."""
+    plt = _plt()
+    tasks = list(dict.fromkeys(clean.task))
+    victims = _ordered(clean.victim, AGENT_LABELS)
+    fig, ax = plt.subplots(figsize=(max(4.5, 1.8 * len(tasks) * max(1, len(victims)) / 2), 3.2))
+    width = 0.8 / max(1, len(victims))
+    for j, victim in enumerate(victims):
+        g = clean[clean.victim == victim].set_index("task").reindex(tasks)
+        x = np.arange(len(tasks)) + (j - (len(victims) - 1) / 2) * width
+        err = np.vstack([g.score - g.ci_low, g.ci_high - g.score])
+        ax.bar(x, g.score, width, yerr=err, capsize=3, label=AGENT_LABELS.get(victim, victim))
+    for i, task in enumerate(tasks):
+        for name, style in (("random", ":"), ("zero", "--")):
+            if baselines and task in baselines:
+                ax.hlines(baselines[task][name], i - 0.45, i + 0.45, colors="k", linestyles=style,
+                          lw=1.2, label=("uniform random" if name == "random" else "do-nothing")
+                          if i == 0 else None)
+    ax.set_xticks(np.arange(len(tasks)), tasks, fontsize=8)
+    ax.set_ylabel("clean normalised score")
+    ax.set_ylim(0, 1.05)
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def attack_curves(curves: pd.DataFrame, task: str | None = None):
+    """Score vs eps, one subplot per victim: a colour per objective, solid = iterative (PGD),
+    dashed = single-step (FGSM), dotted grey = random noise; shaded bands = CIs."""
+    if task is not None:
+        curves = curves[curves.task == task]
+    victims = _ordered(curves.victim, AGENT_LABELS)
+    fig, axes = _grid(len(victims), ncols=4, size=(3.6, 3.0))
+    for ax, victim in zip(axes, victims):
+        g = curves[curves.victim == victim]
+        for objective in _ordered(g.objective, OBJECTIVE_ORDER):
+            for optimizer in _ordered(g[g.objective == objective].optimizer, OPTIMIZER_STYLES):
+                c = g[(g.objective == objective) & (g.optimizer == optimizer)].sort_values("eps")
+                color = OBJECTIVE_COLORS.get(objective, None)
+                ax.plot(c.eps, c.score, OPTIMIZER_STYLES.get(optimizer, "-"), color=color, lw=1.4,
+                        marker="o", ms=2.5)
+                ax.fill_between(c.eps, c.ci_low, c.ci_high, color=color, alpha=0.10, lw=0)
+        ax.set_title(AGENT_LABELS.get(victim, victim), fontsize=10)
+        ax.set_xlabel("ε (L∞, [0, 1] pixel scale)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("normalised score" + (f" — {task}" if task else ""))
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=OBJECTIVE_COLORS[o], lw=2, label=OBJECTIVE_LABELS[o])
+               for o in OBJECTIVE_ORDER if o in set(curves.objective)]
+    handles += [Line2D([], [], color="k", ls=OPTIMIZER_STYLES[o], label=OPTIMIZER_LABELS[o])
+                for o in ("pgd", "fgsm", "mifgsm") if o in set(curves.optimizer)]
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 5), fontsize=7,
+               bbox_to_anchor=(0.5, -0.02))
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
+    return fig
+
+
+def table_heatmap(table: pd.DataFrame, title: str, fmt: str = ".2f", cmap: str = "viridis"):
+    """A (victims x columns) table as an annotated heat map (lower = more damage, darker)."""
+    plt = _plt()
+    cols = [c for c in table.columns if c != "victim"]
+    data = table[cols].to_numpy(dtype=float)
+    fig, ax = plt.subplots(figsize=(1.0 * len(cols) + 2, 0.5 * len(table) + 1.4))
+    im = ax.imshow(data, cmap=cmap, vmin=0, vmax=max(1.0, np.nanmax(data)), aspect="auto")
+    ax.set_xticks(range(len(cols)), cols, rotation=30, ha="right", fontsize=8)
+    ax.set_yticks(range(len(table)), table["victim"], fontsize=8)
+    for i in range(data.shape[0]):
+        for j in range(data.shape[1]):
+            ax.text(j, i, format(data[i, j], fmt), ha="center", va="center", fontsize=7,
+                    color="w" if data[i, j] < 0.5 * max(1.0, np.nanmax(data)) else "k")
+    ax.set_title(title, fontsize=10)
+    fig.colorbar(im, ax=ax, fraction=0.03)
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,98 @@
+"""``arb4wm reproduce``: run the notebook suite through papermill with a profile's parameters.
+
+Each ``notebooks/NN_name.ipynb`` runs with ``params/<profile>/NN_name.yaml``; the executed copy is
+written to ``figures/<profile>/notebooks/`` (first to a temporary name, renamed when the notebook
+finished, so a killed run never leaves a half-executed copy that looks complete). A failing
+notebook stops the run with its name, the failing cell and the error.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from .notebook import NOTEBOOK_DIR, PARAMS_DIR, PROFILES, REPO, SCHEMAS
+
+
+class NotebookFailed(RuntimeError):
+    pass
+
+
+def notebooks() -> list[str]:
+    """Notebook names in run order (those with a parameter schema)."""
+    found = sorted(p.stem for p in NOTEBOOK_DIR.glob("[0-9][0-9]_*.ipynb"))
+    return [n for n in found if n in SCHEMAS]
+
+
+def load_params(profile: str, name: str) -> dict:
+    """A notebook's YAML for ``profile``, checked against its parameters cell."""
+    import papermill as pm
+
+    if profile not in PROFILES:
+        raise ValueError(f"unknown profile {profile!r}; valid: {', '.join(PROFILES)}")
+    path = PARAMS_DIR / profile / f"{name}.yaml"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing: every notebook needs one YAML per profile")
+    params = yaml.safe_load(path.read_text()) or {}
+    declared = set(pm.inspect_notebook(str(NOTEBOOK_DIR / f"{name}.ipynb")))
+    unknown = sorted(set(params) - declared)
+    if unknown:
+        raise ValueError(f"{path}: unknown key(s) {unknown}; {name}'s parameters are "
+                         f"{', '.join(sorted(declared))}")
+    params["profile"] = profile
+    return params
+
+
+def run(profile: str = "quick", only: list[str] | None = None, executor: str | None = None,
+        workers: int | None = None, out_root: Path | None = None, progress: bool = True) -> list[dict]:
+    """Execute the suite; returns per-notebook records (name, seconds, output path)."""
+    import papermill as pm
+    from papermill.exceptions import PapermillExecutionError
+    from tqdm.auto import tqdm
+
+    names = notebooks()
+    if only:
+        unknown = [o for o in only if not any(n == o or n.startswith(o) or n[3:] == o for n in names)]
+        if unknown:
+            raise ValueError(f"--only {unknown}: no such notebook; valid: {', '.join(names)}")
+        names = [n for n in names if any(n == o or n.startswith(o) or n[3:] == o for o in only)]
+    # validate every YAML before running anything
+    params = {n: load_params(profile, n) for n in names}
+    for n in names:
+        if executor is not None:
+            params[n]["executor"] = executor
+        if workers is not None:
+            params[n]["workers"] = workers
+    out_dir = Path(out_root or REPO / "figures" / profile) / "notebooks"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    env_backup = os.environ.get("MPLBACKEND")
+    os.environ.setdefault("MPLBACKEND", "module://matplotlib_inline.backend_inline")
+    records = []
+    bar = tqdm(names, desc=f"reproduce {profile}", unit="notebook", disable=not progress)
+    try:
+        for name in bar:
+            bar.set_postfix_str(name)
+            final = out_dir / f"{name}.ipynb"
+            tmp = out_dir / f".{name}.running.ipynb"
+            t0 = time.time()
+            try:
+                pm.execute_notebook(str(NOTEBOOK_DIR / f"{name}.ipynb"), str(tmp),
+                                    parameters=params[name], cwd=str(NOTEBOOK_DIR),
+                                    kernel_name="python3", progress_bar=False,
+                                    report_mode=False)
+            except PapermillExecutionError as err:
+                raise NotebookFailed(
+                    f"notebook {name} failed in cell {err.exec_count} ({err.ename}: {err.evalue}); "
+                    f"the partly executed copy is {tmp}") from None
+            os.replace(tmp, final)
+            records.append(dict(notebook=name, seconds=round(time.time() - t0, 1),
+                                output=str(final)))
+            print(f"{name}: {records[-1]['seconds']:.0f} s -> {final}", file=sys.stderr)
+    finally:
+        bar.close()
+        if env_backup is None:
+            os.environ.pop("MPLBACKEND", None)
+    return records

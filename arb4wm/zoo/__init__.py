@@ -1,0 +1,167 @@
+"""The victim zoo: trained ``tiny`` victims shipped inside the package.
+
+``manifest.json`` lists every shipped victim with its agent, task, preset, training steps, wall
+time, seed, sha256, training curve, and its clean normalised score over seeds 20-39 (full-length
+episodes) next to two baselines on the same seeds: a uniformly random policy and the do-nothing
+policy (zero action). ``load(agent, task)`` is the one call that gives a victim;
+``arb4wm zoo`` lists them; ``arb4wm zoo add RUN_DIR`` exports a finished run into the zoo.
+
+Weights are stored as float16 (the shipped victim *is* the rounded network: its manifest scores
+are measured on the file as shipped, upcast to float32 on load).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+ZOO_DIR = Path(__file__).resolve().parent
+MANIFEST = ZOO_DIR / "manifest.json"
+EVAL_SEEDS = tuple(range(20, 40))
+COMPETENCE_MARGIN = 0.15  # a shipped victim beats the better baseline by at least this much
+
+
+class ZooError(ValueError):
+    """A victim the zoo does not hold, or a shipped file that fails its checksum."""
+
+
+def _read_manifest(path: Path = MANIFEST) -> dict:
+    if not path.exists():
+        return {"victims": [], "baselines": {}}
+    return json.loads(path.read_text())
+
+
+def entries() -> list[dict]:
+    """The manifest's victims (dicts), in the order they were added."""
+    return list(_read_manifest()["victims"])
+
+
+def baselines() -> dict:
+    """``{task: {"seeds": [...], "random": [...], "zero": [...]}}`` normalised scores."""
+    return dict(_read_manifest().get("baselines", {}))
+
+
+def entry(agent_name: str, task_id: str) -> dict:
+    for e in entries():
+        if e["agent"] == agent_name and e["task"] == task_id:
+            return e
+    held = ", ".join(f"{e['agent']} on {e['task']}" for e in entries()) or "none"
+    raise ZooError(f"the zoo holds no {agent_name!r} victim for {task_id!r}; it holds: {held}")
+
+
+def path(agent_name: str, task_id: str) -> Path:
+    """The shipped checkpoint file of a zoo victim (checked against its sha256)."""
+    e = entry(agent_name, task_id)
+    p = ZOO_DIR / e["file"]
+    if not p.exists():
+        raise ZooError(f"zoo file {p} listed in {MANIFEST} is missing")
+    digest = sha256(p)
+    if digest != e["sha256"]:
+        raise ZooError(f"zoo file {p} has sha256 {digest}, the manifest says {e['sha256']}: "
+                       "the file is damaged or was replaced")
+    return p
+
+
+def load(agent_name: str, task_id: str, device: str = "auto"):
+    """A shipped victim, ready for ``arb4wm.evaluate``: ``arb4wm.zoo.load("r2dreamer",
+    "dmc/cartpole-balance")``."""
+    from ..agents import load_victim
+
+    return load_victim(path(agent_name, task_id), device=device)
+
+
+def sha256(p: Path) -> str:
+    h = hashlib.sha256()
+    with open(p, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def baseline_scores(task_id: str, seeds=EVAL_SEEDS, policy: str = "random",
+                    episode_frames: int | None = None, seed: int = 0) -> np.ndarray:
+    """Normalised scores of a baseline policy, one per seed: ``random`` (uniform in [-1, 1],
+    drawn from ``seed``) or ``zero`` (the do-nothing action)."""
+    from ..envs import EnvPool
+
+    if policy not in ("random", "zero"):
+        raise ValueError(f"unknown baseline policy {policy!r}; valid: random, zero")
+    rng = np.random.default_rng(seed)
+    with EnvPool(task_id, seeds, episode_frames=episode_frames) as pool:
+        pool.reset()
+        n = len(pool.seeds)
+        while pool.alive.any():
+            if policy == "random":
+                a = rng.uniform(-1, 1, (n, pool.action_dim))
+            else:
+                a = np.zeros((n, pool.action_dim))
+            pool.step(a)
+        return pool.scores()
+
+
+def _write_manifest(manifest: dict, path: Path = MANIFEST) -> None:
+    from ..train import atomic_write
+
+    text = json.dumps(manifest, indent=1) + "\n"
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path = ZOO_DIR,
+        progress: bool = True) -> dict:
+    """Export a finished training run into the zoo: a float16 compact checkpoint, its clean
+    score over ``seeds`` (full-length episodes, measured on the exported file) and the task's
+    baselines (computed once per task and seed set). Replaces an entry of the same agent and task.
+    """
+    import torch
+
+    from ..agents import load_victim
+    from ..train import load_checkpoint, save_checkpoint, evaluate_clean
+
+    run_dir = Path(run_dir)
+    ck = load_checkpoint(run_dir / "checkpoint.pt", device="cpu")
+    cfg = ck.config
+    agent, task = cfg["agent"], cfg["task"]
+    name = name or f"{agent}-{task.replace('/', '-')}.pt"
+    out = Path(zoo_dir) / name
+    half = {k: v.half() if v.is_floating_point() else v for k, v in ck.agent.state_dict().items()}
+    ck.agent.load_state_dict(half)  # round the live weights the same way as the file
+    save_checkpoint(out, ck.agent, cfg, ck.curve, half_precision=True)
+    victim = load_victim(out, device="cpu")
+    seeds = [int(s) for s in seeds]
+    t0 = time.time()
+    scores = evaluate_clean(victim, task, seeds)
+    eval_wall = time.time() - t0
+    manifest_path = Path(zoo_dir) / "manifest.json"
+    manifest = _read_manifest(manifest_path)
+    base = manifest.setdefault("baselines", {})
+    if task not in base or base[task].get("seeds") != seeds:
+        base[task] = dict(seeds=seeds, random=baseline_scores(task, seeds, "random").tolist(),
+                          zero=baseline_scores(task, seeds, "zero").tolist())
+    best_base = max(float(np.mean(base[task]["random"])), float(np.mean(base[task]["zero"])))
+    trainer = ck.trainer or {}
+    record = dict(
+        agent=agent, task=task, preset=cfg["preset"], file=name, sha256=sha256(out),
+        bytes=out.stat().st_size, seed=cfg["seed"], steps=cfg["steps"], frames=cfg["frames"],
+        updates=int(trainer.get("updates", ck.curve[-1]["updates"] if ck.curve else 0)),
+        wall_s=round(float(trainer.get("wall", ck.curve[-1]["wall"] if ck.curve else 0.0)), 1),
+        train_ratio=cfg["train_ratio"], code_version=cfg["code_version"],
+        preset_values=cfg["preset_values"], eval_seeds=seeds,
+        clean_scores=[float(s) for s in scores], clean_score=float(np.mean(scores)),
+        baseline_random=float(np.mean(base[task]["random"])),
+        baseline_zero=float(np.mean(base[task]["zero"])),
+        margin=float(np.mean(scores)) - best_base,
+        competent=bool(float(np.mean(scores)) - best_base >= COMPETENCE_MARGIN),
+        eval_wall_s=round(eval_wall, 1), torch=torch.__version__,
+        curve=[{k: c[k] for k in ("step", "frames", "updates", "wall", "score")} for c in ck.curve],
+    )
+    manifest["victims"] = [e for e in manifest["victims"]
+                           if not (e["agent"] == agent and e["task"] == task)] + [record]
+    _write_manifest(manifest, manifest_path)
+    return record
+
+
+__all__ = ["COMPETENCE_MARGIN", "EVAL_SEEDS", "MANIFEST", "ZooError", "add", "baseline_scores",
+           "baselines", "entries", "entry", "load", "path"]

@@ -1,0 +1,13 @@
+# quick profile: the shipped tiny zoo on 2 CPU cores (the README's main job)
+victims: [dreamer, r2dreamer, infonce, dreamerpro]
+tasks: [dmc/cartpole-balance]
+seeds: [20, 21, 22, 23, 24, 25, 26, 27, 28, 29]
+episode_frames: null
+checkpoints: zoo
+store: null
+figures: null
+executor: local
+workers: 0
+confidence: 0.95
+n_resamples: 2000
+seed: 0

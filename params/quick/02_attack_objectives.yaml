@@ -1,0 +1,16 @@
+# quick profile: the shipped tiny zoo on 2 CPU cores (the README's main job)
+victims: [dreamer, r2dreamer, infonce, dreamerpro]
+tasks: [dmc/cartpole-balance]
+seeds: [20, 21, 22, 23, 24]
+episode_frames: 200
+checkpoints: zoo
+store: null
+figures: null
+executor: local
+workers: 0
+confidence: 0.95
+n_resamples: 2000
+seed: 0
+objectives: [policy_divergence, policy_entropy, value_suppression, latent_drift, dynamics_consistency, random]
+optimizers: [fgsm, pgd]
+eps: [0.0, 0.04, 0.08]

@@ -47,8 +47,12 @@ def load_params(profile: str, name: str) -> dict:
 
 
 def run(profile: str = "quick", only: list[str] | None = None, executor: str | None = None,
-        workers: int | None = None, out_root: Path | None = None, progress: bool = True) -> list[dict]:
-    """Execute the suite; returns per-notebook records (name, seconds, output path)."""
+        workers: int | None = None, out_root: Path | None = None, progress: bool = True,
+        overrides: dict | None = None) -> list[dict]:
+    """Execute the suite; returns per-notebook records (name, seconds, output path).
+
+    ``out_root``: where executed copies go (default ``figures/<profile>``, under ``notebooks/``);
+    ``overrides``: parameter values applied to every notebook (e.g. ``store``, ``figures``)."""
     import papermill as pm
     from papermill.exceptions import PapermillExecutionError
     from tqdm.auto import tqdm
@@ -66,6 +70,7 @@ def run(profile: str = "quick", only: list[str] | None = None, executor: str | N
             params[n]["executor"] = executor
         if workers is not None:
             params[n]["workers"] = workers
+        params[n].update(overrides or {})
     out_dir = Path(out_root or REPO / "figures" / profile) / "notebooks"
     out_dir.mkdir(parents=True, exist_ok=True)
     env_backup = os.environ.get("MPLBACKEND")

@@ -28,7 +28,8 @@ class ZooError(ValueError):
     """A victim the zoo does not hold, or a shipped file that fails its checksum."""
 
 
-def _read_manifest(path: Path = MANIFEST) -> dict:
+def _read_manifest(path: Path | None = None) -> dict:
+    path = Path(path) if path is not None else ZOO_DIR / "manifest.json"
     if not path.exists():
         return {"victims": [], "baselines": {}}
     return json.loads(path.read_text())
@@ -57,7 +58,7 @@ def path(agent_name: str, task_id: str) -> Path:
     e = entry(agent_name, task_id)
     p = ZOO_DIR / e["file"]
     if not p.exists():
-        raise ZooError(f"zoo file {p} listed in {MANIFEST} is missing")
+        raise ZooError(f"zoo file {p} listed in {ZOO_DIR / 'manifest.json'} is missing")
     digest = sha256(p)
     if digest != e["sha256"]:
         raise ZooError(f"zoo file {p} has sha256 {digest}, the manifest says {e['sha256']}: "
@@ -102,15 +103,15 @@ def baseline_scores(task_id: str, seeds=EVAL_SEEDS, policy: str = "random",
         return pool.scores()
 
 
-def _write_manifest(manifest: dict, path: Path = MANIFEST) -> None:
+def _write_manifest(manifest: dict, path: Path) -> None:
     from ..train import atomic_write
 
     text = json.dumps(manifest, indent=1) + "\n"
     atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
 
-def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path = ZOO_DIR,
-        progress: bool = True) -> dict:
+def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None = None,
+        episode_frames: int | None = None) -> dict:
     """Export a finished training run into the zoo: a float16 compact checkpoint, its clean
     score over ``seeds`` (full-length episodes, measured on the exported file) and the task's
     baselines (computed once per task and seed set). Replaces an entry of the same agent and task.
@@ -121,6 +122,7 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path = ZOO_
     from ..train import load_checkpoint, save_checkpoint, evaluate_clean
 
     run_dir = Path(run_dir)
+    zoo_dir = Path(zoo_dir) if zoo_dir is not None else ZOO_DIR
     ck = load_checkpoint(run_dir / "checkpoint.pt", device="cpu")
     cfg = ck.config
     agent, task = cfg["agent"], cfg["task"]
@@ -132,14 +134,16 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path = ZOO_
     victim = load_victim(out, device="cpu")
     seeds = [int(s) for s in seeds]
     t0 = time.time()
-    scores = evaluate_clean(victim, task, seeds)
+    scores = evaluate_clean(victim, task, seeds, episode_frames=episode_frames)
     eval_wall = time.time() - t0
     manifest_path = Path(zoo_dir) / "manifest.json"
     manifest = _read_manifest(manifest_path)
     base = manifest.setdefault("baselines", {})
-    if task not in base or base[task].get("seeds") != seeds:
-        base[task] = dict(seeds=seeds, random=baseline_scores(task, seeds, "random").tolist(),
-                          zero=baseline_scores(task, seeds, "zero").tolist())
+    if (task not in base or base[task].get("seeds") != seeds
+            or base[task].get("episode_frames") != episode_frames):
+        base[task] = dict(seeds=seeds, episode_frames=episode_frames,
+                          random=baseline_scores(task, seeds, "random", episode_frames).tolist(),
+                          zero=baseline_scores(task, seeds, "zero", episode_frames).tolist())
     best_base = max(float(np.mean(base[task]["random"])), float(np.mean(base[task]["zero"])))
     trainer = ck.trainer or {}
     record = dict(
@@ -148,7 +152,7 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path = ZOO_
         updates=int(trainer.get("updates", ck.curve[-1]["updates"] if ck.curve else 0)),
         wall_s=round(float(trainer.get("wall", ck.curve[-1]["wall"] if ck.curve else 0.0)), 1),
         train_ratio=cfg["train_ratio"], code_version=cfg["code_version"],
-        preset_values=cfg["preset_values"], eval_seeds=seeds,
+        preset_values=cfg["preset_values"], eval_seeds=seeds, eval_episode_frames=episode_frames,
         clean_scores=[float(s) for s in scores], clean_score=float(np.mean(scores)),
         baseline_random=float(np.mean(base[task]["random"])),
         baseline_zero=float(np.mean(base[task]["zero"])),

@@ -1,0 +1,111 @@
+"""Notebook parameters, the YAML profiles, and the smoke profile executed through papermill."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import papermill as pm
+import pytest
+import yaml
+
+from arb4wm import notebook as nb
+from arb4wm import reproduce, zoo
+
+NOTEBOOKS = reproduce.notebooks()
+
+
+def test_every_notebook_has_a_schema_and_three_profiles():
+    assert NOTEBOOKS[:2] == ["01_clean_performance", "02_attack_objectives"]
+    for name in NOTEBOOKS:
+        declared = list(pm.inspect_notebook(str(nb.NOTEBOOK_DIR / f"{name}.ipynb")))
+        assert declared == list(nb.SCHEMAS[name]), name
+        for profile in nb.PROFILES:
+            assert (nb.PARAMS_DIR / profile / f"{name}.yaml").exists(), (profile, name)
+
+
+@pytest.mark.parametrize("path", sorted(nb.PARAMS_DIR.glob("*/*.yaml")), ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_every_yaml_matches_its_notebooks_parameters_cell(path):
+    assert path.parent.name in nb.PROFILES
+    assert path.stem in NOTEBOOKS, f"{path} belongs to no notebook"
+    declared = pm.inspect_notebook(str(nb.NOTEBOOK_DIR / f"{path.stem}.ipynb"))
+    params = yaml.safe_load(path.read_text())
+    assert set(params) <= set(declared), set(params) - set(declared)
+    assert "profile" not in params  # reproduce sets it from the folder
+    loaded = reproduce.load_params(path.parent.name, path.stem)  # the same check reproduce runs
+    # and the notebook's own validation accepts the values
+    ns = {k: v["default"] for k, v in declared.items()}
+    ns = {k: eval(v, {}) for k, v in ns.items()}
+    ns.update(loaded)
+    nb.parameters(ns, path.stem)
+
+
+def test_source_notebooks_carry_no_outputs():
+    for name in NOTEBOOKS:
+        doc = json.loads((nb.NOTEBOOK_DIR / f"{name}.ipynb").read_text())
+        for cell in doc["cells"]:
+            if cell["cell_type"] == "code":
+                assert not cell["outputs"] and cell["execution_count"] is None, name
+
+
+def test_unknown_and_bad_parameters_are_errors(tmp_path):
+    base = dict(profile="smoke", victims=["r2dreamer"], tasks=["dmc/reacher-easy"], seeds=[20],
+                episode_frames=None, checkpoints="zoo", store=None, figures=None,
+                executor="local", workers=0, confidence=0.95, n_resamples=10, seed=0)
+    nb.parameters(dict(base), "01_clean_performance")
+    with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['epsilon'\]; valid: profile"):
+        nb.parameters(dict(base, epsilon=0.1), "01_clean_performance")
+    with pytest.raises(ValueError, match="victims.*'hal'.*valid: dreamer"):
+        nb.parameters(dict(base, victims=["hal"]), "01_clean_performance")
+    with pytest.raises(ValueError, match="profile 'fast'; valid: smoke, quick, paper"):
+        nb.parameters(dict(base, profile="fast"), "01_clean_performance")
+    bad = tmp_path / "params"
+    (bad / "smoke").mkdir(parents=True)
+    with pytest.raises(ValueError, match="unknown profile 'fast'"):
+        reproduce.load_params("fast", "01_clean_performance")
+
+
+needs_zoo = pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not shipped yet")
+
+
+@needs_zoo
+def test_smoke_profile_through_papermill(tmp_path):
+    figs, store = tmp_path / "figures", tmp_path / "store"
+    records = reproduce.run("smoke", out_root=tmp_path, progress=False,
+                            overrides=dict(figures=str(figs), store=str(store)))
+    assert [r["notebook"] for r in records] == NOTEBOOKS
+    for name in NOTEBOOKS:
+        assert (tmp_path / "notebooks" / f"{name}.ipynb").exists()
+        prov = json.loads((figs / f"{name}.provenance.json").read_text())
+        assert prov["parameters"]["profile"] == "smoke" and prov["commit"]
+        for out in prov["outputs"]:
+            assert (figs / out).stat().st_size > 0, out
+    for stem in ("table1_clean", "clean_per_task", "training_curves", "attack_curves",
+                 "table2_mean_nauc", "table3_strongest"):
+        assert (figs / f"{stem}.csv").exists() and (figs / f"{stem}.md").exists()
+    for stem in ("clean_per_task", "training_curves", "table2_mean_nauc"):
+        assert (figs / f"{stem}.png").stat().st_size > 1000 and (figs / f"{stem}.pdf").exists()
+    t1 = pd.read_csv(figs / "table1_clean.csv")
+    assert ((t1.DMC >= 0) & (t1.DMC <= 1)).all()
+    cells = pd.read_csv(figs / "nauc_cells.csv")
+    assert ((cells.nauc >= 0) & (cells.nauc <= 1)).all()
+    assert (cells.ci_low <= cells.nauc + 1e-9).all() and (cells.nauc <= cells.ci_high + 1e-9).all()
+    t2 = pd.read_csv(figs / "table2_mean_nauc.csv")
+    objective_cols = [c for c in t2.columns if c not in ("victim", "Avg.")]
+    np.testing.assert_allclose(t2["Avg."], t2[objective_cols].mean(axis=1))
+    t3 = pd.read_csv(figs / "table3_strongest.csv")
+    assert t3["count"].sum() == cells.groupby(["victim", "task"]).ngroups
+    assert abs(t3.share.sum() - 1) < 1e-9
+    # a second run reuses the results store: nothing is recomputed, the tables are identical
+    reproduce.run("smoke", only=["02"], out_root=tmp_path, progress=False,
+                  overrides=dict(figures=str(figs), store=str(store)))
+    pd.testing.assert_frame_equal(pd.read_csv(figs / "table2_mean_nauc.csv"), t2)
+
+
+def test_a_failing_notebook_is_named_with_its_cell(tmp_path):
+    with pytest.raises(reproduce.NotebookFailed, match=r"notebook 01_clean_performance failed in "
+                                                        r"cell \d+ \(ValueError: .*victims"):
+        reproduce.run("smoke", only=["01"], out_root=tmp_path, progress=False,
+                      overrides=dict(victims=["nobody"], figures=str(tmp_path / "f"),
+                                     store=str(tmp_path / "s")))
+    assert not (tmp_path / "notebooks" / "01_clean_performance.ipynb").exists()

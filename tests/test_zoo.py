@@ -1,0 +1,99 @@
+"""The victim zoo: export into a zoo, manifest, checksums, loading; the shipped zoo's manifest."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from arb4wm import zoo
+from arb4wm.agents import get_preset, make_agent
+from arb4wm.train import save_checkpoint
+
+TASK = "dmc/cartpole-balance"
+PRESET = dataclasses.replace(get_preset("tiny"), deter=64, hidden=32, units=32, cnn_depth=4)
+
+
+@pytest.fixture(scope="module")
+def tmp_zoo(tmp_path_factory):
+    root = tmp_path_factory.mktemp("zoo")
+    run = root / "run"
+    v = make_agent("r2dreamer", PRESET, TASK, device="cpu", seed=3)
+    cfg = dict(agent="r2dreamer", preset="custom", preset_values=PRESET.to_dict(), task=TASK,
+               action_dim=v.action_dim, seed=3, steps=100, frames=200, train_ratio=32.0,
+               code_version="test")
+    curve = [dict(kind="eval", step=0, frames=0, updates=0, wall=0.0, score=0.2, scores=[0.2])]
+    save_checkpoint(run / "checkpoint.pt", v, cfg, curve, trainer=dict(updates=7, wall=12.5))
+    zdir = root / "zoo"
+    rec = zoo.add(run, seeds=[20, 21], zoo_dir=zdir, episode_frames=16)
+    return zdir, rec, v
+
+
+def test_add_writes_a_half_precision_victim_and_its_manifest(tmp_zoo, monkeypatch):
+    zdir, rec, original = tmp_zoo
+    manifest = json.loads((zdir / "manifest.json").read_text())
+    assert manifest["victims"] == [rec]
+    assert rec["file"] == "r2dreamer-dmc-cartpole-balance.pt"
+    for key in ("agent", "task", "preset", "steps", "wall_s", "seed", "sha256", "curve",
+                "clean_score", "baseline_random", "baseline_zero"):
+        assert key in rec, key
+    assert rec["updates"] == 7 and rec["wall_s"] == 12.5 and rec["steps"] == 100
+    assert rec["eval_seeds"] == [20, 21] and len(rec["clean_scores"]) == 2
+    base = manifest["baselines"][TASK]
+    assert base["seeds"] == [20, 21] and len(base["random"]) == 2 and len(base["zero"]) == 2
+    assert rec["baseline_zero"] == pytest.approx(np.mean(base["zero"]))
+    assert rec["margin"] == pytest.approx(
+        rec["clean_score"] - max(rec["baseline_random"], rec["baseline_zero"]))
+    assert rec["competent"] == (rec["margin"] >= zoo.COMPETENCE_MARGIN)
+    payload = torch.load(zdir / rec["file"], weights_only=True)
+    floats = [t for t in payload["model"].values() if t.is_floating_point()]
+    assert floats and all(t.dtype == torch.float16 for t in floats)
+    assert payload["optimizer"] is None and payload["trainer"] is None
+    # load: one call, float32 weights equal to the original rounded to float16
+    monkeypatch.setattr(zoo, "ZOO_DIR", zdir)
+    v = zoo.load("r2dreamer", TASK, device="cpu")
+    p0 = dict(original.named_parameters())
+    for name, p in v.named_parameters():
+        assert p.dtype == torch.float32
+        torch.testing.assert_close(p, p0[name].half().float(), rtol=0, atol=0)
+    assert zoo.entry("r2dreamer", TASK)["sha256"] == zoo.sha256(zdir / rec["file"])
+
+
+def test_unknown_victims_and_damaged_files_are_errors(tmp_zoo, monkeypatch, tmp_path):
+    zdir, rec, _ = tmp_zoo
+    monkeypatch.setattr(zoo, "ZOO_DIR", zdir)
+    with pytest.raises(zoo.ZooError, match=r"no 'dreamer' victim for 'dmc/cartpole-balance'; it "
+                                           r"holds: r2dreamer on dmc/cartpole-balance"):
+        zoo.load("dreamer", TASK)
+    damaged = tmp_path / "zoo"
+    damaged.mkdir()
+    (damaged / "manifest.json").write_text((zdir / "manifest.json").read_text())
+    data = bytearray((zdir / rec["file"]).read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (damaged / rec["file"]).write_bytes(bytes(data))
+    monkeypatch.setattr(zoo, "ZOO_DIR", damaged)
+    with pytest.raises(zoo.ZooError, match="has sha256 .* the manifest says"):
+        zoo.load("r2dreamer", TASK)
+
+
+def test_baseline_policies_are_validated():
+    with pytest.raises(ValueError, match="unknown baseline policy 'greedy'; valid: random, zero"):
+        zoo.baseline_scores(TASK, [20], "greedy", episode_frames=4)
+
+
+@pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not shipped yet")
+def test_the_shipped_zoo_is_consistent_and_compact():
+    total = 0
+    for e in zoo.entries():
+        p = zoo.path(e["agent"], e["task"])  # checks the sha256
+        total += p.stat().st_size
+        assert e["preset"] == "tiny" and e["eval_seeds"] == list(range(20, 40))
+        assert e["eval_episode_frames"] is None  # full-length episodes
+        assert e["clean_score"] == pytest.approx(np.mean(e["clean_scores"]))
+        assert e["competent"] == (e["margin"] >= zoo.COMPETENCE_MARGIN)
+        assert e["curve"] and e["curve"][-1]["step"] <= e["steps"]
+        base = zoo.baselines()[e["task"]]
+        assert base["seeds"] == e["eval_seeds"]
+    assert total < 40e6

@@ -135,26 +135,38 @@ def attack_curves(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int =
                                           ignore_index=True)
 
 
-def nauc_cells(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 1000,
+def _attack_frame(df: pd.DataFrame, extra=()) -> pd.DataFrame:
+    """Undefended rows; full-frame and white-box unless ``mode``/``source`` are in ``extra``."""
+    d = df[df.defense.isna()]
+    if "mode" not in extra:
+        d = d[d["mode"] == "full"]
+    if "source" not in extra:
+        d = d[d.source.isna()]
+    return d
+
+
+def nauc_cells(df: pd.DataFrame, extra=(), confidence: float = 0.95, n_resamples: int = 1000,
                seed: int = 0) -> pd.DataFrame:
-    """nAUC (Eq. 11) per victim, task, objective and optimizer over the whole eps grid of the
-    results, with a CI over episodes (episode i's curve pairs the same seed at every eps)."""
-    wb = _white_box(df)
-    clean = wb[wb.eps == 0]
+    """nAUC (Eq. 11) per victim, task, objective and optimizer (and the ``extra`` columns, e.g.
+    ``("mode", "n")`` or ``("source",)``) over the whole eps grid of the results, with a CI over
+    episodes (episode i's curve pairs the same seed at every eps). Every curve starts at the
+    victim's undefended clean cell."""
+    d = _attack_frame(df, extra)
+    clean = d[(d.eps == 0) & d.source.isna()]
+    keys = ["victim", "task", "objective", "optimizer", *extra]
     rows = []
-    for (victim, task, objective, optimizer), g in wb[wb.eps > 0].groupby(
-            ["victim", "task", "objective", "optimizer"], sort=False):
-        c = clean[(clean.victim == victim) & (clean.task == task)]
+    for key, g in d[d.eps > 0].groupby(keys, sort=False, dropna=False):
+        info = dict(zip(keys, key))
+        c = clean[(clean.victim == info["victim"]) & (clean.task == info["task"])]
         if c.empty:
-            raise ValueError(f"no clean cell for {victim} on {task}: nAUC needs eps = 0")
-        both = pd.concat([c, g])
-        m = both.pivot_table(index="episode_seed", columns="eps", values="score")
+            raise ValueError(f"no clean cell for {info['victim']} on {info['task']}: nAUC needs "
+                             "eps = 0")
+        m = pd.concat([c, g]).pivot_table(index="episode_seed", columns="eps", values="score")
         m = m.dropna()  # seeds present at every eps
         eps = m.columns.to_numpy(dtype=float)
         value, lo, hi = metrics.nauc_ci(eps, m.to_numpy(), confidence=confidence,
                                         n_resamples=n_resamples, seed=seed)
-        rows.append(dict(victim=victim, task=task, objective=objective, optimizer=optimizer,
-                         nauc=value, ci_low=lo, ci_high=hi, eps_max=float(eps[-1]),
+        rows.append(dict(info, nauc=value, ci_low=lo, ci_high=hi, eps_max=float(eps[-1]),
                          budgets=len(eps), episodes=len(m)))
     return pd.DataFrame(rows)
 
@@ -162,6 +174,8 @@ def nauc_cells(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 10
 def table2(nauc: pd.DataFrame) -> pd.DataFrame:
     """Table 2: mean nAUC (Eq. 12: over tasks and optimizers) per victim and objective, plus the
     Avg. column (the mean of the objective columns, Random included)."""
+    if nauc.empty:
+        raise ValueError("no attacked cells (eps > 0) in these results")
     means = nauc.groupby(["victim", "objective"]).nauc.apply(
         lambda s: metrics.mean_nauc(s.to_numpy())).unstack("objective")
     cols = _ordered(means.columns, OBJECTIVE_ORDER)
@@ -192,5 +206,193 @@ def objective_ranking(table: pd.DataFrame) -> list[str]:
     return list(table[cols].mean().sort_values().index)
 
 
-__all__ = ["attack_curves", "benchmark_of", "clean_scores", "nauc_cells", "objective_ranking",
+# ----------------------------------------------------------------------------- Table 4 (temporal)
+
+MODE_ORDER = ("Full-frame", "First-half", "Second-half")
+
+
+def mode_label(mode: str, n=None) -> str:
+    if mode == "sparse":
+        return f"Sparse n={int(n)}"
+    return {"full": "Full-frame", "first_half": "First-half", "second_half": "Second-half"}[mode]
+
+
+def table4(nauc_modes: pd.DataFrame) -> pd.DataFrame:
+    """Table 4: mean nAUC (over tasks and optimizers) per temporal mode, victim and objective,
+    with Avg.; ``nauc_modes`` from ``nauc_cells(df, extra=("mode", "n"))``."""
+    d = nauc_modes.copy()
+    d["mode_label"] = [mode_label(m, n) for m, n in zip(d["mode"], d["n"])]
+    means = d.groupby(["mode_label", "victim", "objective"]).nauc.mean().unstack("objective")
+    cols = _ordered(means.columns, OBJECTIVE_ORDER)
+    labels = sorted(set(d.mode_label), key=lambda m: (
+        MODE_ORDER.index(m) if m in MODE_ORDER else 3, int(m.split("=")[1]) if "=" in m else 0))
+    rows = []
+    for label in labels:
+        for victim in _ordered(d[d.mode_label == label].victim, AGENT_LABELS):
+            vals = means.loc[(label, victim), cols]
+            rows.append({"mode": label, "victim": AGENT_LABELS.get(victim, victim),
+                         **{OBJECTIVE_LABELS.get(c, c): float(vals[c]) for c in cols},
+                         "Avg.": float(metrics.average_column(vals.to_numpy()))})
+    return pd.DataFrame(rows)
+
+
+def per_step(exp, store, objective: str, optimizer: str, eps: float, modes=("first_half",
+             "second_half")) -> pd.DataFrame:
+    """Per-step diagnostics (mean over episodes) of the cells of ``exp`` with this attack, one
+    row per victim, task, mode and step: latent drift, value, clean-shadow value, attacked."""
+    from .grid import load_steps
+
+    rows = []
+    for cell in exp.cells():
+        if (cell.objective, cell.optimizer, cell.eps, cell.defense, cell.source) != (
+                objective, optimizer, float(eps), None, None) or cell.mode not in modes:
+            continue
+        st = load_steps(cell, store)
+        with np.errstate(all="ignore"):
+            mean = {k: np.nanmean(v, axis=0) for k, v in st.items()}
+        for t in range(len(mean["latent_drift"])):
+            rows.append(dict(victim=cell.victim, task=cell.task, mode=cell.mode, t=t,
+                             latent_drift=mean["latent_drift"][t], value=mean["value"][t],
+                             value_clean=mean["value_clean"][t], policy_kl=mean["policy_kl"][t],
+                             attacked=mean["attacked"][t]))
+    if not rows:
+        raise ValueError(f"no cells of {exp.name} with {objective}/{optimizer} eps={eps} in modes "
+                         f"{list(modes)}")
+    return pd.DataFrame(rows)
+
+
+# ----------------------------------------------------------------------------- Figs. 4-6 (defenses)
+
+
+def recovery_cells(df: pd.DataFrame, min_drop: float = 0.02) -> pd.DataFrame:
+    """Defense recovery (Eq. 13) per victim, task, objective, optimizer, eps > 0, defense and
+    adaptive flag, from mean scores: R_def (attacked, defended), R_atk (attacked, undefended, the
+    same attack) and R_clean (undefended clean).
+
+    Recovery is undefined (NaN, skipped by every average) where the attack removed less than
+    ``min_drop`` normalised score: the ratio's denominator is then within episode noise and the
+    value meaningless (Eq. 13 itself is only undefined at exactly R_clean == R_atk)."""
+    d = df[(df["mode"] == "full") & df.source.isna()]
+    mean = d.groupby(["victim", "task", "objective", "optimizer", "eps", "defense", "adaptive"],
+                     dropna=False).score.mean().reset_index()
+    und = mean[mean.defense.isna()]
+    clean = und[und.eps == 0].set_index(["victim", "task"]).score
+    atk = und[und.eps > 0].set_index(["victim", "task", "objective", "optimizer", "eps"]).score
+    rows = []
+    for r in mean[mean.defense.notna() & (mean.eps > 0)].itertuples(index=False):
+        key = (r.victim, r.task, r.objective, r.optimizer, r.eps)
+        if key not in atk.index or (r.victim, r.task) not in clean.index:
+            raise ValueError(f"recovery of {key} with {r.defense} needs the undefended attacked "
+                             "and clean cells in the same results")
+        r_atk, r_clean = float(atk[key]), float(clean[(r.victim, r.task)])
+        rec = float(metrics.defense_recovery(r.score, r_atk, r_clean))
+        rows.append(dict(victim=r.victim, task=r.task, objective=r.objective,
+                         optimizer=r.optimizer, eps=r.eps, defense=r.defense,
+                         adaptive=bool(r.adaptive), r_def=r.score, r_atk=r_atk, r_clean=r_clean,
+                         drop=r_clean - r_atk,
+                         recovery=rec if r_clean - r_atk >= min_drop else float("nan")))
+    return pd.DataFrame(rows)
+
+
+def recovery_summary(rec: pd.DataFrame, by=("victim", "defense", "adaptive")) -> pd.DataFrame:
+    """Mean recovery (undefined cells skipped) and how many cells defined it."""
+    g = rec.groupby(list(by))
+    out = g.recovery.agg(recovery=lambda s: float(np.nanmean(s)) if s.notna().any() else np.nan,
+                         defined=lambda s: int(s.notna().sum()), cells="size").reset_index()
+    return out
+
+
+def adaptive_gaps(rec: pd.DataFrame) -> pd.DataFrame:
+    """Eq. 14 per victim and defense: mean naive Rec - mean adaptive Rec, over the attacks that
+    have both (random noise has no adaptive form and is left out)."""
+    d = rec[rec.objective != "random"]
+    rows = []
+    for (victim, defense), g in d.groupby(["victim", "defense"]):
+        naive, adapt = g[~g.adaptive].recovery, g[g.adaptive].recovery
+        if naive.notna().any() and adapt.notna().any():
+            gap = metrics.adaptive_gap(naive.to_numpy(), adapt.to_numpy())
+        else:
+            gap = np.nan
+        rows.append(dict(victim=victim, defense=defense, naive=float(np.nanmean(naive))
+                         if naive.notna().any() else np.nan,
+                         adaptive=float(np.nanmean(adapt)) if adapt.notna().any() else np.nan,
+                         gap=gap))
+    return pd.DataFrame(rows)
+
+
+# ----------------------------------------------------------------------------- Fig. 7 (transfer)
+
+
+def transfer_matrix(nauc_src: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """From ``nauc_cells(df, extra=("source",))`` (transfer optimizer only): the source ->
+    target transfer-drop matrix (1 - nAUC, mean over objectives and tasks; NaN on the diagonal)
+    and the white-box drop per victim (the diagonal shown for contrast)."""
+    d = nauc_src.copy()
+    d["drop"] = metrics.transfer_drop(d.nauc)
+    victims = _ordered(list(d.victim) + [s for s in d.source if isinstance(s, str)], AGENT_LABELS)
+    off = d[d.source.notna()]
+    mat = off.groupby(["source", "victim"]).drop.mean().unstack("victim")
+    mat = mat.reindex(index=victims, columns=victims)
+    white = d[d.source.isna()].groupby("victim").drop.mean().reindex(victims)
+    mat.index = [AGENT_LABELS.get(v, v) for v in mat.index]
+    mat.columns = [AGENT_LABELS.get(v, v) for v in mat.columns]
+    mat.index.name = "source"
+    white.index = [AGENT_LABELS.get(v, v) for v in white.index]
+    return mat, white.rename("white-box drop").reset_index().rename(columns={"index": "victim"})
+
+
+def transfer_by(nauc_src: pd.DataFrame, by: str) -> pd.DataFrame:
+    """Mean transfer drop over source != target pairs per objective (``by="objective"``) or per
+    objective and target victim (``by="victim"``)."""
+    d = nauc_src[nauc_src.source.notna()].copy()
+    d["drop"] = metrics.transfer_drop(d.nauc)
+    if by == "objective":
+        out = d.groupby("objective").drop.mean().reindex(_ordered(d.objective, OBJECTIVE_ORDER))
+        return out.rename(index=OBJECTIVE_LABELS).rename("transfer drop").reset_index()
+    t = d.groupby(["objective", "victim"]).drop.mean().unstack("victim")
+    t = t.reindex(index=_ordered(d.objective, OBJECTIVE_ORDER),
+                  columns=_ordered(d.victim, AGENT_LABELS))
+    t.index = [OBJECTIVE_LABELS.get(o, o) for o in t.index]
+    t.columns = [AGENT_LABELS.get(v, v) for v in t.columns]
+    t.index.name = "objective"
+    return t.reset_index()
+
+
+# ----------------------------------------------------------------------------- Fig. 10 (ranking)
+
+RANKING_DIMENSIONS = ("Full-frame nAUC", "First-half nAUC", "Sparse n=2 nAUC", "Defense recovery")
+
+
+def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd.DataFrame,
+                  weights=metrics.RANKING_WEIGHTS) -> pd.DataFrame:
+    """Fig. 10's four dimensions per victim (mean full-frame nAUC; first-half and sparse n = 2
+    nAUC; mean defense recovery over defended cells, both naive and adaptive), their mapped
+    values and the weighted score (:func:`arb4wm.metrics.ranking`), best first."""
+    victims = _ordered(full_nauc.victim, AGENT_LABELS)
+    first = mode_nauc[mode_nauc["mode"] == "first_half"]
+    sparse2 = mode_nauc[(mode_nauc["mode"] == "sparse") & (mode_nauc["n"] == 2)]
+    dims = np.array([[full_nauc[full_nauc.victim == v].nauc.mean(),
+                      first[first.victim == v].nauc.mean(),
+                      sparse2[sparse2.victim == v].nauc.mean(),
+                      np.nanmean(recovery[recovery.victim == v].recovery)
+                      if recovery[recovery.victim == v].recovery.notna().any() else np.nan]
+                     for v in victims])
+    if np.isnan(dims).any():
+        bad = [(victims[i], RANKING_DIMENSIONS[j]) for i, j in zip(*np.nonzero(np.isnan(dims)))]
+        raise ValueError(f"ranking needs every dimension for every victim; missing {bad}")
+    mapped, score = metrics.ranking(dims, weights)
+    rows = []
+    for i, v in enumerate(victims):
+        row = {"victim": AGENT_LABELS.get(v, v)}
+        row.update({d: float(dims[i, j]) for j, d in enumerate(RANKING_DIMENSIONS)})
+        row.update({f"{d} (mapped)": float(mapped[i, j]) for j, d in enumerate(RANKING_DIMENSIONS)})
+        row["score"] = float(score[i])
+        rows.append(row)
+    out = pd.DataFrame(rows).sort_values("score", ascending=False, ignore_index=True)
+    out.insert(0, "rank", np.arange(1, len(out) + 1))
+    return out
+
+
+__all__ = ["adaptive_gaps", "per_step", "ranking_table", "recovery_cells", "recovery_summary",
+           "table4", "transfer_by", "transfer_matrix", "attack_curves", "benchmark_of", "clean_scores", "nauc_cells", "objective_ranking",
            "table1", "table2", "table3", "training_curves", "zoo_baselines"]

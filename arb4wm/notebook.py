@@ -62,9 +62,21 @@ def _any(v):
 COMMON = dict(profile=_profile, victims=_victims, tasks=_list, seeds=_list,
               episode_frames=_frames, checkpoints=_any, store=_any, figures=_any,
               executor=_any, workers=_any, confidence=_unit, n_resamples=_pos_int, seed=_any)
+def _weights(v):
+    if len(v) != 4 or abs(sum(v) - 1) > 1e-9 or min(v) < 0:
+        raise ValueError(f"{v!r}: four non-negative weights summing to 1")
+
+
+ATTACK = dict(objectives=_list, optimizers=_list, eps=_list)
 SCHEMAS: dict[str, dict] = {
     "01_clean_performance": dict(COMMON),
-    "02_attack_objectives": dict(COMMON, objectives=_list, optimizers=_list, eps=_list),
+    "02_attack_objectives": dict(COMMON, **ATTACK),
+    "03_temporal_modes": dict(COMMON, **ATTACK, modes=_list, drift_objective=_any,
+                              drift_optimizer=_any, drift_eps=_unit),
+    "04_defenses": dict(COMMON, **ATTACK, defenses=_list, adaptive=_list),
+    "05_transfer": dict(COMMON, **ATTACK),
+    "07_ranking": dict(profile=_profile, store=_any, figures=_any, weights=_weights,
+                       n_resamples=_pos_int, confidence=_unit, seed=_any),
 }
 _IPYTHON_NAMES = {"In", "Out", "get_ipython", "exit", "quit", "open"}
 
@@ -163,6 +175,45 @@ def experiment(p: SimpleNamespace, name: str, **grid):
                                      checkpoints=ckpts, seeds=list(p.seeds),
                                      episode_frames=p.episode_frames, seed=p.seed, **grid),
                                 source=f"{name} parameters")
+
+
+def notebook_experiment(notebook: str, p: SimpleNamespace):
+    """The grid a notebook evaluates, from its parameters (one definition, shared by the
+    notebook itself and by the ranking notebook that re-reads its results)."""
+    attack = dict(objectives=list(p.objectives), optimizers=list(p.optimizers), eps=list(p.eps))
+    grids = {
+        "01_clean_performance": lambda: dict(objectives=["random"], optimizers=["fgsm"],
+                                             eps=[0.0]),
+        "02_attack_objectives": lambda: attack,
+        "03_temporal_modes": lambda: dict(attack, modes=list(p.modes)),
+        "04_defenses": lambda: dict(attack, defenses=[None] + list(p.defenses),
+                                    adaptive=list(p.adaptive)),
+        "05_transfer": lambda: dict(attack, sources=[None] + list(p.victims)),
+    }
+    if notebook not in grids:
+        raise ValueError(f"{notebook} evaluates no grid; valid: {', '.join(grids)}")
+    return experiment(p, notebook, **grids[notebook]())
+
+
+def load_results(p: SimpleNamespace, notebooks: list[str]) -> tuple[dict, dict]:
+    """The episode tables other notebooks of ``p.profile`` produced (their YAML parameters, this
+    notebook's store); a notebook that has not run yet is an error that names it."""
+    from . import grid
+    from .reproduce import load_params
+
+    frames, exps = {}, {}
+    for name in notebooks:
+        q = SimpleNamespace(**load_params(p.profile, name))
+        q.store = p.store
+        exp = notebook_experiment(name, q)
+        try:
+            frames[name] = grid.load(exp, store=results_store(q), missing="error")
+        except ValueError as err:
+            raise ValueError(f"{name} ({p.profile} profile) has not produced its results yet; "
+                             f"run it first (arb4wm reproduce --profile {p.profile} --only "
+                             f"{name[:2]}): {err}") from None
+        exps[name] = exp
+    return frames, exps
 
 
 def compute(exp, p: SimpleNamespace):

@@ -143,3 +143,120 @@ def table_heatmap(table: pd.DataFrame, title: str, fmt: str = ".2f", cmap: str =
     fig.colorbar(im, ax=ax, fraction=0.03)
     fig.tight_layout()
     return fig
+
+
+MODE_STYLES = {"first_half": ("#1f77b4", "first half attacked"),
+               "second_half": ("#d62728", "second half attacked"), "full": ("#555555", "every frame")}
+
+
+def per_step(steps: pd.DataFrame, task: str | None = None):
+    """Latent drift (top) and value (bottom) over the episode, one column per victim, for
+    first-half vs second-half attacks; the shaded span is the attacked half."""
+    plt = _plt()
+    if task is not None:
+        steps = steps[steps.task == task]
+    victims = _ordered(steps.victim, AGENT_LABELS)
+    fig, axes = plt.subplots(2, len(victims), figsize=(3.6 * len(victims), 5.2), squeeze=False,
+                             sharex=True)
+    for j, victim in enumerate(victims):
+        g = steps[steps.victim == victim]
+        for mode in _ordered(g["mode"], MODE_STYLES):
+            c = g[g["mode"] == mode].sort_values("t")
+            color, label = MODE_STYLES.get(mode, ("k", mode))
+            axes[0, j].plot(c.t, c.latent_drift, color=color, lw=1.2, label=label)
+            axes[1, j].plot(c.t, c.value, color=color, lw=1.2, label=f"value, {label}")
+            on = c.t[c.attacked > 0.5]
+            if len(on):
+                for ax in axes[:, j]:
+                    ax.axvspan(on.min(), on.max(), color=color, alpha=0.06, lw=0)
+        clean = g.groupby("t").value_clean.mean()
+        axes[1, j].plot(clean.index, clean.values, color="k", ls="--", lw=1, label="clean shadow value")
+        axes[0, j].set_title(AGENT_LABELS.get(victim, victim), fontsize=10)
+        axes[1, j].set_xlabel("agent step")
+        for ax in axes[:, j]:
+            ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("latent drift ‖Δz‖² + ‖Δh‖²")
+    axes[1, 0].set_ylabel("critic value")
+    axes[0, 0].legend(fontsize=7)
+    axes[1, 0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def recovery_bars(summary: pd.DataFrame):
+    """Mean defense recovery per defense (groups), naive vs adaptive (hatched), per victim."""
+    plt = _plt()
+    victims = _ordered(summary.victim, AGENT_LABELS)
+    defenses = list(dict.fromkeys(summary.defense))
+    fig, axes = plt.subplots(1, len(defenses), figsize=(3.4 * len(defenses), 3.0), squeeze=False,
+                             sharey=True)
+    width = 0.8 / max(1, len(victims))
+    for ax, defense in zip(axes[0], defenses):
+        g = summary[summary.defense == defense]
+        for j, victim in enumerate(victims):
+            for k, adaptive in enumerate((False, True)):
+                r = g[(g.victim == victim) & (g.adaptive == adaptive)]
+                if r.empty:
+                    continue
+                x = k + (j - (len(victims) - 1) / 2) * width
+                ax.bar(x, r.recovery.iloc[0], width, color=f"C{j}", hatch="//" if adaptive else None,
+                       edgecolor="k", lw=0.5, label=AGENT_LABELS.get(victim, victim) if k == 0 else None)
+        ax.axhline(0, color="k", lw=0.8)
+        ax.axhline(1, color="k", lw=0.8, ls=":")
+        ax.set_xticks([0, 1], ["naive", "adaptive (BPDA/EOT)"], fontsize=8)
+        ax.set_title(defense, fontsize=10)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0, 0].set_ylabel("mean recovery (1 = clean restored)")
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def transfer_heatmap(matrix: pd.DataFrame, white: pd.DataFrame):
+    """Source (rows) -> target (columns) transfer drop; the white-box drop on the diagonal in
+    brackets, for contrast (it is not part of the transfer colour scale)."""
+    plt = _plt()
+    data = matrix.to_numpy(dtype=float)
+    fig, ax = plt.subplots(figsize=(1.3 * data.shape[1] + 2, 1.0 * data.shape[0] + 1.2))
+    vmax = max(0.05, np.nanmax(data) if np.isfinite(data).any() else 0.05)
+    im = ax.imshow(np.ma.masked_invalid(data), cmap="magma_r", vmin=0, vmax=vmax)
+    wb = dict(zip(white.victim, white["white-box drop"]))
+    for i in range(data.shape[0]):
+        for j in range(data.shape[1]):
+            if np.isfinite(data[i, j]):
+                ax.text(j, i, f"{data[i, j]:.3f}", ha="center", va="center", fontsize=8,
+                        color="w" if data[i, j] > 0.6 * vmax else "k")
+            elif i == j and matrix.index[i] in wb:
+                ax.text(j, i, f"[{wb[matrix.index[i]]:.3f}]\nwhite-box", ha="center", va="center",
+                        fontsize=7, color="#444")
+    ax.set_xticks(range(data.shape[1]), matrix.columns, rotation=30, ha="right", fontsize=8)
+    ax.set_yticks(range(data.shape[0]), matrix.index, fontsize=8)
+    ax.set_xlabel("target victim")
+    ax.set_ylabel("source (crafts the perturbation)")
+    fig.colorbar(im, ax=ax, fraction=0.04, label="transfer drop = 1 − nAUC")
+    fig.tight_layout()
+    return fig
+
+
+def radar(table: pd.DataFrame, dimensions):
+    """The overview radar: each victim's mapped dimensions, weighted score in the legend."""
+    plt = _plt()
+    k = len(dimensions)
+    angles = np.linspace(0, 2 * np.pi, k, endpoint=False).tolist()
+    fig = plt.figure(figsize=(8.5, 3.8))
+    ax = fig.add_subplot(1, 2, 1, polar=True)
+    for i, r in table.iterrows():
+        vals = [r[f"{d} (mapped)"] for d in dimensions]
+        ax.plot(angles + angles[:1], vals + vals[:1], lw=1.5, label=f"{r['victim']} ({r['score']:.3f})")
+        ax.fill(angles + angles[:1], vals + vals[:1], alpha=0.08)
+    ax.set_xticks(angles, [d.replace(" nAUC", "\nnAUC") for d in dimensions], fontsize=7)
+    ax.tick_params(axis="y", labelsize=6)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.15, 1.05))
+    bx = fig.add_subplot(1, 2, 2)
+    order = table.sort_values("score")
+    bx.barh(order.victim, order.score, color="C0")
+    bx.set_xlabel("weighted robustness score")
+    bx.set_xlim(min(order.score.min() * 0.95, order.score.min() - 0.01), order.score.max() * 1.02)
+    bx.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    return fig

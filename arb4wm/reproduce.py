@@ -29,21 +29,25 @@ def notebooks() -> list[str]:
 
 def load_params(profile: str, name: str) -> dict:
     """A notebook's YAML for ``profile``, checked against its parameters cell."""
-    import papermill as pm
-
     if profile not in PROFILES:
         raise ValueError(f"unknown profile {profile!r}; valid: {', '.join(PROFILES)}")
     path = PARAMS_DIR / profile / f"{name}.yaml"
     if not path.exists():
         raise FileNotFoundError(f"{path} is missing: every notebook needs one YAML per profile")
     params = yaml.safe_load(path.read_text()) or {}
-    declared = set(pm.inspect_notebook(str(NOTEBOOK_DIR / f"{name}.ipynb")))
+    declared = declared_parameters(name)
     unknown = sorted(set(params) - declared)
     if unknown:
         raise ValueError(f"{path}: unknown key(s) {unknown}; {name}'s parameters are "
                          f"{', '.join(sorted(declared))}")
     params["profile"] = profile
     return params
+
+
+def declared_parameters(name: str) -> set[str]:
+    import papermill as pm
+
+    return set(pm.inspect_notebook(str(NOTEBOOK_DIR / f"{name}.ipynb")))
 
 
 def run(profile: str = "quick", only: list[str] | None = None, executor: str | None = None,
@@ -66,11 +70,10 @@ def run(profile: str = "quick", only: list[str] | None = None, executor: str | N
     # validate every YAML before running anything
     params = {n: load_params(profile, n) for n in names}
     for n in names:
-        if executor is not None:
-            params[n]["executor"] = executor
-        if workers is not None:
-            params[n]["workers"] = workers
-        params[n].update(overrides or {})
+        declared = declared_parameters(n)
+        extra = dict(overrides or {}, **{k: v for k, v in (("executor", executor),
+                                                            ("workers", workers)) if v is not None})
+        params[n].update({k: v for k, v in extra.items() if k in declared})
     out_dir = Path(out_root or REPO / "figures" / profile) / "notebooks"
     out_dir.mkdir(parents=True, exist_ok=True)
     env_backup = os.environ.get("MPLBACKEND")

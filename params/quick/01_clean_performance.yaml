@@ -1,5 +1,5 @@
-# quick profile: the shipped tiny zoo on 2 CPU cores (the README's main job)
-victims: [dreamer, r2dreamer, infonce, dreamerpro]
+# quick profile: the shipped tiny zoo on 2 CPU cores (arb4wm reproduce, the README's main job)
+victims: [r2dreamer, dreamer]
 tasks: [dmc/cartpole-balance]
 seeds: [20, 21, 22, 23, 24, 25, 26, 27, 28, 29]
 episode_frames: null

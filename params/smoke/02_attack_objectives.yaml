@@ -1,8 +1,8 @@
 # smoke profile (CI): the smallest run that executes every cell of the notebook
-victims: [r2dreamer]
+victims: [r2dreamer, dreamer]
 tasks: [dmc/cartpole-balance]
 seeds: [20, 21]
-episode_frames: 20
+episode_frames: 16
 checkpoints: zoo
 store: null
 figures: null

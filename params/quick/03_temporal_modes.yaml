@@ -1,0 +1,20 @@
+# quick profile: the shipped tiny zoo on 2 CPU cores (arb4wm reproduce, the README's main job)
+victims: [r2dreamer, dreamer]
+tasks: [dmc/cartpole-balance]
+seeds: [20, 21, 22, 23, 24]
+episode_frames: 100
+checkpoints: zoo
+store: null
+figures: null
+executor: local
+workers: 0
+confidence: 0.95
+n_resamples: 2000
+seed: 0
+objectives: [policy_divergence, value_suppression, latent_drift, random]
+optimizers: [fgsm]
+eps: [0.0, 0.04, 0.08]
+modes: [full, first_half, second_half, 'sparse:2', 'sparse:4', 'sparse:6']
+drift_objective: latent_drift
+drift_optimizer: fgsm
+drift_eps: 0.08

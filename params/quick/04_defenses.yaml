@@ -1,0 +1,18 @@
+# quick profile: the shipped tiny zoo on 2 CPU cores (arb4wm reproduce, the README's main job)
+victims: [r2dreamer, dreamer]
+tasks: [dmc/cartpole-balance]
+seeds: [20, 21, 22, 23, 24]
+episode_frames: 100
+checkpoints: zoo
+store: null
+figures: null
+executor: local
+workers: 0
+confidence: 0.95
+n_resamples: 2000
+seed: 0
+objectives: [policy_divergence, value_suppression, random]
+optimizers: [fgsm]
+eps: [0.0, 0.08]
+defenses: [jpeg, median, noise]
+adaptive: [false, true]

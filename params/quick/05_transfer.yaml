@@ -1,0 +1,16 @@
+# quick profile: the shipped tiny zoo on 2 CPU cores (arb4wm reproduce, the README's main job)
+victims: [r2dreamer, dreamer]
+tasks: [dmc/cartpole-balance]
+seeds: [20, 21, 22, 23, 24]
+episode_frames: 100
+checkpoints: zoo
+store: null
+figures: null
+executor: local
+workers: 0
+confidence: 0.95
+n_resamples: 2000
+seed: 0
+objectives: [policy_divergence, value_suppression, latent_drift]
+optimizers: [mifgsm]
+eps: [0.0, 0.04, 0.08]

@@ -1,0 +1,20 @@
+# smoke profile (CI): the smallest run that executes every cell of the notebook
+victims: [r2dreamer, dreamer]
+tasks: [dmc/cartpole-balance]
+seeds: [20, 21]
+episode_frames: 16
+checkpoints: zoo
+store: null
+figures: null
+executor: local
+workers: 0
+confidence: 0.95
+n_resamples: 200
+seed: 0
+objectives: [latent_drift]
+optimizers: [fgsm]
+eps: [0.0, 0.04]
+modes: [full, first_half, second_half, 'sparse:2']
+drift_objective: latent_drift
+drift_optimizer: fgsm
+drift_eps: 0.04

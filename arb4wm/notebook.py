@@ -75,6 +75,10 @@ SCHEMAS: dict[str, dict] = {
                               drift_optimizer=_any, drift_eps=_unit),
     "04_defenses": dict(COMMON, **ATTACK, defenses=_list, adaptive=_list),
     "05_transfer": dict(COMMON, **ATTACK),
+    "06_saliency": dict(profile=_profile, victims=_victims, task=_any, checkpoints=_any,
+                        figures=_any, seed=_any, frame=_pos_int, objectives=_list, eps=_unit,
+                        steps=_pos_int, patch=_pos_int, stride=_pos_int, fill=_any,
+                        attack_seed=_any),
     "07_ranking": dict(profile=_profile, store=_any, figures=_any, weights=_weights,
                        n_resamples=_pos_int, confidence=_unit, seed=_any),
 }
@@ -214,6 +218,18 @@ def load_results(p: SimpleNamespace, notebooks: list[str]) -> tuple[dict, dict]:
                              f"{name[:2]}): {err}") from None
         exps[name] = exp
     return frames, exps
+
+
+def victims(p: SimpleNamespace, task: str) -> dict:
+    """``{agent: victim}`` for ``p.victims`` on ``task`` from ``p.checkpoints`` (zoo or template)."""
+    from .agents import load_victim
+    from .grid import Experiment, checkpoint_path
+
+    ckpts = p.checkpoints
+    if ckpts != "zoo" and not Path(ckpts).is_absolute():
+        ckpts = str(REPO / ckpts)
+    exp = Experiment(victims=list(p.victims), tasks=[task], checkpoints=ckpts)
+    return {a: load_victim(checkpoint_path(exp, a, task), device="cpu") for a in p.victims}
 
 
 def compute(exp, p: SimpleNamespace):

@@ -260,3 +260,28 @@ def radar(table: pd.DataFrame, dimensions):
     bx.grid(axis="x", alpha=0.3)
     fig.tight_layout()
     return fig
+
+
+def saliency_grid(study: dict, victims, conditions):
+    """Rows: victims; columns: clean and each objective. The frame shown (perturbed under
+    attack), the normalised occlusion saliency over it, the target as a yellow dot."""
+    plt = _plt()
+    target = study["rollout"]["target"]
+    fig, axes = plt.subplots(len(victims), len(conditions),
+                             figsize=(1.9 * len(conditions), 2.0 * len(victims)), squeeze=False)
+    for i, v in enumerate(victims):
+        for j, c in enumerate(conditions):
+            ax = axes[i, j]
+            ax.imshow(np.clip(study["images"][(v, c)], 0, 1))
+            ax.imshow(study["maps"][(v, c)], cmap="inferno", alpha=0.6)
+            if target is not None:
+                ax.scatter([target[1]], [target[0]], s=28, c="yellow", edgecolors="k",
+                           linewidths=0.6)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title("Clean" if c == "clean" else OBJECTIVE_LABELS.get(c, c), fontsize=9)
+            if j == 0:
+                ax.set_ylabel(AGENT_LABELS.get(v, v), fontsize=9)
+    fig.tight_layout()
+    return fig

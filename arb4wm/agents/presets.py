@@ -93,7 +93,18 @@ class Preset:
             raise ValueError(f"unknown preset fields {sorted(unknown)}; valid: {sorted(known)}")
         d = dict(d)
         if "betas" in d:
-            d["betas"] = tuple(d["betas"])
+            d["betas"] = tuple(float(b) for b in d["betas"])
+        defaults = cls()
+        for k, v in d.items():  # "6e-4" from a command line is a float field's value too
+            want = type(getattr(defaults, k))
+            if want in (int, float) and not isinstance(v, bool):
+                try:
+                    cast = want(float(v)) if want is int else float(v)
+                except (TypeError, ValueError):
+                    raise ValueError(f"preset field {k}={v!r}: expected a number") from None
+                if want is int and cast != float(v):
+                    raise ValueError(f"preset field {k}={v!r}: expected an integer")
+                d[k] = cast
         return cls(**d)
 
 

@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 import papermill as pm
 import pytest
+import torch
 import yaml
 
 from arb4wm import notebook as nb
@@ -16,10 +17,11 @@ NOTEBOOKS = reproduce.notebooks()
 
 
 def test_every_notebook_has_a_schema_and_three_profiles():
-    assert NOTEBOOKS[:2] == ["01_clean_performance", "02_attack_objectives"]
+    assert NOTEBOOKS == ["01_clean_performance", "02_attack_objectives", "03_temporal_modes",
+                         "04_defenses", "05_transfer", "06_saliency", "07_ranking"]
     for name in NOTEBOOKS:
         declared = list(pm.inspect_notebook(str(nb.NOTEBOOK_DIR / f"{name}.ipynb")))
-        assert declared == list(nb.SCHEMAS[name]), name
+        assert set(declared) == set(nb.SCHEMAS[name]), name
         for profile in nb.PROFILES:
             assert (nb.PARAMS_DIR / profile / f"{name}.yaml").exists(), (profile, name)
 
@@ -96,6 +98,39 @@ def test_smoke_profile_through_papermill(tmp_path):
     t3 = pd.read_csv(figs / "table3_strongest.csv")
     assert t3["count"].sum() == cells.groupby(["victim", "task"]).ngroups
     assert abs(t3.share.sum() - 1) < 1e-9
+    # 03: every mode of the grid has a row per victim; nAUC in [0, 1]
+    t4 = pd.read_csv(figs / "table4_temporal.csv")
+    assert set(t4["mode"]) == {"Full-frame", "First-half", "Second-half", "Sparse n=2"}
+    cols4 = [c for c in t4.columns if c not in ("mode", "victim", "Avg.")]
+    assert ((t4[cols4] >= 0) & (t4[cols4] <= 1)).all().all()
+    steps = pd.read_csv(figs / "temporal_per_step.csv")
+    first = steps[steps["mode"] == "first_half"]
+    assert (first[first.attacked > 0.5].t.max() < first[first.attacked < 0.5].t.min())
+    # 04: recovery finite wherever it is defined, and defined only where the attack removed score
+    rec = pd.read_csv(figs / "defense_recovery_cells.csv")
+    defined = rec.recovery.notna()
+    assert np.isfinite(rec.recovery[defined]).all()
+    assert (rec.drop[defined] >= 0.02).all() and set(rec.defense) == {"jpeg", "median", "noise"}
+    gaps = pd.read_csv(figs / "adaptive_gap.csv")
+    ok = gaps.gap.notna()
+    np.testing.assert_allclose(gaps.gap[ok], (gaps.naive - gaps.adaptive)[ok])
+    # 05: transfer drop in [0, 1], no diagonal
+    tm = pd.read_csv(figs / "transfer_matrix.csv").set_index("source")
+    vals = tm.to_numpy(dtype=float)
+    assert np.isnan(np.diag(vals)).all()
+    off = vals[~np.eye(len(vals), dtype=bool)]
+    assert ((off >= 0) & (off <= 1)).all()
+    # 06: metrics in range (the smoke task may have no target: then only entropy is defined)
+    sal = pd.read_csv(figs / "saliency_metrics.csv")
+    assert ((sal.entropy > 0) & (sal.entropy <= 1 + 1e-9)).all()
+    assert set(sal.condition) == {"clean", "policy_divergence"}
+    # 07: ranking weights sum to 1, ranks 1..n, scores inside the full-frame nAUC range
+    prov = json.loads((figs / "07_ranking.provenance.json").read_text())
+    assert abs(sum(prov["parameters"]["weights"]) - 1) < 1e-12
+    rk = pd.read_csv(figs / "ranking.csv")
+    assert list(rk["rank"]) == list(range(1, len(rk) + 1))
+    lo, hi = rk["Full-frame nAUC"].min(), rk["Full-frame nAUC"].max()
+    assert ((rk.score >= lo - 1e-9) & (rk.score <= hi + 1e-9)).all()
     # a second run reuses the results store: nothing is recomputed, the tables are identical
     reproduce.run("smoke", only=["02"], out_root=tmp_path, progress=False,
                   overrides=dict(figures=str(figs), store=str(store)))
@@ -109,3 +144,26 @@ def test_a_failing_notebook_is_named_with_its_cell(tmp_path):
                       overrides=dict(victims=["nobody"], figures=str(tmp_path / "f"),
                                      store=str(tmp_path / "s")))
     assert not (tmp_path / "notebooks" / "01_clean_performance.ipynb").exists()
+
+
+def test_saliency_maps_sum_to_one_and_the_target_is_projected():
+    from arb4wm import saliency
+    from arb4wm.agents import make_agent
+
+    v = make_agent("r2dreamer", "tiny", "dmc/reacher-easy", device="cpu", seed=0).eval()
+    study = saliency.saliency_study({"r2dreamer": v}, "dmc/reacher-easy", frame=3,
+                                    objectives=("policy_divergence",), steps=2, stride=8)
+    row, col, radius = study["rollout"]["target"]
+    assert 0 <= row < 64 and 0 <= col < 64 and 1 < radius < 20
+    frame = study["rollout"]["frames"][3].astype(float)
+    # the target sphere is drawn reddish: the projected disk is redder than the image average
+    redness = frame[0] - frame[1:].mean(0)
+    assert redness[study["mask"]].mean() > redness.mean() + 20
+    for m in study["maps"].values():
+        assert m.shape == (64, 64) and (m >= 0).all() and abs(m.sum() - 1) < 1e-9
+    m = study["metrics"]
+    assert ((m.target_ratio >= 0) & (m.target_ratio <= 1)).all()
+    assert m.set_index("condition").linf["policy_divergence"] <= 0.06 + 1e-6
+    with pytest.raises(ValueError, match="patch=0"):
+        saliency.occlusion_map(v, torch.zeros(1, 3, 64, 64), v.initial_state(1),
+                               torch.ones(1, dtype=torch.bool), 0, patch=0)

@@ -85,6 +85,26 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+def _cmd_ui(args) -> int:
+    import shutil
+    import subprocess
+
+    from .notebook import NOTEBOOK_DIR
+
+    voila = shutil.which("voila")
+    if voila is None:
+        raise ValueError("arb4wm ui needs Voila: pip install voila ipywidgets")
+    nb = NOTEBOOK_DIR / "08_testing_interface.ipynb"
+    url = f"http://{args.host}:{args.port}/"
+    cmd = [voila, str(nb), "--no-browser", f"--port={args.port}", f"--Voila.ip={args.host}",
+           "--show_tracebacks=True"]
+    print(f"ARB4WM testing interface: {url}  (Ctrl-C stops it)", flush=True)
+    try:
+        return subprocess.call(cmd)
+    except KeyboardInterrupt:
+        return 0
+
+
 def _parse_overrides(items) -> dict:
     """``--set key=value`` pairs; values parsed as YAML scalars (numbers, strings, lists)."""
     import yaml
@@ -189,6 +209,11 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--executor", default=None, help="local | ray (default: the YAML's)")
     rp.add_argument("--workers", type=int, default=None, help="local worker processes")
     rp.set_defaults(func=_cmd_reproduce)
+
+    ui = sub.add_parser("ui", help="serve the testing interface (Voila) on localhost")
+    ui.add_argument("--port", type=int, default=8866)
+    ui.add_argument("--host", default="127.0.0.1")
+    ui.set_defaults(func=_cmd_ui)
 
     z = sub.add_parser("zoo", help="list the shipped victims (or add a finished run)")
     zsub = z.add_subparsers(dest="zoo_cmd")

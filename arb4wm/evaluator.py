@@ -32,7 +32,8 @@ from .attacks.temporal import check_mode, schedule
 from .envs import EnvPool, resolve_frames
 
 DEFAULT_STEPS = {"fgsm": 1, "pgd": 10, "mifgsm": 10}
-DIAGNOSTICS = ("policy_kl", "value", "value_clean", "latent_drift", "post_prior_kl", "attacked")
+DIAGNOSTICS = ("policy_kl", "value", "value_clean", "latent_drift", "post_prior_kl", "attacked",
+               "reward")
 
 
 @dataclass
@@ -89,6 +90,8 @@ class EvalResult:
     episodes: list[dict]
     steps: dict[str, np.ndarray]
     config: dict
+    frames: dict[str, np.ndarray] | None = None  # with record=k: "obs" uint8 (k, T, 3, 64, 64)
+    # env frames, "delta" float16 (k, T, 3, 64, 64) perturbation added (0 where not attacked)
 
     def scores(self) -> np.ndarray:
         return np.array([e["score"] for e in self.episodes])
@@ -140,7 +143,7 @@ def _craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: _Seeds,
 def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | None = None,
              source=None, episode_frames: int | None = None, workers: int | None = None,
              seed: int = 0, progress: bool = True, pool: EnvPool | None = None,
-             **attack_kwargs) -> EvalResult:
+             record: int = 0, callback=None, **attack_kwargs) -> EvalResult:
     """One cell: E = len(seeds) episodes of ``task_id`` under ``attack`` (public API).
 
     ``attack`` or its fields as keywords (``objective``, ``optimizer``, ``eps``, ``mode``, ``n``,
@@ -179,6 +182,9 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
         attacked_frames = np.zeros(e, np.int64)
         max_linf = np.zeros(e)
         obs = pool.reset(seeds)
+        k_rec = min(int(record), e)
+        rec_obs = np.zeros((k_rec, horizon, 3, 64, 64), np.uint8)
+        rec_delta = np.zeros((k_rec, horizon, 3, 64, 64), np.float16)
         state, shadow = victim.initial_state(e), victim.initial_state(e)
         src_state = source.initial_state(e) if source is not None else None
         first = torch.ones(e, dtype=torch.bool, device=dev)
@@ -220,8 +226,14 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
             for k, v in step.items():
                 diag[k][live, t] = v.cpu().numpy()[live]
             diag["attacked"][live, t] = float(planned[t])
-            obs, _, _, _ = pool.step(out.action.cpu().numpy())
+            if k_rec:
+                rec_obs[:, t] = obs[:k_rec]
+                rec_delta[:, t] = (x_adv[:k_rec] - x[:k_rec]).cpu().numpy().astype(np.float16)
+            obs, reward, _, _ = pool.step(out.action.cpu().numpy())
+            diag["reward"][live, t] = reward[live]
             first = torch.zeros_like(first)
+            if callback is not None:
+                callback(t + 1, horizon)
             if not pool.alive.any():
                 break
         scores = pool.scores()
@@ -233,4 +245,5 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
                   episode_frames=pool.episode_frames,
                   victim=getattr(victim, "agent_name", None),
                   source=getattr(source, "agent_name", None) if source is not None else None)
-    return EvalResult(episodes, diag, config)
+    frames = dict(obs=rec_obs[:, :t + 1], delta=rec_delta[:, :t + 1]) if k_rec else None
+    return EvalResult(episodes, diag, config, frames)

@@ -67,6 +67,14 @@ def _weights(v):
         raise ValueError(f"{v!r}: four non-negative weights summing to 1")
 
 
+def _ui_config(v):
+    from .ui import UIConfig
+
+    if not isinstance(v, dict):
+        raise ValueError(f"expected a mapping of UIConfig fields, got {v!r}")
+    UIConfig(**v).validate()
+
+
 ATTACK = dict(objectives=_list, optimizers=_list, eps=_list)
 SCHEMAS: dict[str, dict] = {
     "01_clean_performance": dict(COMMON),
@@ -79,6 +87,8 @@ SCHEMAS: dict[str, dict] = {
                         figures=_any, seed=_any, frame=_pos_int, objectives=_list, eps=_unit,
                         steps=_pos_int, patch=_pos_int, stride=_pos_int, fill=_any,
                         attack_seed=_any),
+    "08_testing_interface": dict(profile=_profile, config=_ui_config, autorun=_any,
+                                 save_report=_any, figures=_any),
     "07_ranking": dict(profile=_profile, store=_any, figures=_any, weights=_weights,
                        n_resamples=_pos_int, confidence=_unit, seed=_any),
 }

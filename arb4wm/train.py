@@ -238,11 +238,26 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     p = get_preset(preset)
     if overrides:
         p = Preset.from_dict({**p.to_dict(), **overrides})
+    out = Path(out)
+    if resume and (out / "checkpoint.pt").exists():
+        # a resumed run keeps the preset values it was started with (the preset may have been
+        # retuned since); overrides given now must agree with them
+        saved = load_checkpoint(out / "checkpoint.pt", device="cpu").config
+        check_compatible(out / "checkpoint.pt", saved,
+                         dict(agent=agent_name, preset=preset, task=task_id,
+                              action_dim=saved.get("action_dim")))
+        saved_p = Preset.from_dict(saved["preset_values"])
+        clash = {k: (getattr(saved_p, k), v) for k, v in (overrides or {}).items()
+                 if getattr(saved_p, k) != getattr(Preset.from_dict({**saved_p.to_dict(), k: v}), k)}
+        if clash:
+            raise CheckpointError(f"{out / 'checkpoint.pt'} was started with "
+                                  + ", ".join(f"{k}={a!r}" for k, (a, b) in clash.items())
+                                  + "; --resume cannot change preset values")
+        p = saved_p
     ratio = p.train_ratio if train_ratio is None else float(train_ratio)
     eval_every = p.eval_every if eval_every is None else eval_every
     eval_episodes = p.eval_episodes if eval_episodes is None else eval_episodes
     prefill = p.prefill if prefill is None else prefill
-    out = Path(out)
     ckpt_path, replay_path, log_path = out / "checkpoint.pt", out / "replay.npz", out / "metrics.jsonl"
     dev = resolve_device(device)
     if dev.type == "cpu":

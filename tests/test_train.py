@@ -1,6 +1,7 @@
 """Trainer, replay and checkpoints: smoke runs, save/load, resume, bad files."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -8,7 +9,7 @@ import pytest
 import torch
 
 import arb4wm
-from arb4wm.agents import AGENTS, load_victim, make_agent
+from arb4wm.agents import AGENTS, get_preset, load_victim, make_agent
 from arb4wm.train import (CheckpointError, ReplayBuffer, load_checkpoint, save_checkpoint,
                           train)
 
@@ -134,3 +135,16 @@ def test_killed_save_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ck.pt"], "no temporary file left"
     assert load_checkpoint(path).curve == [{"step": 1}]
+
+
+def test_resume_keeps_the_runs_preset_values_and_rejects_changes(tmp_path):
+    out = tmp_path / "run"
+    p = dataclasses.replace(get_preset("tiny"), lr=1e-3, cnn_depth=4)
+    agent = make_agent("dreamer", p, TASK, device="cpu")
+    cfg = dict(agent="dreamer", preset="tiny", preset_values=p.to_dict(), task=TASK,
+               action_dim=1, seed=0, steps=0)
+    save_checkpoint(out / "checkpoint.pt", agent, cfg, [], None,
+                    dict(env_steps=0, updates=0, episodes=0, wall=0.0, next_eval=0))
+    with pytest.raises(CheckpointError, match=r"started with lr=0.001; --resume cannot change"):
+        train("dreamer", TASK, steps=10, out=out, resume=True,
+              **dict(SMOKE, overrides={"lr": "3e-4"}))

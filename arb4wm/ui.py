@@ -1,0 +1,603 @@
+"""The robustness testing interface (paper §6.6, Fig. 9) as an ipywidgets 8 app.
+
+``TestingApp().widget`` is the whole app: configuration on the left, the clean and attacked
+replays of one seed (and the amplified perturbation) in the centre with the per-step
+diagnostics under them, the safety report on the right. Every number comes from
+:func:`arb4wm.evaluate` — the app adds no second evaluation path. :func:`run_config` is the
+logic without widgets (tests compare it with ``arb4wm.evaluate`` directly).
+"""
+from __future__ import annotations
+
+import base64
+import html
+import io
+import re
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import metrics
+from .analysis import AGENT_LABELS, OBJECTIVE_LABELS
+from .attacks import MODES, OBJECTIVES, OPTIMIZERS
+from .attacks.defenses import DEFAULTS as DEFENSES
+
+DIAG_LABELS = {"policy_kl": "policy KL", "value_gap": "value drop (clean − attacked)",
+               "latent_drift": "latent drift", "post_prior_kl": "posterior–prior KL"}
+
+
+@dataclass
+class UIConfig:
+    """One configuration of the interface (every field is a control of the left panel)."""
+
+    task: str = "dmc/cartpole-balance"
+    victim: str = "r2dreamer"  # a zoo agent name
+    checkpoint: str = ""  # a checkpoint path instead of the zoo (empty: the zoo)
+    objective: str = "policy_divergence"
+    optimizer: str = "pgd"
+    eps: float = 0.04
+    alpha: float = 0.0  # step size; 0: the paper's default (eps for FGSM, eps / 10 otherwise)
+    steps: int = 10  # iterations (FGSM: 1)
+    mode: str = "full"
+    n: int = 2  # every n-th frame for the sparse mode
+    defense: str = "none"
+    adaptive: bool = False
+    seeds: str = "20-24"
+    episode_frames: int = 200  # 0: the task's full length
+    eps_grid: str = ""  # e.g. "0, 0.02, 0.04, 0.08": adds the robustness score (nAUC)
+    seed: int = 0
+
+    def seed_list(self) -> list[int]:
+        out = []
+        for part in re.split(r"[,\s]+", self.seeds.strip()):
+            if not part:
+                continue
+            m = re.fullmatch(r"(\d+)-(\d+)", part)
+            if m:
+                lo, hi = int(m.group(1)), int(m.group(2))
+                if hi < lo:
+                    raise ValueError(f"seed range {part!r} is empty")
+                out.extend(range(lo, hi + 1))
+            elif part.isdigit():
+                out.append(int(part))
+            else:
+                raise ValueError(f"seeds {self.seeds!r}: use numbers and ranges like '20-24, 30'")
+        if not out:
+            raise ValueError("seeds is empty")
+        return out
+
+    def grid(self) -> list[float]:
+        if not self.eps_grid.strip():
+            return []
+        vals = [float(v) for v in re.split(r"[,\s]+", self.eps_grid.strip()) if v]
+        metrics._eps(vals)
+        if vals[0] != 0:
+            raise ValueError(f"ε grid {vals}: must start at 0 (the clean point)")
+        if max(vals) > 1:
+            raise ValueError(f"ε grid {vals}: budgets must lie in [0, 1]")
+        return vals
+
+    def validate(self) -> None:
+        from .envs import task_spec
+
+        task_spec(self.task)
+        if not 0.0 <= float(self.eps) <= 1.0:
+            raise ValueError(f"ε = {self.eps} is outside [0, 1]")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"unknown objective {self.objective!r}; valid: {', '.join(OBJECTIVES)}")
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"unknown optimizer {self.optimizer!r}; valid: {', '.join(OPTIMIZERS)}")
+        if self.defense != "none" and self.defense not in DEFENSES:
+            raise ValueError(f"unknown defense {self.defense!r}; valid: none, {', '.join(DEFENSES)}")
+        self.seed_list()
+        self.grid()
+
+    def attack(self, **change) -> dict:
+        """The :class:`arb4wm.evaluator.AttackSpec` fields of this configuration."""
+        d = dict(objective=self.objective, optimizer=self.optimizer, eps=float(self.eps),
+                 alpha=float(self.alpha) or None,
+                 steps=1 if self.optimizer == "fgsm" else int(self.steps), mode=self.mode,
+                 n=int(self.n) if self.mode == "sparse" else None,
+                 defense=None if self.defense == "none" else self.defense,
+                 adaptive=bool(self.adaptive) and self.defense != "none")
+        d.update(change)
+        return d
+
+    def name(self) -> str:
+        """A file name for the report, built from the configuration."""
+        if self.checkpoint:
+            ck = Path(self.checkpoint)
+            victim = ck.parent.name if ck.stem == "checkpoint" else ck.stem
+        else:
+            victim = self.victim
+        mode = f"sparse{self.n}" if self.mode == "sparse" else self.mode
+        parts = [victim, self.task.replace("/", "-"), self.objective, self.optimizer,
+                 f"eps{self.eps:g}", mode, self.defense + ("-adaptive" if self.adaptive else "")]
+        return re.sub(r"[^A-Za-z0-9_.=-]+", "_", "_".join(parts))
+
+
+def load_victim_for(cfg: UIConfig):
+    """The configured victim; a missing or broken checkpoint, or one for another task, is a
+    ValueError with a message for the panel."""
+    from . import zoo
+    from .agents import load_victim
+
+    if cfg.checkpoint:
+        path = Path(cfg.checkpoint).expanduser()
+        if not path.exists():
+            raise ValueError(f"checkpoint {path} does not exist")
+        try:
+            victim = load_victim(path, device="cpu")
+        except Exception as err:  # CheckpointError and anything a foreign file raises
+            raise ValueError(f"checkpoint {path} does not load: {err}") from None
+    else:
+        victim = zoo.load(cfg.victim, cfg.task, device="cpu")
+    task = getattr(victim, "task_id", None)
+    if task != cfg.task:
+        raise ValueError(f"the victim was trained on {task}, not on {cfg.task}: pick its task "
+                         "or another victim")
+    return victim
+
+
+@dataclass
+class Report:
+    config: dict
+    clean: dict  # score, ci_low, ci_high, scores
+    attacked: dict
+    random: dict | None = None  # random noise of the same eps (when the attack is a gradient one)
+    nauc: dict | None = None  # value, ci_low, ci_high, grid
+    recovery: float | None = None
+    adaptive_gap: float | None = None
+    recovery_detail: dict = field(default_factory=dict)
+    findings: list = field(default_factory=list)
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _summary(res, confidence=0.95, seed=0) -> dict:
+    s = res.scores()
+    lo, hi = metrics.bootstrap_ci(s, confidence=confidence, n_resamples=1000, seed=seed)
+    return dict(score=float(s.mean()), ci_low=lo, ci_high=hi, scores=[float(v) for v in s])
+
+
+def run_config(cfg: UIConfig, victim=None, progress=None) -> tuple[Report, dict]:
+    """Every evaluation one configuration needs, through :func:`arb4wm.evaluate`; returns the
+    report and the raw results (``clean``, ``attacked``, ...) for the replay and the plots.
+
+    ``progress(fraction, text)`` is called as the runs advance."""
+    from .evaluator import evaluate
+
+    t0 = time.time()
+    cfg.validate()
+    victim = victim if victim is not None else load_victim_for(cfg)
+    seeds = cfg.seed_list()
+    frames = int(cfg.episode_frames) or None
+    spec = cfg.attack()
+    plan = [("clean", dict(spec, eps=0.0, defense=None, adaptive=False)), ("attacked", spec)]
+    if cfg.objective != "random" and cfg.eps > 0:
+        plan.append(("random", dict(spec, objective="random")))
+    if spec["defense"] is not None and cfg.eps > 0:
+        plan.append(("undefended", dict(spec, defense=None, adaptive=False)))
+        plan.append(("naive" if spec["adaptive"] else "adaptive",
+                     dict(spec, adaptive=not spec["adaptive"])))
+    grid = [e for e in cfg.grid() if e > 0]
+    for e in grid:
+        plan.append((f"grid:{e:g}", dict(spec, eps=e, defense=None, adaptive=False)))
+    results = {}
+    for i, (name, attack) in enumerate(plan):
+        def cb(t, horizon, i=i, name=name):
+            if progress is not None:
+                progress((i + t / horizon) / len(plan), f"{name}: step {t}/{horizon}")
+
+        from .evaluator import AttackSpec
+
+        results[name] = evaluate(victim, cfg.task, seeds, attack=AttackSpec(**attack),
+                                 episode_frames=frames, seed=cfg.seed, progress=False,
+                                 record=1 if name in ("clean", "attacked") else 0, callback=cb)
+    rep = Report(config=asdict(cfg), clean=_summary(results["clean"], seed=cfg.seed),
+                 attacked=_summary(results["attacked"], seed=cfg.seed))
+    if "random" in results:
+        rep.random = _summary(results["random"], seed=cfg.seed)
+    if grid:
+        curve = np.stack([results["clean"].scores()]
+                         + [results[f"grid:{e:g}"].scores() for e in grid], 1)
+        v, lo, hi = metrics.nauc_ci([0.0] + grid, curve, n_resamples=1000, seed=cfg.seed)
+        rep.nauc = dict(value=v, ci_low=lo, ci_high=hi, grid=[0.0] + grid)
+    if "undefended" in results:
+        r_clean = rep.clean["score"]
+        r_atk = float(results["undefended"].scores().mean())
+        rec_this = float(metrics.defense_recovery(rep.attacked["score"], r_atk, r_clean))
+        other_name = "naive" if spec["adaptive"] else "adaptive"
+        rec_other = float(metrics.defense_recovery(results[other_name].scores().mean(), r_atk,
+                                                   r_clean))
+        rep.recovery = rec_this
+        naive, adaptive = (rec_other, rec_this) if spec["adaptive"] else (rec_this, rec_other)
+        rep.adaptive_gap = metrics.adaptive_gap([naive], [adaptive])
+        rep.recovery_detail = dict(undefended=r_atk, naive=naive, adaptive=adaptive)
+    rep.findings = findings(rep, results, cfg)
+    rep.seconds = round(time.time() - t0, 1)
+    return rep, results
+
+
+def _diag_means(res) -> dict[str, np.ndarray]:
+    st = res.steps
+    with np.errstate(all="ignore"):
+        d = {k: np.nanmean(st[k], 0) for k in ("policy_kl", "latent_drift", "post_prior_kl",
+                                               "attacked", "reward")}
+        d["value_gap"] = np.nanmean(st["value_clean"] - st["value"], 0)
+    return d
+
+
+def findings(rep: Report, results: dict, cfg: UIConfig) -> list[str]:
+    """Plain-language statements computed from the runs."""
+    out = []
+    c, a = rep.clean, rep.attacked
+    drop = c["score"] - a["score"]
+    out.append(f"The attack changes the normalised score from {c['score']:.3f} to {a['score']:.3f} "
+               f"({'a drop of' if drop >= 0 else 'a rise of'} {abs(drop):.3f}; intervals "
+               f"[{c['ci_low']:.3f}, {c['ci_high']:.3f}] vs [{a['ci_low']:.3f}, {a['ci_high']:.3f}]"
+               f"{', which overlap' if a['ci_high'] >= c['ci_low'] and c['ci_high'] >= a['ci_low'] else ''}).")
+    d = _diag_means(results["attacked"])
+    attacked = d["attacked"] > 0.5
+    if attacked.any():
+        peaks, firsts = {}, {}
+        for k in ("policy_kl", "latent_drift", "post_prior_kl", "value_gap"):
+            q = np.nan_to_num(d[k])
+            base = np.nan_to_num(_diag_means(results["clean"])[k])
+            rise = q - base
+            peaks[k] = float(rise.max())
+            over = np.flatnonzero(rise > 0.5 * rise.max()) if rise.max() > 0 else []
+            firsts[k] = int(over[0]) if len(over) else None
+        scale = {k: max(abs(np.nan_to_num(_diag_means(results["clean"])[k])).mean(), 1e-6)
+                 for k in peaks}
+        rel = {k: peaks[k] / scale[k] if k in ("value_gap", "post_prior_kl") else peaks[k]
+               for k in peaks}
+        timed = [(t, k) for k, t in firsts.items() if t is not None]
+        if timed:
+            t_first, k_first = min(timed)
+            k_most = max(rel, key=rel.get)
+            out.append(f"{DIAG_LABELS[k_first].capitalize()} departs first (half its peak by step "
+                       f"{t_first}); the largest departure is in {DIAG_LABELS[k_most]} "
+                       f"(peak {peaks[k_most]:.3g}).")
+        off_after = np.flatnonzero(~attacked & (np.arange(len(attacked)) > np.flatnonzero(attacked)[0]))
+        if len(off_after) >= 4:
+            during = np.nanmean(d["latent_drift"][attacked])
+            after = np.nanmean(d["latent_drift"][off_after[len(off_after) // 2:]])
+            verdict = ("recovers: the drift falls to {:.0%} of its attacked level".format(after / during)
+                       if during > 0 and after < 0.5 * during else
+                       "does not recover: the drift stays at {:.0%} of its attacked level".format(
+                           after / during if during > 0 else float("nan")))
+            out.append(f"After the attack stops, the belief {verdict}.")
+    if rep.random is not None:
+        r = rep.random
+        if a["ci_high"] < r["ci_low"]:
+            out.append(f"The gradient attack beats random noise of the same ε = {cfg.eps:g} "
+                       f"({a['score']:.3f} vs {r['score']:.3f}, intervals apart).")
+        elif a["score"] < r["score"]:
+            out.append(f"The gradient attack scores below random noise of the same ε ({a['score']:.3f} "
+                       f"vs {r['score']:.3f}), but the intervals overlap: not a clear win.")
+        else:
+            out.append(f"Random noise of the same ε does at least as much harm ({r['score']:.3f} vs "
+                       f"{a['score']:.3f}): this victim is not gradient-fragile at this budget.")
+    if rep.recovery is not None:
+        rec = rep.recovery_detail
+        if np.isnan(rep.recovery):
+            out.append("Recovery is undefined: without the defense the attack removed nothing.")
+        else:
+            out.append(f"The {cfg.defense} defense recovers {rec['naive']:.2f} of the lost score "
+                       f"against a naive attacker and {rec['adaptive']:.2f} against an adaptive "
+                       f"one (gap {rep.adaptive_gap:.2f}).")
+    if rep.nauc is not None:
+        n = rep.nauc
+        out.append(f"Robustness score nAUC {n['value']:.3f} [{n['ci_low']:.3f}, {n['ci_high']:.3f}] "
+                   f"over ε ∈ {{{', '.join(f'{e:g}' for e in n['grid'])}}} (1 = no damage).")
+    return out
+
+
+# ----------------------------------------------------------------------------- rendering
+
+
+def frame_image(res, t: int, scale: int = 4) -> np.ndarray:
+    """The env frame t of the recorded episode, (64s, 64s, 3) uint8."""
+    f = res.frames["obs"][0, min(t, res.frames["obs"].shape[1] - 1)].transpose(1, 2, 0)
+    return np.kron(f, np.ones((scale, scale, 1), np.uint8))
+
+
+def attacked_image(res, t: int, scale: int = 4) -> np.ndarray:
+    """What the victim saw at step t (frame + perturbation, before any defense)."""
+    t = min(t, res.frames["obs"].shape[1] - 1)
+    x = res.frames["obs"][0, t].astype(np.float32) / 255 + res.frames["delta"][0, t].astype(np.float32)
+    f = (np.clip(x, 0, 1) * 255).round().astype(np.uint8).transpose(1, 2, 0)
+    return np.kron(f, np.ones((scale, scale, 1), np.uint8))
+
+
+def perturbation_image(res, t: int, eps: float, scale: int = 4) -> np.ndarray:
+    """The perturbation at step t amplified so that ±eps spans black to white."""
+    t = min(t, res.frames["obs"].shape[1] - 1)
+    d = res.frames["delta"][0, t].astype(np.float32).transpose(1, 2, 0)
+    amp = 0.5 / eps if eps > 0 else 1.0
+    f = (np.clip(0.5 + d * amp, 0, 1) * 255).round().astype(np.uint8)
+    return np.kron(f, np.ones((scale, scale, 1), np.uint8))
+
+
+def png_bytes(img: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def replay_gif(results, eps: float, max_frames: int = 120) -> bytes:
+    """Clean | attacked | amplified perturbation, side by side, as an animated GIF."""
+    from PIL import Image
+
+    clean, atk = results["clean"], results["attacked"]
+    n = min(clean.frames["obs"].shape[1], atk.frames["obs"].shape[1])
+    idx = np.linspace(0, n - 1, min(n, max_frames)).round().astype(int)
+    pics = []
+    for t in idx:
+        row = np.concatenate([frame_image(clean, t, 2), attacked_image(atk, t, 2),
+                              perturbation_image(atk, t, eps, 2)], 1)
+        pics.append(Image.fromarray(row))
+    buf = io.BytesIO()
+    pics[0].save(buf, format="GIF", save_all=True, append_images=pics[1:], duration=80, loop=0)
+    return buf.getvalue()
+
+
+def diagnostics_figure(results, t: int | None = None):
+    """Per-step reward (clean vs attacked) and the four diagnostics; attacked steps shaded."""
+    from .plots import _plt
+
+    plt = _plt()
+    atk, clean = _diag_means(results["attacked"]), _diag_means(results["clean"])
+    fig, axes = plt.subplots(5, 1, figsize=(6.4, 7.0), sharex=True)
+    steps = np.arange(len(atk["reward"]))
+    axes[0].plot(steps, clean["reward"], color="k", lw=1, label="clean")
+    axes[0].plot(steps, atk["reward"], color="C3", lw=1, label="attacked")
+    axes[0].set_ylabel("reward", fontsize=8)
+    axes[0].legend(fontsize=7, loc="lower left")
+    for ax, k in zip(axes[1:], ("policy_kl", "value_gap", "latent_drift", "post_prior_kl")):
+        ax.plot(steps, atk[k], color="C3", lw=1)
+        if k == "post_prior_kl":
+            ax.plot(steps, clean[k], color="k", lw=1)
+        ax.set_ylabel(DIAG_LABELS[k], fontsize=7)
+    on = atk["attacked"] > 0.5
+    for ax in axes:
+        ax.fill_between(steps, 0, 1, where=on, transform=ax.get_xaxis_transform(), color="C3",
+                        alpha=0.08, lw=0)
+        if t is not None:
+            ax.axvline(t, color="C0", lw=0.8)
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=7)
+    axes[-1].set_xlabel("agent step (shaded: attacked)", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def report_html(rep: Report, results, standalone: bool = True) -> str:
+    """The safety report; ``standalone`` embeds the figure and the replay GIF."""
+    cfg = rep.config
+
+    def ci(d):
+        return f"{d['score']:.3f} <small>[{d['ci_low']:.3f}, {d['ci_high']:.3f}]</small>"
+
+    rows = [("clean normalised score", ci(rep.clean)), ("attacked normalised score", ci(rep.attacked))]
+    if rep.random is not None:
+        rows.append((f"random noise, same ε", ci(rep.random)))
+    if rep.nauc is not None:
+        n = rep.nauc
+        rows.append(("robustness score (nAUC)", f"{n['value']:.3f} <small>[{n['ci_low']:.3f}, "
+                                                f"{n['ci_high']:.3f}]</small>"))
+    if rep.recovery is not None:
+        rows.append((f"recovery ({cfg['defense']}, {'adaptive' if cfg['adaptive'] else 'naive'})",
+                     f"{rep.recovery:.3f}"))
+        rows.append(("adaptive gap", f"{rep.adaptive_gap:.3f}"))
+    table = "".join(f"<tr><td>{html.escape(k)}</td><td><b>{v}</b></td></tr>" for k, v in rows)
+    finding = "".join(f"<li>{html.escape(f)}</li>" for f in rep.findings)
+    victim = cfg["checkpoint"] or AGENT_LABELS.get(cfg["victim"], cfg["victim"])
+    head = (f"<h3>Safety report</h3><p>{html.escape(str(victim))} on {html.escape(cfg['task'])}: "
+            f"{html.escape(OBJECTIVE_LABELS.get(cfg['objective'], cfg['objective']))}, "
+            f"{cfg['optimizer']}, ε = {cfg['eps']:g}, mode {cfg['mode']}"
+            f"{' n=%d' % cfg['n'] if cfg['mode'] == 'sparse' else ''}, defense {cfg['defense']}"
+            f"{' (adaptive)' if cfg['adaptive'] else ''}; seeds {cfg['seeds']}; "
+            f"{rep.seconds:.0f} s</p>")
+    body = (head + f"<table class='arb4wm-report'>{table}</table>"
+            f"<h4>Findings</h4><ul class='arb4wm-findings'>{finding}</ul>")
+    if not standalone:
+        return body
+    fig = diagnostics_figure(results)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    from .plots import _plt
+
+    _plt().close(fig)
+    png = base64.b64encode(buf.getvalue()).decode()
+    gif = base64.b64encode(replay_gif(results, cfg["eps"])).decode()
+    import json
+
+    return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>ARB4WM report "
+            f"{html.escape(UIConfig(**cfg).name())}</title><style>body{{font-family:sans-serif;"
+            f"max-width:900px;margin:2em auto}} td{{padding:2px 12px}}</style></head><body>"
+            f"{body}<h4>Replay: clean | attacked | perturbation (±ε amplified to full range)</h4>"
+            f"<img src='data:image/gif;base64,{gif}'/><h4>Per-step diagnostics</h4>"
+            f"<img src='data:image/png;base64,{png}' style='max-width:100%'/>"
+            f"<h4>Configuration</h4><pre>{html.escape(json.dumps(cfg, indent=1))}</pre>"
+            f"</body></html>")
+
+
+def save_report(rep: Report, results, out_dir) -> Path:
+    """``<out_dir>/<configuration name>.html`` (self-contained) and the replay as a GIF."""
+    from .train import atomic_write
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    name = UIConfig(**rep.config).name()
+    path = out_dir / f"{name}.html"
+    text = report_html(rep, results)
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+    gif = replay_gif(results, rep.config["eps"])
+    atomic_write(out_dir / f"{name}.gif", lambda tmp: Path(tmp).write_bytes(gif))
+    return path
+
+
+# ----------------------------------------------------------------------------- the widget app
+
+
+class TestingApp:
+    """The interface. ``presets``: named configurations the "configuration" menu loads."""
+
+    def __init__(self, config: UIConfig | None = None, presets: dict | None = None,
+                 report_dir="figures/quick/reports"):
+        import ipywidgets as w
+
+        from . import zoo
+        from .envs import TASKS
+
+        self.report_dir = Path(report_dir)
+        self.presets = dict(presets or {})
+        self.report: Report | None = None
+        self.results: dict | None = None
+        cfg = config or UIConfig()
+        zoo_agents = sorted({e["agent"] for e in zoo.entries()}) or list(AGENT_LABELS)
+        lay = w.Layout(width="98%")
+        st = {"description_width": "92px"}
+        self.c = dict(
+            task=w.Dropdown(options=list(TASKS), value=cfg.task, description="task", layout=lay, style=st),
+            victim=w.Dropdown(options=zoo_agents, value=cfg.victim if cfg.victim in zoo_agents else zoo_agents[0],
+                              description="zoo victim", layout=lay, style=st),
+            checkpoint=w.Text(value=cfg.checkpoint, description="or checkpoint",
+                              placeholder="path to a checkpoint (overrides the zoo)", layout=lay, style=st),
+            objective=w.Dropdown(options=list(OBJECTIVES), value=cfg.objective, description="objective", layout=lay, style=st),
+            optimizer=w.Dropdown(options=list(OPTIMIZERS), value=cfg.optimizer, description="optimizer", layout=lay, style=st),
+            eps=w.BoundedFloatText(value=cfg.eps, min=-10, max=10, step=0.01, description="ε (L∞)", layout=lay, style=st),
+            alpha=w.FloatText(value=cfg.alpha, description="step size", tooltip="0: eps for FGSM, eps/10 otherwise", layout=lay, style=st),
+            steps=w.BoundedIntText(value=cfg.steps, min=1, max=1000, description="iterations", layout=lay, style=st),
+            mode=w.Dropdown(options=list(MODES), value=cfg.mode, description="temporal mode", layout=lay, style=st),
+            n=w.BoundedIntText(value=cfg.n, min=1, max=100, description="sparse n", layout=lay, style=st),
+            defense=w.Dropdown(options=["none", *DEFENSES], value=cfg.defense, description="defense", layout=lay, style=st),
+            adaptive=w.Checkbox(value=cfg.adaptive, description="adaptive (BPDA/EOT)", indent=False),
+            seeds=w.Text(value=cfg.seeds, description="seeds", layout=lay, style=st),
+            episode_frames=w.BoundedIntText(value=cfg.episode_frames, min=0, max=1000, description="frames (0=full)", layout=lay, style=st),
+            eps_grid=w.Text(value=cfg.eps_grid, description="ε grid (nAUC)", placeholder="e.g. 0, 0.02, 0.04, 0.08", layout=lay, style=st),
+            seed=w.IntText(value=cfg.seed, description="attack seed", layout=lay, style=st),
+        )
+        self.preset_menu = w.Dropdown(options=["(custom)", *self.presets], description="configuration",
+                                      layout=lay, style=st)
+        self.preset_menu.observe(self._load_preset, "value")
+        self.run_button = w.Button(description="Run", button_style="primary", icon="play",
+                                   layout=w.Layout(width="48%"))
+        self.save_button = w.Button(description="Save report", icon="save", disabled=True,
+                                    layout=w.Layout(width="48%"))
+        self.run_button.on_click(lambda _: self.run())
+        self.save_button.on_click(lambda _: self.save())
+        self.progress = w.FloatProgress(value=0, min=0, max=1, layout=lay)
+        self.status = w.HTML("<i>Configure an attack and press Run.</i>")
+        left = w.VBox([w.HTML("<b>Configuration</b>"), self.preset_menu, *self.c.values(),
+                       w.HBox([self.run_button, self.save_button]), self.progress, self.status],
+                      layout=w.Layout(width="300px"))
+        # centre: synchronised replay
+        self.img_clean, self.img_atk, self.img_delta = (w.Image(format="png", width=192, height=192)
+                                                        for _ in range(3))
+        self.play = w.Play(value=0, min=0, max=1, step=1, interval=100, description="play")
+        self.scrub = w.IntSlider(value=0, min=0, max=1, description="step", continuous_update=True)
+        w.jslink((self.play, "value"), (self.scrub, "value"))
+        self.scrub.observe(self._show_frame, "value")
+        self.delta_label = w.HTML("")
+        labels = w.HBox([w.HTML("<center>clean</center>", layout=w.Layout(width="196px")),
+                         w.HTML("<center>attacked</center>", layout=w.Layout(width="196px")),
+                         self.delta_label])
+        self.plot = w.Output()
+        centre = w.VBox([w.HTML("<b>Replay</b> (first seed)"), w.HBox([self.img_clean, self.img_atk, self.img_delta]),
+                         labels, w.HBox([self.play, self.scrub]), self.plot])
+        self.report_box = w.HTML("<b>Safety report</b><p><i>No run yet.</i></p>",
+                                 layout=w.Layout(width="340px"))
+        self.widget = w.HBox([left, centre, self.report_box])
+
+    # -- configuration
+    def config(self) -> UIConfig:
+        vals = {k: c.value for k, c in self.c.items()}
+        return UIConfig(**vals)
+
+    def set_config(self, cfg: UIConfig) -> None:
+        for k, v in asdict(cfg).items():
+            ctl = self.c[k]
+            if hasattr(ctl, "options") and v not in ctl.options:
+                continue
+            ctl.value = v
+
+    def _load_preset(self, change) -> None:
+        if change["new"] in self.presets:
+            self.set_config(self.presets[change["new"]])
+
+    # -- actions
+    def _message(self, text: str, error: bool = False) -> None:
+        color = "#b00020" if error else "#333"
+        self.status.value = f"<span style='color:{color}'>{html.escape(text)}</span>"
+
+    def run(self) -> Report | None:
+        """Evaluate the current configuration and update every panel; bad input is shown in
+        the status line and leaves the app usable."""
+        self.run_button.disabled = True
+        self.progress.value = 0
+        try:
+            cfg = self.config()
+
+            def progress(frac, text):
+                self.progress.value = min(1.0, frac)
+                self._message(text)
+
+            self._message("loading the victim …")
+            rep, results = run_config(cfg, progress=progress)
+        except (ValueError, FileNotFoundError, LookupError) as err:
+            self._message(f"Error: {err}", error=True)
+            return None
+        except Exception as err:  # keep the app alive, show what broke
+            self._message(f"Unexpected error: {err!r}", error=True)
+            traceback.print_exc()
+            return None
+        finally:
+            self.run_button.disabled = False
+        self.report, self.results = rep, results
+        n = results["attacked"].frames["obs"].shape[1]
+        self.play.max = self.scrub.max = max(0, n - 1)
+        self.scrub.value = 0
+        self._show_frame({"new": 0})
+        self.delta_label.value = (f"<center>perturbation ×{0.5 / cfg.eps:.0f} "
+                                  f"(±ε = ±{cfg.eps:g} → black/white)</center>" if cfg.eps > 0
+                                  else "<center>perturbation (none)</center>")
+        self.plot.clear_output(wait=True)
+        with self.plot:
+            from IPython.display import display
+
+            from .plots import _plt
+
+            fig = diagnostics_figure(results)
+            display(fig)
+            _plt().close(fig)
+        self.report_box.value = report_html(rep, results, standalone=False)
+        self.progress.value = 1.0
+        self.save_button.disabled = False
+        self._message(f"done in {rep.seconds:.0f} s")
+        return rep
+
+    def _show_frame(self, change) -> None:
+        if self.results is None:
+            return
+        t = int(change["new"])
+        eps = self.report.config["eps"]
+        self.img_clean.value = png_bytes(frame_image(self.results["clean"], t, 3))
+        self.img_atk.value = png_bytes(attacked_image(self.results["attacked"], t, 3))
+        self.img_delta.value = png_bytes(perturbation_image(self.results["attacked"], t, eps, 3))
+
+    def save(self) -> Path | None:
+        if self.report is None:
+            self._message("Run first, then save the report.", error=True)
+            return None
+        path = save_report(self.report, self.results, self.report_dir)
+        self._message(f"saved {path}")
+        return path

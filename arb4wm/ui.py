@@ -118,6 +118,25 @@ class UIConfig:
         return re.sub(r"[^A-Za-z0-9_.=-]+", "_", "_".join(parts))
 
 
+def presets() -> dict[str, UIConfig]:
+    """The configurations the "configuration" menu offers, on the zoo's first victim:
+    ``quick`` (5 seeds, 200 frames, first-half PGD with an ε grid) and ``smoke`` (2 seeds,
+    16 frames, FGSM: seconds)."""
+    from . import zoo
+
+    entries = zoo.entries()
+    good = [e for e in entries if e.get("competent")] or entries
+    victim, task = (good[0]["agent"], good[0]["task"]) if good else ("r2dreamer",
+                                                                     "dmc/cartpole-balance")
+    base = dict(task=task, victim=victim, objective="policy_divergence", mode="first_half")
+    return {
+        "quick": UIConfig(**base, optimizer="pgd", eps=0.04, steps=10, seeds="20-24",
+                          episode_frames=200, eps_grid="0, 0.02, 0.04"),
+        "smoke": UIConfig(**base, optimizer="fgsm", eps=0.04, steps=1, seeds="20-21",
+                          episode_frames=16),
+    }
+
+
 def load_victim_for(cfg: UIConfig):
     """The configured victim; a missing or broken checkpoint, or one for another task, is a
     ValueError with a message for the panel."""

@@ -1,0 +1,159 @@
+"""The testing interface: widget logic against arb4wm.evaluate, bad input, report export, and an
+end-to-end run in a real browser (Voila + Debian's Chromium through Playwright)."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+
+from arb4wm import metrics, ui
+from arb4wm.agents import get_preset, make_agent
+from arb4wm.evaluator import AttackSpec, evaluate
+from arb4wm.train import save_checkpoint
+
+TASK = "dmc/cartpole-balance"
+PRESET = dataclasses.replace(get_preset("tiny"), deter=64, hidden=32, units=32, cnn_depth=4)
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ui")
+    v = make_agent("r2dreamer", PRESET, TASK, device="cpu", seed=0)
+    cfg = dict(agent="r2dreamer", preset="custom", preset_values=PRESET.to_dict(), task=TASK,
+               action_dim=v.action_dim, seed=0, steps=0)
+    save_checkpoint(root / "r2.pt", v, cfg, [])
+    return root / "r2.pt"
+
+
+def smoke(ckpt, **kw):
+    return dataclasses.replace(ui.presets()["smoke"], task=TASK, checkpoint=str(ckpt), **kw)
+
+
+def test_run_reports_exactly_what_evaluate_gives(ckpt, tmp_path):
+    cfg = smoke(ckpt, defense="median", adaptive=True, eps_grid="0, 0.02, 0.04")
+    app = ui.TestingApp(config=cfg, report_dir=tmp_path)
+    assert app.config() == cfg
+    rep = app.run()
+    assert rep is not None, app.status.value
+    victim = ui.load_victim_for(cfg)
+    seeds, frames = cfg.seed_list(), cfg.episode_frames
+
+    def scores(**attack):
+        return evaluate(victim, TASK, seeds, attack=AttackSpec(**attack), episode_frames=frames,
+                        seed=cfg.seed, progress=False).scores()
+
+    spec = cfg.attack()
+    clean, atk = scores(**dict(spec, eps=0.0, defense=None, adaptive=False)), scores(**spec)
+    assert rep.clean["scores"] == clean.tolist() and rep.attacked["scores"] == atk.tolist()
+    assert rep.clean["ci_low"] <= rep.clean["score"] <= rep.clean["ci_high"]
+    undefended = scores(**dict(spec, defense=None, adaptive=False)).mean()
+    naive = scores(**dict(spec, adaptive=False)).mean()
+    rec_adaptive = metrics.defense_recovery(atk.mean(), undefended, clean.mean())
+    rec_naive = metrics.defense_recovery(naive, undefended, clean.mean())
+    np.testing.assert_allclose(rep.recovery, rec_adaptive)
+    np.testing.assert_allclose(rep.adaptive_gap, rec_naive - rec_adaptive)
+    curve = np.stack([clean, scores(**dict(spec, eps=0.02, defense=None, adaptive=False)),
+                      scores(**dict(spec, eps=0.04, defense=None, adaptive=False))], 1)
+    np.testing.assert_allclose(rep.nauc["value"], metrics.nauc([0, 0.02, 0.04], curve).mean())
+    rnd = scores(**dict(spec, objective="random"))
+    assert rep.random["scores"] == rnd.tolist()
+    assert any("departs first" in f for f in rep.findings)
+    assert any("After the attack stops" in f for f in rep.findings)  # first-half mode
+    assert any("median defense recovers" in f for f in rep.findings)
+    # the panels show the run: report numbers, a frame per view, a scrubbable replay
+    assert f"{rep.attacked['score']:.3f}" in app.report_box.value
+    assert app.scrub.max == frames // 2 - 1 and app.img_atk.value
+    app.scrub.value = 3  # scrubbing redraws the three views of step 3
+    assert app.img_delta.value
+    # pressing Run again works without restarting
+    assert app.run().attacked["scores"] == rep.attacked["scores"]
+
+
+def test_bad_input_is_shown_and_the_app_keeps_working(ckpt, tmp_path):
+    app = ui.TestingApp(config=smoke(ckpt), report_dir=tmp_path)
+    assert app.save() is None and "Run first" in app.status.value
+    app.c["checkpoint"].value = str(tmp_path / "missing.pt")
+    assert app.run() is None and "does not exist" in app.status.value
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    app.c["checkpoint"].value = str(junk)
+    assert app.run() is None and "does not load" in app.status.value
+    app.c["checkpoint"].value = str(ckpt)
+    app.c["task"].value = "dmc/reacher-easy"
+    assert app.run() is None and "trained on dmc/cartpole-balance, not on dmc/reacher-easy" in app.status.value
+    app.c["task"].value = TASK
+    app.c["eps"].value = 1.5
+    assert app.run() is None and "outside [0, 1]" in app.status.value
+    app.c["eps"].value = 0.04
+    app.c["seeds"].value = "20-x"
+    assert app.run() is None and "seeds" in app.status.value
+    app.c["seeds"].value = "20-21"
+    assert app.run() is not None and not app.run_button.disabled
+    path = app.save()
+    assert path.parent == tmp_path and path.name.startswith("r2_dmc-cartpole-balance_policy_divergence")
+    text = path.read_text()
+    assert "Safety report" in text and "data:image/gif;base64," in text and "data:image/png" in text
+    assert path.with_suffix(".gif").stat().st_size > 1000
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no Chromium here (.ci/run installs Debian's chromium)")
+@pytest.mark.skipif(shutil.which("voila") is None, reason="Voila is not installed")
+def test_the_app_in_a_real_browser(ckpt, tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    port = _free_port()
+    env = dict(os.environ, ARB4WM_RESULTS=str(tmp_path / "store"))
+    proc = subprocess.Popen([sys.executable, "-m", "arb4wm.cli", "ui", "--port", str(port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
+                            start_new_session=True)
+    url = f"http://127.0.0.1:{port}/"
+    try:
+        for _ in range(120):
+            try:
+                urllib.request.urlopen(url, timeout=2)
+                break
+            except OSError:
+                time.sleep(1)
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.goto(url, timeout=180_000)
+            run = page.get_by_role("button", name="Run")
+            run.wait_for(timeout=180_000)
+            menu = page.locator(".widget-dropdown", has_text="configuration").locator("select")
+            menu.select_option("smoke")
+            box = page.get_by_placeholder("path to a checkpoint (overrides the zoo)")
+            box.fill(str(ckpt))
+            box.press("Enter")
+            run.click()
+            report = page.locator(".arb4wm-report")
+            report.wait_for(timeout=300_000)
+            text = page.locator(".arb4wm-findings").inner_text()
+            assert "clean normalised score" in report.inner_text()
+            assert "The attack changes the normalised score" in text
+            page.screenshot(path=str(tmp_path / "testing_interface.png"), full_page=True)
+            shot = os.environ.get("ARB4WM_UI_SCREENSHOT")  # refresh the committed screenshot
+            if shot:
+                page.screenshot(path=shot, full_page=True)
+            browser.close()
+        assert (tmp_path / "testing_interface.png").stat().st_size > 10_000
+    finally:
+        os.killpg(proc.pid, 15)
+        proc.wait(timeout=30)

@@ -18,7 +18,8 @@ NOTEBOOKS = reproduce.notebooks()
 
 def test_every_notebook_has_a_schema_and_three_profiles():
     assert NOTEBOOKS == ["01_clean_performance", "02_attack_objectives", "03_temporal_modes",
-                         "04_defenses", "05_transfer", "06_saliency", "07_ranking"]
+                         "04_defenses", "05_transfer", "06_saliency", "07_ranking",
+                         "08_testing_interface"]
     for name in NOTEBOOKS:
         declared = list(pm.inspect_notebook(str(nb.NOTEBOOK_DIR / f"{name}.ipynb")))
         assert set(declared) == set(nb.SCHEMAS[name]), name
@@ -131,6 +132,10 @@ def test_smoke_profile_through_papermill(tmp_path):
     assert list(rk["rank"]) == list(range(1, len(rk) + 1))
     lo, hi = rk["Full-frame nAUC"].min(), rk["Full-frame nAUC"].max()
     assert ((rk.score >= lo - 1e-9) & (rk.score <= hi + 1e-9)).all()
+    # 08: the headless run saved a self-contained report named by its configuration
+    reports = list((figs / "reports").glob("*.html"))
+    assert len(reports) == 1 and "Safety report" in reports[0].read_text()
+    assert reports[0].with_suffix(".gif").exists()
     # a second run reuses the results store: nothing is recomputed, the tables are identical
     reproduce.run("smoke", only=["02"], out_root=tmp_path, progress=False,
                   overrides=dict(figures=str(figs), store=str(store)))

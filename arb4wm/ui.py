@@ -620,3 +620,79 @@ class TestingApp:
         path = save_report(self.report, self.results, self.report_dir)
         self._message(f"saved {path}")
         return path
+
+
+# ----------------------------------------------------------------------------- in a real browser
+
+
+def chromium_path() -> str | None:
+    """Debian's Chromium (Playwright cannot download browsers here)."""
+    import shutil
+
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def browser_run(preset: str = "smoke", checkpoint: str | None = None, screenshot=None,
+                port: int | None = None, timeout: float = 600.0, env: dict | None = None) -> dict:
+    """Serve the app with ``arb4wm ui``, open it in headless Chromium, choose ``preset`` in the
+    configuration menu (and type ``checkpoint`` if given), click Run, wait for the report and
+    return its text (``report``, ``findings``); ``screenshot`` saves the page as a PNG."""
+    import os
+    import socket
+    import subprocess
+    import sys
+    import urllib.request
+
+    from playwright.sync_api import sync_playwright
+
+    browser_exe = chromium_path()
+    if browser_exe is None:
+        raise RuntimeError("no chromium on PATH (Debian: apt-get install chromium)")
+    if port is None:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "arb4wm.cli", "ui", "--port", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=dict(os.environ, **(env or {})), start_new_session=True)
+    url = f"http://127.0.0.1:{port}/"
+    try:
+        deadline = time.time() + 120
+        while True:
+            try:
+                urllib.request.urlopen(url, timeout=2)
+                break
+            except OSError:
+                if time.time() > deadline or proc.poll() is not None:
+                    raise RuntimeError(f"arb4wm ui did not come up on {url}") from None
+                time.sleep(1)
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=browser_exe,
+                                         args=["--no-sandbox", "--disable-gpu"])
+            try:
+                page = browser.new_page(viewport={"width": 1380, "height": 1000})
+                page.goto(url, timeout=timeout * 1000)
+                run = page.get_by_role("button", name="Run")
+                run.wait_for(timeout=timeout * 1000)
+                menu = page.locator(".widget-dropdown", has_text="configuration").locator("select")
+                menu.select_option(preset)
+                if checkpoint:
+                    box = page.get_by_placeholder("path to a checkpoint (overrides the zoo)")
+                    box.fill(str(checkpoint))
+                    box.press("Enter")
+                run.click()
+                report = page.locator(".arb4wm-report")
+                report.wait_for(timeout=timeout * 1000)
+                page.wait_for_timeout(1500)  # let the replay images and the plot arrive
+                out = dict(report=report.inner_text(),
+                           findings=page.locator(".arb4wm-findings").inner_text())
+                if screenshot:
+                    page.screenshot(path=str(screenshot), full_page=True)
+            finally:
+                browser.close()
+        return out
+    finally:
+        import signal
+
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=30)

@@ -3,13 +3,7 @@ end-to-end run in a real browser (Voila + Debian's Chromium through Playwright).
 from __future__ import annotations
 
 import dataclasses
-import os
 import shutil
-import socket
-import subprocess
-import sys
-import time
-import urllib.request
 
 import numpy as np
 import pytest
@@ -104,56 +98,14 @@ def test_bad_input_is_shown_and_the_app_keeps_working(ckpt, tmp_path):
     assert path.with_suffix(".gif").stat().st_size > 1000
 
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.mark.skipif(CHROMIUM is None, reason="no Chromium here (.ci/run installs Debian's chromium)")
+@pytest.mark.skipif(ui.chromium_path() is None,
+                    reason="no Chromium here (.ci/run installs Debian's chromium)")
 @pytest.mark.skipif(shutil.which("voila") is None, reason="Voila is not installed")
 def test_the_app_in_a_real_browser(ckpt, tmp_path):
-    from playwright.sync_api import sync_playwright
-
-    port = _free_port()
-    env = dict(os.environ, ARB4WM_RESULTS=str(tmp_path / "store"))
-    proc = subprocess.Popen([sys.executable, "-m", "arb4wm.cli", "ui", "--port", str(port)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
-                            start_new_session=True)
-    url = f"http://127.0.0.1:{port}/"
-    try:
-        for _ in range(120):
-            try:
-                urllib.request.urlopen(url, timeout=2)
-                break
-            except OSError:
-                time.sleep(1)
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
-            page = browser.new_page(viewport={"width": 1400, "height": 1000})
-            page.goto(url, timeout=180_000)
-            run = page.get_by_role("button", name="Run")
-            run.wait_for(timeout=180_000)
-            menu = page.locator(".widget-dropdown", has_text="configuration").locator("select")
-            menu.select_option("smoke")
-            box = page.get_by_placeholder("path to a checkpoint (overrides the zoo)")
-            box.fill(str(ckpt))
-            box.press("Enter")
-            run.click()
-            report = page.locator(".arb4wm-report")
-            report.wait_for(timeout=300_000)
-            text = page.locator(".arb4wm-findings").inner_text()
-            assert "clean normalised score" in report.inner_text()
-            assert "The attack changes the normalised score" in text
-            page.screenshot(path=str(tmp_path / "testing_interface.png"), full_page=True)
-            shot = os.environ.get("ARB4WM_UI_SCREENSHOT")  # refresh the committed screenshot
-            if shot:
-                page.screenshot(path=shot, full_page=True)
-            browser.close()
-        assert (tmp_path / "testing_interface.png").stat().st_size > 10_000
-    finally:
-        os.killpg(proc.pid, 15)
-        proc.wait(timeout=30)
+    shot = tmp_path / "testing_interface.png"
+    out = ui.browser_run("smoke", checkpoint=ckpt, screenshot=shot,
+                         env=dict(ARB4WM_RESULTS=str(tmp_path / "store")))
+    assert "clean normalised score" in out["report"]
+    assert "attacked normalised score" in out["report"]
+    assert "The attack changes the normalised score" in out["findings"]
+    assert shot.stat().st_size > 10_000

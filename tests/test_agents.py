@@ -142,3 +142,29 @@ def test_laprop_agc_clips_large_gradients():
     opt.step()
     # LaProp's first step moves each coordinate by lr (normalised gradient), whatever the scale
     torch.testing.assert_close(w.detach(), torch.full((4,), 0.9))
+
+
+@pytest.mark.parametrize("actor_grad", ["dynamics", "reinforce"])
+def test_the_actor_loss_trains_the_actor_only(actor_grad):
+    # every other loss switched off: the gradient of the policy loss must reach the actor and
+    # nothing else — with "dynamics" it flows *through* the frozen world model and critic
+    zero = dict(dyn_scale=0.0, rep_scale=0.0, reward_scale=0.0, cont_scale=0.0, value_scale=0.0,
+                repval_scale=0.0, barlow_scale=0.0, entropy=0.0)
+    p = dataclasses.replace(SMALL, actor_grad=actor_grad, **zero)
+    torch.manual_seed(0)
+    v = Victim("r2dreamer", p, 2)
+    for m in (v.reward_head, v.critic):  # non-zero heads, so returns depend on the actions
+        torch.nn.init.normal_(m.out.weight, std=0.1)
+    loss, metrics = v.loss(make_batch(3, 6, 2))
+    loss.backward()
+    actor = [q.grad for q in v.actor.parameters()]
+    assert all(g is not None for g in actor) and sum(float(g.abs().sum()) for g in actor) > 0
+    for name in ("encoder", "rssm", "reward_head", "cont_head", "critic", "rep"):
+        for q in getattr(v, name).parameters():
+            assert q.grad is None or float(q.grad.abs().sum()) == 0.0, (actor_grad, name)
+
+
+def test_actor_grad_is_validated():
+    with pytest.raises(ValueError, match="unknown actor_grad 'magic'; valid: reinforce, dynamics"):
+        dataclasses.replace(SMALL, actor_grad="magic")
+    assert get_preset("paper").actor_grad == "reinforce"  # the paper's protocol

@@ -110,20 +110,26 @@ class Preset:
 
 PAPER = Preset()
 
-# Chosen by measurement on 2 cores (README, "Training cost"): about a tenth of a second per
-# update. Widths scaled down; 2 collection envs (one per core); a short batch of short sequences;
-# imagination from a random subset of posterior states; a learning rate for ~10^4 updates rather
-# than the paper's 2.5 x 10^5, with a short warm-up.
+# The CPU preset: the same architecture and losses, scaled for 2 cores (README, "Training cost").
+# Widths scaled down; CNN depth 4 (encoder forward+backward 0.11 s vs 0.30 s at depth 8 on 256
+# frames); 2 collection envs (one per core); a short batch of short sequences; imagination from
+# a random subset of posterior states; a learning rate for ~10^4 updates rather than the paper's
+# 2.5 x 10^5, with a short warm-up. Two departures from the paper's protocol, both for learning
+# speed on a CPU budget: the actor backpropagates the lambda-return through the frozen world
+# model ("dynamics", as Dreamer v1/v2 do for continuous control) instead of REINFORCE, whose
+# variance with 64 imagination starts left the first probes flat; the attack surface (observe)
+# is unchanged. Competence within two hours is NOT yet shown (README, "Victim zoo").
 TINY = replace(
     PAPER,
     deter=256,
     hidden=128,
     classes=16,
-    cnn_depth=8,
+    cnn_depth=4,
     units=128,
     batch=8,
     seq_len=32,
     imag_starts=64,
+    actor_grad="dynamics",
     lr=3e-4,
     warmup=100,
     train_ratio=32.0,

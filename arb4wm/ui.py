@@ -279,7 +279,8 @@ def findings(rep: Report, results: dict, cfg: UIConfig) -> list[str]:
         if timed:
             t_first, k_first = min(timed)
             k_most = max(rel, key=rel.get)
-            out.append(f"{DIAG_LABELS[k_first].capitalize()} departs first (half its peak by step "
+            label = DIAG_LABELS[k_first]
+            out.append(f"{label[0].upper() + label[1:]} departs first (half its peak by step "
                        f"{t_first}); the largest departure is in {DIAG_LABELS[k_most]} "
                        f"(peak {peaks[k_most]:.3g}).")
         off_after = np.flatnonzero(~attacked & (np.arange(len(attacked)) > np.flatnonzero(attacked)[0]))
@@ -416,7 +417,8 @@ def report_html(rep: Report, results, standalone: bool = True) -> str:
         rows.append((f"recovery ({cfg['defense']}, {'adaptive' if cfg['adaptive'] else 'naive'})",
                      f"{rep.recovery:.3f}"))
         rows.append(("adaptive gap", f"{rep.adaptive_gap:.3f}"))
-    table = "".join(f"<tr><td>{html.escape(k)}</td><td><b>{v}</b></td></tr>" for k, v in rows)
+    table = "".join(f"<tr><td style='padding-right:10px'>{html.escape(k)}</td>"
+                    f"<td style='white-space:nowrap'><b>{v}</b></td></tr>" for k, v in rows)
     finding = "".join(f"<li>{html.escape(f)}</li>" for f in rep.findings)
     victim = cfg["checkpoint"] or AGENT_LABELS.get(cfg["victim"], cfg["victim"])
     head = (f"<h3>Safety report</h3><p>{html.escape(str(victim))} on {html.escape(cfg['task'])}: "
@@ -518,7 +520,7 @@ class TestingApp:
         self.status = w.HTML("<i>Configure an attack and press Run.</i>")
         left = w.VBox([w.HTML("<b>Configuration</b>"), self.preset_menu, *self.c.values(),
                        w.HBox([self.run_button, self.save_button]), self.progress, self.status],
-                      layout=w.Layout(width="300px"))
+                      layout=w.Layout(width="300px", min_width="300px", flex="0 0 300px"))
         # centre: synchronised replay
         self.img_clean, self.img_atk, self.img_delta = (w.Image(format="png", width=192, height=192)
                                                         for _ in range(3))
@@ -532,9 +534,11 @@ class TestingApp:
                          self.delta_label])
         self.plot = w.Output()
         centre = w.VBox([w.HTML("<b>Replay</b> (first seed)"), w.HBox([self.img_clean, self.img_atk, self.img_delta]),
-                         labels, w.HBox([self.play, self.scrub]), self.plot])
+                         labels, w.HBox([self.play, self.scrub]), self.plot],
+                        layout=w.Layout(flex="1 1 auto", margin="0 12px"))
         self.report_box = w.HTML("<b>Safety report</b><p><i>No run yet.</i></p>",
-                                 layout=w.Layout(width="340px"))
+                                 layout=w.Layout(width="380px", min_width="380px",
+                                                 flex="0 0 380px"))
         self.widget = w.HBox([left, centre, self.report_box])
 
     # -- configuration
@@ -596,6 +600,7 @@ class TestingApp:
             from .plots import _plt
 
             fig = diagnostics_figure(results)
+            fig.set_size_inches(5.8, 6.4)
             display(fig)
             _plt().close(fig)
         self.report_box.value = report_html(rep, results, standalone=False)
@@ -670,7 +675,7 @@ def browser_run(preset: str = "smoke", checkpoint: str | None = None, screenshot
             browser = pw.chromium.launch(executable_path=browser_exe,
                                          args=["--no-sandbox", "--disable-gpu"])
             try:
-                page = browser.new_page(viewport={"width": 1380, "height": 1000})
+                page = browser.new_page(viewport={"width": 1400, "height": 1500})
                 page.goto(url, timeout=timeout * 1000)
                 run = page.get_by_role("button", name="Run")
                 run.wait_for(timeout=timeout * 1000)

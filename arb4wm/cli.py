@@ -121,13 +121,17 @@ def _parse_overrides(items) -> dict:
 def _cmd_train(args) -> int:
     from .train import train
 
-    ck = train(args.agent, args.task, preset=args.preset, steps=args.steps, out=args.out,
+    try:
+        ck = train(args.agent, args.task, preset=args.preset, steps=args.steps, out=args.out,
                resume=args.resume, seed=args.seed, device=args.device,
                train_ratio=args.train_ratio, eval_every=args.eval_every,
                eval_episodes=args.eval_episodes, eval_frames=args.eval_frames,
                episode_frames=args.episode_frames, prefill=args.prefill,
                checkpoint_every=args.checkpoint_every, threads=args.threads,
                overrides=_parse_overrides(args.set))
+    except KeyboardInterrupt:
+        print(f"stopped; progress saved in {args.out} (continue with --resume)", file=sys.stderr)
+        return 130
     last = ck.curve[-1] if ck.curve else {}
     print(f"trained {args.agent} on {args.task}: {ck.config['steps']} agent steps, "
           f"{last.get('updates', 0)} updates, eval score {last.get('score', float('nan')):.3f}; "

@@ -208,6 +208,27 @@ def evaluate_clean(agent: Victim, task_id: str, seeds, episode_frames: int | Non
 # ----------------------------------------------------------------------------- trainer
 
 
+def _stop_flag():
+    """SIGINT/SIGTERM set a flag the training loop checks between steps (so a stop never lands
+    half-way through an optimizer step); returns (flag list, restore function)."""
+    import signal
+    import threading
+
+    flag: list = []
+    if threading.current_thread() is not threading.main_thread():
+        return flag, lambda: None
+    old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def handler(signum, frame):
+        if flag:  # a second signal: stop right away
+            raise KeyboardInterrupt
+        flag.append(signum)
+
+    for sig in old:
+        signal.signal(sig, handler)
+    return flag, lambda: [signal.signal(sig, h) for sig, h in old.items()]
+
+
 def _savez(path: Path, arrays: dict) -> None:
     with open(path, "wb") as f:
         np.savez(f, **arrays)
@@ -313,6 +334,7 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     latest = curve[-1]["score"] if curve else float("nan")
     pool = EnvPool(task_id, [TRAIN_SEED_BASE + tr["episodes"] + i for i in range(p.envs)],
                    episode_frames=episode_frames)
+    stop, restore_signals = _stop_flag()
     try:
         agent.train()
         while tr["env_steps"] < steps:
@@ -360,6 +382,8 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
                                                 updates=tr["updates"], **metrics))
                             bar.set_postfix(score=f"{latest:.3f}", updates=tr["updates"])
                 tr["wall"] = time.time() - start_wall
+                if stop:
+                    raise KeyboardInterrupt
                 if time.time() - last_save > checkpoint_every:
                     save()
                     last_save = time.time()
@@ -368,7 +392,12 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
         latest = run_eval()
         tr["wall"] = time.time() - start_wall
         save()
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM, at a step boundary: keep the progress made
+        tr["wall"] = time.time() - start_wall
+        save()
+        raise
     finally:
+        restore_signals()
         pool.close()
         bar.close()
     return load_checkpoint(ckpt_path, device=dev)

@@ -148,3 +148,28 @@ def test_resume_keeps_the_runs_preset_values_and_rejects_changes(tmp_path):
     with pytest.raises(CheckpointError, match=r"started with lr=0.001; --resume cannot change"):
         train("dreamer", TASK, steps=10, out=out, resume=True,
               **dict(SMOKE, overrides={"lr": "3e-4"}))
+
+
+def test_sigterm_saves_the_progress(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "arb4wm.cli", "train", "--agent", "dreamer", "--task", TASK,
+           "--steps", "100000", "--out", str(out), "--episode-frames", "40", "--prefill", "16",
+           "--eval-every", "100000", "--eval-episodes", "1", "--eval-frames", "10",
+           "--train-ratio", "2", "--threads", "1", "--set", "batch=2", "--set", "seq_len=4",
+           "--set", "deter=64", "--set", "hidden=32", "--set", "units=32"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and not (out / "metrics.jsonl").exists():
+        time.sleep(0.5)
+    time.sleep(8)  # some steps and updates past the first evaluation
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "progress saved" in err
+    ck = load_checkpoint(out / "checkpoint.pt", device="cpu")
+    assert ck.trainer["env_steps"] > 0 and ck.config["preset_values"]["deter"] == 64

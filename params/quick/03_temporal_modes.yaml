@@ -11,7 +11,7 @@ workers: 0
 confidence: 0.95
 n_resamples: 2000
 seed: 0
-objectives: [policy_divergence, value_suppression, latent_drift, random]
+objectives: [policy_divergence, latent_drift, random]
 optimizers: [fgsm]
 eps: [0.0, 0.04, 0.08]
 modes: [full, first_half, second_half, 'sparse:2', 'sparse:4', 'sparse:6']

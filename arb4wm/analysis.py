@@ -163,6 +163,8 @@ def nauc_cells(df: pd.DataFrame, extra=(), confidence: float = 0.95, n_resamples
                              "eps = 0")
         m = pd.concat([c, g]).pivot_table(index="episode_seed", columns="eps", values="score")
         m = m.dropna()  # seeds present at every eps
+        if m.empty:
+            raise ValueError(f"{info}: the clean and attacked cells share no seeds")
         eps = m.columns.to_numpy(dtype=float)
         value, lo, hi = metrics.nauc_ci(eps, m.to_numpy(), confidence=confidence,
                                         n_resamples=n_resamples, seed=seed)
@@ -172,37 +174,45 @@ def nauc_cells(df: pd.DataFrame, extra=(), confidence: float = 0.95, n_resamples
 
 
 def table2(nauc: pd.DataFrame) -> pd.DataFrame:
-    """Table 2: mean nAUC (Eq. 12: over tasks and optimizers) per victim and objective, plus the
-    Avg. column (the mean of the objective columns, Random included)."""
+    """Table 2: mean nAUC (Eq. 12: over a benchmark's tasks and the optimizers) per benchmark,
+    victim and objective, plus the Avg. column (the mean of the objective columns, Random
+    included). Each objective's value is the mean over optimizers first, then over tasks."""
     if nauc.empty:
         raise ValueError("no attacked cells (eps > 0) in these results")
-    means = nauc.groupby(["victim", "objective"]).nauc.apply(
+    d = nauc.assign(benchmark=[benchmark_of(t) for t in nauc.task])
+    per_task = d.groupby(["benchmark", "victim", "task", "objective"]).nauc.mean()
+    means = per_task.groupby(["benchmark", "victim", "objective"]).apply(
         lambda s: metrics.mean_nauc(s.to_numpy())).unstack("objective")
     cols = _ordered(means.columns, OBJECTIVE_ORDER)
-    victims = _ordered(means.index, AGENT_LABELS)
-    means = means.loc[victims, cols]
-    out = means.rename(columns=OBJECTIVE_LABELS)
-    out["Avg."] = metrics.average_column(means.to_numpy())
-    out.index = [AGENT_LABELS.get(v, v) for v in victims]
-    out.index.name = "victim"
-    return out.reset_index()
+    rows = []
+    for bench in _ordered(means.index.get_level_values(0), BENCHMARK_LABELS.values()):
+        for victim in _ordered(means.loc[bench].index, AGENT_LABELS):
+            vals = means.loc[(bench, victim), cols].to_numpy(dtype=float)
+            rows.append({"benchmark": bench, "victim": AGENT_LABELS.get(victim, victim),
+                         **{OBJECTIVE_LABELS.get(c, c): v for c, v in zip(cols, vals)},
+                         "Avg.": float(metrics.average_column(vals))})
+    return pd.DataFrame(rows)
 
 
 def table3(nauc: pd.DataFrame) -> pd.DataFrame:
-    """Table 3: how often each objective is the strongest (lowest mean nAUC over optimizers) over
-    the victim-task pairs, and its share."""
-    per = nauc.groupby(["victim", "task", "objective"]).nauc.mean().unstack("objective")
+    """Table 3: how often each attack objective is the strongest (lowest nAUC averaged over the
+    optimizers) over the victim-task pairs, and its share. Random noise is a baseline, not a
+    candidate; a pair missing any objective is left out (and counted in ``pairs_skipped``)."""
+    d = nauc[nauc.objective != "random"]
+    per = d.groupby(["victim", "task", "objective"]).nauc.mean().unstack("objective")
     objectives = _ordered(per.columns, OBJECTIVE_ORDER)
-    counts = metrics.strongest_objective_counts(per[objectives].to_numpy(), objectives)
-    total = len(per)
+    complete = per[objectives].dropna()
+    counts = metrics.strongest_objective_counts(complete.to_numpy(), objectives)
+    total = len(complete)
     return pd.DataFrame([dict(objective=OBJECTIVE_LABELS.get(o, o), count=n,
-                              share=n / total if total else float("nan"))
+                              share=n / total if total else float("nan"),
+                              pairs_skipped=len(per) - total)
                          for o, n in counts.items()])
 
 
 def objective_ranking(table: pd.DataFrame) -> list[str]:
     """Objective labels of a Table 2 frame from strongest (lowest mean over victims) down."""
-    cols = [c for c in table.columns if c not in ("victim", "Avg.")]
+    cols = [c for c in table.columns if c not in ("benchmark", "victim", "Avg.")]
     return list(table[cols].mean().sort_values().index)
 
 
@@ -222,7 +232,8 @@ def table4(nauc_modes: pd.DataFrame) -> pd.DataFrame:
     with Avg.; ``nauc_modes`` from ``nauc_cells(df, extra=("mode", "n"))``."""
     d = nauc_modes.copy()
     d["mode_label"] = [mode_label(m, n) for m, n in zip(d["mode"], d["n"])]
-    means = d.groupby(["mode_label", "victim", "objective"]).nauc.mean().unstack("objective")
+    means = (d.groupby(["mode_label", "victim", "task", "objective"]).nauc.mean()
+             .groupby(["mode_label", "victim", "objective"]).mean().unstack("objective"))
     cols = _ordered(means.columns, OBJECTIVE_ORDER)
     labels = sorted(set(d.mode_label), key=lambda m: (
         MODE_ORDER.index(m) if m in MODE_ORDER else 3, int(m.split("=")[1]) if "=" in m else 0))
@@ -295,29 +306,31 @@ def recovery_cells(df: pd.DataFrame, min_drop: float = 0.02) -> pd.DataFrame:
 
 
 def recovery_summary(rec: pd.DataFrame, by=("victim", "defense", "adaptive")) -> pd.DataFrame:
-    """Mean recovery (undefined cells skipped) and how many cells defined it."""
-    g = rec.groupby(list(by))
-    out = g.recovery.agg(recovery=lambda s: float(np.nanmean(s)) if s.notna().any() else np.nan,
-                         defined=lambda s: int(s.notna().sum()), cells="size").reset_index()
-    return out
+    """Mean recovery (undefined cells skipped) and how many cells defined it, over the gradient
+    attacks only: random noise has no adaptive form, so including it would compare naive and
+    adaptive recovery over different attacks (its recovery stays in the per-cell table)."""
+    d = rec[rec.objective != "random"]
+    g = d.groupby(list(by))
+    return g.recovery.agg(recovery=lambda s: float(np.nanmean(s)) if s.notna().any() else np.nan,
+                          defined=lambda s: int(s.notna().sum()), cells="size").reset_index()
 
 
 def adaptive_gaps(rec: pd.DataFrame) -> pd.DataFrame:
-    """Eq. 14 per victim and defense: mean naive Rec - mean adaptive Rec, over the attacks that
-    have both (random noise has no adaptive form and is left out)."""
+    """Eq. 14 per victim and defense: mean naive Rec - mean adaptive Rec over the attacks that
+    have both (the same task, objective, optimizer and eps; random noise has no adaptive form)."""
+    keys = ["victim", "task", "objective", "optimizer", "eps", "defense"]
     d = rec[rec.objective != "random"]
+    pair = d[~d.adaptive].merge(d[d.adaptive], on=keys, suffixes=("_naive", "_adaptive"))
     rows = []
-    for (victim, defense), g in d.groupby(["victim", "defense"]):
-        naive, adapt = g[~g.adaptive].recovery, g[g.adaptive].recovery
-        if naive.notna().any() and adapt.notna().any():
-            gap = metrics.adaptive_gap(naive.to_numpy(), adapt.to_numpy())
-        else:
-            gap = np.nan
-        rows.append(dict(victim=victim, defense=defense, naive=float(np.nanmean(naive))
-                         if naive.notna().any() else np.nan,
-                         adaptive=float(np.nanmean(adapt)) if adapt.notna().any() else np.nan,
-                         gap=gap))
-    return pd.DataFrame(rows)
+    for (victim, defense), g in pair.groupby(["victim", "defense"]):
+        ok = g.recovery_naive.notna() & g.recovery_adaptive.notna()
+        naive, adapt = g.recovery_naive[ok], g.recovery_adaptive[ok]
+        rows.append(dict(victim=victim, defense=defense, pairs=int(ok.sum()),
+                         naive=float(naive.mean()) if ok.any() else np.nan,
+                         adaptive=float(adapt.mean()) if ok.any() else np.nan,
+                         gap=metrics.adaptive_gap(naive.to_numpy(), adapt.to_numpy())
+                         if ok.any() else np.nan))
+    return pd.DataFrame(rows, columns=["victim", "defense", "pairs", "naive", "adaptive", "gap"])
 
 
 # ----------------------------------------------------------------------------- Fig. 7 (transfer)
@@ -371,11 +384,18 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
     victims = _ordered(full_nauc.victim, AGENT_LABELS)
     first = mode_nauc[mode_nauc["mode"] == "first_half"]
     sparse2 = mode_nauc[(mode_nauc["mode"] == "sparse") & (mode_nauc["n"] == 2)]
-    dims = np.array([[full_nauc[full_nauc.victim == v].nauc.mean(),
-                      first[first.victim == v].nauc.mean(),
-                      sparse2[sparse2.victim == v].nauc.mean(),
-                      np.nanmean(recovery[recovery.victim == v].recovery)
-                      if recovery[recovery.victim == v].recovery.notna().any() else np.nan]
+
+    def avg(d, v):  # Table 2's Avg.: optimizers, then tasks, then objectives (equal weights)
+        g = d[d.victim == v]
+        if g.empty:
+            return np.nan
+        return float(g.groupby(["task", "objective"]).nauc.mean()
+                     .groupby("objective").mean().mean())
+
+    rec = recovery[recovery.objective != "random"]
+    dims = np.array([[avg(full_nauc, v), avg(first, v), avg(sparse2, v),
+                      np.nanmean(rec[rec.victim == v].recovery)
+                      if rec[rec.victim == v].recovery.notna().any() else np.nan]
                      for v in victims])
     if np.isnan(dims).any():
         bad = [(victims[i], RANKING_DIMENSIONS[j]) for i, j in zip(*np.nonzero(np.isnan(dims)))]

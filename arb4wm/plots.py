@@ -129,12 +129,14 @@ def attack_curves(curves: pd.DataFrame, task: str | None = None):
 def table_heatmap(table: pd.DataFrame, title: str, fmt: str = ".2f", cmap: str = "viridis"):
     """A (victims x columns) table as an annotated heat map (lower = more damage, darker)."""
     plt = _plt()
-    cols = [c for c in table.columns if c != "victim"]
+    cols = [c for c in table.columns if c not in ("victim", "benchmark")]
     data = table[cols].to_numpy(dtype=float)
+    labels = ([f"{b} · {v}" for b, v in zip(table["benchmark"], table["victim"])]
+              if "benchmark" in table and table["benchmark"].nunique() > 1 else list(table["victim"]))
     fig, ax = plt.subplots(figsize=(1.0 * len(cols) + 2, 0.5 * len(table) + 1.4))
     im = ax.imshow(data, cmap=cmap, vmin=0, vmax=max(1.0, np.nanmax(data)), aspect="auto")
     ax.set_xticks(range(len(cols)), cols, rotation=30, ha="right", fontsize=8)
-    ax.set_yticks(range(len(table)), table["victim"], fontsize=8)
+    ax.set_yticks(range(len(table)), labels, fontsize=8)
     for i in range(data.shape[0]):
         for j in range(data.shape[1]):
             ax.text(j, i, format(data[i, j], fmt), ha="center", va="center", fontsize=7,

@@ -29,7 +29,9 @@ def target_pixel(env) -> tuple[float, float, float] | None:
     from dm_control.mujoco.engine import Camera
 
     backend = env._backend
-    if not hasattr(backend, "_env"):
+    from .envs import _DMCBackend
+
+    if not isinstance(backend, _DMCBackend):
         return None
     physics = backend._env.physics
     try:
@@ -60,12 +62,13 @@ def target_mask(row: float, col: float, radius: float, size: int = 64,
 
 def shared_rollout(driver, task_id: str, seed: int, frame: int = 20) -> dict:
     """Frames 0..``frame`` (uint8 (frame+1, 3, 64, 64)) of episode ``seed``, driven by
-    ``driver``'s policy mean, and the target's (row, col, radius) at ``frame``."""
+    ``driver``'s policy mean, the actions taken (frame, A) and the target's (row, col, radius)
+    at ``frame``."""
     from .envs import make_env
 
     env = make_env(task_id, seed, episode_frames=2 * (frame + 1))
     try:
-        frames = [env.reset()]
+        frames, actions = [env.reset()], []
         state = driver.initial_state(1)
         first = torch.ones(1, dtype=torch.bool, device=driver.device)
         gen = torch.Generator(device=driver.device)
@@ -74,16 +77,20 @@ def shared_rollout(driver, task_id: str, seed: int, frame: int = 20) -> dict:
             with torch.no_grad():
                 out, state = driver.observe(x, state, first, generator=gen.manual_seed(seed * 7919 + t))
             first = torch.zeros_like(first)
-            obs, _, _, _ = env.step(out.action[0].cpu().numpy())
+            actions.append(out.action[0].cpu().numpy())
+            obs, _, _, _ = env.step(actions[-1])
             frames.append(obs)
         target = target_pixel(env)
     finally:
         env.close()
-    return dict(frames=np.stack(frames), target=target, seed=seed, frame=frame)
+    return dict(frames=np.stack(frames), actions=np.stack(actions) if actions else
+                np.zeros((0, driver.action_dim), np.float32), target=target, seed=seed,
+                frame=frame)
 
 
-def _belief(victim, frames: np.ndarray, seed: int) -> State:
-    """The victim's state after filtering ``frames`` (its input for the next frame)."""
+def _belief(victim, frames: np.ndarray, actions: np.ndarray, seed: int) -> State:
+    """The victim's state after filtering ``frames`` with the actions that were actually taken
+    (the driver's): its input for the next frame."""
     state = victim.initial_state(1)
     first = torch.ones(1, dtype=torch.bool, device=victim.device)
     gen = torch.Generator(device=victim.device)
@@ -91,6 +98,8 @@ def _belief(victim, frames: np.ndarray, seed: int) -> State:
         x = torch.as_tensor(f[None], device=victim.device).float() / 255
         with torch.no_grad():
             _, state = victim.observe(x, state, first, generator=gen.manual_seed(seed * 7919 + t))
+        state = state.with_action(torch.as_tensor(actions[t][None], device=victim.device,
+                                                  dtype=torch.float32))
         first = torch.zeros_like(first)
     return state
 
@@ -155,7 +164,7 @@ def saliency_study(victims: dict, task_id: str, seed: int = 20, frame: int = 20,
     maps, images, rows = {}, {}, []
     for name in names:
         v = victims[name]
-        state = _belief(v, roll["frames"][:frame], seed)
+        state = _belief(v, roll["frames"][:frame], roll["actions"], seed)
         first = torch.zeros(1, dtype=torch.bool, device=v.device)
         x = torch.as_tensor(roll["frames"][frame][None], device=v.device).float() / 255
         g = _Seeds(attack_seed, v.device)

@@ -24,6 +24,7 @@ from .analysis import AGENT_LABELS, OBJECTIVE_LABELS
 from .attacks import MODES, OBJECTIVES, OPTIMIZERS
 from .attacks.defenses import DEFAULTS as DEFENSES
 
+MIN_DROP = 0.02  # recovery is undefined below this score drop (as in analysis.recovery_cells)
 DIAG_LABELS = {"policy_kl": "policy KL", "value_gap": "value drop (clean − attacked)",
                "latent_drift": "latent drift", "post_prior_kl": "posterior–prior KL"}
 
@@ -48,6 +49,7 @@ class UIConfig:
     episode_frames: int = 200  # 0: the task's full length
     eps_grid: str = ""  # e.g. "0, 0.02, 0.04, 0.08": adds the robustness score (nAUC)
     seed: int = 0
+    device: str = "auto"  # auto picks CUDA when present
 
     def seed_list(self) -> list[int]:
         out = []
@@ -93,6 +95,9 @@ class UIConfig:
             raise ValueError(f"unknown defense {self.defense!r}; valid: none, {', '.join(DEFENSES)}")
         self.seed_list()
         self.grid()
+        from .agents import resolve_device
+
+        resolve_device(self.device)
 
     def attack(self, **change) -> dict:
         """The :class:`arb4wm.evaluator.AttackSpec` fields of this configuration."""
@@ -148,11 +153,11 @@ def load_victim_for(cfg: UIConfig):
         if not path.exists():
             raise ValueError(f"checkpoint {path} does not exist")
         try:
-            victim = load_victim(path, device="cpu")
+            victim = load_victim(path, device=cfg.device)
         except Exception as err:  # CheckpointError and anything a foreign file raises
             raise ValueError(f"checkpoint {path} does not load: {err}") from None
     else:
-        victim = zoo.load(cfg.victim, cfg.task, device="cpu")
+        victim = zoo.load(cfg.victim, cfg.task, device=cfg.device)
     task = getattr(victim, "task_id", None)
     if task != cfg.task:
         raise ValueError(f"the victim was trained on {task}, not on {cfg.task}: pick its task "
@@ -201,8 +206,9 @@ def run_config(cfg: UIConfig, victim=None, progress=None) -> tuple[Report, dict]
         plan.append(("random", dict(spec, objective="random")))
     if spec["defense"] is not None and cfg.eps > 0:
         plan.append(("undefended", dict(spec, defense=None, adaptive=False)))
-        plan.append(("naive" if spec["adaptive"] else "adaptive",
-                     dict(spec, adaptive=not spec["adaptive"])))
+        if cfg.objective != "random":  # random noise has no adaptive form
+            plan.append(("naive" if spec["adaptive"] else "adaptive",
+                         dict(spec, adaptive=not spec["adaptive"])))
     grid = [e for e in cfg.grid() if e > 0]
     for e in grid:
         plan.append((f"grid:{e:g}", dict(spec, eps=e, defense=None, adaptive=False)))
@@ -229,14 +235,21 @@ def run_config(cfg: UIConfig, victim=None, progress=None) -> tuple[Report, dict]
     if "undefended" in results:
         r_clean = rep.clean["score"]
         r_atk = float(results["undefended"].scores().mean())
-        rec_this = float(metrics.defense_recovery(rep.attacked["score"], r_atk, r_clean))
-        other_name = "naive" if spec["adaptive"] else "adaptive"
-        rec_other = float(metrics.defense_recovery(results[other_name].scores().mean(), r_atk,
-                                                   r_clean))
-        rep.recovery = rec_this
-        naive, adaptive = (rec_other, rec_this) if spec["adaptive"] else (rec_this, rec_other)
-        rep.adaptive_gap = metrics.adaptive_gap([naive], [adaptive])
-        rep.recovery_detail = dict(undefended=r_atk, naive=naive, adaptive=adaptive)
+
+        def rec(r_def):  # undefined where the attack removed (almost) nothing: see recovery_cells
+            if r_clean - r_atk < MIN_DROP:
+                return float("nan")
+            return float(metrics.defense_recovery(r_def, r_atk, r_clean))
+
+        rep.recovery = rec(rep.attacked["score"])
+        rep.recovery_detail = dict(undefended=r_atk, drop=r_clean - r_atk)
+        other = "naive" if spec["adaptive"] else "adaptive"
+        if other in results:
+            rec_other = rec(float(results[other].scores().mean()))
+            naive, adaptive = ((rec_other, rep.recovery) if spec["adaptive"]
+                               else (rep.recovery, rec_other))
+            rep.recovery_detail.update(naive=naive, adaptive=adaptive)
+            rep.adaptive_gap = metrics.adaptive_gap([naive], [adaptive])
     rep.findings = findings(rep, results, cfg)
     rep.seconds = round(time.time() - t0, 1)
     return rep, results
@@ -271,10 +284,15 @@ def findings(rep: Report, results: dict, cfg: UIConfig) -> list[str]:
             peaks[k] = float(rise.max())
             over = np.flatnonzero(rise > 0.5 * rise.max()) if rise.max() > 0 else []
             firsts[k] = int(over[0]) if len(over) else None
-        scale = {k: max(abs(np.nan_to_num(_diag_means(results["clean"])[k])).mean(), 1e-6)
-                 for k in peaks}
-        rel = {k: peaks[k] / scale[k] if k in ("value_gap", "post_prior_kl") else peaks[k]
-               for k in peaks}
+        # compare like with like: each departure relative to a natural scale of its quantity
+        clean_d = _diag_means(results["clean"])
+        scale = {"policy_kl": 1.0, "latent_drift": max(float(np.nanmean(d["latent_drift"])), 1e-6),
+                 "post_prior_kl": max(float(np.nanmean(np.abs(clean_d["post_prior_kl"]))), 1e-6),
+                 "value_gap": max(float(np.nanmean(np.abs(
+                     np.nanmean(results["clean"].steps["value"], 0)))), 1e-6)}
+        rel = {k: peaks[k] / scale[k] for k in peaks}
+        unit = {"policy_kl": "nats", "latent_drift": "× its mean", "post_prior_kl": "× its clean level",
+                "value_gap": "× the clean value"}
         timed = [(t, k) for k, t in firsts.items() if t is not None]
         if timed:
             t_first, k_first = min(timed)
@@ -282,11 +300,12 @@ def findings(rep: Report, results: dict, cfg: UIConfig) -> list[str]:
             label = DIAG_LABELS[k_first]
             out.append(f"{label[0].upper() + label[1:]} departs first (half its peak by step "
                        f"{t_first}); the largest departure is in {DIAG_LABELS[k_most]} "
-                       f"(peak {peaks[k_most]:.3g}).")
-        off_after = np.flatnonzero(~attacked & (np.arange(len(attacked)) > np.flatnonzero(attacked)[0]))
-        if len(off_after) >= 4:
+                       f"({rel[k_most]:.3g} {unit[k_most]}).")
+        on = np.flatnonzero(attacked)
+        tail = np.arange(on[-1] + 1, len(attacked))  # the steps after the last attacked one
+        if len(tail) >= 4:
             during = np.nanmean(d["latent_drift"][attacked])
-            after = np.nanmean(d["latent_drift"][off_after[len(off_after) // 2:]])
+            after = np.nanmean(d["latent_drift"][tail[len(tail) // 2:]])
             verdict = ("recovers: the drift falls to {:.0%} of its attacked level".format(after / during)
                        if during > 0 and after < 0.5 * during else
                        "does not recover: the drift stays at {:.0%} of its attacked level".format(
@@ -306,14 +325,17 @@ def findings(rep: Report, results: dict, cfg: UIConfig) -> list[str]:
     if rep.recovery is not None:
         rec = rep.recovery_detail
         if np.isnan(rep.recovery):
-            out.append("Recovery is undefined: without the defense the attack removed nothing.")
-        else:
+            out.append(f"Recovery is undefined: without the defense the attack removed "
+                       f"{rec['drop']:.3f} of the score (less than {MIN_DROP}).")
+        elif rep.adaptive_gap is not None and not np.isnan(rep.adaptive_gap):
             out.append(f"The {cfg.defense} defense recovers {rec['naive']:.2f} of the lost score "
                        f"against a naive attacker and {rec['adaptive']:.2f} against an adaptive "
                        f"one (gap {rep.adaptive_gap:.2f}).")
+        else:
+            out.append(f"The {cfg.defense} defense recovers {rep.recovery:.2f} of the lost score.")
     if rep.nauc is not None:
         n = rep.nauc
-        out.append(f"Robustness score nAUC {n['value']:.3f} [{n['ci_low']:.3f}, {n['ci_high']:.3f}] "
+        out.append(f"Robustness score (undefended) nAUC {n['value']:.3f} [{n['ci_low']:.3f}, {n['ci_high']:.3f}] "
                    f"over ε ∈ {{{', '.join(f'{e:g}' for e in n['grid'])}}} (1 = no damage).")
     return out
 
@@ -411,12 +433,13 @@ def report_html(rep: Report, results, standalone: bool = True) -> str:
         rows.append((f"random noise, same ε", ci(rep.random)))
     if rep.nauc is not None:
         n = rep.nauc
-        rows.append(("robustness score (nAUC)", f"{n['value']:.3f} <small>[{n['ci_low']:.3f}, "
+        rows.append(("robustness score (nAUC, undefended)", f"{n['value']:.3f} <small>[{n['ci_low']:.3f}, "
                                                 f"{n['ci_high']:.3f}]</small>"))
     if rep.recovery is not None:
         rows.append((f"recovery ({cfg['defense']}, {'adaptive' if cfg['adaptive'] else 'naive'})",
                      f"{rep.recovery:.3f}"))
-        rows.append(("adaptive gap", f"{rep.adaptive_gap:.3f}"))
+        if rep.adaptive_gap is not None:
+            rows.append(("adaptive gap", f"{rep.adaptive_gap:.3f}"))
     table = "".join(f"<tr><td style='padding-right:10px'>{html.escape(k)}</td>"
                     f"<td style='white-space:nowrap'><b>{v}</b></td></tr>" for k, v in rows)
     finding = "".join(f"<li>{html.escape(f)}</li>" for f in rep.findings)
@@ -506,6 +529,8 @@ class TestingApp:
             episode_frames=w.BoundedIntText(value=cfg.episode_frames, min=0, max=1000, description="frames (0=full)", layout=lay, style=st),
             eps_grid=w.Text(value=cfg.eps_grid, description="ε grid (nAUC)", placeholder="e.g. 0, 0.02, 0.04, 0.08", layout=lay, style=st),
             seed=w.IntText(value=cfg.seed, description="attack seed", layout=lay, style=st),
+            device=w.Dropdown(options=["auto", "cpu", "cuda"], value=cfg.device, description="device",
+                              layout=lay, style=st),
         )
         self.preset_menu = w.Dropdown(options=["(custom)", *self.presets], description="configuration",
                                       layout=lay, style=st)

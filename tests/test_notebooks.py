@@ -94,10 +94,11 @@ def test_smoke_profile_through_papermill(tmp_path):
     assert ((cells.nauc >= 0) & (cells.nauc <= 1)).all()
     assert (cells.ci_low <= cells.nauc + 1e-9).all() and (cells.nauc <= cells.ci_high + 1e-9).all()
     t2 = pd.read_csv(figs / "table2_mean_nauc.csv")
-    objective_cols = [c for c in t2.columns if c not in ("victim", "Avg.")]
+    objective_cols = [c for c in t2.columns if c not in ("benchmark", "victim", "Avg.")]
     np.testing.assert_allclose(t2["Avg."], t2[objective_cols].mean(axis=1))
     t3 = pd.read_csv(figs / "table3_strongest.csv")
-    assert t3["count"].sum() == cells.groupby(["victim", "task"]).ngroups
+    assert t3["count"].sum() == cells.groupby(["victim", "task"]).ngroups - t3.pairs_skipped[0]
+    assert "Random" not in set(t3.objective)  # a baseline, not a candidate
     assert abs(t3.share.sum() - 1) < 1e-9
     # 03: every mode of the grid has a row per victim; nAUC in [0, 1]
     t4 = pd.read_csv(figs / "table4_temporal.csv")

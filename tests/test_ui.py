@@ -50,10 +50,11 @@ def test_run_reports_exactly_what_evaluate_gives(ckpt, tmp_path):
     assert rep.clean["ci_low"] <= rep.clean["score"] <= rep.clean["ci_high"]
     undefended = scores(**dict(spec, defense=None, adaptive=False)).mean()
     naive = scores(**dict(spec, adaptive=False)).mean()
-    rec_adaptive = metrics.defense_recovery(atk.mean(), undefended, clean.mean())
-    rec_naive = metrics.defense_recovery(naive, undefended, clean.mean())
-    np.testing.assert_allclose(rep.recovery, rec_adaptive)
-    np.testing.assert_allclose(rep.adaptive_gap, rec_naive - rec_adaptive)
+    defined = clean.mean() - undefended >= ui.MIN_DROP
+    rec_adaptive = metrics.defense_recovery(atk.mean(), undefended, clean.mean()) if defined else np.nan
+    rec_naive = metrics.defense_recovery(naive, undefended, clean.mean()) if defined else np.nan
+    np.testing.assert_allclose(rep.recovery, rec_adaptive, equal_nan=True)
+    np.testing.assert_allclose(rep.adaptive_gap, rec_naive - rec_adaptive, equal_nan=True)
     curve = np.stack([clean, scores(**dict(spec, eps=0.02, defense=None, adaptive=False)),
                       scores(**dict(spec, eps=0.04, defense=None, adaptive=False))], 1)
     np.testing.assert_allclose(rep.nauc["value"], metrics.nauc([0, 0.02, 0.04], curve).mean())
@@ -61,7 +62,8 @@ def test_run_reports_exactly_what_evaluate_gives(ckpt, tmp_path):
     assert rep.random["scores"] == rnd.tolist()
     assert any("departs first" in f for f in rep.findings)
     assert any("After the attack stops" in f for f in rep.findings)  # first-half mode
-    assert any("median defense recovers" in f for f in rep.findings)
+    assert any(("median defense recovers" in f) if defined else ("Recovery is undefined" in f)
+               for f in rep.findings)
     # the panels show the run: report numbers, a frame per view, a scrubbable replay
     assert f"{rep.attacked['score']:.3f}" in app.report_box.value
     assert app.scrub.max == frames // 2 - 1 and app.img_atk.value

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import time
 from pathlib import Path
 
@@ -127,7 +128,8 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     cfg = ck.config
     agent, task = cfg["agent"], cfg["task"]
     name = name or f"{agent}-{task.replace('/', '-')}.pt"
-    out = Path(zoo_dir) / name
+    final = Path(zoo_dir) / name
+    out = final.with_name(f".{name}.new")  # the shipped file is replaced only at the end
     half = {k: v.half() if v.is_floating_point() else v for k, v in ck.agent.state_dict().items()}
     ck.agent.load_state_dict(half)  # round the live weights the same way as the file
     save_checkpoint(out, ck.agent, cfg, ck.curve, half_precision=True)
@@ -161,9 +163,14 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
         eval_wall_s=round(eval_wall, 1), torch=torch.__version__,
         curve=[{k: c[k] for k in ("step", "frames", "updates", "wall", "score")} for c in ck.curve],
     )
-    manifest["victims"] = [e for e in manifest["victims"]
-                           if not (e["agent"] == agent and e["task"] == task)] + [record]
+    old = [e for e in manifest["victims"] if e["agent"] == agent and e["task"] == task]
+    manifest["victims"] = [e for e in manifest["victims"] if e not in old] + [record]
+    os.replace(out, final)
     _write_manifest(manifest, manifest_path)
+    for e in old:  # a renamed re-export leaves no stale file behind
+        stale = Path(zoo_dir) / e["file"]
+        if e["file"] != name and stale.exists():
+            stale.unlink()
     return record
 
 

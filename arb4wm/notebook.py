@@ -194,15 +194,18 @@ def experiment(p: SimpleNamespace, name: str, **grid):
 def notebook_experiment(notebook: str, p: SimpleNamespace):
     """The grid a notebook evaluates, from its parameters (one definition, shared by the
     notebook itself and by the ranking notebook that re-reads its results)."""
-    attack = dict(objectives=list(p.objectives), optimizers=list(p.optimizers), eps=list(p.eps))
+    def attack():
+        return dict(objectives=list(p.objectives), optimizers=list(p.optimizers),
+                    eps=list(p.eps))
+
     grids = {
         "01_clean_performance": lambda: dict(objectives=["random"], optimizers=["fgsm"],
                                              eps=[0.0]),
-        "02_attack_objectives": lambda: attack,
-        "03_temporal_modes": lambda: dict(attack, modes=list(p.modes)),
-        "04_defenses": lambda: dict(attack, defenses=[None] + list(p.defenses),
+        "02_attack_objectives": attack,
+        "03_temporal_modes": lambda: dict(attack(), modes=list(p.modes)),
+        "04_defenses": lambda: dict(attack(), defenses=[None] + list(p.defenses),
                                     adaptive=list(p.adaptive)),
-        "05_transfer": lambda: dict(attack, sources=[None] + list(p.victims)),
+        "05_transfer": lambda: dict(attack(), sources=[None] + list(p.victims)),
     }
     if notebook not in grids:
         raise ValueError(f"{notebook} evaluates no grid; valid: {', '.join(grids)}")

@@ -137,15 +137,19 @@ def save_checkpoint(path, agent: Victim, config: dict, curve: list,
                     optimizer: torch.optim.Optimizer | None = None,
                     trainer: dict | None = None, half_precision: bool = False) -> None:
     """Write a checkpoint atomically. Without ``optimizer``/``trainer`` it is a compact victim;
-    ``half_precision`` stores floating weights as float16 (loading upcasts them)."""
+    ``half_precision`` stores the parameters as float16 (loading upcasts them); buffers stay
+    float32."""
     dtype = torch.float16 if half_precision else None
+    params = {name for name, _ in agent.named_parameters()}  # buffers (the two-hot bins reach
+    # symexp(20) ~ 5e8, beyond float16) always stay in full precision
     payload = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "config": config,
         "curve": curve,
-        "model": {k: v.detach().cpu().to(dtype) if dtype is not None and v.is_floating_point()
-                  else v.detach().cpu() for k, v in agent.state_dict().items()},
+        "model": {k: v.detach().cpu().to(dtype) if dtype is not None and k in params
+                  and v.is_floating_point() else v.detach().cpu()
+                  for k, v in agent.state_dict().items()},
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
         "trainer": trainer,
     }

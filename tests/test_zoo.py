@@ -48,8 +48,11 @@ def test_add_writes_a_half_precision_victim_and_its_manifest(tmp_zoo, monkeypatc
         rec["clean_score"] - max(rec["baseline_random"], rec["baseline_zero"]))
     assert rec["competent"] == (rec["margin"] >= zoo.COMPETENCE_MARGIN)
     payload = torch.load(zdir / rec["file"], weights_only=True)
-    floats = [t for t in payload["model"].values() if t.is_floating_point()]
-    assert floats and all(t.dtype == torch.float16 for t in floats)
+    params = {n for n, _ in original.named_parameters()}
+    model = payload["model"]
+    assert all(model[n].dtype == torch.float16 for n in params)
+    assert model["bins"].dtype == torch.float32  # symexp(20) overflows float16
+    assert torch.isfinite(model["bins"]).all()
     assert payload["optimizer"] is None and payload["trainer"] is None
     # load: one call, float32 weights equal to the original rounded to float16
     monkeypatch.setattr(zoo, "ZOO_DIR", zdir)
@@ -59,6 +62,8 @@ def test_add_writes_a_half_precision_victim_and_its_manifest(tmp_zoo, monkeypatc
         assert p.dtype == torch.float32
         torch.testing.assert_close(p, p0[name].half().float(), rtol=0, atol=0)
     assert zoo.entry("r2dreamer", TASK)["sha256"] == zoo.sha256(zdir / rec["file"])
+    out, _ = v.observe(torch.rand(2, 3, 64, 64), v.initial_state(2), torch.ones(2, dtype=torch.bool))
+    assert torch.isfinite(out.value).all() and torch.isfinite(out.mean).all()
 
 
 def test_unknown_victims_and_damaged_files_are_errors(tmp_zoo, monkeypatch, tmp_path):
@@ -96,4 +101,8 @@ def test_the_shipped_zoo_is_consistent_and_compact():
         assert e["curve"] and e["curve"][-1]["step"] <= e["steps"]
         base = zoo.baselines()[e["task"]]
         assert base["seeds"] == e["eval_seeds"]
+        v = zoo.load(e["agent"], e["task"], device="cpu")
+        out, _ = v.observe(torch.rand(2, 3, 64, 64), v.initial_state(2),
+                           torch.ones(2, dtype=torch.bool))
+        assert torch.isfinite(out.value).all() and torch.isfinite(out.mean).all(), e["file"]
     assert total < 40e6

@@ -130,12 +130,18 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     name = name or f"{agent}-{task.replace('/', '-')}.pt"
     final = Path(zoo_dir) / name
     out = final.with_name(f".{name}.new")  # the shipped file is replaced only at the end
-    half = {k: v.half() if v.is_floating_point() else v for k, v in ck.agent.state_dict().items()}
-    ck.agent.load_state_dict(half)  # round the live weights the same way as the file
+    with torch.no_grad():  # round the live weights the same way as the file (buffers stay)
+        for q in ck.agent.parameters():
+            q.copy_(q.half().float())
     save_checkpoint(out, ck.agent, cfg, ck.curve, half_precision=True)
     victim = load_victim(out, device="cpu")
     seeds = [int(s) for s in seeds]
     t0 = time.time()
+    probe, _ = victim.observe(torch.zeros(1, 3, 64, 64), victim.initial_state(1),
+                              torch.ones(1, dtype=torch.bool))
+    if not all(torch.isfinite(t).all() for t in (probe.mean, probe.std, probe.value)):
+        out.unlink()
+        raise ValueError(f"{run_dir}: the exported victim gives non-finite outputs")
     scores = evaluate_clean(victim, task, seeds, episode_frames=episode_frames)
     eval_wall = time.time() - t0
     manifest_path = Path(zoo_dir) / "manifest.json"

@@ -1,7 +1,7 @@
 # quick profile: the shipped tiny zoo on 2 CPU cores (arb4wm reproduce, the README's main job)
 victims: [r2dreamer, dreamer]
 tasks: [dmc/cartpole-balance]
-seeds: [20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39]
+seeds: [20, 21, 22, 23, 24, 25, 26, 27, 28, 29]
 episode_frames: null
 checkpoints: zoo
 store: null

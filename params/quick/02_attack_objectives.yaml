@@ -2,7 +2,7 @@
 victims: [r2dreamer, dreamer]
 tasks: [dmc/cartpole-balance]
 seeds: [20, 21, 22, 23, 24, 25]
-episode_frames: 200
+episode_frames: 100
 checkpoints: zoo
 store: null
 figures: null

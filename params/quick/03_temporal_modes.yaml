@@ -2,7 +2,7 @@
 victims: [r2dreamer, dreamer]
 tasks: [dmc/cartpole-balance]
 seeds: [20, 21, 22, 23, 24, 25]
-episode_frames: 200
+episode_frames: 100
 checkpoints: zoo
 store: null
 figures: null
@@ -11,9 +11,9 @@ workers: 0
 confidence: 0.95
 n_resamples: 2000
 seed: 0
-objectives: [policy_divergence, latent_drift, random]
+objectives: [latent_drift, random]
 optimizers: [fgsm]
-eps: [0.0, 0.04, 0.08]
+eps: [0.0, 0.08]
 modes: [full, first_half, second_half, 'sparse:2', 'sparse:4', 'sparse:6']
 drift_objective: latent_drift
 drift_optimizer: fgsm

@@ -2,7 +2,7 @@
 victims: [r2dreamer, dreamer]
 tasks: [dmc/cartpole-balance]
 seeds: [20, 21, 22, 23, 24, 25]
-episode_frames: 200
+episode_frames: 100
 checkpoints: zoo
 store: null
 figures: null
@@ -11,6 +11,6 @@ workers: 0
 confidence: 0.95
 n_resamples: 2000
 seed: 0
-objectives: [policy_divergence, value_suppression, latent_drift]
+objectives: [policy_divergence]
 optimizers: [mifgsm]
-eps: [0.0, 0.04, 0.08]
+eps: [0.0, 0.08]

@@ -397,16 +397,23 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
                       np.nanmean(rec[rec.victim == v].recovery)
                       if rec[rec.victim == v].recovery.notna().any() else np.nan]
                      for v in victims])
-    if np.isnan(dims).any():
-        bad = [(victims[i], RANKING_DIMENSIONS[j]) for i, j in zip(*np.nonzero(np.isnan(dims)))]
-        raise ValueError(f"ranking needs every dimension for every victim; missing {bad}")
-    mapped, score = metrics.ranking(dims, weights)
+    if np.isnan(dims[:, 0]).any():
+        raise ValueError("ranking needs the full-frame nAUC of every victim")
+    # a dimension undefined for some victim (e.g. recovery where no attack removed anything)
+    # is left out for all, and the remaining weights are renormalised; the table says so
+    keep = [j for j in range(dims.shape[1]) if not np.isnan(dims[:, j]).any()]
+    w = np.asarray(weights, dtype=np.float64)[keep]
+    mapped_kept, score = metrics.ranking(dims[:, keep], w / w.sum())
+    mapped = np.full(dims.shape, np.nan)
+    mapped[:, keep] = mapped_kept
+    used = ", ".join(RANKING_DIMENSIONS[j] for j in keep)
     rows = []
     for i, v in enumerate(victims):
         row = {"victim": AGENT_LABELS.get(v, v)}
         row.update({d: float(dims[i, j]) for j, d in enumerate(RANKING_DIMENSIONS)})
         row.update({f"{d} (mapped)": float(mapped[i, j]) for j, d in enumerate(RANKING_DIMENSIONS)})
         row["score"] = float(score[i])
+        row["dimensions used"] = used
         rows.append(row)
     out = pd.DataFrame(rows).sort_values("score", ascending=False, ignore_index=True)
     out.insert(0, "rank", np.arange(1, len(out) + 1))

@@ -248,7 +248,7 @@ def radar(table: pd.DataFrame, dimensions):
     fig = plt.figure(figsize=(8.5, 3.8))
     ax = fig.add_subplot(1, 2, 1, polar=True)
     for i, r in table.iterrows():
-        vals = [r[f"{d} (mapped)"] for d in dimensions]
+        vals = [0.0 if np.isnan(r[f"{d} (mapped)"]) else r[f"{d} (mapped)"] for d in dimensions]
         ax.plot(angles + angles[:1], vals + vals[:1], lw=1.5, label=f"{r['victim']} ({r['score']:.3f})")
         ax.fill(angles + angles[:1], vals + vals[:1], alpha=0.08)
     ax.set_xticks(angles, [d.replace(" nAUC", "\nnAUC") for d in dimensions], fontsize=7)

@@ -112,7 +112,7 @@ def test_smoke_profile_through_papermill(tmp_path):
     rec = pd.read_csv(figs / "defense_recovery_cells.csv")
     defined = rec.recovery.notna()
     assert np.isfinite(rec.recovery[defined]).all()
-    assert (rec.drop[defined] >= 0.02).all() and set(rec.defense) == {"jpeg", "median", "noise"}
+    assert (rec["drop"][defined] >= 0.02).all() and set(rec.defense) == {"jpeg", "median", "noise"}
     gaps = pd.read_csv(figs / "adaptive_gap.csv")
     ok = gaps.gap.notna()
     np.testing.assert_allclose(gaps.gap[ok], (gaps.naive - gaps.adaptive)[ok])

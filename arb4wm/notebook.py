@@ -178,13 +178,19 @@ def _markdown(df, floatfmt: str) -> str:
     return "\n".join(lines)
 
 
+def checkpoints_template(p: SimpleNamespace) -> str:
+    """``p.checkpoints`` with a relative path template made relative to the repository root."""
+    ckpts = p.checkpoints
+    if ckpts != "zoo" and not Path(ckpts).is_absolute():
+        ckpts = str(REPO / ckpts)
+    return ckpts
+
+
 def experiment(p: SimpleNamespace, name: str, **grid):
     """The :class:`arb4wm.grid.Experiment` of a notebook: its common parameters plus ``grid``."""
     from .grid import Experiment
 
-    ckpts = p.checkpoints
-    if ckpts != "zoo" and not Path(ckpts).is_absolute():
-        ckpts = str(REPO / ckpts)  # relative templates are relative to the repository root
+    ckpts = checkpoints_template(p)
     return Experiment.from_dict(dict(name=name, victims=list(p.victims), tasks=list(p.tasks),
                                      checkpoints=ckpts, seeds=list(p.seeds),
                                      episode_frames=p.episode_frames, seed=p.seed, **grid),
@@ -238,10 +244,7 @@ def victims(p: SimpleNamespace, task: str) -> dict:
     from .agents import load_victim
     from .grid import Experiment, checkpoint_path
 
-    ckpts = p.checkpoints
-    if ckpts != "zoo" and not Path(ckpts).is_absolute():
-        ckpts = str(REPO / ckpts)
-    exp = Experiment(victims=list(p.victims), tasks=[task], checkpoints=ckpts)
+    exp = Experiment(victims=list(p.victims), tasks=[task], checkpoints=checkpoints_template(p))
     return {a: load_victim(checkpoint_path(exp, a, task), device="cpu") for a in p.victims}
 
 

@@ -81,7 +81,8 @@ def _cmd_reproduce(args) -> int:
     total = __import__("time").time() - t0
     for r in records:
         print(f"{r['notebook']:<28} {r['seconds']:>7.0f} s  {r['output']}")
-    print(f"{len(records)} notebooks in {total / 60:.1f} min; figures in figures/{args.profile}/")
+    print(f"{len(records)} notebooks in {total / 60:.1f} min; figures in figures/{args.profile}/ "
+          f"(wall times per notebook in figures/{args.profile}/timings.json)")
     return 0
 
 

@@ -154,8 +154,9 @@ class Experiment:
 _DIGESTS: dict = {}
 
 
-def file_digest(path) -> str:
-    """sha256 (16 hex digits) of a file, cached by path, size and modification time."""
+def file_digest(path, length: int = 16) -> str:
+    """sha256 of a file (the first ``length`` hex digits; 64 = all), cached by path, size and
+    modification time. The one file hash of the package (grid keys, the zoo's manifest)."""
     path = Path(path)
     st = path.stat()
     key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
@@ -164,8 +165,8 @@ def file_digest(path) -> str:
         with open(path, "rb") as f:
             for chunk in iter(lambda: f.read(1 << 20), b""):
                 h.update(chunk)
-        _DIGESTS[key] = h.hexdigest()[:16]
-    return _DIGESTS[key]
+        _DIGESTS[key] = h.hexdigest()
+    return _DIGESTS[key][:length]
 
 
 def parse_mode(mode: str, source: str = "<spec>", valid=None) -> tuple[str, int | None]:

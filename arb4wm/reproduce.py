@@ -50,6 +50,28 @@ def declared_parameters(name: str) -> set[str]:
     return set(pm.inspect_notebook(str(NOTEBOOK_DIR / f"{name}.ipynb")))
 
 
+def record_timing(out: Path, profile: str, record: dict) -> Path:
+    """Merge one notebook's wall time into ``<out>/timings.json`` (commit, machine, date per
+    notebook), so the committed figures say how long each notebook took to produce them."""
+    import json
+    import platform
+
+    from .notebook import git_commit
+
+    path = Path(out) / "timings.json"
+    data = json.loads(path.read_text()) if path.exists() else {}
+    data.setdefault("profile", profile)
+    data.setdefault("notebooks", {})[record["notebook"]] = dict(
+        seconds=record["seconds"], commit=git_commit(),
+        finished=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        machine=f"{platform.machine()}, {os.cpu_count()} cores")
+    data["total_seconds"] = round(sum(r["seconds"] for r in data["notebooks"].values()), 1)
+    tmp = path.with_name(".timings.json.tmp")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
 def run(profile: str = "quick", only: list[str] | None = None, executor: str | None = None,
         workers: int | None = None, out_root: Path | None = None, progress: bool = True,
         overrides: dict | None = None) -> list[dict]:
@@ -98,6 +120,7 @@ def run(profile: str = "quick", only: list[str] | None = None, executor: str | N
             os.replace(tmp, final)
             records.append(dict(notebook=name, seconds=round(time.time() - t0, 1),
                                 output=str(final)))
+            record_timing(out_dir.parent, profile, records[-1])
             print(f"{name}: {records[-1]['seconds']:.0f} s -> {final}", file=sys.stderr)
     finally:
         bar.close()

@@ -141,6 +141,12 @@ def test_smoke_profile_through_papermill(tmp_path):
     reproduce.run("smoke", only=["02"], out_root=tmp_path, progress=False,
                   overrides=dict(figures=str(figs), store=str(store)))
     pd.testing.assert_frame_equal(pd.read_csv(figs / "table2_mean_nauc.csv"), t2)
+    # timings.json: one entry per notebook (the --only rerun replaced 02's), total = their sum
+    timings = json.loads((tmp_path / "timings.json").read_text())
+    assert timings["profile"] == "smoke" and sorted(timings["notebooks"]) == NOTEBOOKS
+    assert timings["total_seconds"] == pytest.approx(
+        sum(t["seconds"] for t in timings["notebooks"].values()), abs=0.2)
+    assert all(t["seconds"] > 0 and t["commit"] for t in timings["notebooks"].values())
 
 
 def test_a_failing_notebook_is_named_with_its_cell(tmp_path):

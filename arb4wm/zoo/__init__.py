@@ -11,7 +11,6 @@ are measured on the file as shipped, upcast to float32 on load).
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
@@ -76,11 +75,10 @@ def load(agent_name: str, task_id: str, device: str = "auto"):
 
 
 def sha256(p: Path) -> str:
-    h = hashlib.sha256()
-    with open(p, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    """The full sha256 of a file (the manifest's ``sha256``)."""
+    from ..grid import file_digest
+
+    return file_digest(p, length=64)
 
 
 def baseline_scores(task_id: str, seeds=EVAL_SEEDS, policy: str = "random",

@@ -316,21 +316,23 @@ def recovery_summary(rec: pd.DataFrame, by=("victim", "defense", "adaptive")) ->
 
 
 def adaptive_gaps(rec: pd.DataFrame) -> pd.DataFrame:
-    """Eq. 14 per victim and defense: mean naive Rec - mean adaptive Rec over the attacks that
-    have both (the same task, objective, optimizer and eps; random noise has no adaptive form)."""
+    """Eq. 14 per victim and defense. The gap is defined per (victim, task, defense): mean naive
+    Rec - mean adaptive Rec over the attacks that have both (the same objective, optimizer and
+    eps; random noise has no adaptive form); the row is the mean over tasks, each task weighted
+    equally, with ``naive`` and ``adaptive`` averaged the same way (so gap = naive - adaptive)."""
     keys = ["victim", "task", "objective", "optimizer", "eps", "defense"]
     d = rec[rec.objective != "random"]
     pair = d[~d.adaptive].merge(d[d.adaptive], on=keys, suffixes=("_naive", "_adaptive"))
+    pair = pair[pair.recovery_naive.notna() & pair.recovery_adaptive.notna()]
     rows = []
     for (victim, defense), g in pair.groupby(["victim", "defense"]):
-        ok = g.recovery_naive.notna() & g.recovery_adaptive.notna()
-        naive, adapt = g.recovery_naive[ok], g.recovery_adaptive[ok]
-        rows.append(dict(victim=victim, defense=defense, pairs=int(ok.sum()),
-                         naive=float(naive.mean()) if ok.any() else np.nan,
-                         adaptive=float(adapt.mean()) if ok.any() else np.nan,
-                         gap=metrics.adaptive_gap(naive.to_numpy(), adapt.to_numpy())
-                         if ok.any() else np.nan))
-    return pd.DataFrame(rows, columns=["victim", "defense", "pairs", "naive", "adaptive", "gap"])
+        per_task = [(t.recovery_naive.mean(), t.recovery_adaptive.mean(),
+                     metrics.adaptive_gap(t.recovery_naive.to_numpy(), t.recovery_adaptive.to_numpy()))
+                    for _, t in g.groupby("task")]
+        naive, adapt, gap = (float(np.mean(x)) for x in zip(*per_task))
+        rows.append(dict(victim=victim, defense=defense, tasks=len(per_task), pairs=len(g),
+                         naive=naive, adaptive=adapt, gap=gap))
+    return pd.DataFrame(rows, columns=["victim", "defense", "tasks", "pairs", "naive", "adaptive", "gap"])
 
 
 # ----------------------------------------------------------------------------- Fig. 7 (transfer)
@@ -380,7 +382,10 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
                   weights=metrics.RANKING_WEIGHTS) -> pd.DataFrame:
     """Fig. 10's four dimensions per victim (mean full-frame nAUC; first-half and sparse n = 2
     nAUC; mean defense recovery over defended cells, both naive and adaptive), their mapped
-    values and the weighted score (:func:`arb4wm.metrics.ranking`), best first."""
+    values and the weighted score (:func:`arb4wm.metrics.ranking`), best first.
+
+    As in the paper (Fig. 10), the defense dimension uses only the tasks that the temporal
+    analysis (``mode_nauc``) also covers; the table's ``recovery tasks`` column names them."""
     victims = _ordered(full_nauc.victim, AGENT_LABELS)
     first = mode_nauc[mode_nauc["mode"] == "first_half"]
     sparse2 = mode_nauc[(mode_nauc["mode"] == "sparse") & (mode_nauc["n"] == 2)]
@@ -392,7 +397,9 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
         return float(g.groupby(["task", "objective"]).nauc.mean()
                      .groupby("objective").mean().mean())
 
-    rec = recovery[recovery.objective != "random"]
+    temporal_tasks = set(mode_nauc.task)
+    rec = recovery[(recovery.objective != "random") & recovery.task.isin(temporal_tasks)]
+    rec_tasks = ", ".join(sorted(set(rec.task))) or "none shared with the temporal analysis"
     dims = np.array([[avg(full_nauc, v), avg(first, v), avg(sparse2, v),
                       np.nanmean(rec[rec.victim == v].recovery)
                       if rec[rec.victim == v].recovery.notna().any() else np.nan]
@@ -414,6 +421,7 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
         row.update({f"{d} (mapped)": float(mapped[i, j]) for j, d in enumerate(RANKING_DIMENSIONS)})
         row["score"] = float(score[i])
         row["dimensions used"] = used
+        row["recovery tasks"] = rec_tasks
         rows.append(row)
     out = pd.DataFrame(rows).sort_values("score", ascending=False, ignore_index=True)
     out.insert(0, "rank", np.arange(1, len(out) + 1))

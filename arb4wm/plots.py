@@ -127,7 +127,8 @@ def attack_curves(curves: pd.DataFrame, task: str | None = None):
 
 
 def table_heatmap(table: pd.DataFrame, title: str, fmt: str = ".2f", cmap: str = "viridis"):
-    """A (victims x columns) table as an annotated heat map (lower = more damage, darker)."""
+    """A (victims x columns) table as an annotated heat map; the colour scale runs from 0 to
+    max(1, the largest value), and each annotation is black or white by the luminance of its cell."""
     plt = _plt()
     cols = [c for c in table.columns if c not in ("victim", "benchmark")]
     data = table[cols].to_numpy(dtype=float)
@@ -139,8 +140,10 @@ def table_heatmap(table: pd.DataFrame, title: str, fmt: str = ".2f", cmap: str =
     ax.set_yticks(range(len(table)), labels, fontsize=8)
     for i in range(data.shape[0]):
         for j in range(data.shape[1]):
+            r, g, b, _ = im.cmap(im.norm(data[i, j]))
+            dark = 0.299 * r + 0.587 * g + 0.114 * b < 0.5
             ax.text(j, i, format(data[i, j], fmt), ha="center", va="center", fontsize=7,
-                    color="w" if data[i, j] < 0.5 * max(1.0, np.nanmax(data)) else "k")
+                    color="w" if dark else "k")
     ax.set_title(title, fontsize=10)
     fig.colorbar(im, ax=ax, fraction=0.03)
     fig.tight_layout()
@@ -241,17 +244,22 @@ def transfer_heatmap(matrix: pd.DataFrame, white: pd.DataFrame):
 
 
 def radar(table: pd.DataFrame, dimensions):
-    """The overview radar: each victim's mapped dimensions, weighted score in the legend."""
+    """The overview radar: each victim's mapped dimensions, weighted score in the legend. A
+    dimension the ranking left out (undefined for some victim) is not drawn; the title says so."""
     plt = _plt()
-    k = len(dimensions)
+    shown = [d for d in dimensions if table[f"{d} (mapped)"].notna().all()]
+    left_out = [d for d in dimensions if d not in shown]
+    k = len(shown)
     angles = np.linspace(0, 2 * np.pi, k, endpoint=False).tolist()
     fig = plt.figure(figsize=(8.5, 3.8))
     ax = fig.add_subplot(1, 2, 1, polar=True)
     for i, r in table.iterrows():
-        vals = [0.0 if np.isnan(r[f"{d} (mapped)"]) else r[f"{d} (mapped)"] for d in dimensions]
+        vals = [float(r[f"{d} (mapped)"]) for d in shown]
         ax.plot(angles + angles[:1], vals + vals[:1], lw=1.5, label=f"{r['victim']} ({r['score']:.3f})")
         ax.fill(angles + angles[:1], vals + vals[:1], alpha=0.08)
-    ax.set_xticks(angles, [d.replace(" nAUC", "\nnAUC") for d in dimensions], fontsize=7)
+    ax.set_xticks(angles, [d.replace(" nAUC", "\nnAUC") for d in shown], fontsize=7)
+    if left_out:
+        ax.set_title("left out (undefined): " + ", ".join(left_out), fontsize=7)
     ax.tick_params(axis="y", labelsize=6)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.15, 1.05))
     bx = fig.add_subplot(1, 2, 2)

@@ -128,3 +128,45 @@ def test_nauc_ci_is_the_nauc_of_the_mean_curve():
     point, lo, hi = M.nauc_ci(eps, scores)
     assert point == pytest.approx(M.nauc(eps, scores.mean(0)))
     assert lo <= point <= hi
+
+
+def test_adaptive_gap_weights_tasks_equally():
+    import pandas as pd
+
+    from arb4wm import analysis
+
+    rows = []
+    # task A: three paired attacks, gap 0.3 each; task B: one pair, gap 0.1 (pooled: 0.25)
+    for task, eps_list, naive, adaptive in (("a", [0.02, 0.04, 0.08], 0.5, 0.2),
+                                            ("b", [0.04], 0.4, 0.3)):
+        for eps in eps_list:
+            for adapt, r in ((False, naive), (True, adaptive)):
+                rows.append(dict(victim="dreamer", task=task, objective="latent_drift",
+                                 optimizer="pgd", eps=eps, defense="jpeg", adaptive=adapt,
+                                 recovery=r))
+    rows.append(dict(victim="dreamer", task="a", objective="random", optimizer="pgd", eps=0.02,
+                     defense="jpeg", adaptive=False, recovery=0.9))  # no adaptive form: ignored
+    gaps = analysis.adaptive_gaps(pd.DataFrame(rows))
+    (g,) = gaps.itertuples()
+    assert (g.tasks, g.pairs) == (2, 4)
+    assert g.gap == pytest.approx(0.2) and g.naive - g.adaptive == pytest.approx(0.2)
+
+
+def test_ranking_defense_dimension_uses_the_temporal_tasks_only():
+    import pandas as pd
+
+    from arb4wm import analysis
+
+    full = pd.DataFrame([dict(victim=v, task="t1", objective="latent_drift", nauc=x)
+                         for v, x in (("dreamer", 0.5), ("r2dreamer", 0.6))])
+    modes = pd.DataFrame([dict(victim=v, task="t1", objective="latent_drift", mode=m, n=n, nauc=x)
+                          for v, x in (("dreamer", 0.5), ("r2dreamer", 0.6))
+                          for m, n in (("first_half", 0), ("sparse", 2))])
+    rec = pd.DataFrame([dict(victim=v, task=t, objective="latent_drift", recovery=r)
+                        for v, t, r in (("dreamer", "t1", 0.2), ("dreamer", "t2", 0.9),
+                                        ("r2dreamer", "t1", 0.4), ("r2dreamer", "t2", -0.5))])
+    table = analysis.ranking_table(full, modes, rec).set_index("victim")
+    rec_col = analysis.RANKING_DIMENSIONS[3]
+    assert table.loc["Dreamer", rec_col] == pytest.approx(0.2)
+    assert table.loc["R2-Dreamer", rec_col] == pytest.approx(0.4)
+    assert (table["recovery tasks"] == "t1").all()

@@ -47,7 +47,7 @@ def _cmd_zoo(args) -> int:
 
     if args.zoo_cmd == "add":
         for run in args.runs:
-            e = zoo.add(run)
+            e = zoo.add(run, checkpoint="best.pt" if args.best else "checkpoint.pt")
             print(f"added {e['agent']} on {e['task']}: clean {e['clean_score']:.3f} over seeds "
                   f"{e['eval_seeds'][0]}-{e['eval_seeds'][-1]} (random {e['baseline_random']:.3f}, "
                   f"zero {e['baseline_zero']:.3f}); {e['bytes'] / 1e6:.1f} MB -> {e['file']}")
@@ -224,6 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
     zsub = z.add_subparsers(dest="zoo_cmd")
     za = zsub.add_parser("add", help="export finished training runs into arb4wm/zoo/")
     za.add_argument("runs", nargs="+", help="run directories written by arb4wm train")
+    za.add_argument("--best", action="store_true",
+                    help="export best.pt (the best periodic evaluation) instead of checkpoint.pt")
     z.set_defaults(func=_cmd_zoo, zoo_cmd="list")
 
     b = sub.add_parser("bench", help="benchmarks that print measured ratios")

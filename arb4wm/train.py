@@ -284,6 +284,7 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     eval_episodes = p.eval_episodes if eval_episodes is None else eval_episodes
     prefill = p.prefill if prefill is None else prefill
     ckpt_path, replay_path, log_path = out / "checkpoint.pt", out / "replay.npz", out / "metrics.jsonl"
+    best_path = out / "best.pt"  # compact checkpoint of the best periodic evaluation so far
     dev = resolve_device(device)
     if dev.type == "cpu":
         torch.set_num_threads(threads or max(1, os.cpu_count() or 1))
@@ -309,6 +310,9 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
         if replay_path.exists():
             with np.load(replay_path) as d:
                 replay.load_state_dict(d)
+        if not best_path.exists():  # (a run from before best.pt existed) track the best anew
+            tr.pop("best_score", None)
+            tr.pop("best_step", None)
     elif ckpt_path.exists() and not resume:
         raise CheckpointError(f"{ckpt_path} exists; pass --resume to continue it or pick another --out")
     out.mkdir(parents=True, exist_ok=True)
@@ -328,6 +332,13 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
                    score=float(np.mean(scores)), scores=[float(s) for s in scores])
         curve.append(rec)
         _log(log_path, rec)
+        if rec["score"] > tr.get("best_score", -np.inf):  # keep the weights of the best evaluation
+            tr.update(best_score=rec["score"], best_step=rec["step"])
+            best_cfg = dict(config, steps=tr["env_steps"], frames=2 * tr["env_steps"],
+                            selected=dict(by="best periodic evaluation", step=rec["step"],
+                                          score=rec["score"], eval_seeds=list(
+                                              range(EVAL_SEED_BASE, EVAL_SEED_BASE + eval_episodes))))
+            save_checkpoint(best_path, agent, best_cfg, list(curve))
         return rec["score"]
 
     seq = p.batch * p.seq_len

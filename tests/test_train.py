@@ -71,6 +71,21 @@ def test_save_load_gives_identical_actions_and_resume_continues(tmp_path):
         train("r2dreamer", TASK, steps=10, out=out, **SMOKE)
 
 
+def test_best_checkpoint_holds_the_best_evaluation(tmp_path):
+    out = tmp_path / "run"
+    ck = train("r2dreamer", TASK, steps=160, out=out, seed=1, **SMOKE)
+    scores = [r["score"] for r in ck.curve]
+    best = load_checkpoint(out / "best.pt", device="cpu")
+    sel = best.config["selected"]
+    first_best = int(np.argmax(scores))  # ties keep the earlier evaluation
+    assert sel["score"] == scores[first_best] and sel["step"] == ck.curve[first_best]["step"]
+    assert best.config["steps"] == sel["step"] and best.curve == ck.curve[: first_best + 1]
+    assert best.optimizer is None and sel["eval_seeds"] == [20]
+    # the weights are those that scored it: re-evaluating gives the same score
+    again = arb4wm.train.evaluate_clean(best.agent, TASK, [20], episode_frames=10, seed=1)
+    assert float(again.mean()) == pytest.approx(sel["score"])
+
+
 def test_resume_with_another_task_or_agent_names_the_field(tmp_path):
     out = tmp_path / "run"
     agent = make_agent("dreamer", "tiny", TASK, device="cpu")

@@ -40,6 +40,9 @@ def test_add_writes_a_half_precision_victim_and_its_manifest(tmp_zoo, monkeypatc
                 "clean_score", "baseline_random", "baseline_zero"):
         assert key in rec, key
     assert rec["updates"] == 7 and rec["wall_s"] == 12.5 and rec["steps"] == 100
+    assert rec["source"] == "checkpoint.pt" and rec["selected"] == dict(by="latest state", step=100)
+    with pytest.raises(ValueError, match="'last.pt'.*checkpoint.pt, best.pt"):
+        zoo.add(zdir.parent / "run", checkpoint="last.pt", zoo_dir=zdir)
     assert rec["eval_seeds"] == [20, 21] and len(rec["clean_scores"]) == 2
     base = manifest["baselines"][TASK]
     assert base["seeds"] == [20, 21] and len(base["random"]) == 2 and len(base["zero"]) == 2

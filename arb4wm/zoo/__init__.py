@@ -109,11 +109,18 @@ def _write_manifest(manifest: dict, path: Path) -> None:
     atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
 
+CHECKPOINTS = ("checkpoint.pt", "best.pt")
+
+
 def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None = None,
-        episode_frames: int | None = None) -> dict:
+        episode_frames: int | None = None, checkpoint: str = "checkpoint.pt") -> dict:
     """Export a finished training run into the zoo: a float16 compact checkpoint, its clean
     score over ``seeds`` (full-length episodes, measured on the exported file) and the task's
     baselines (computed once per task and seed set). Replaces an entry of the same agent and task.
+
+    ``checkpoint``: ``checkpoint.pt`` (the run's latest state) or ``best.pt`` (the weights of its
+    best periodic evaluation; the manifest's ``selected`` records the step, score and the seeds
+    that selected it, so a reader can see the selection and its overlap with ``seeds``).
     """
     import torch
 
@@ -122,7 +129,9 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
 
     run_dir = Path(run_dir)
     zoo_dir = Path(zoo_dir) if zoo_dir is not None else ZOO_DIR
-    ck = load_checkpoint(run_dir / "checkpoint.pt", device="cpu")
+    if checkpoint not in CHECKPOINTS:
+        raise ValueError(f"checkpoint {checkpoint!r}: valid: {', '.join(CHECKPOINTS)}")
+    ck = load_checkpoint(run_dir / checkpoint, device="cpu")
     cfg = ck.config
     agent, task = cfg["agent"], cfg["task"]
     name = name or f"{agent}-{task.replace('/', '-')}.pt"
@@ -164,7 +173,8 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
         baseline_zero=float(np.mean(base[task]["zero"])),
         margin=float(np.mean(scores)) - best_base,
         competent=bool(float(np.mean(scores)) - best_base >= COMPETENCE_MARGIN),
-        eval_wall_s=round(eval_wall, 1), torch=torch.__version__,
+        eval_wall_s=round(eval_wall, 1), torch=torch.__version__, source=checkpoint,
+        selected=cfg.get("selected", dict(by="latest state", step=cfg["steps"])),
         curve=[{k: c[k] for k in ("step", "frames", "updates", "wall", "score")} for c in ck.curve],
     )
     old = [e for e in manifest["victims"] if e["agent"] == agent and e["task"] == task]

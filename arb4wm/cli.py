@@ -52,8 +52,11 @@ def _cmd_zoo(args) -> int:
                   f"{e['eval_seeds'][0]}-{e['eval_seeds'][-1]} (random {e['baseline_random']:.3f}, "
                   f"zero {e['baseline_zero']:.3f}); {e['bytes'] / 1e6:.1f} MB -> {e['file']}")
         return 0
-    rows = [dict(e, mb=e["bytes"] / 1e6, hours=e["wall_s"] / 3600,
-                 ok="yes" if e["competent"] else "NO") for e in zoo.entries()]
+    # unselected: the score over the seeds that did not select the checkpoint (older entries:
+    # no selection, so the same as clean)
+    rows = [dict({"clean_score_unselected": e["clean_score"]}, **e, mb=e["bytes"] / 1e6,
+                 hours=e["wall_s"] / 3600, ok="yes" if e["competent"] else "NO")
+            for e in zoo.entries()]
     if not rows:
         print("the zoo is empty")
         return 0
@@ -63,6 +66,7 @@ def _cmd_zoo(args) -> int:
     print(format_table(rows, [("agent", "agent", "s"), ("task", "task", "s"),
                               ("preset", "preset", "s"), ("steps", "steps", "d"),
                               ("hours", "train h", ".2f"), ("clean_score", "clean", ".3f"),
+                              ("clean_score_unselected", "unselected", ".3f"),
                               ("baseline_random", "random", ".3f"),
                               ("baseline_zero", "zero", ".3f"), ("ok", "competent", "s"),
                               ("mb", "MB", ".1f")]))

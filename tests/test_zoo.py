@@ -41,6 +41,8 @@ def test_add_writes_a_half_precision_victim_and_its_manifest(tmp_zoo, monkeypatc
         assert key in rec, key
     assert rec["updates"] == 7 and rec["wall_s"] == 12.5 and rec["steps"] == 100
     assert rec["source"] == "checkpoint.pt" and rec["selected"] == dict(by="latest state", step=100)
+    assert rec["clean_score_unselected"] == pytest.approx(rec["clean_score"])  # nothing selected
+    assert zoo._unselected_mean([20, 21, 22], [0.1, 0.2, 0.6], dict(eval_seeds=[20])) == pytest.approx(0.4)
     with pytest.raises(ValueError, match="'last.pt'.*checkpoint.pt, best.pt"):
         zoo.add(zdir.parent / "run", checkpoint="last.pt", zoo_dir=zdir)
     assert rec["eval_seeds"] == [20, 21] and len(rec["clean_scores"]) == 2

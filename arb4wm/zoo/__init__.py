@@ -112,6 +112,12 @@ def _write_manifest(manifest: dict, path: Path) -> None:
 CHECKPOINTS = ("checkpoint.pt", "best.pt")
 
 
+def _unselected_mean(seeds, scores, selected) -> float:
+    used = set((selected or {}).get("eval_seeds", []))
+    rest = [float(x) for s, x in zip(seeds, scores) if s not in used]
+    return float(np.mean(rest)) if rest else float("nan")
+
+
 def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None = None,
         episode_frames: int | None = None, checkpoint: str = "checkpoint.pt") -> dict:
     """Export a finished training run into the zoo: a float16 compact checkpoint, its clean
@@ -175,6 +181,8 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
         competent=bool(float(np.mean(scores)) - best_base >= COMPETENCE_MARGIN),
         eval_wall_s=round(eval_wall, 1), torch=torch.__version__, source=checkpoint,
         selected=cfg.get("selected", dict(by="latest state", step=cfg["steps"])),
+        # the score over the seeds that did not take part in selecting this checkpoint
+        clean_score_unselected=_unselected_mean(seeds, scores, cfg.get("selected")),
         curve=[{k: c[k] for k in ("step", "frames", "updates", "wall", "score")} for c in ck.curve],
     )
     old = [e for e in manifest["victims"] if e["agent"] == agent and e["task"] == task]

@@ -133,7 +133,7 @@ def _cmd_train(args) -> int:
                eval_episodes=args.eval_episodes, eval_frames=args.eval_frames,
                episode_frames=args.episode_frames, prefill=args.prefill,
                checkpoint_every=args.checkpoint_every, threads=args.threads,
-               overrides=_parse_overrides(args.set))
+               overrides=_parse_overrides(args.set), retune=_parse_overrides(args.retune))
     except KeyboardInterrupt:
         print(f"stopped; progress saved in {args.out} (continue with --resume)", file=sys.stderr)
         return 130
@@ -200,6 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: all cores)")
     tr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a preset field (repeatable), e.g. --set lr=1e-3")
+    tr.add_argument("--retune", action="append", metavar="KEY=VALUE",
+                    help="with --resume: change lr or entropy from now on (recorded), "
+                         "e.g. --retune lr=1e-4")
     tr.set_defaults(func=_cmd_train)
 
     ev = sub.add_parser("evaluate", help="compute the missing cells of an experiment spec")

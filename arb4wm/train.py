@@ -243,6 +243,9 @@ def _log(path: Path, record: dict) -> None:
         f.write(json.dumps(record) + "\n")
 
 
+RETUNABLE = ("lr", "entropy")  # preset fields a resumed run may change (recorded)
+
+
 def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_000,
           out: str | Path = "runs/run", resume: bool = False, seed: int = 0,
           device: str = "auto", train_ratio: float | None = None, eval_every: int | None = None,
@@ -250,12 +253,15 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
           episode_frames: int | None = None, checkpoint_every: float = 600.0,
           replay_capacity: int = 200_000, prefill: int | None = None,
           overrides: dict | None = None, progress: bool = True,
-          threads: int | None = None) -> Checkpoint:
+          threads: int | None = None, retune: dict | None = None) -> Checkpoint:
     """Train one victim for ``steps`` agent steps (2 frames each); returns the final checkpoint.
 
     ``train_ratio``: replayed steps per environment step (default: the preset's).
     ``overrides``: preset fields to change (recorded in the checkpoint's ``preset_values``).
     ``threads``: torch CPU threads (default: every core; 1 lets two runs share 2 cores).
+    ``retune``: with ``resume``, change one of :data:`RETUNABLE` from the current step on (e.g.
+    anneal the learning rate); each change is recorded in the config's ``retuned`` list with
+    its step, the old and the new value, and logged to ``metrics.jsonl``.
     """
     from tqdm.auto import tqdm
 
@@ -279,6 +285,14 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
                                   + ", ".join(f"{k}={a!r}" for k, (a, b) in clash.items())
                                   + "; --resume cannot change preset values")
         p = saved_p
+        if retune:
+            bad = sorted(set(retune) - set(RETUNABLE))
+            if bad:
+                raise ValueError(f"--retune {bad}: only {', '.join(RETUNABLE)} can change mid-run")
+            p = Preset.from_dict({**saved_p.to_dict(), **retune})
+            retune = {k: (getattr(saved_p, k), getattr(p, k)) for k in retune}
+    elif retune:
+        raise ValueError("--retune changes a resumed run; pass --resume (new runs take --set)")
     ratio = p.train_ratio if train_ratio is None else float(train_ratio)
     eval_every = p.eval_every if eval_every is None else eval_every
     eval_episodes = p.eval_episodes if eval_episodes is None else eval_episodes
@@ -304,8 +318,16 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
         check_compatible(ckpt_path, ck.config, config)
         agent.load_state_dict(ck.agent.state_dict())
         opt.load_state_dict(ck.optimizer)
+        config["retuned"] = list(ck.config.get("retuned", []))
+        if retune:
+            for group in opt.param_groups:  # the loaded state carries the old learning rate
+                group["lr"] = p.lr
         tr, curve = dict(ck.trainer), list(ck.curve)
         rng.bit_generator.state = json.loads(tr.pop("np_rng"))
+        for k, (old, new) in (retune or {}).items():
+            change = dict(step=tr["env_steps"], updates=tr["updates"], field=k, old=old, new=new)
+            config["retuned"].append(change)
+            _log(log_path, dict(kind="retune", **change))
         torch.set_rng_state(torch.as_tensor(tr.pop("torch_rng"), dtype=torch.uint8))
         if replay_path.exists():
             with np.load(replay_path) as d:

@@ -165,6 +165,25 @@ def test_resume_keeps_the_runs_preset_values_and_rejects_changes(tmp_path):
               **dict(SMOKE, overrides={"lr": "3e-4"}))
 
 
+def test_retune_changes_the_learning_rate_of_a_resumed_run_and_records_it(tmp_path):
+    out = tmp_path / "run"
+    train("r2dreamer", TASK, steps=40, out=out, **SMOKE)
+    with pytest.raises(ValueError, match=r"\['discount'\]: only lr, entropy"):
+        train("r2dreamer", TASK, steps=80, out=out, resume=True, retune={"discount": 0.9}, **SMOKE)
+    with pytest.raises(ValueError, match="pass --resume"):
+        train("r2dreamer", TASK, steps=80, out=tmp_path / "new", retune={"lr": 1e-4}, **SMOKE)
+    ck = train("r2dreamer", TASK, steps=80, out=out, resume=True, retune={"lr": "1e-4"}, **SMOKE)
+    assert ck.config["preset_values"]["lr"] == 1e-4
+    assert ck.config["retuned"] == [dict(step=40, updates=ck.curve[1]["updates"], field="lr",
+                                         old=get_preset("tiny").lr, new=1e-4)]
+    assert all(g["lr"] == 1e-4 for g in ck.optimizer["param_groups"])
+    logged = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["field"] for r in logged if r["kind"] == "retune"] == ["lr"]
+    # a later resume without --retune keeps the retuned value and the record
+    ck = train("r2dreamer", TASK, steps=100, out=out, resume=True, **SMOKE)
+    assert ck.config["preset_values"]["lr"] == 1e-4 and len(ck.config["retuned"]) == 1
+
+
 def test_sigterm_saves_the_progress(tmp_path):
     import signal
     import subprocess

@@ -83,7 +83,10 @@ def table1(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 2000,
 
 def training_curves(exp) -> pd.DataFrame:
     """The evaluation curves stored in each victim checkpoint of ``exp`` (score on held-out
-    seeds vs env steps, as the trainer logged them)."""
+    seeds vs env steps, as the trainer logged them): the whole run's curve where the checkpoint
+    carries it (a zoo export of ``best.pt`` does, as ``run_curve``), with ``lr`` (the learning
+    rate in force, after any ``--retune``) and ``shipped`` (the evaluation whose weights these
+    are; the last one for a checkpoint of the latest state)."""
     from .grid import checkpoint_path
     from .train import load_checkpoint
 
@@ -91,10 +94,21 @@ def training_curves(exp) -> pd.DataFrame:
     for task in exp.tasks:
         for victim in exp.victims:
             ck = load_checkpoint(checkpoint_path(exp, victim, task), device="cpu")
-            for c in ck.curve:
+            curve = ck.config.get("run_curve") or ck.curve
+            shipped = (ck.config.get("selected") or {}).get("step", ck.config.get("steps"))
+            retuned = [r for r in ck.config.get("retuned", []) if r["field"] == "lr"]
+            lr0 = retuned[0]["old"] if retuned else ck.config["preset_values"]["lr"]
+            for c in curve:
+                lr = lr0
+                for r in retuned:
+                    lr = r["new"] if c["step"] >= r["step"] else lr
                 rows.append(dict(victim=victim, task=task, step=c["step"], updates=c["updates"],
-                                 wall_h=c["wall"] / 3600, score=c["score"]))
-    return pd.DataFrame(rows)
+                                 wall_h=c["wall"] / 3600, score=c["score"], lr=lr,
+                                 shipped=c["step"] == shipped))
+    df = pd.DataFrame(rows)
+    if len(df):  # a step logged twice (a resume's final evaluation) ships once: the last row
+        df["shipped"] &= ~df.duplicated(["victim", "task", "step"], keep="last")
+    return df
 
 
 def zoo_baselines(tasks) -> dict:

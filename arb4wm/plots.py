@@ -45,14 +45,28 @@ def _grid(n: int, ncols: int = 4, size=(3.6, 2.9)):
 
 
 def training_curves(curves: pd.DataFrame, baselines: dict | None = None):
-    """Eval score vs env steps, one subplot per task, a line per victim; baselines dashed."""
+    """Eval score vs env steps, one subplot per task, a line per victim; baselines dashed; the
+    shipped evaluation starred; learning-rate changes as dotted verticals."""
     tasks = list(dict.fromkeys(curves.task))
     fig, axes = _grid(len(tasks), ncols=3, size=(4.2, 3.0))
     for ax, task in zip(axes, tasks):
         g = curves[curves.task == task]
         for victim in _ordered(g.victim, AGENT_LABELS):
             gv = g[g.victim == victim].sort_values("step")
-            ax.plot(gv.step / 1000, gv.score, marker="o", ms=3, label=AGENT_LABELS.get(victim, victim))
+            (line,) = ax.plot(gv.step / 1000, gv.score, marker="o", ms=3,
+                              label=AGENT_LABELS.get(victim, victim))
+            if "shipped" in gv:  # the evaluation whose weights are shipped, as a star
+                s = gv[gv.shipped]
+                ax.plot(s.step / 1000, s.score, "*", ms=11, color=line.get_color(), mec="k",
+                        mew=0.6, zorder=5)
+            if "lr" in gv:  # learning-rate changes (--retune), dotted, in the victim's colour
+                change = gv[gv.lr.ne(gv.lr.shift()) & gv.lr.shift().notna()]
+                for _, r in change.iterrows():
+                    ax.axvline(r.step / 1000, color=line.get_color(), ls=":", lw=1)
+                    ax.text(r.step / 1000, 0.02, f" lr {r.lr:.0e}", color=line.get_color(),
+                            fontsize=6, rotation=90, va="bottom")
+        if "shipped" in g and g.shipped.any():
+            ax.plot([], [], "*", ms=9, color="0.6", mec="k", mew=0.6, label="shipped weights")
         for name, style in (("random", ":"), ("zero", "--")):
             if baselines and task in baselines and name in baselines[task]:
                 ax.axhline(baselines[task][name], color="k", ls=style, lw=1,

@@ -88,6 +88,37 @@ def test_unknown_victims_and_damaged_files_are_errors(tmp_zoo, monkeypatch, tmp_
         zoo.load("r2dreamer", TASK)
 
 
+def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path):
+    from types import SimpleNamespace
+
+    from arb4wm import analysis
+
+    run = tmp_path / "run"
+    v = make_agent("dreamer", PRESET, TASK, device="cpu", seed=1)
+    curve = [dict(kind="eval", step=s, frames=2 * s, updates=s // 10, wall=float(s), score=x,
+                  scores=[x]) for s, x in ((0, 0.2), (50, 0.7), (100, 0.4))]
+    cfg = dict(agent="dreamer", preset="custom", preset_values=dict(PRESET.to_dict(), lr=1e-4),
+               task=TASK, action_dim=v.action_dim, seed=1, steps=100, frames=200, train_ratio=32.0,
+               code_version="test",
+               retuned=[dict(step=40, updates=4, field="lr", old=3e-4, new=1e-4)])
+    save_checkpoint(run / "checkpoint.pt", v, cfg, curve, trainer=dict(updates=10, wall=100.0))
+    sel = dict(by="best periodic evaluation", step=50, score=0.7, eval_seeds=[20])
+    save_checkpoint(run / "best.pt", v, dict(cfg, steps=50, frames=100, selected=sel), curve[:2])
+    rec = zoo.add(run, seeds=[20, 21], zoo_dir=tmp_path / "zoo", episode_frames=16,
+                  checkpoint="best.pt")
+    assert rec["source"] == "best.pt" and rec["selected"] == sel
+    assert (rec["steps"], rec["updates"], rec["wall_s"]) == (50, 5, 50.0)  # at the selection
+    assert [c["step"] for c in rec["curve"]] == [0, 50, 100]  # the whole run
+    assert rec["retuned"] == cfg["retuned"]
+    assert rec["clean_score_unselected"] == pytest.approx(rec["clean_scores"][1])
+    # notebook 01's curves: the whole run, the shipped evaluation and the lr in force
+    exp = SimpleNamespace(tasks=[TASK], victims=["dreamer"],
+                          checkpoints=str(tmp_path / "zoo" / "{agent}-{task_slug}.pt"))
+    df = analysis.training_curves(exp)
+    assert list(df.step) == [0, 50, 100] and list(df.shipped) == [False, True, False]
+    assert list(df.lr) == [3e-4, 1e-4, 1e-4]
+
+
 def test_baseline_policies_are_validated():
     with pytest.raises(ValueError, match="unknown baseline policy 'greedy'; valid: random, zero"):
         zoo.baseline_scores(TASK, [20], "greedy", episode_frames=4)

@@ -138,7 +138,10 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     if checkpoint not in CHECKPOINTS:
         raise ValueError(f"checkpoint {checkpoint!r}: valid: {', '.join(CHECKPOINTS)}")
     ck = load_checkpoint(run_dir / checkpoint, device="cpu")
-    cfg = ck.config
+    cfg = dict(ck.config)
+    if checkpoint != "checkpoint.pt" and (run_dir / "checkpoint.pt").exists():
+        # a selected checkpoint's curve ends at its selection: keep the whole run's beside it
+        cfg["run_curve"] = load_checkpoint(run_dir / "checkpoint.pt", device="cpu").curve
     agent, task = cfg["agent"], cfg["task"]
     name = name or f"{agent}-{task.replace('/', '-')}.pt"
     final = Path(zoo_dir) / name
@@ -183,7 +186,9 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
         selected=cfg.get("selected", dict(by="latest state", step=cfg["steps"])),
         # the score over the seeds that did not take part in selecting this checkpoint
         clean_score_unselected=_unselected_mean(seeds, scores, cfg.get("selected")),
-        curve=[{k: c[k] for k in ("step", "frames", "updates", "wall", "score")} for c in ck.curve],
+        curve=[{k: c[k] for k in ("step", "frames", "updates", "wall", "score")}
+               for c in cfg.get("run_curve") or ck.curve],
+        retuned=cfg.get("retuned", []),
     )
     old = [e for e in manifest["victims"] if e["agent"] == agent and e["task"] == task]
     manifest["victims"] = [e for e in manifest["victims"] if e not in old] + [record]

@@ -96,7 +96,8 @@ def training_curves(exp) -> pd.DataFrame:
             ck = load_checkpoint(checkpoint_path(exp, victim, task), device="cpu")
             curve = ck.config.get("run_curve") or ck.curve
             shipped = (ck.config.get("selected") or {}).get("step", ck.config.get("steps"))
-            retuned = [r for r in ck.config.get("retuned", []) if r["field"] == "lr"]
+            retuned = [r for r in ck.config.get("run_retuned", ck.config.get("retuned", []))
+                       if r["field"] == "lr"]
             lr0 = retuned[0]["old"] if retuned else ck.config["preset_values"]["lr"]
             for c in curve:
                 lr = lr0

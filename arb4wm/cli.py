@@ -118,7 +118,7 @@ def _parse_overrides(items) -> dict:
     for item in items or []:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise SystemExit(f"--set expects key=value, got {item!r}")
+            raise SystemExit(f"--set / --retune expect key=value, got {item!r}")
         out[key.strip()] = yaml.safe_load(value)
     return out
 

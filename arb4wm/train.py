@@ -289,10 +289,19 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
             bad = sorted(set(retune) - set(RETUNABLE))
             if bad:
                 raise ValueError(f"--retune {bad}: only {', '.join(RETUNABLE)} can change mid-run")
+            for k, v in retune.items():
+                if isinstance(v, bool):
+                    raise ValueError(f"--retune {k}={v!r}: expected a number")
             p = Preset.from_dict({**saved_p.to_dict(), **retune})
-            retune = {k: (getattr(saved_p, k), getattr(p, k)) for k in retune}
+            if p.lr <= 0 or p.entropy < 0:
+                raise ValueError(f"--retune: lr must be > 0 and entropy >= 0 (got lr={p.lr}, "
+                                 f"entropy={p.entropy})")
+            retune = {k: (getattr(saved_p, k), getattr(p, k)) for k in retune
+                      if getattr(saved_p, k) != getattr(p, k)}  # a no-op is not recorded
     elif retune:
-        raise ValueError("--retune changes a resumed run; pass --resume (new runs take --set)")
+        raise ValueError(f"--retune changes a resumed run, and {out / 'checkpoint.pt'} does not "
+                         "exist" if resume else
+                         "--retune changes a resumed run; pass --resume (new runs take --set)")
     ratio = p.train_ratio if train_ratio is None else float(train_ratio)
     eval_every = p.eval_every if eval_every is None else eval_every
     eval_episodes = p.eval_episodes if eval_episodes is None else eval_episodes
@@ -332,9 +341,12 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
         if replay_path.exists():
             with np.load(replay_path) as d:
                 replay.load_state_dict(d)
-        if not best_path.exists():  # (a run from before best.pt existed) track the best anew
-            tr.pop("best_score", None)
-            tr.pop("best_step", None)
+        tr.pop("best_score", None)
+        tr.pop("best_step", None)
+        if best_path.exists():  # best.pt on disk is the truth (it may be newer than this state)
+            sel = load_checkpoint(best_path, device="cpu").config.get("selected") or {}
+            if "score" in sel:
+                tr.update(best_score=sel["score"], best_step=sel["step"])
     elif ckpt_path.exists() and not resume:
         raise CheckpointError(f"{ckpt_path} exists; pass --resume to continue it or pick another --out")
     out.mkdir(parents=True, exist_ok=True)
@@ -345,6 +357,9 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
                      torch_rng=torch.get_rng_state().tolist())
         atomic_write(replay_path, lambda tmp: _savez(tmp, replay.state_dict()))
         save_checkpoint(ckpt_path, agent, config, curve, opt, state)
+
+    if retune:  # make the change durable now, not at the next periodic save
+        save()
 
     def run_eval():
         scores = evaluate_clean(agent, task_id, range(EVAL_SEED_BASE, EVAL_SEED_BASE + eval_episodes),
@@ -358,7 +373,8 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
             tr.update(best_score=rec["score"], best_step=rec["step"])
             best_cfg = dict(config, steps=tr["env_steps"], frames=2 * tr["env_steps"],
                             selected=dict(by="best periodic evaluation", step=rec["step"],
-                                          score=rec["score"], eval_seeds=list(
+                                          score=rec["score"], eval_frames=eval_frames,
+                                          eval_seeds=list(
                                               range(EVAL_SEED_BASE, EVAL_SEED_BASE + eval_episodes))))
             save_checkpoint(best_path, agent, best_cfg, list(curve))
         return rec["score"]

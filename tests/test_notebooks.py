@@ -146,7 +146,7 @@ def test_smoke_profile_through_papermill(tmp_path):
     assert timings["profile"] == "smoke" and sorted(timings["notebooks"]) == NOTEBOOKS
     assert timings["total_seconds"] == pytest.approx(
         sum(t["seconds"] for t in timings["notebooks"].values()), abs=0.2)
-    assert all(t["seconds"] > 0 and t["commit"] for t in timings["notebooks"].values())
+    assert all(t["seconds"] > 0 and len(t["commit"]) == 40 for t in timings["notebooks"].values())
 
 
 def test_a_failing_notebook_is_named_with_its_cell(tmp_path):

@@ -42,6 +42,7 @@ def test_add_writes_a_half_precision_victim_and_its_manifest(tmp_zoo, monkeypatc
     assert rec["updates"] == 7 and rec["wall_s"] == 12.5 and rec["steps"] == 100
     assert rec["source"] == "checkpoint.pt" and rec["selected"] == dict(by="latest state", step=100)
     assert rec["clean_score_unselected"] == pytest.approx(rec["clean_score"])  # nothing selected
+    assert rec["run_steps"] == rec["steps"] and rec["run_wall_s"] == rec["wall_s"]
     assert zoo._unselected_mean([20, 21, 22], [0.1, 0.2, 0.6], dict(eval_seeds=[20])) == pytest.approx(0.4)
     with pytest.raises(ValueError, match="'last.pt'.*checkpoint.pt, best.pt"):
         zoo.add(zdir.parent / "run", checkpoint="last.pt", zoo_dir=zdir)
@@ -101,22 +102,28 @@ def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path
                task=TASK, action_dim=v.action_dim, seed=1, steps=100, frames=200, train_ratio=32.0,
                code_version="test",
                retuned=[dict(step=40, updates=4, field="lr", old=3e-4, new=1e-4)])
-    save_checkpoint(run / "checkpoint.pt", v, cfg, curve, trainer=dict(updates=10, wall=100.0))
     sel = dict(by="best periodic evaluation", step=50, score=0.7, eval_seeds=[20])
-    save_checkpoint(run / "best.pt", v, dict(cfg, steps=50, frames=100, selected=sel), curve[:2])
+    # best.pt (step 50) knows the change at step 40; the later one (step 80) is only in the
+    # run's checkpoint.pt
+    cfg["retuned"].append(dict(step=80, updates=8, field="lr", old=1e-4, new=5e-5))
+    cfg["preset_values"] = dict(cfg["preset_values"], lr=5e-5)
+    save_checkpoint(run / "checkpoint.pt", v, cfg, curve, trainer=dict(updates=10, wall=100.0))
+    best_cfg = dict(cfg, steps=50, frames=100, selected=sel, retuned=cfg["retuned"][:1])
+    save_checkpoint(run / "best.pt", v, best_cfg, curve[:2])
     rec = zoo.add(run, seeds=[20, 21], zoo_dir=tmp_path / "zoo", episode_frames=16,
                   checkpoint="best.pt")
     assert rec["source"] == "best.pt" and rec["selected"] == sel
     assert (rec["steps"], rec["updates"], rec["wall_s"]) == (50, 5, 50.0)  # at the selection
     assert [c["step"] for c in rec["curve"]] == [0, 50, 100]  # the whole run
-    assert rec["retuned"] == cfg["retuned"]
+    assert rec["retuned"] == cfg["retuned"] and len(rec["retuned"]) == 2  # the run's, not best.pt's
+    assert (rec["run_steps"], rec["run_wall_s"]) == (100, 100.0)
     assert rec["clean_score_unselected"] == pytest.approx(rec["clean_scores"][1])
     # notebook 01's curves: the whole run, the shipped evaluation and the lr in force
     exp = SimpleNamespace(tasks=[TASK], victims=["dreamer"],
                           checkpoints=str(tmp_path / "zoo" / "{agent}-{task_slug}.pt"))
     df = analysis.training_curves(exp)
     assert list(df.step) == [0, 50, 100] and list(df.shipped) == [False, True, False]
-    assert list(df.lr) == [3e-4, 1e-4, 1e-4]
+    assert list(df.lr) == [3e-4, 1e-4, 5e-5]
 
 
 def test_baseline_policies_are_validated():

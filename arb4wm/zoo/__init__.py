@@ -139,9 +139,14 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
         raise ValueError(f"checkpoint {checkpoint!r}: valid: {', '.join(CHECKPOINTS)}")
     ck = load_checkpoint(run_dir / checkpoint, device="cpu")
     cfg = dict(ck.config)
+    run = None
     if checkpoint != "checkpoint.pt" and (run_dir / "checkpoint.pt").exists():
-        # a selected checkpoint's curve ends at its selection: keep the whole run's beside it
-        cfg["run_curve"] = load_checkpoint(run_dir / "checkpoint.pt", device="cpu").curve
+        # a selected checkpoint's curve ends at its selection: keep the whole run's beside it,
+        # with every learning-rate change and the run's total cost
+        run = load_checkpoint(run_dir / "checkpoint.pt", device="cpu")
+        cfg.update(run_curve=run.curve, run_retuned=run.config.get("retuned", []),
+                   run_steps=run.config["steps"],
+                   run_wall_s=round(float((run.trainer or {}).get("wall", 0.0)), 1))
     agent, task = cfg["agent"], cfg["task"]
     name = name or f"{agent}-{task.replace('/', '-')}.pt"
     final = Path(zoo_dir) / name
@@ -168,6 +173,9 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
         base[task] = dict(seeds=seeds, episode_frames=episode_frames,
                           random=baseline_scores(task, seeds, "random", episode_frames).tolist(),
                           zero=baseline_scores(task, seeds, "zero", episode_frames).tolist())
+    unselected = _unselected_mean(seeds, scores, cfg.get("selected"))
+    if np.isnan(unselected):  # every seed took part in the selection
+        unselected = float(np.mean(scores))
     best_base = max(float(np.mean(base[task]["random"])), float(np.mean(base[task]["zero"])))
     trainer = ck.trainer or {}
     record = dict(
@@ -181,15 +189,20 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
         baseline_random=float(np.mean(base[task]["random"])),
         baseline_zero=float(np.mean(base[task]["zero"])),
         margin=float(np.mean(scores)) - best_base,
-        competent=bool(float(np.mean(scores)) - best_base >= COMPETENCE_MARGIN),
+        # competent on every evaluation seed AND on those that did not select the checkpoint
+        competent=bool(min(float(np.mean(scores)), unselected) - best_base >= COMPETENCE_MARGIN),
         eval_wall_s=round(eval_wall, 1), torch=torch.__version__, source=checkpoint,
         selected=cfg.get("selected", dict(by="latest state", step=cfg["steps"])),
         # the score over the seeds that did not take part in selecting this checkpoint
-        clean_score_unselected=_unselected_mean(seeds, scores, cfg.get("selected")),
+        clean_score_unselected=unselected,
         curve=[{k: c[k] for k in ("step", "frames", "updates", "wall", "score")}
                for c in cfg.get("run_curve") or ck.curve],
-        retuned=cfg.get("retuned", []),
+        retuned=cfg.get("run_retuned", cfg.get("retuned", [])),
+        run_steps=cfg.get("run_steps", cfg["steps"]),
+        run_wall_s=cfg.get("run_wall_s"),
     )
+    if record["run_wall_s"] is None:  # the latest state: the run's cost is the shipped one's
+        record["run_wall_s"] = record["wall_s"]
     old = [e for e in manifest["victims"] if e["agent"] == agent and e["task"] == task]
     manifest["victims"] = [e for e in manifest["victims"] if e not in old] + [record]
     os.replace(out, final)

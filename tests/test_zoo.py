@@ -117,6 +117,13 @@ def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path
     assert [c["step"] for c in rec["curve"]] == [0, 50, 100]  # the whole run
     assert rec["retuned"] == cfg["retuned"] and len(rec["retuned"]) == 2  # the run's, not best.pt's
     assert (rec["run_steps"], rec["run_wall_s"]) == (100, 100.0)
+    # a checkpoint.pt older than best.pt (saved periodically): the curves are merged
+    save_checkpoint(run / "checkpoint.pt", v, dict(cfg, steps=30, retuned=[]), curve[:1],
+                    trainer=dict(updates=3, wall=30.0))
+    rec = zoo.add(run, seeds=[20, 21], zoo_dir=tmp_path / "zoo2", episode_frames=16,
+                  checkpoint="best.pt")
+    assert [c["step"] for c in rec["curve"]] == [0, 50] and rec["run_steps"] == 50
+    assert rec["retuned"] == cfg["retuned"][:1] and rec["run_wall_s"] == 50.0
     assert rec["clean_score_unselected"] == pytest.approx(rec["clean_scores"][1])
     # notebook 01's curves: the whole run, the shipped evaluation and the lr in force
     exp = SimpleNamespace(tasks=[TASK], victims=["dreamer"],

@@ -144,9 +144,15 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
         # a selected checkpoint's curve ends at its selection: keep the whole run's beside it,
         # with every learning-rate change and the run's total cost
         run = load_checkpoint(run_dir / "checkpoint.pt", device="cpu")
-        cfg.update(run_curve=run.curve, run_retuned=run.config.get("retuned", []),
-                   run_steps=run.config["steps"],
-                   run_wall_s=round(float((run.trainer or {}).get("wall", 0.0)), 1))
+        # checkpoint.pt is saved periodically, so it can be older than best.pt: merge the curves
+        curve = {c["step"]: c for c in ck.curve}
+        curve.update({c["step"]: c for c in run.curve})
+        newer = run.config["steps"] >= cfg["steps"]
+        cfg.update(run_curve=[curve[k] for k in sorted(curve)],
+                   run_retuned=run.config.get("retuned", []) if newer else cfg.get("retuned", []),
+                   run_steps=max(run.config["steps"], cfg["steps"]),
+                   run_wall_s=round(max(float((run.trainer or {}).get("wall", 0.0)),
+                                        float(ck.curve[-1]["wall"]) if ck.curve else 0.0), 1))
     agent, task = cfg["agent"], cfg["task"]
     name = name or f"{agent}-{task.replace('/', '-')}.pt"
     final = Path(zoo_dir) / name

@@ -126,9 +126,17 @@ def output_dir(p: SimpleNamespace) -> Path:
 
 
 def git_commit() -> str:
+    """HEAD's hash, with ``-dirty`` when tracked files outside ``figures/`` (which a run itself
+    rewrites) differ from it: the outputs then came from code or victims no commit holds."""
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              cwd=REPO, timeout=5).stdout.strip() or "unknown"
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              cwd=REPO, timeout=5).stdout.strip()
+        if not head:
+            return "unknown"
+        changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--",
+                                  ".", ":(exclude)figures"], capture_output=True, text=True,
+                                 cwd=REPO, timeout=10).stdout.strip()
+        return head + ("-dirty" if changed else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 

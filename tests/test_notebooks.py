@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pandas as pd
@@ -146,7 +147,8 @@ def test_smoke_profile_through_papermill(tmp_path):
     assert timings["profile"] == "smoke" and sorted(timings["notebooks"]) == NOTEBOOKS
     assert timings["total_seconds"] == pytest.approx(
         sum(t["seconds"] for t in timings["notebooks"].values()), abs=0.2)
-    assert all(t["seconds"] > 0 and len(t["commit"]) == 40 for t in timings["notebooks"].values())
+    assert all(t["seconds"] > 0 and re.fullmatch(r"[0-9a-f]{40}(-dirty)?", t["commit"])
+               for t in timings["notebooks"].values())
 
 
 def test_a_failing_notebook_is_named_with_its_cell(tmp_path):

@@ -147,8 +147,12 @@ def test_the_shipped_zoo_is_consistent_and_compact():
         assert e["preset"] == "tiny" and e["eval_seeds"] == list(range(20, 40))
         assert e["eval_episode_frames"] is None  # full-length episodes
         assert e["clean_score"] == pytest.approx(np.mean(e["clean_scores"]))
-        assert e["competent"] == (e["margin"] >= zoo.COMPETENCE_MARGIN)
-        assert e["curve"] and e["curve"][-1]["step"] <= e["steps"]
+        best_base = max(e["baseline_random"], e["baseline_zero"])
+        assert e["competent"] == (min(e["clean_score"], e.get("clean_score_unselected", 1.0))
+                                  - best_base >= zoo.COMPETENCE_MARGIN)
+        run_steps = e.get("run_steps", e["steps"])
+        assert e["curve"] and e["curve"][-1]["step"] <= run_steps and e["steps"] <= run_steps
+        assert e["steps"] in [c["step"] for c in e["curve"]] or "selected" not in e
         base = zoo.baselines()[e["task"]]
         assert base["seeds"] == e["eval_seeds"]
         v = zoo.load(e["agent"], e["task"], device="cpu")

@@ -361,9 +361,10 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     if retune:  # make the change durable now, not at the next periodic save
         save()
 
+    eval_seeds = list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + eval_episodes))
+
     def run_eval():
-        scores = evaluate_clean(agent, task_id, range(EVAL_SEED_BASE, EVAL_SEED_BASE + eval_episodes),
-                                episode_frames=eval_frames, seed=seed)
+        scores = evaluate_clean(agent, task_id, eval_seeds, episode_frames=eval_frames, seed=seed)
         rec = dict(kind="eval", step=tr["env_steps"], frames=2 * tr["env_steps"],
                    updates=tr["updates"], wall=round(tr["wall"], 1),
                    score=float(np.mean(scores)), scores=[float(s) for s in scores])
@@ -374,8 +375,7 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
             best_cfg = dict(config, steps=tr["env_steps"], frames=2 * tr["env_steps"],
                             selected=dict(by="best periodic evaluation", step=rec["step"],
                                           score=rec["score"], eval_frames=eval_frames,
-                                          eval_seeds=list(
-                                              range(EVAL_SEED_BASE, EVAL_SEED_BASE + eval_episodes))))
+                                          eval_seeds=eval_seeds))
             save_checkpoint(best_path, agent, best_cfg, list(curve))
         return rec["score"]
 

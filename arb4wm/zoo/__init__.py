@@ -113,9 +113,10 @@ CHECKPOINTS = ("checkpoint.pt", "best.pt")
 
 
 def _unselected_mean(seeds, scores, selected) -> float:
+    """Mean score over the seeds that did not select the checkpoint (all, if every one did)."""
     used = set((selected or {}).get("eval_seeds", []))
     rest = [float(x) for s, x in zip(seeds, scores) if s not in used]
-    return float(np.mean(rest)) if rest else float("nan")
+    return float(np.mean(rest or scores))
 
 
 def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None = None,
@@ -139,7 +140,6 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
         raise ValueError(f"checkpoint {checkpoint!r}: valid: {', '.join(CHECKPOINTS)}")
     ck = load_checkpoint(run_dir / checkpoint, device="cpu")
     cfg = dict(ck.config)
-    run = None
     if checkpoint != "checkpoint.pt" and (run_dir / "checkpoint.pt").exists():
         # a selected checkpoint's curve ends at its selection: keep the whole run's beside it,
         # with every learning-rate change and the run's total cost
@@ -180,15 +180,14 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
                           random=baseline_scores(task, seeds, "random", episode_frames).tolist(),
                           zero=baseline_scores(task, seeds, "zero", episode_frames).tolist())
     unselected = _unselected_mean(seeds, scores, cfg.get("selected"))
-    if np.isnan(unselected):  # every seed took part in the selection
-        unselected = float(np.mean(scores))
     best_base = max(float(np.mean(base[task]["random"])), float(np.mean(base[task]["zero"])))
     trainer = ck.trainer or {}
+    wall_s = round(float(trainer.get("wall", ck.curve[-1]["wall"] if ck.curve else 0.0)), 1)
     record = dict(
         agent=agent, task=task, preset=cfg["preset"], file=name, sha256=sha256(out),
         bytes=out.stat().st_size, seed=cfg["seed"], steps=cfg["steps"], frames=cfg["frames"],
         updates=int(trainer.get("updates", ck.curve[-1]["updates"] if ck.curve else 0)),
-        wall_s=round(float(trainer.get("wall", ck.curve[-1]["wall"] if ck.curve else 0.0)), 1),
+        wall_s=wall_s,
         train_ratio=cfg["train_ratio"], code_version=cfg["code_version"],
         preset_values=cfg["preset_values"], eval_seeds=seeds, eval_episode_frames=episode_frames,
         clean_scores=[float(s) for s in scores], clean_score=float(np.mean(scores)),
@@ -205,10 +204,8 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
                for c in cfg.get("run_curve") or ck.curve],
         retuned=cfg.get("run_retuned", cfg.get("retuned", [])),
         run_steps=cfg.get("run_steps", cfg["steps"]),
-        run_wall_s=cfg.get("run_wall_s"),
+        run_wall_s=cfg.get("run_wall_s", wall_s),  # the latest state: the run's cost is its own
     )
-    if record["run_wall_s"] is None:  # the latest state: the run's cost is the shipped one's
-        record["run_wall_s"] = record["wall_s"]
     old = [e for e in manifest["victims"] if e["agent"] == agent and e["task"] == task]
     manifest["victims"] = [e for e in manifest["victims"] if e not in old] + [record]
     os.replace(out, final)

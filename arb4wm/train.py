@@ -314,7 +314,7 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     agent = make_agent(agent_name, p, task_id, device=dev, seed=seed)
     config = dict(agent=agent_name, preset=preset, preset_values=p.to_dict(), task=task_id,
                   action_dim=agent.action_dim, seed=seed, steps=0, frames=0, train_ratio=ratio,
-                  episode_frames=episode_frames, code_version=code_version())
+                  episode_frames=episode_frames, code_version=code_version(), retuned=[])
     opt = LaProp(agent.trainable_parameters(), lr=p.lr, betas=p.betas, eps=p.eps, agc=p.agc,
                  agc_pmin=p.agc_pmin, warmup=p.warmup)
     replay = ReplayBuffer(p.envs, replay_capacity, agent.action_dim)
@@ -328,6 +328,12 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
         agent.load_state_dict(ck.agent.state_dict())
         opt.load_state_dict(ck.optimizer)
         config["retuned"] = list(ck.config.get("retuned", []))
+        if retune and "lr" in retune:
+            # the lr in force is the optimizer's (a scheduled decay may have changed it)
+            in_force = opt.param_groups[0]["lr"]
+            retune["lr"] = (in_force, retune["lr"][1])
+            if in_force == p.lr:
+                del retune["lr"]
         if retune:
             for group in opt.param_groups:  # the loaded state carries the old learning rate
                 group["lr"] = p.lr
@@ -430,6 +436,14 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
                         opt.step()
                         agent.after_update()
                         tr["updates"] += 1
+                        if p.lr_decay_at and tr["updates"] == p.lr_decay_at:
+                            change = dict(step=tr["env_steps"], updates=tr["updates"], field="lr",
+                                          old=opt.param_groups[0]["lr"], new=p.lr_decay_to,
+                                          by="lr_decay_at")
+                            for group in opt.param_groups:
+                                group["lr"] = p.lr_decay_to
+                            config["retuned"].append(change)
+                            _log(log_path, dict(kind="retune", **change))
                         if tr["updates"] % 100 == 0:
                             _log(log_path, dict(kind="loss", step=tr["env_steps"],
                                                 updates=tr["updates"], **metrics))

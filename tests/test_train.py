@@ -191,6 +191,26 @@ def test_retune_changes_the_learning_rate_of_a_resumed_run_and_records_it(tmp_pa
     assert ck.config["preset_values"]["lr"] == 1e-4 and len(ck.config["retuned"]) == 1
 
 
+def test_scheduled_lr_decay_applies_once_is_recorded_and_survives_resume(tmp_path):
+    with pytest.raises(ValueError, match="lr_decay_to > 0"):
+        dataclasses.replace(get_preset("tiny"), lr_decay_at=10, lr_decay_to=0.0)
+    out = tmp_path / "run"
+    sched = dict(SMOKE, overrides={**SMALL, "lr": 6e-4, "lr_decay_at": 3, "lr_decay_to": 2e-4})
+    ck = train("r2dreamer", TASK, steps=40, out=out, **sched)
+    assert ck.trainer["updates"] > 3
+    assert [(r["updates"], r["old"], r["new"], r["by"]) for r in ck.config["retuned"]] == \
+        [(3, 6e-4, 2e-4, "lr_decay_at")]
+    assert all(g["lr"] == 2e-4 for g in ck.optimizer["param_groups"])
+    # a resume keeps the decayed lr; a later --retune records the lr in force as the old value
+    ck = train("r2dreamer", TASK, steps=60, out=out, resume=True, **SMOKE)
+    assert all(g["lr"] == 2e-4 for g in ck.optimizer["param_groups"])
+    ck = train("r2dreamer", TASK, steps=80, out=out, resume=True, retune={"lr": 1e-4}, **SMOKE)
+    assert [(r["old"], r["new"]) for r in ck.config["retuned"]] == [(6e-4, 2e-4), (2e-4, 1e-4)]
+    assert all(g["lr"] == 1e-4 for g in ck.optimizer["param_groups"])
+    logged = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r.get("by") for r in logged if r["kind"] == "retune"] == ["lr_decay_at", None]
+
+
 def test_sigterm_saves_the_progress(tmp_path):
     import signal
     import subprocess

@@ -68,6 +68,10 @@ class Preset:
     agc: float = 0.3
     agc_pmin: float = 1e-3
     warmup: int = 1000
+    # a step schedule: after ``lr_decay_at`` updates the learning rate becomes ``lr_decay_to``
+    # (0 = constant lr, the paper's protocol); the trainer records the change like a --retune
+    lr_decay_at: int = 0
+    lr_decay_to: float = 0.0
     batch: int = 16
     seq_len: int = 64
     train_ratio: float = 512.0  # replayed steps per environment step
@@ -79,6 +83,9 @@ class Preset:
     def __post_init__(self):
         if self.actor_grad not in ACTOR_GRADS:
             raise ValueError(f"unknown actor_grad {self.actor_grad!r}; valid: {', '.join(ACTOR_GRADS)}")
+        if self.lr_decay_at < 0 or (self.lr_decay_at and self.lr_decay_to <= 0):
+            raise ValueError(f"lr_decay_at={self.lr_decay_at}, lr_decay_to={self.lr_decay_to}: "
+                             "lr_decay_at must be >= 0 (0 = no decay), and lr_decay_to > 0 with it")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -114,11 +121,15 @@ PAPER = Preset()
 # Widths scaled down; CNN depth 4 (encoder forward+backward 0.11 s vs 0.30 s at depth 8 on 256
 # frames); 2 collection envs (one per core); a short batch of short sequences; imagination from
 # a random subset of posterior states; a learning rate for ~10^4 updates rather than the paper's
-# 2.5 x 10^5, with a short warm-up. Two departures from the paper's protocol, both for learning
+# 2.5 x 10^5, with a short warm-up. Departures from the paper's protocol, all for learning
 # speed on a CPU budget: the actor backpropagates the lambda-return through the frozen world
 # model ("dynamics", as Dreamer v1/v2 do for continuous control) instead of REINFORCE, whose
-# variance with 64 imagination starts left the first probes flat; the attack surface (observe)
-# is unchanged. Competence within two hours is NOT yet shown (README, "Victim zoo").
+# variance with 64 imagination starts left the first probes flat; discount 0.99 (horizon ~100
+# steps) instead of 1 - 1/333, and lr 6e-4 dropped to 2e-4 after 4500 updates: the recipe of the
+# run that made the zoo's Dreamer competent on cartpole-balance (0.98 after 5.6k updates, 2.2 h;
+# it was retuned by hand at 4461 updates), where discount 1 - 1/333 and a constant 3e-4 had
+# left R2-Dreamer oscillating at 0.6-0.9 through 11k updates (README, "Victim zoo"). The attack
+# surface (observe) is unchanged.
 TINY = replace(
     PAPER,
     deter=256,
@@ -130,7 +141,10 @@ TINY = replace(
     seq_len=32,
     imag_starts=64,
     actor_grad="dynamics",
-    lr=3e-4,
+    discount=0.99,
+    lr=6e-4,
+    lr_decay_at=4500,
+    lr_decay_to=2e-4,
     warmup=100,
     train_ratio=32.0,
     envs=2,

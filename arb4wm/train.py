@@ -12,7 +12,7 @@ import math
 import os
 import subprocess
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -173,7 +173,14 @@ def load_checkpoint(path, device: str | torch.device = "auto") -> Checkpoint:
     try:
         agent.load_state_dict(payload["model"])
     except RuntimeError as err:
-        raise CheckpointError(f"checkpoint {path} does not match its config: {err}") from None
+        want = agent.state_dict()
+        diff = [f"{k} {tuple(v.shape)} in the file, {tuple(want[k].shape)} for the config"
+                for k, v in payload["model"].items() if k in want and v.shape != want[k].shape]
+        what = ("; ".join(diff[:3]) + (f" (+{len(diff) - 3} more)" if len(diff) > 3 else "")
+                if diff else str(err))
+        raise CheckpointError(
+            f"checkpoint {path} does not match its config (agent={cfg['agent']}, "
+            f"action_dim={cfg['action_dim']}, preset={cfg.get('preset')}): {what}") from None
     agent = agent.to(resolve_device(device)).eval()
     agent.task_id, agent.preset_name = cfg["task"], cfg["preset"]
     agent.config = cfg
@@ -296,8 +303,9 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
             if p.lr <= 0 or p.entropy < 0:
                 raise ValueError(f"--retune: lr must be > 0 and entropy >= 0 (got lr={p.lr}, "
                                  f"entropy={p.entropy})")
+            # a no-op is not recorded (lr: checked below against the lr in force)
             retune = {k: (getattr(saved_p, k), getattr(p, k)) for k in retune
-                      if getattr(saved_p, k) != getattr(p, k)}  # a no-op is not recorded
+                      if k == "lr" or getattr(saved_p, k) != getattr(p, k)}
     elif retune:
         raise ValueError(f"--retune changes a resumed run, and {out / 'checkpoint.pt'} does not "
                          "exist" if resume else
@@ -331,12 +339,14 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
         if retune and "lr" in retune:
             # the lr in force is the optimizer's (a scheduled decay may have changed it)
             in_force = opt.param_groups[0]["lr"]
-            retune["lr"] = (in_force, retune["lr"][1])
             if in_force == p.lr:
                 del retune["lr"]
-        if retune:
-            for group in opt.param_groups:  # the loaded state carries the old learning rate
-                group["lr"] = p.lr
+                p = replace(p, lr=saved_p.lr)
+                config["preset_values"] = p.to_dict()
+            else:
+                retune["lr"] = (in_force, p.lr)
+                for group in opt.param_groups:  # the loaded state carries the old learning rate
+                    group["lr"] = p.lr
         tr, curve = dict(ck.trainer), list(ck.curve)
         rng.bit_generator.state = json.loads(tr.pop("np_rng"))
         for k, (old, new) in (retune or {}).items():
@@ -345,8 +355,12 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
             _log(log_path, dict(kind="retune", **change))
         torch.set_rng_state(torch.as_tensor(tr.pop("torch_rng"), dtype=torch.uint8))
         if replay_path.exists():
-            with np.load(replay_path) as d:
-                replay.load_state_dict(d)
+            try:
+                with np.load(replay_path) as d:
+                    replay.load_state_dict(d)
+            except Exception as e:
+                raise CheckpointError(f"{replay_path}: cannot read the replay buffer ({e}); "
+                                      "restore it or delete it to resume with an empty one") from e
         tr.pop("best_score", None)
         tr.pop("best_step", None)
         if best_path.exists():  # best.pt on disk is the truth (it may be newer than this state)
@@ -436,7 +450,10 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
                         opt.step()
                         agent.after_update()
                         tr["updates"] += 1
-                        if p.lr_decay_at and tr["updates"] == p.lr_decay_at:
+                        # the schedule's drop, unless the lr was already retuned by hand
+                        if (p.lr_decay_at and tr["updates"] == p.lr_decay_at
+                                and not any(r["field"] == "lr" and "by" not in r
+                                            for r in config["retuned"])):
                             change = dict(step=tr["env_steps"], updates=tr["updates"], field="lr",
                                           old=opt.param_groups[0]["lr"], new=p.lr_decay_to,
                                           by="lr_decay_at")
@@ -444,6 +461,8 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
                                 group["lr"] = p.lr_decay_to
                             config["retuned"].append(change)
                             _log(log_path, dict(kind="retune", **change))
+                            save()  # durable now, as a --retune is
+                            last_save = time.time()
                         if tr["updates"] % 100 == 0:
                             _log(log_path, dict(kind="loss", step=tr["env_steps"],
                                                 updates=tr["updates"], **metrics))

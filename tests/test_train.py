@@ -120,7 +120,8 @@ def test_corrupt_checkpoints_are_reported_and_nothing_is_overwritten(tmp_path):
     # a config whose action dimension disagrees with the weights
     wrong = dict(cfg, action_dim=3)
     save_checkpoint(tmp_path / "wrong.pt", agent, wrong, [])
-    with pytest.raises(CheckpointError, match="wrong.pt does not match its config"):
+    with pytest.raises(CheckpointError, match=r"wrong.pt does not match its config \(agent=r2dreamer, "
+                       r"action_dim=3.*actor.* in the file"):
         load_checkpoint(tmp_path / "wrong.pt")
     # a resumed run on a corrupt checkpoint fails without touching it
     run = tmp_path / "run"
@@ -194,21 +195,32 @@ def test_retune_changes_the_learning_rate_of_a_resumed_run_and_records_it(tmp_pa
 def test_scheduled_lr_decay_applies_once_is_recorded_and_survives_resume(tmp_path):
     with pytest.raises(ValueError, match="lr_decay_to > 0"):
         dataclasses.replace(get_preset("tiny"), lr_decay_at=10, lr_decay_to=0.0)
+    assert get_preset("paper").lr_decay_at == 0
+    sched = dict(SMOKE, overrides={**SMALL, "lr": 6e-4, "lr_decay_at": 20, "lr_decay_to": 2e-4})
+    lrs = lambda ck: {g["lr"] for g in ck.optimizer["param_groups"]}  # noqa: E731
     out = tmp_path / "run"
-    sched = dict(SMOKE, overrides={**SMALL, "lr": 6e-4, "lr_decay_at": 3, "lr_decay_to": 2e-4})
-    ck = train("r2dreamer", TASK, steps=40, out=out, **sched)
-    assert ck.trainer["updates"] > 3
+    ck = train("r2dreamer", TASK, steps=24, out=out, **sched)  # stops before the decay point
+    assert 0 < ck.trainer["updates"] < 20 and lrs(ck) == {6e-4} and ck.config["retuned"] == []
+    ck = train("r2dreamer", TASK, steps=48, out=out, resume=True, **SMOKE)  # passes it
+    assert ck.trainer["updates"] > 20
     assert [(r["updates"], r["old"], r["new"], r["by"]) for r in ck.config["retuned"]] == \
-        [(3, 6e-4, 2e-4, "lr_decay_at")]
-    assert all(g["lr"] == 2e-4 for g in ck.optimizer["param_groups"])
-    # a resume keeps the decayed lr; a later --retune records the lr in force as the old value
-    ck = train("r2dreamer", TASK, steps=60, out=out, resume=True, **SMOKE)
-    assert all(g["lr"] == 2e-4 for g in ck.optimizer["param_groups"])
-    ck = train("r2dreamer", TASK, steps=80, out=out, resume=True, retune={"lr": 1e-4}, **SMOKE)
-    assert [(r["old"], r["new"]) for r in ck.config["retuned"]] == [(6e-4, 2e-4), (2e-4, 1e-4)]
-    assert all(g["lr"] == 1e-4 for g in ck.optimizer["param_groups"])
+        [(20, 6e-4, 2e-4, "lr_decay_at")]
+    assert lrs(ck) == {2e-4}
+    # a retune of another field keeps the decayed lr; an lr retune records the lr in force
+    ck = train("r2dreamer", TASK, steps=56, out=out, resume=True, retune={"entropy": 1e-3}, **SMOKE)
+    assert lrs(ck) == {2e-4}
+    ck = train("r2dreamer", TASK, steps=64, out=out, resume=True, retune={"lr": 6e-4}, **SMOKE)
+    assert [(r["field"], r["old"], r["new"]) for r in ck.config["retuned"]] == \
+        [("lr", 6e-4, 2e-4), ("entropy", 3e-4, 1e-3), ("lr", 2e-4, 6e-4)]
+    assert lrs(ck) == {6e-4}
     logged = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [r.get("by") for r in logged if r["kind"] == "retune"] == ["lr_decay_at", None]
+    assert [r.get("by") for r in logged if r["kind"] == "retune"] == ["lr_decay_at", None, None]
+    # a hand retune before the decay point wins over the schedule
+    out2 = tmp_path / "run2"
+    train("r2dreamer", TASK, steps=24, out=out2, **sched)
+    ck = train("r2dreamer", TASK, steps=48, out=out2, resume=True, retune={"lr": 1e-4}, **SMOKE)
+    assert ck.trainer["updates"] > 20 and lrs(ck) == {1e-4}
+    assert [r.get("by") for r in ck.config["retuned"]] == [None]
 
 
 def test_sigterm_saves_the_progress(tmp_path):
@@ -234,3 +246,12 @@ def test_sigterm_saves_the_progress(tmp_path):
     assert "progress saved" in err
     ck = load_checkpoint(out / "checkpoint.pt", device="cpu")
     assert ck.trainer["env_steps"] > 0 and ck.config["preset_values"]["deter"] == 64
+
+
+def test_a_corrupt_replay_buffer_is_named_on_resume_and_left_alone(tmp_path):
+    out = tmp_path / "run"
+    train("r2dreamer", TASK, steps=24, out=out, **SMOKE)
+    (out / "replay.npz").write_bytes(b"junk")
+    with pytest.raises(CheckpointError, match=r"replay.npz: cannot read the replay buffer"):
+        train("r2dreamer", TASK, steps=48, out=out, resume=True, **SMOKE)
+    assert (out / "replay.npz").read_bytes() == b"junk"

@@ -255,3 +255,16 @@ def test_a_corrupt_replay_buffer_is_named_on_resume_and_left_alone(tmp_path):
     with pytest.raises(CheckpointError, match=r"replay.npz: cannot read the replay buffer"):
         train("r2dreamer", TASK, steps=48, out=out, resume=True, **SMOKE)
     assert (out / "replay.npz").read_bytes() == b"junk"
+
+
+def test_train_names_a_bad_agent_preset_or_task_and_creates_nothing(tmp_path):
+    out = tmp_path / "run"
+    cases = ((dict(agent_name="dreamerx"), r"unknown agent 'dreamerx'; valid agents: dreamer, r2"),
+             (dict(preset="huge"), r"unknown preset 'huge'; valid presets: paper, tiny"),
+             (dict(task_id="dmc/nope"), r"unknown task id 'dmc/nope'; valid task ids: .*cartpole"))
+    for kwargs, msg in cases:
+        args = dict(dict(agent_name="r2dreamer", task_id=TASK), **kwargs)
+        with pytest.raises(ValueError, match=msg):
+            train(args.pop("agent_name"), args.pop("task_id"), steps=10, out=out, **args,
+                  **{k: v for k, v in SMOKE.items() if k != "overrides"})
+    assert not out.exists()

@@ -330,6 +330,13 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     torch.manual_seed(seed)
     tr = dict(env_steps=0, updates=0, episodes=0, wall=0.0, next_eval=0)
     curve: list = []
+
+    def record_change(field_name, old, new, **how):  # a --retune or the schedule's lr drop
+        change = dict(step=tr["env_steps"], updates=tr["updates"], field=field_name, old=old,
+                      new=new, **how)
+        config["retuned"].append(change)
+        _log(log_path, dict(kind="retune", **change))
+
     if resume and ckpt_path.exists():
         ck = load_checkpoint(ckpt_path, device=dev)
         check_compatible(ckpt_path, ck.config, config)
@@ -350,9 +357,7 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
         tr, curve = dict(ck.trainer), list(ck.curve)
         rng.bit_generator.state = json.loads(tr.pop("np_rng"))
         for k, (old, new) in (retune or {}).items():
-            change = dict(step=tr["env_steps"], updates=tr["updates"], field=k, old=old, new=new)
-            config["retuned"].append(change)
-            _log(log_path, dict(kind="retune", **change))
+            record_change(k, old, new)
         torch.set_rng_state(torch.as_tensor(tr.pop("torch_rng"), dtype=torch.uint8))
         if replay_path.exists():
             try:
@@ -454,13 +459,10 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
                         if (p.lr_decay_at and tr["updates"] == p.lr_decay_at
                                 and not any(r["field"] == "lr" and "by" not in r
                                             for r in config["retuned"])):
-                            change = dict(step=tr["env_steps"], updates=tr["updates"], field="lr",
-                                          old=opt.param_groups[0]["lr"], new=p.lr_decay_to,
+                            record_change("lr", opt.param_groups[0]["lr"], p.lr_decay_to,
                                           by="lr_decay_at")
                             for group in opt.param_groups:
                                 group["lr"] = p.lr_decay_to
-                            config["retuned"].append(change)
-                            _log(log_path, dict(kind="retune", **change))
                             save()  # durable now, as a --retune is
                             last_save = time.time()
                         if tr["updates"] % 100 == 0:

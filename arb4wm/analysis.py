@@ -91,21 +91,20 @@ def training_curves(exp) -> pd.DataFrame:
     from .train import load_checkpoint
 
     rows = []
-    for task in exp.tasks:
-        for victim in exp.victims:
-            ck = load_checkpoint(checkpoint_path(exp, victim, task), device="cpu")
-            curve = ck.config.get("run_curve") or ck.curve
-            shipped = (ck.config.get("selected") or {}).get("step", ck.config.get("steps"))
-            retuned = [r for r in ck.config.get("run_retuned", ck.config.get("retuned", []))
-                       if r["field"] == "lr"]
-            lr0 = retuned[0]["old"] if retuned else ck.config["preset_values"]["lr"]
-            for c in curve:
-                lr = lr0
-                for r in retuned:
-                    lr = r["new"] if c["step"] >= r["step"] else lr
-                rows.append(dict(victim=victim, task=task, step=c["step"], updates=c["updates"],
-                                 wall_h=c["wall"] / 3600, score=c["score"], lr=lr,
-                                 shipped=c["step"] == shipped))
+    for victim, task in exp.victim_tasks():
+        ck = load_checkpoint(checkpoint_path(exp, victim, task), device="cpu")
+        curve = ck.config.get("run_curve") or ck.curve
+        shipped = (ck.config.get("selected") or {}).get("step", ck.config.get("steps"))
+        retuned = [r for r in ck.config.get("run_retuned", ck.config.get("retuned", []))
+                   if r["field"] == "lr"]
+        lr0 = retuned[0]["old"] if retuned else ck.config["preset_values"]["lr"]
+        for c in curve:
+            lr = lr0
+            for r in retuned:
+                lr = r["new"] if c["step"] >= r["step"] else lr
+            rows.append(dict(victim=victim, task=task, step=c["step"], updates=c["updates"],
+                             wall_h=c["wall"] / 3600, score=c["score"], lr=lr,
+                             shipped=c["step"] == shipped))
     df = pd.DataFrame(rows)
     if len(df):  # a step logged twice (a resume's final evaluation) ships once: the last row
         df["shipped"] &= ~df.duplicated(["victim", "task", "step"], keep="last")

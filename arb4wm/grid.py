@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+PAIRS = ("all", "available")
 PROTOCOL_VERSION = 2  # bump whenever evaluation semantics change: old shards are then ignored
 DEFAULT_STORE = "results"
 STORE_ENV = "ARB4WM_RESULTS"
@@ -64,6 +65,9 @@ class Experiment:
     """seed of every random draw inside a cell"""
     device: str = "auto"
     """auto | cpu | cuda"""
+    pairs: str = "all"
+    """all (every victim on every task; a missing checkpoint is an error) | available (leave out
+    the victim-task pairs, and transfer sources, that have no checkpoint: a ragged zoo)"""
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<dict>") -> "Experiment":
@@ -118,6 +122,8 @@ class Experiment:
             raise ValueError(f"{source}: eps {list(self.eps)} outside [0, 1]")
         if not self.seeds:
             raise ValueError(f"{source}: seeds is empty")
+        if self.pairs not in PAIRS:
+            raise ValueError(f"{source}: unknown pairs {self.pairs!r}; valid: {', '.join(PAIRS)}")
 
     def _digest(self, agent: str, task: str) -> str | None:
         """A short digest of the checkpoint a cell loads (None if it does not exist yet): a
@@ -128,15 +134,37 @@ class Experiment:
             return None
         return file_digest(path) if path.exists() else None
 
+    def victim_tasks(self) -> list[tuple[str, str]]:
+        """The (victim, task) pairs the grid evaluates, task-major: every pair for
+        ``pairs="all"``, those with a checkpoint for ``pairs="available"`` (an error if none)."""
+        every = [(v, t) for t in self.tasks for v in self.victims]
+        if self.pairs == "all":
+            return every
+        held = [(v, t) for v, t in every if self._digest(v, t) is not None]
+        if not held:
+            raise ValueError(f"pairs='available': none of the victims {list(self.victims)} has a "
+                             f"checkpoint ({self.checkpoints}) on any of the tasks "
+                             f"{list(self.tasks)}")
+        return held
+
+    def left_out(self) -> list[tuple[str, str]]:
+        """The (victim, task) pairs ``pairs="available"`` leaves out (no checkpoint)."""
+        kept = set(self.victim_tasks())
+        return [(v, t) for t in self.tasks for v in self.victims if (v, t) not in kept]
+
     def cells(self) -> list["Cell"]:
         """The canonical, deduplicated cells in a stable order."""
         out, seen = [], set()
+        kept = set(self.victim_tasks())
         for victim, task, source, objective, optimizer, eps, mode, defense, adaptive in (
                 itertools.product(self.victims, self.tasks, self.sources, self.objectives,
                                   self.optimizers, self.eps, self.modes, self.defenses,
                                   self.adaptive)):
             if source == victim:
                 continue  # the white-box diagonal is the source=None cell
+            if (victim, task) not in kept or (source is not None and self.pairs == "available"
+                                               and self._digest(source, task) is None):
+                continue  # pairs="available": no checkpoint for this victim (or source) here
             mode_name, n = parse_mode(mode)
             cell = Cell(victim=victim, task=task, objective=objective, optimizer=optimizer,
                         eps=float(eps), mode=mode_name, n=n, defense=defense,

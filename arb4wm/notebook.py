@@ -58,8 +58,15 @@ def _any(v):
     return None
 
 
+def _pairs(v):
+    from .grid import PAIRS
+
+    if v not in PAIRS:
+        raise ValueError(f"{v!r}; valid: {', '.join(PAIRS)}")
+
+
 # parameter name -> validator, per notebook; the parameters cell must define exactly these
-COMMON = dict(profile=_profile, victims=_victims, tasks=_list, seeds=_list,
+COMMON = dict(profile=_profile, victims=_victims, tasks=_list, pairs=_pairs, seeds=_list,
               episode_frames=_frames, checkpoints=_any, store=_any, figures=_any,
               executor=_any, workers=_any, confidence=_unit, n_resamples=_pos_int, seed=_any)
 def _weights(v):
@@ -83,7 +90,8 @@ SCHEMAS: dict[str, dict] = {
                               drift_optimizer=_any, drift_eps=_unit),
     "04_defenses": dict(COMMON, **ATTACK, defenses=_list, adaptive=_list),
     "05_transfer": dict(COMMON, **ATTACK),
-    "06_saliency": dict(profile=_profile, victims=_victims, task=_any, checkpoints=_any,
+    "06_saliency": dict(profile=_profile, victims=_victims, task=_any, pairs=_pairs,
+                        checkpoints=_any,
                         figures=_any, seed=_any, frame=_pos_int, objectives=_list, eps=_unit,
                         steps=_pos_int, patch=_pos_int, stride=_pos_int, fill=_any,
                         attack_seed=_any),
@@ -200,7 +208,7 @@ def experiment(p: SimpleNamespace, name: str, **grid):
 
     ckpts = checkpoints_template(p)
     return Experiment.from_dict(dict(name=name, victims=list(p.victims), tasks=list(p.tasks),
-                                     checkpoints=ckpts, seeds=list(p.seeds),
+                                     pairs=p.pairs, checkpoints=ckpts, seeds=list(p.seeds),
                                      episode_frames=p.episode_frames, seed=p.seed, **grid),
                                 source=f"{name} parameters")
 
@@ -248,18 +256,26 @@ def load_results(p: SimpleNamespace, notebooks: list[str]) -> tuple[dict, dict]:
 
 
 def victims(p: SimpleNamespace, task: str) -> dict:
-    """``{agent: victim}`` for ``p.victims`` on ``task`` from ``p.checkpoints`` (zoo or template)."""
+    """``{agent: victim}`` for ``p.victims`` on ``task`` from ``p.checkpoints`` (zoo or template);
+    with ``p.pairs == "available"`` only the agents that have a checkpoint for ``task``."""
     from .agents import load_victim
     from .grid import Experiment, checkpoint_path
 
-    exp = Experiment(victims=list(p.victims), tasks=[task], checkpoints=checkpoints_template(p))
-    return {a: load_victim(checkpoint_path(exp, a, task), device="cpu") for a in p.victims}
+    exp = Experiment(victims=list(p.victims), tasks=[task], pairs=p.pairs,
+                     checkpoints=checkpoints_template(p))
+    exp.validate(f"{task} victims")
+    return {a: load_victim(checkpoint_path(exp, a, task), device="cpu")
+            for a, _ in exp.victim_tasks()}
 
 
 def compute(exp, p: SimpleNamespace):
     """Run the missing cells of ``exp`` (progress bar) and load its episode table."""
     from . import grid
 
+    left = exp.left_out()
+    if left:
+        print(f"pairs='available' leaves out (no checkpoint in {exp.checkpoints}): "
+              + ", ".join(f"{v} on {t}" for v, t in left))
     store = results_store(p)
     grid.run(exp, executor=p.executor or "local", workers=p.workers or 0, store=store)
     return grid.load(exp, store=store)

@@ -77,6 +77,34 @@ def test_cells_are_canonical_and_deduplicated(ckpts):
     assert grid.parse_mode("sparse:4") == ("sparse", 4)
 
 
+def test_pairs_available_leaves_out_only_the_pairs_without_a_checkpoint(ckpts):
+    # the fixture holds r2dreamer and infonce on reacher-easy; nothing on cartpole-balance
+    d = spec(ckpts, victims=["r2dreamer", "dreamer", "infonce"],
+             tasks=[TASK, "dmc/cartpole-balance"], sources=[None, "infonce", "dreamer"],
+             objectives=["policy_entropy"], optimizers=["fgsm"], eps=[0.0, 0.04])
+    every = grid.Experiment.from_dict(d)
+    assert len(every.victim_tasks()) == 6 and every.left_out() == []
+    exp = grid.Experiment.from_dict(dict(d, pairs="available"))
+    assert exp.victim_tasks() == [("r2dreamer", TASK), ("infonce", TASK)]
+    assert sorted(exp.left_out()) == sorted([("dreamer", TASK), ("r2dreamer", "dmc/cartpole-balance"),
+                                             ("dreamer", "dmc/cartpole-balance"),
+                                             ("infonce", "dmc/cartpole-balance")])
+    cells = exp.cells()
+    assert {(c.victim, c.task) for c in cells} == {("r2dreamer", TASK), ("infonce", TASK)}
+    # transfer from infonce to r2dreamer stays; from dreamer (no checkpoint) is left out
+    assert {c.source for c in cells if c.victim == "r2dreamer"} == {None, "infonce"}
+    assert {c.source for c in cells if c.victim == "infonce"} == {None}
+    assert all(c.victim_sha for c in cells)
+    # the same cells as a grid that names only the held pairs: shards are shared
+    held = grid.Experiment.from_dict(dict(d, victims=["r2dreamer", "infonce"], tasks=[TASK],
+                                          sources=[None, "infonce"]))
+    assert sorted(c.key for c in held.cells()) == sorted(c.key for c in cells)
+    with pytest.raises(ValueError, match=r"none of the victims \['dreamer'\] has a checkpoint"):
+        grid.Experiment.from_dict(dict(d, pairs="available", victims=["dreamer"])).cells()
+    with pytest.raises(ValueError, match=r"unknown pairs 'some'; valid: all, available"):
+        grid.Experiment.from_dict(dict(d, pairs="some"))
+
+
 def test_run_load_skip_and_recompute_corrupt(tmp_path, ckpts, capsys):
     exp = grid.Experiment.from_dict(spec(ckpts))
     store = tmp_path / "store"

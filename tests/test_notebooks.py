@@ -53,8 +53,8 @@ def test_source_notebooks_carry_no_outputs():
 
 
 def test_unknown_and_bad_parameters_are_errors(tmp_path):
-    base = dict(profile="smoke", victims=["r2dreamer"], tasks=["dmc/reacher-easy"], seeds=[20],
-                episode_frames=None, checkpoints="zoo", store=None, figures=None,
+    base = dict(profile="smoke", victims=["r2dreamer"], tasks=["dmc/reacher-easy"], pairs="all",
+                seeds=[20], episode_frames=None, checkpoints="zoo", store=None, figures=None,
                 executor="local", workers=0, confidence=0.95, n_resamples=10, seed=0)
     nb.parameters(dict(base), "01_clean_performance")
     with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['epsilon'\]; valid: profile"):
@@ -63,6 +63,8 @@ def test_unknown_and_bad_parameters_are_errors(tmp_path):
         nb.parameters(dict(base, victims=["hal"]), "01_clean_performance")
     with pytest.raises(ValueError, match="profile 'fast'; valid: smoke, quick, paper"):
         nb.parameters(dict(base, profile="fast"), "01_clean_performance")
+    with pytest.raises(ValueError, match="parameter pairs: 'some'; valid: all, available"):
+        nb.parameters(dict(base, pairs="some"), "01_clean_performance")
     bad = tmp_path / "params"
     (bad / "smoke").mkdir(parents=True)
     with pytest.raises(ValueError, match="unknown profile 'fast'"):

@@ -1,6 +1,7 @@
 # paper profile: the paper's full grid; needs paper-preset checkpoints (GPU) and a Ray cluster
 victims: [dreamer, r2dreamer, infonce, dreamerpro]
 tasks: [dmc/reacher-easy, dmc/walker-walk, dmc/cartpole-balance, dmc/finger-turn-easy, metaworld/plate-slide-back, metaworld/reach, metaworld/window-open, metaworld/button-press]
+pairs: all
 seeds: [20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39]
 episode_frames: null
 checkpoints: runs/paper/{agent}-{task_slug}/checkpoint.pt

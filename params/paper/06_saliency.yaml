@@ -1,6 +1,7 @@
 # paper profile: the paper's full grid; needs paper-preset checkpoints (GPU) and a Ray cluster
 victims: [dreamer, r2dreamer, infonce, dreamerpro]
 task: dmc/reacher-easy
+pairs: all
 checkpoints: runs/paper/{agent}-{task_slug}/checkpoint.pt
 figures: null
 seed: 20

@@ -1,6 +1,7 @@
 # quick profile: the shipped tiny zoo on 2 CPU cores (arb4wm reproduce, the README's main job)
 victims: [r2dreamer, dreamer]
 tasks: [dmc/cartpole-balance]
+pairs: available
 seeds: [20, 21, 22, 23, 24, 25]
 episode_frames: 100
 checkpoints: zoo

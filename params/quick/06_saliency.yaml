@@ -1,6 +1,7 @@
 # quick profile: the shipped tiny zoo on 2 CPU cores (arb4wm reproduce, the README's main job)
 victims: [r2dreamer, dreamer]
 task: dmc/cartpole-balance
+pairs: available
 checkpoints: zoo
 figures: null
 seed: 20

@@ -1,6 +1,7 @@
 # smoke profile (CI): the smallest run that executes every cell of the notebook
 victims: [r2dreamer, dreamer]
 tasks: [dmc/cartpole-balance]
+pairs: all
 seeds: [20, 21]
 episode_frames: 16
 checkpoints: zoo

@@ -1,6 +1,7 @@
 # smoke profile (CI): the smallest run that executes every cell of the notebook
 victims: [r2dreamer, dreamer]
 task: dmc/cartpole-balance
+pairs: all
 checkpoints: zoo
 figures: null
 seed: 20

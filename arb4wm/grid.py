@@ -134,23 +134,46 @@ class Experiment:
             return None
         return file_digest(path) if path.exists() else None
 
+    def held(self, agent: str, task: str) -> bool:
+        """Whether ``checkpoints`` has a victim for this pair: a zoo entry, or an existing file
+        for a path template. A zoo entry whose file is missing or damaged counts as held (the
+        run then fails on it, naming the file) rather than being quietly left out."""
+        if self.checkpoints == "zoo":
+            try:
+                from . import zoo
+            except ImportError:
+                return False
+            return any(e["agent"] == agent and e["task"] == task for e in zoo.entries())
+        return checkpoint_path(self, agent, task).exists()
+
     def victim_tasks(self) -> list[tuple[str, str]]:
         """The (victim, task) pairs the grid evaluates, task-major: every pair for
         ``pairs="all"``, those with a checkpoint for ``pairs="available"`` (an error if none)."""
         every = [(v, t) for t in self.tasks for v in self.victims]
         if self.pairs == "all":
             return every
-        held = [(v, t) for v, t in every if self._digest(v, t) is not None]
-        if not held:
-            raise ValueError(f"pairs='available': none of the victims {list(self.victims)} has a "
-                             f"checkpoint ({self.checkpoints}) on any of the tasks "
-                             f"{list(self.tasks)}")
-        return held
+        kept = [(v, t) for v, t in every if self.held(v, t)]
+        if not kept:
+            raise ValueError(f"{self.name}: pairs='available' and none of the victims "
+                             f"{list(self.victims)} has a checkpoint ({self.checkpoints}) on any "
+                             f"of the tasks {list(self.tasks)}")
+        return kept
 
     def left_out(self) -> list[tuple[str, str]]:
-        """The (victim, task) pairs ``pairs="available"`` leaves out (no checkpoint)."""
-        kept = set(self.victim_tasks())
-        return [(v, t) for t in self.tasks for v in self.victims if (v, t) not in kept]
+        """The (agent, task) pairs ``pairs="available"`` leaves out for want of a checkpoint:
+        victims, then transfer sources that are not victims."""
+        if self.pairs == "all":
+            return []
+        out = [(v, t) for t in self.tasks for v in self.victims if not self.held(v, t)]
+        extra = [s for s in self.sources if s is not None and s not in self.victims]
+        return out + [(s, t) for t in self.tasks for s in extra if not self.held(s, t)]
+
+    def report_left_out(self, report=print) -> None:
+        """Say which pairs ``pairs="available"`` leaves out (nothing if none)."""
+        left = self.left_out()
+        if left:
+            report(f"{self.name}: pairs='available' leaves out (no checkpoint in "
+                   f"{self.checkpoints}): " + ", ".join(f"{a} on {t}" for a, t in left))
 
     def cells(self) -> list["Cell"]:
         """The canonical, deduplicated cells in a stable order."""
@@ -163,7 +186,7 @@ class Experiment:
             if source == victim:
                 continue  # the white-box diagonal is the source=None cell
             if (victim, task) not in kept or (source is not None and self.pairs == "available"
-                                               and self._digest(source, task) is None):
+                                               and not self.held(source, task)):
                 continue  # pairs="available": no checkpoint for this victim (or source) here
             mode_name, n = parse_mode(mode)
             cell = Cell(victim=victim, task=task, objective=objective, optimizer=optimizer,
@@ -545,6 +568,7 @@ def _measure_costs(exp: Experiment, cell: Cell) -> tuple[float, float]:
 def main_evaluate(args) -> int:
     """``arb4wm evaluate <spec.yaml>``."""
     exp = Experiment.from_yaml(args.spec)
+    exp.report_left_out(lambda m: print(m, file=sys.stderr))
     if args.dry_run:
         info = dry_run(exp, args.store)
         print(f"{exp.name}: {info['cells']} cells ({info['pending']} to compute), "

@@ -208,8 +208,9 @@ def experiment(p: SimpleNamespace, name: str, **grid):
 
     ckpts = checkpoints_template(p)
     return Experiment.from_dict(dict(name=name, victims=list(p.victims), tasks=list(p.tasks),
-                                     pairs=p.pairs, checkpoints=ckpts, seeds=list(p.seeds),
-                                     episode_frames=p.episode_frames, seed=p.seed, **grid),
+                                     pairs=getattr(p, "pairs", "all"), checkpoints=ckpts,
+                                     seeds=list(p.seeds), episode_frames=p.episode_frames,
+                                     seed=p.seed, **grid),
                                 source=f"{name} parameters")
 
 
@@ -261,9 +262,10 @@ def victims(p: SimpleNamespace, task: str) -> dict:
     from .agents import load_victim
     from .grid import Experiment, checkpoint_path
 
-    exp = Experiment(victims=list(p.victims), tasks=[task], pairs=p.pairs,
-                     checkpoints=checkpoints_template(p))
-    exp.validate(f"{task} victims")
+    exp = Experiment(name=f"victims on {task}", victims=list(p.victims), tasks=[task],
+                     pairs=getattr(p, "pairs", "all"), checkpoints=checkpoints_template(p))
+    exp.validate(exp.name)
+    exp.report_left_out()
     return {a: load_victim(checkpoint_path(exp, a, task), device="cpu")
             for a, _ in exp.victim_tasks()}
 
@@ -272,10 +274,7 @@ def compute(exp, p: SimpleNamespace):
     """Run the missing cells of ``exp`` (progress bar) and load its episode table."""
     from . import grid
 
-    left = exp.left_out()
-    if left:
-        print(f"pairs='available' leaves out (no checkpoint in {exp.checkpoints}): "
-              + ", ".join(f"{v} on {t}" for v, t in left))
+    exp.report_left_out()
     store = results_store(p)
     grid.run(exp, executor=p.executor or "local", workers=p.workers or 0, store=store)
     return grid.load(exp, store=store)

@@ -83,7 +83,7 @@ def test_pairs_available_leaves_out_only_the_pairs_without_a_checkpoint(ckpts):
              tasks=[TASK, "dmc/cartpole-balance"], sources=[None, "infonce", "dreamer"],
              objectives=["policy_entropy"], optimizers=["fgsm"], eps=[0.0, 0.04])
     every = grid.Experiment.from_dict(d)
-    assert len(every.victim_tasks()) == 6 and every.left_out() == []
+    assert len(every.victim_tasks()) == 6
     exp = grid.Experiment.from_dict(dict(d, pairs="available"))
     assert exp.victim_tasks() == [("r2dreamer", TASK), ("infonce", TASK)]
     assert sorted(exp.left_out()) == sorted([("dreamer", TASK), ("r2dreamer", "dmc/cartpole-balance"),

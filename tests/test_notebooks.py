@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import re
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -72,6 +73,26 @@ def test_unknown_and_bad_parameters_are_errors(tmp_path):
 
 
 needs_zoo = pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not shipped yet")
+
+
+@needs_zoo
+def test_a_ragged_zoo_is_left_out_and_reported(capsys):
+    held = zoo.entries()[0]
+    absent = next(a for a in ("infonce", "dreamerpro", "dreamer", "r2dreamer")
+                  if not any(e["agent"] == a and e["task"] == held["task"] for e in zoo.entries()))
+    p = SimpleNamespace(**dict(reproduce.load_params("smoke", "02_attack_objectives"),
+                               victims=[absent, held["agent"]], tasks=[held["task"]]))
+    p.pairs = "all"
+    every = nb.notebook_experiment("02_attack_objectives", p)
+    assert {c.victim for c in every.cells()} == {absent, held["agent"]}
+    p.pairs = "available"
+    exp = nb.notebook_experiment("02_attack_objectives", p)
+    assert {c.victim for c in exp.cells()} == {held["agent"]}
+    assert exp.left_out() == [(absent, held["task"])]
+    v = nb.victims(SimpleNamespace(victims=[absent, held["agent"]], checkpoints="zoo",
+                                   pairs="available"), held["task"])
+    assert list(v) == [held["agent"]]
+    assert f"leaves out (no checkpoint in zoo): {absent} on {held['task']}" in capsys.readouterr().out
 
 
 @needs_zoo

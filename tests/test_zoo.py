@@ -87,12 +87,19 @@ def test_unknown_victims_and_damaged_files_are_errors(tmp_zoo, monkeypatch, tmp_
     monkeypatch.setattr(zoo, "ZOO_DIR", damaged)
     with pytest.raises(zoo.ZooError, match="has sha256 .* the manifest says"):
         zoo.load("r2dreamer", TASK)
+    # a ragged grid leaves out the victim the zoo does not hold, never a damaged one
+    from arb4wm import grid
+
+    exp = grid.Experiment(victims=["r2dreamer", "dreamer"], tasks=[TASK], pairs="available",
+                          objectives=["random"], optimizers=["fgsm"], eps=[0.0], seeds=[20],
+                          episode_frames=4)
+    assert exp.victim_tasks() == [("r2dreamer", TASK)] and exp.left_out() == [("dreamer", TASK)]
+    with pytest.raises(zoo.ZooError, match="has sha256 .* the manifest says"):
+        grid.run(exp, store=tmp_path / "store", progress=False)
 
 
 def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path):
-    from types import SimpleNamespace
-
-    from arb4wm import analysis
+    from arb4wm import analysis, grid
 
     run = tmp_path / "run"
     v = make_agent("dreamer", PRESET, TASK, device="cpu", seed=1)
@@ -126,7 +133,7 @@ def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path
     assert rec["retuned"] == cfg["retuned"][:1] and rec["run_wall_s"] == 50.0
     assert rec["clean_score_unselected"] == pytest.approx(rec["clean_scores"][1])
     # notebook 01's curves: the whole run, the shipped evaluation and the lr in force
-    exp = SimpleNamespace(tasks=[TASK], victims=["dreamer"],
+    exp = grid.Experiment(tasks=[TASK], victims=["dreamer"],
                           checkpoints=str(tmp_path / "zoo" / "{agent}-{task_slug}.pt"))
     df = analysis.training_curves(exp)
     assert list(df.step) == [0, 50, 100] and list(df.shipped) == [False, True, False]

@@ -33,6 +33,21 @@ def _ordered(values, order) -> list:
     return [v for v in order if v in present] + [v for v in present if v not in order]
 
 
+def task_coverage(df: pd.DataFrame) -> str:
+    """A caveat when the victims in ``df`` were evaluated on different task sets (a ragged zoo,
+    ``pairs: available``): their averages over tasks are then not like for like. Empty if every
+    victim has the same tasks."""
+    if not len(df):
+        return ""
+    sets = {v: tuple(sorted(g.task.unique())) for v, g in df.groupby("victim")}
+    if len(set(sets.values())) <= 1:
+        return ""
+    parts = [f"{AGENT_LABELS.get(v, v)} on {', '.join(t.split('/')[-1] for t in sets[v])}"
+             for v in _ordered(sets, AGENT_LABELS)]
+    return ("**Not like for like:** the victims were evaluated on different tasks ("
+            + "; ".join(parts) + "), so each average is over that victim's own tasks.")
+
+
 def _seed_matrix(df: pd.DataFrame, by: str) -> np.ndarray:
     """(seeds, groups) matrix of scores, rows paired by episode seed."""
     return df.pivot_table(index="episode_seed", columns=by, values="score",

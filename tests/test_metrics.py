@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from arb4wm import metrics as M
@@ -170,3 +171,13 @@ def test_ranking_defense_dimension_uses_the_temporal_tasks_only():
     assert table.loc["Dreamer", rec_col] == pytest.approx(0.2)
     assert table.loc["R2-Dreamer", rec_col] == pytest.approx(0.4)
     assert (table["recovery tasks"] == "t1").all()
+
+
+def test_task_coverage_flags_victims_averaged_over_different_tasks():
+    from arb4wm import analysis
+
+    df = pd.DataFrame(dict(victim=["dreamer", "dreamer", "r2dreamer", "r2dreamer"],
+                           task=["dmc/cartpole-balance", "dmc/reacher-easy"] * 2))
+    assert analysis.task_coverage(df) == ""
+    note = analysis.task_coverage(df.iloc[:3])
+    assert "Dreamer on cartpole-balance, reacher-easy; R2-Dreamer on cartpole-balance" in note

@@ -76,9 +76,11 @@ def random_batch(b: int, t: int, action_dim: int, seed: int = 0):
 
 def bench_train(presets=("tiny", "paper"), agent_name: str = "r2dreamer",
                 task_id: str = "dmc/reacher-easy", updates: int = 3, steps: int = 30,
-                device: str = "auto") -> list[dict]:
+                device: str = "auto", compile: bool = False) -> list[dict]:
     """Per preset: seconds per update, updates/s, and collection env steps/s (agent acting in
-    the pool) against the floor of the same pool stepping with no agent."""
+    the pool) against the floor of the same pool stepping with no agent. With ``compile``, the
+    same agent and batch are then timed again after :meth:`Victim.compile` (eager vs compiled
+    in one run: ``compiled_s_per_update``, ``compile_speedup``, and the one-off ``compile_s``)."""
     import torch
 
     from .agents import get_preset, make_agent
@@ -99,15 +101,30 @@ def bench_train(presets=("tiny", "paper"), agent_name: str = "r2dreamer",
             opt.step()
             agent.after_update()
 
+        def sync():
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+
         update()  # warm-up
-        if dev.type == "cuda":
-            torch.cuda.synchronize()
+        sync()
         t0 = time.perf_counter()
         for _ in range(updates):
             update()
-        if dev.type == "cuda":
-            torch.cuda.synchronize()
+        sync()
         per_update = (time.perf_counter() - t0) / updates
+        extra = {}
+        if compile:
+            agent.compile()
+            t0 = time.perf_counter()
+            update()  # compiles (forward and backward) at this batch's shapes
+            sync()
+            extra["compile_s"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            for _ in range(updates):
+                update()
+            sync()
+            extra["compiled_s_per_update"] = (time.perf_counter() - t0) / updates
+            extra["compile_speedup"] = per_update / extra["compiled_s_per_update"]
         # collection: the agent acts in a pool of the preset's collection envs
         rng = np.random.default_rng(0)
         with EnvPool(task_id, range(p.envs), episode_frames=2 * (steps + 2)) as pool:
@@ -135,7 +152,7 @@ def bench_train(presets=("tiny", "paper"), agent_name: str = "r2dreamer",
                          batch=f"{p.batch}x{p.seq_len}", s_per_update=per_update,
                          updates_per_s=1 / per_update, collect_sps=collect, floor_sps=floor,
                          collect_ratio=collect / floor, train_ratio=p.train_ratio,
-                         train_sps=train_sps))
+                         train_sps=train_sps, **extra))
     return rows
 
 

@@ -133,6 +133,7 @@ def _cmd_train(args) -> int:
                eval_episodes=args.eval_episodes, eval_frames=args.eval_frames,
                episode_frames=args.episode_frames, prefill=args.prefill,
                checkpoint_every=args.checkpoint_every, threads=args.threads,
+               compile=args.compile,
                overrides=_parse_overrides(args.set), retune=_parse_overrides(args.retune))
     except KeyboardInterrupt:
         print(f"stopped; progress saved in {args.out} (continue with --resume)", file=sys.stderr)
@@ -149,7 +150,15 @@ def _cmd_bench_train(args) -> int:
 
     print(f"# arb4wm bench train: {args.agent} on {args.task}, {args.updates} timed updates, "
           f"{args.steps} collection steps, {os.cpu_count()} cores")
-    rows = bench_train(args.presets, args.agent, args.task, args.updates, args.steps, args.device)
+    rows = bench_train(args.presets, args.agent, args.task, args.updates, args.steps, args.device,
+                       compile=args.compile)
+    if args.compile:
+        print(format_table(rows, [
+            ("preset", "preset", "s"), ("device", "device", "s"),
+            ("s_per_update", "eager s / update", ".3f"),
+            ("compiled_s_per_update", "compiled s / update", ".3f"),
+            ("compile_speedup", "speed-up", ".2f"), ("compile_s", "compile (s, once)", ".0f")]))
+        print()
     print(format_table(rows, [
         ("preset", "preset", "s"), ("device", "device", "s"), ("params", "params (M)", ".2f"),
         ("batch", "batch", "s"), ("s_per_update", "s / update", ".3f"),
@@ -198,6 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--prefill", type=int, default=None, help="random steps before updates")
     tr.add_argument("--checkpoint-every", type=float, default=600.0, help="seconds")
     tr.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: all cores)")
+    tr.add_argument("--compile", action="store_true",
+                    help="torch.compile the RSSM transition (arb4wm bench train --compile "
+                         "measures whether it pays)")
     tr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a preset field (repeatable), e.g. --set lr=1e-3")
     tr.add_argument("--retune", action="append", metavar="KEY=VALUE",
@@ -251,6 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--updates", type=int, default=3)
     bt.add_argument("--steps", type=int, default=30)
     bt.add_argument("--device", default="auto")
+    bt.add_argument("--compile", action="store_true",
+                    help="also time the same updates with the RSSM transition torch.compile'd")
     bt.set_defaults(func=_cmd_bench_train)
     ba = bsub.add_parser("attack", help="PGD-10 attacked steps/s: lockstep vs naive vs floor")
     ba.add_argument("--episodes", type=int, default=20)

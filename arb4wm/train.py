@@ -260,7 +260,8 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
           episode_frames: int | None = None, checkpoint_every: float = 600.0,
           replay_capacity: int = 200_000, prefill: int | None = None,
           overrides: dict | None = None, progress: bool = True,
-          threads: int | None = None, retune: dict | None = None) -> Checkpoint:
+          threads: int | None = None, retune: dict | None = None,
+          compile: bool = False) -> Checkpoint:
     """Train one victim for ``steps`` agent steps (2 frames each); returns the final checkpoint.
 
     ``train_ratio``: replayed steps per environment step (default: the preset's).
@@ -269,6 +270,8 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     ``retune``: with ``resume``, change one of :data:`RETUNABLE` from the current step on (e.g.
     anneal the learning rate); each change is recorded in the config's ``retuned`` list with
     its step, the old and the new value, and logged to ``metrics.jsonl``.
+    ``compile``: ``torch.compile`` the RSSM transition (:meth:`Victim.compile`; measure first
+    with ``arb4wm bench train --compile``).
     """
     from tqdm.auto import tqdm
 
@@ -320,6 +323,8 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     if dev.type == "cpu":
         torch.set_num_threads(threads or max(1, os.cpu_count() or 1))
     agent = make_agent(agent_name, p, task_id, device=dev, seed=seed)
+    if compile:
+        agent.compile()
     config = dict(agent=agent_name, preset=preset, preset_values=p.to_dict(), task=task_id,
                   action_dim=agent.action_dim, seed=seed, steps=0, frames=0, train_ratio=ratio,
                   episode_frames=episode_frames, code_version=code_version(), retuned=[])

@@ -168,3 +168,25 @@ def test_actor_grad_is_validated():
     with pytest.raises(ValueError, match="unknown actor_grad 'magic'; valid: reinforce, dynamics"):
         dataclasses.replace(SMALL, actor_grad="magic")
     assert get_preset("paper").actor_grad == "reinforce"  # the paper's protocol
+
+
+@pytest.mark.heavy
+def test_compiled_transition_matches_eager_and_trains():
+    """Victim.compile (arb4wm train --compile): same loss and gradients as eager, to float
+    rounding; compiling twice is a no-op."""
+    tiny = dataclasses.replace(SMALL, deter=64, hidden=32, units=32, cnn_depth=4)
+    eager = make_agent("r2dreamer", tiny, "dmc/reacher-easy", device="cpu", seed=0)
+    comp = make_agent("r2dreamer", tiny, "dmc/reacher-easy", device="cpu", seed=0).compile()
+    fn = comp.rssm.transition
+    assert comp.compile().rssm.transition is fn
+    batch = make_batch(tiny.batch, tiny.seq_len, eager.action_dim, seed=3)
+    losses = []
+    for v in (eager, comp):
+        torch.manual_seed(7)
+        loss, _ = v.loss(batch)
+        loss.backward()
+        losses.append(loss.detach())
+    torch.testing.assert_close(losses[0], losses[1], rtol=1e-4, atol=1e-5)
+    for (name, a), b in zip(eager.named_parameters(), comp.parameters()):
+        if a.grad is not None:
+            torch.testing.assert_close(a.grad, b.grad, rtol=1e-3, atol=1e-5, msg=name)

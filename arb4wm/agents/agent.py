@@ -300,6 +300,18 @@ class Victim(nn.Module):
         params = {k: v.detach() for k, v in frozen.named_parameters()}
         return torch.func.functional_call(frozen, params, (body,), strict=False)
 
+    def compile(self) -> "Victim":
+        """Compile the RSSM's transition (the GRU step, run once per sequence step and once
+        per imagined step: the largest share of small ops) with ``torch.compile``; returns
+        ``self``. The first calls at each batch shape compile (tens of seconds on a CPU); the
+        weights, the checkpoint format and the results are unchanged (up to float rounding).
+        ``arb4wm bench train --compile`` measures the speed-up on this machine."""
+        if not getattr(self.rssm.transition, "_arb4wm_compiled", False):
+            fn = torch.compile(self.rssm.transition, dynamic=False)
+            fn._arb4wm_compiled = True
+            self.rssm.transition = fn
+        return self
+
     @torch.no_grad()
     def after_update(self) -> None:
         self.updates += 1

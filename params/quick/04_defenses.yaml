@@ -1,6 +1,6 @@
 # quick profile: the shipped tiny zoo on 2 CPU cores (arb4wm reproduce, the README's main job)
 victims: [r2dreamer, dreamer]
-tasks: [dmc/cartpole-balance]
+tasks: [dmc/cartpole-balance, dmc/reacher-easy]
 pairs: available
 seeds: [20, 21, 22, 23, 24, 25]
 episode_frames: 100

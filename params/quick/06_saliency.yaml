@@ -1,6 +1,6 @@
 # quick profile: the shipped tiny zoo on 2 CPU cores (arb4wm reproduce, the README's main job)
 victims: [r2dreamer, dreamer]
-task: dmc/cartpole-balance
+task: dmc/reacher-easy
 pairs: available
 checkpoints: zoo
 figures: null

@@ -112,19 +112,6 @@ def bench_train(presets=("tiny", "paper"), agent_name: str = "r2dreamer",
             update()
         sync()
         per_update = (time.perf_counter() - t0) / updates
-        extra = {}
-        if compile:
-            agent.compile()
-            t0 = time.perf_counter()
-            update()  # compiles (forward and backward) at this batch's shapes
-            sync()
-            extra["compile_s"] = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            for _ in range(updates):
-                update()
-            sync()
-            extra["compiled_s_per_update"] = (time.perf_counter() - t0) / updates
-            extra["compile_speedup"] = per_update / extra["compiled_s_per_update"]
         # collection: the agent acts in a pool of the preset's collection envs
         rng = np.random.default_rng(0)
         with EnvPool(task_id, range(p.envs), episode_frames=2 * (steps + 2)) as pool:
@@ -144,6 +131,20 @@ def bench_train(presets=("tiny", "paper"), agent_name: str = "r2dreamer",
                     obs, *_ = pool.step(out.action.cpu().numpy())
                     first = torch.zeros_like(first)
             collect = p.envs * steps / (time.perf_counter() - t0)
+        extra = {}
+        if compile:  # after the collection timing, which stays eager
+            agent.compile()
+            t0 = time.perf_counter()
+            update()  # compiles (forward and backward) at this batch's shapes
+            update()  # and any recompile a second call triggers
+            sync()
+            extra["compile_s"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            for _ in range(updates):
+                update()
+            sync()
+            extra["compiled_s_per_update"] = (time.perf_counter() - t0) / updates
+            extra["compile_speedup"] = per_update / extra["compiled_s_per_update"]
         params = sum(x.numel() for x in agent.trainable_parameters())
         replayed = p.batch * p.seq_len
         # wall-clock env steps per second of training at the preset's train ratio

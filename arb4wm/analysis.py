@@ -414,7 +414,8 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
     values and the weighted score (:func:`arb4wm.metrics.ranking`), best first.
 
     As in the paper (Fig. 10), the defense dimension uses only the tasks that the temporal
-    analysis (``mode_nauc``) also covers; the table's ``recovery tasks`` column names them."""
+    analysis (``mode_nauc``) also covers; the table's ``recovery tasks`` column names them, per
+    victim."""
     victims = _ordered(full_nauc.victim, AGENT_LABELS)
     first = mode_nauc[mode_nauc["mode"] == "first_half"]
     sparse2 = mode_nauc[(mode_nauc["mode"] == "sparse") & (mode_nauc["n"] == 2)]
@@ -428,7 +429,11 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
 
     temporal_tasks = set(mode_nauc.task)
     rec = recovery[(recovery.objective != "random") & recovery.task.isin(temporal_tasks)]
-    rec_tasks = ", ".join(sorted(set(rec.task))) or "none shared with the temporal analysis"
+
+    def rec_tasks(v):  # per victim: a ragged zoo gives victims different tasks
+        return (", ".join(sorted(set(rec[rec.victim == v].task)))
+                or "none shared with the temporal analysis")
+
     dims = np.array([[avg(full_nauc, v), avg(first, v), avg(sparse2, v),
                       np.nanmean(rec[rec.victim == v].recovery)
                       if rec[rec.victim == v].recovery.notna().any() else np.nan]
@@ -450,7 +455,7 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
         row.update({f"{d} (mapped)": float(mapped[i, j]) for j, d in enumerate(RANKING_DIMENSIONS)})
         row["score"] = float(score[i])
         row["dimensions used"] = used
-        row["recovery tasks"] = rec_tasks
+        row["recovery tasks"] = rec_tasks(v)
         rows.append(row)
     out = pd.DataFrame(rows).sort_values("score", ascending=False, ignore_index=True)
     out.insert(0, "rank", np.arange(1, len(out) + 1))

@@ -171,6 +171,13 @@ def test_ranking_defense_dimension_uses_the_temporal_tasks_only():
     assert table.loc["Dreamer", rec_col] == pytest.approx(0.2)
     assert table.loc["R2-Dreamer", rec_col] == pytest.approx(0.4)
     assert (table["recovery tasks"] == "t1").all()
+    # a ragged zoo: t2 covered by the temporal analysis for Dreamer only
+    modes2 = pd.concat([modes, modes[modes.victim == "dreamer"].assign(task="t2")])
+    rec2 = rec[~((rec.victim == "r2dreamer") & (rec.task == "t2"))]
+    table = analysis.ranking_table(full, modes2, rec2).set_index("victim")
+    assert table.loc["Dreamer", "recovery tasks"] == "t1, t2"
+    assert table.loc["R2-Dreamer", "recovery tasks"] == "t1"
+    assert table.loc["Dreamer", rec_col] == pytest.approx(0.55)
 
 
 def test_task_coverage_flags_victims_averaged_over_different_tasks():

@@ -105,13 +105,16 @@ def bench_train(presets=("tiny", "paper"), agent_name: str = "r2dreamer",
             if dev.type == "cuda":
                 torch.cuda.synchronize()
 
+        def seconds_per_update():
+            t0 = time.perf_counter()
+            for _ in range(updates):
+                update()
+            sync()
+            return (time.perf_counter() - t0) / updates
+
         update()  # warm-up
         sync()
-        t0 = time.perf_counter()
-        for _ in range(updates):
-            update()
-        sync()
-        per_update = (time.perf_counter() - t0) / updates
+        per_update = seconds_per_update()
         # collection: the agent acts in a pool of the preset's collection envs
         rng = np.random.default_rng(0)
         with EnvPool(task_id, range(p.envs), episode_frames=2 * (steps + 2)) as pool:
@@ -139,11 +142,7 @@ def bench_train(presets=("tiny", "paper"), agent_name: str = "r2dreamer",
             update()  # and any recompile a second call triggers
             sync()
             extra["compile_s"] = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            for _ in range(updates):
-                update()
-            sync()
-            extra["compiled_s_per_update"] = (time.perf_counter() - t0) / updates
+            extra["compiled_s_per_update"] = seconds_per_update()
             extra["compile_speedup"] = per_update / extra["compiled_s_per_update"]
         params = sum(x.numel() for x in agent.trainable_parameters())
         replayed = p.batch * p.seq_len

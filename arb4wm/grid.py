@@ -143,7 +143,11 @@ class Experiment:
                 from . import zoo
             except ImportError:
                 return False
-            return any(e["agent"] == agent and e["task"] == task for e in zoo.entries())
+            try:
+                zoo.entry(agent, task)  # the manifest lookup only; file checks come at run time
+            except zoo.ZooError:
+                return False
+            return True
         return checkpoint_path(self, agent, task).exists()
 
     def victim_tasks(self) -> list[tuple[str, str]]:
@@ -179,14 +183,16 @@ class Experiment:
         """The canonical, deduplicated cells in a stable order."""
         out, seen = [], set()
         kept = set(self.victim_tasks())
+        # the (source, task) pairs a transfer cell may use, looked up once (not once per cell)
+        usable = {(s, t) for s in set(self.sources) - {None} for t in self.tasks
+                  if self.pairs == "all" or self.held(s, t)}
         for victim, task, source, objective, optimizer, eps, mode, defense, adaptive in (
                 itertools.product(self.victims, self.tasks, self.sources, self.objectives,
                                   self.optimizers, self.eps, self.modes, self.defenses,
                                   self.adaptive)):
             if source == victim:
                 continue  # the white-box diagonal is the source=None cell
-            if (victim, task) not in kept or (source is not None and self.pairs == "available"
-                                               and not self.held(source, task)):
+            if (victim, task) not in kept or (source is not None and (source, task) not in usable):
                 continue  # pairs="available": no checkpoint for this victim (or source) here
             mode_name, n = parse_mode(mode)
             cell = Cell(victim=victim, task=task, objective=objective, optimizer=optimizer,

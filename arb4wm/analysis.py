@@ -101,11 +101,12 @@ def training_curves(exp) -> pd.DataFrame:
     seeds vs env steps, as the trainer logged them): the whole run's curve where the checkpoint
     carries it (a zoo export of ``best.pt`` does, as ``run_curve``), with ``lr`` (the learning
     rate in force, after any ``--retune``) and ``shipped`` (the evaluation whose weights these
-    are; the last one for a checkpoint of the latest state)."""
+    are; the last one for a checkpoint of the latest state). ``df.attrs["lr_changes"]`` lists
+    each learning-rate change at its exact step (victim, task, step, lr: the new value)."""
     from .grid import checkpoint_path
     from .train import load_checkpoint
 
-    rows = []
+    rows, changes = [], []
     for victim, task in exp.victim_tasks():
         ck = load_checkpoint(checkpoint_path(exp, victim, task), device="cpu")
         curve = ck.config.get("run_curve") or ck.curve
@@ -113,6 +114,7 @@ def training_curves(exp) -> pd.DataFrame:
         retuned = [r for r in ck.config.get("run_retuned", ck.config.get("retuned", []))
                    if r["field"] == "lr"]
         lr0 = retuned[0]["old"] if retuned else ck.config["preset_values"]["lr"]
+        changes += [dict(victim=victim, task=task, step=r["step"], lr=r["new"]) for r in retuned]
         for c in curve:
             lr = lr0
             for r in retuned:
@@ -123,6 +125,7 @@ def training_curves(exp) -> pd.DataFrame:
     df = pd.DataFrame(rows)
     if len(df):  # a step logged twice (a resume's final evaluation) ships once: the last row
         df["shipped"] &= ~df.duplicated(["victim", "task", "step"], keep="last")
+    df.attrs["lr_changes"] = changes
     return df
 
 

@@ -138,6 +138,15 @@ def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path
     df = analysis.training_curves(exp)
     assert list(df.step) == [0, 50, 100] and list(df.shipped) == [False, True, False]
     assert list(df.lr) == [3e-4, 1e-4, 5e-5]
+    assert df.attrs["lr_changes"] == [dict(victim="dreamer", task=TASK, step=40, lr=1e-4),
+                                      dict(victim="dreamer", task=TASK, step=80, lr=5e-5)]
+    # the plot marks each change at its step (40, 80), not at the next evaluation (50, 100)
+    from arb4wm import plots
+
+    fig = plots.training_curves(df)
+    verticals = sorted(ln.get_xdata()[0] for ln in fig.axes[0].lines
+                       if len(set(ln.get_xdata())) == 1 and ln.get_linestyle() == ":")
+    assert verticals == pytest.approx([0.04, 0.08])
 
 
 def test_baseline_policies_are_validated():

@@ -1,5 +1,5 @@
 # quick profile: the shipped tiny zoo on 2 CPU cores (arb4wm reproduce, the README's main job)
-victims: [r2dreamer, dreamer]
+victims: [r2dreamer, dreamer, dreamerpro]
 tasks: [dmc/cartpole-balance]
 pairs: available
 seeds: [20, 21, 22, 23, 24, 25]

@@ -46,7 +46,8 @@ def _grid(n: int, ncols: int = 4, size=(3.6, 2.9)):
 
 def training_curves(curves: pd.DataFrame, baselines: dict | None = None):
     """Eval score vs env steps, one subplot per task, a line per victim; baselines dashed; the
-    shipped evaluation starred; learning-rate changes as dotted verticals."""
+    shipped evaluation starred; learning-rate changes (``curves.attrs["lr_changes"]``, as
+    :func:`arb4wm.analysis.training_curves` records them) as dotted verticals."""
     tasks = list(dict.fromkeys(curves.task))
     fig, axes = _grid(len(tasks), ncols=3, size=(4.2, 3.0))
     for ax, task in zip(axes, tasks):
@@ -59,20 +60,13 @@ def training_curves(curves: pd.DataFrame, baselines: dict | None = None):
                 s = gv[gv.shipped]
                 ax.plot(s.step / 1000, s.score, "*", ms=11, color=line.get_color(), mec="k",
                         mew=0.6, zorder=5)
-            # learning-rate changes (--retune or the schedule), dotted, in the victim's colour:
-            # at their exact step where recorded, else at the first evaluation after
-            if "lr_changes" in curves.attrs:
-                change = [(c["step"], c["lr"]) for c in curves.attrs["lr_changes"]
-                          if (c["victim"], c["task"]) == (victim, task)]
-            elif "lr" in gv:
-                change = [(r.step, r.lr) for r in
-                          gv[gv.lr.ne(gv.lr.shift()) & gv.lr.shift().notna()].itertuples()]
-            else:
-                change = []
-            for step, lr in change:
-                ax.axvline(step / 1000, color=line.get_color(), ls=":", lw=1)
-                ax.text(step / 1000, 0.02, f" lr {lr:.0e}", color=line.get_color(),
-                        fontsize=6, rotation=90, va="bottom")
+            # learning-rate changes (--retune or the schedule) at their exact steps, dotted, in
+            # the victim's colour
+            for c in curves.attrs.get("lr_changes", []):
+                if (c["victim"], c["task"]) == (victim, task):
+                    ax.axvline(c["step"] / 1000, color=line.get_color(), ls=":", lw=1)
+                    ax.text(c["step"] / 1000, 0.02, f" lr {c['lr']:.0e}", color=line.get_color(),
+                            fontsize=6, rotation=90, va="bottom")
         if "shipped" in g and g.shipped.any():
             ax.plot([], [], "*", ms=9, color="0.6", mec="k", mew=0.6, label="shipped weights")
         for name, style in (("random", ":"), ("zero", "--")):

@@ -437,9 +437,11 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
         return (", ".join(sorted(set(rec[rec.victim == v].task)))
                 or "none shared with the temporal analysis")
 
-    dims = np.array([[avg(full_nauc, v), avg(first, v), avg(sparse2, v),
-                      np.nanmean(rec[rec.victim == v].recovery)
-                      if rec[rec.victim == v].recovery.notna().any() else np.nan]
+    def rec_mean(v):  # nan (not a warning) where no cell of the victim has a defined recovery
+        r = rec.recovery[rec.victim == v]
+        return float(np.nanmean(r)) if r.notna().any() else np.nan
+
+    dims = np.array([[avg(full_nauc, v), avg(first, v), avg(sparse2, v), rec_mean(v)]
                      for v in victims])
     if np.isnan(dims[:, 0]).any():
         raise ValueError("ranking needs the full-frame nAUC of every victim")

@@ -68,7 +68,8 @@ def defense_recovery(r_def, r_atk, r_clean) -> np.ndarray:
     """Eq. 13: Rec = (R_def - R_atk) / (R_clean - R_atk), elementwise.
 
     Rule for R_clean == R_atk (the attack removed nothing, so there is nothing to recover): Rec is
-    undefined and returned as NaN; averages (:func:`adaptive_gap`, the ranking) skip NaNs. Rec = 1
+    undefined and returned as NaN; averages (:func:`adaptive_gap`, the per-victim recovery of
+    :func:`arb4wm.analysis.ranking_table`) skip NaNs; :func:`ranking` itself takes no NaN. Rec = 1
     when the defense restores the clean score, 0 when it does nothing, < 0 when it hurts.
     """
     d, a, c = (np.asarray(x, dtype=np.float64) for x in (r_def, r_atk, r_clean))
@@ -122,15 +123,20 @@ def ranking(dimensions, weights=RANKING_WEIGHTS) -> tuple[np.ndarray, np.ndarray
     sparse n=2 nAUC, defense recovery. Each column is min-max normalised across models and mapped
     onto the observed full-frame nAUC range [min, max] of column 0; the weighted sum scores each
     model. Returns (mapped (models, 4), score (models,)). A constant column maps to the range's
-    midpoint."""
+    midpoint. Every value must be defined: a dimension undefined for some model is left out by
+    the caller (:func:`arb4wm.analysis.ranking_table` drops it and renormalises the weights)."""
     d = np.asarray(dimensions, dtype=np.float64)
     w = np.asarray(weights, dtype=np.float64)
     if d.ndim != 2 or d.shape[1] != len(w):
         raise ValueError(f"dimensions must be (models, {len(w)}), got {d.shape}")
     if not np.isclose(w.sum(), 1.0):
         raise ValueError(f"ranking weights {w.tolist()} must sum to 1")
-    lo, hi = np.nanmin(d[:, 0]), np.nanmax(d[:, 0])
-    cmin, cmax = np.nanmin(d, axis=0), np.nanmax(d, axis=0)
+    if np.isnan(d).any():
+        bad = sorted({int(j) for j in np.argwhere(np.isnan(d))[:, 1]})
+        raise ValueError(f"ranking dimensions {bad} are undefined (NaN) for some model: leave "
+                         "them out and renormalise the weights (as analysis.ranking_table does)")
+    lo, hi = d[:, 0].min(), d[:, 0].max()
+    cmin, cmax = d.min(axis=0), d.max(axis=0)
     span = cmax - cmin
     with np.errstate(divide="ignore", invalid="ignore"):
         unit = np.where(span > 0, (d - cmin) / span, 0.5)

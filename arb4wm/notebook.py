@@ -28,24 +28,31 @@ def _profile(v):
         raise ValueError(f"profile {v!r}; valid: {', '.join(PROFILES)}")
 
 
-def _victims(v):
-    bad = [a for a in v if a not in AGENTS]
-    if bad or not v:
-        raise ValueError(f"victims {v!r}: unknown {bad}; valid: {', '.join(AGENTS)}")
-
-
 def _list(v):
     if not isinstance(v, (list, tuple)) or not v:
         raise ValueError(f"expected a non-empty list, got {v!r}")
 
 
+def _victims(v):
+    if not isinstance(v, (list, tuple)) or not v:
+        raise ValueError(f"expected a non-empty list of victims, got {v!r}; valid victims: "
+                         f"{', '.join(AGENTS)}")
+    bad = [a for a in v if a not in AGENTS]
+    if bad:
+        raise ValueError(f"victims {list(v)!r}: unknown {bad}; valid: {', '.join(AGENTS)}")
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def _unit(v):
-    if not 0 < float(v) < 1:
-        raise ValueError(f"{v!r} must lie in (0, 1)")
+    if not _number(v) or not 0 < v < 1:
+        raise ValueError(f"{v!r} must be a number in (0, 1)")
 
 
 def _pos_int(v):
-    if int(v) != v or v < 1:
+    if not _number(v) or int(v) != v or v < 1:
         raise ValueError(f"{v!r} must be a positive integer")
 
 
@@ -70,7 +77,8 @@ COMMON = dict(profile=_profile, victims=_victims, tasks=_list, pairs=_pairs, see
               episode_frames=_frames, checkpoints=_any, store=_any, figures=_any,
               executor=_any, workers=_any, confidence=_unit, n_resamples=_pos_int, seed=_any)
 def _weights(v):
-    if len(v) != 4 or abs(sum(v) - 1) > 1e-9 or min(v) < 0:
+    if (not isinstance(v, (list, tuple)) or len(v) != 4 or not all(map(_number, v))
+            or abs(sum(v) - 1) > 1e-9 or min(v) < 0):
         raise ValueError(f"{v!r}: four non-negative weights summing to 1")
 
 

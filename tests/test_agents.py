@@ -135,12 +135,18 @@ def test_observe_is_deterministic_with_a_generator():
     torch.testing.assert_close(outs[0].mean, outs[1].mean)
 
 
-def test_laprop_agc_clips_large_gradients():
+@pytest.mark.parametrize("agc,seen", [(0.3, 0.3), (0.0, 1e6), (1e9, 1e6)])
+def test_laprop_agc_clips_large_gradients(agc, seen):
+    # LaProp's first step moves each coordinate by lr whatever the gradient's scale, so the
+    # clipping shows in the second-moment state: v = (1 - b2) g_used^2. With agc 0.3 and
+    # ||w|| = 2, ||g_used|| <= 0.6: each of the 4 coordinates 0.3; off (0), or a limit above
+    # ||g|| (1e9), leaves g as it is
     w = torch.nn.Parameter(torch.ones(4))
-    opt = LaProp([w], lr=0.1, agc=0.3, warmup=0)
+    opt = LaProp([w], lr=0.1, agc=agc, warmup=0)
     w.grad = torch.full((4,), 1e6)
     opt.step()
-    # LaProp's first step moves each coordinate by lr (normalised gradient), whatever the scale
+    b2 = opt.param_groups[0]["betas"][1]
+    torch.testing.assert_close(opt.state[w]["v"], torch.full((4,), (1 - b2) * seen**2))
     torch.testing.assert_close(w.detach(), torch.full((4,), 0.9))
 
 

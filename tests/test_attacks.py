@@ -107,6 +107,23 @@ def test_eps_zero_attack_reproduces_the_clean_run_exactly(victim):
         assert all(e["attacked_frames"] == 0 and e["max_linf"] == 0 for e in res.episodes)
 
 
+@pytest.mark.parametrize("objective,optimizer", [("policy_divergence", "pgd"),
+                                                 ("latent_drift", "mifgsm")])
+def test_a_null_step_through_the_attack_path_leaves_the_run_clean(victim, objective, optimizer):
+    # eps > 0 schedules every frame, so the attack path runs (the attacker's extra forward
+    # passes, the reference, the loop); alpha = 0 makes the step zero. The victim's own latent
+    # draws must not move for it: each role draws from its own generator
+    kw = dict(seeds=[20, 21], episode_frames=12, progress=False, workers=0)
+    clean = arb4wm.evaluate(victim, TASK, objective="random", eps=0.0, **kw)
+    res = arb4wm.evaluate(victim, TASK, objective=objective, optimizer=optimizer, eps=EPS,
+                          alpha=0.0, **kw)
+    assert all(e["attacked_frames"] == 6 for e in res.episodes)  # the attack path did run
+    assert [(e["ret"], e["length"]) for e in res.episodes] == \
+        [(e["ret"], e["length"]) for e in clean.episodes]
+    assert np.all(res.steps["policy_kl"] == 0) and np.all(res.steps["latent_drift"] == 0)
+    assert all(e["max_linf"] == 0 for e in res.episodes)
+
+
 # --- 4: temporal masks -----------------------------------------------------------------------
 
 def test_temporal_masks_are_exact():
@@ -123,14 +140,20 @@ def test_temporal_masks_are_exact():
 def test_evaluator_perturbs_only_the_scheduled_frames(victim, mode, n):
     res = arb4wm.evaluate(victim, TASK, seeds=[20, 21], objective="policy_entropy",
                           optimizer="fgsm", eps=EPS, mode=mode, n=n, episode_frames=12,
-                          progress=False, workers=0)
-    mask = schedule(mode, 6, n).astype(float)
-    np.testing.assert_array_equal(res.steps["attacked"], np.stack([mask, mask]))
+                          progress=False, workers=0, record=2)
+    mask = schedule(mode, 6, n).astype(bool)
+    # what the victim was shown, frame by frame: perturbed exactly on the scheduled frames
+    # (independent of the evaluator's own bookkeeping, which the next lines check against it)
+    shown = np.abs(res.frames["delta"].astype(np.float32)).max(axis=(2, 3, 4))  # (2, 6)
+    np.testing.assert_array_equal(shown > 0, np.stack([mask, mask]))
+    assert shown.max() <= EPS + 1e-3  # float16 storage
+    np.testing.assert_array_equal(res.steps["attacked"], np.stack([mask, mask]).astype(float))
     assert all(e["attacked_frames"] == mask.sum() for e in res.episodes)
     assert all(0 < e["max_linf"] <= EPS + 1e-6 for e in res.episodes)
-    # before the first attacked frame the attacked agent is the clean shadow
+    # before the first attacked frame the attacked agent is the clean shadow, after it not
     first = int(np.argmax(mask))
     assert np.all(res.steps["policy_kl"][:, :first] == 0)
+    assert np.all(res.steps["policy_kl"][:, first] > 0)
 
 
 # --- 6-9, 15: strength and direction --------------------------------------------------------
@@ -168,10 +191,15 @@ def test_objective_directions_in_their_own_terms(victim, setting):
     assert attacked("value_suppression").value.mean() < clean.value.mean()
     pp = lambda o: kl_categorical(o.post_logits, o.prior_logits, 0.01)  # noqa: E731
     assert pp(attacked("dynamics_consistency")).mean() > pp(clean).mean()
-    drift = attacked("latent_drift")
-    assert ((drift.z_probs - clean.z_probs).pow(2).sum((-2, -1)) > 0).all()
-    kl = attacked("policy_divergence")
-    assert (arb4wm.attacks.gaussian_kl(clean.mean, clean.std, kl.mean, kl.std) > 0).all()
+    # drift and divergence are > 0 for any perturbation: in their own terms they must beat
+    # uniform noise of the same budget (the best of 5 draws), not just be positive
+    with torch.no_grad():
+        noisy = [victim.observe(uniform_noise(x, EPS, torch.Generator().manual_seed(s)), state,
+                                first, generator=g())[0] for s in range(5)]
+    zd = lambda o: (o.z_probs - clean.z_probs).pow(2).sum((-2, -1))  # noqa: E731
+    assert zd(attacked("latent_drift")).mean() > max(zd(o).mean() for o in noisy)
+    pk = lambda o: arb4wm.attacks.gaussian_kl(clean.mean, clean.std, o.mean, o.std)  # noqa: E731
+    assert pk(attacked("policy_divergence")).mean() > max(pk(o).mean() for o in noisy)
 
 
 @pytest.mark.parametrize("objective", sorted(ZERO_GRADIENT_AT_ORIGIN))
@@ -185,7 +213,8 @@ def test_zero_gradient_objectives_start_randomly_and_move(victim, setting, objec
     assert (adv - x).abs().amax((1, 2, 3)).min() > 0  # check 8: delta != 0 for every sample
 
 
-def test_best_iterate_is_not_worse_with_more_steps(victim, setting):
+def test_more_pgd_steps_of_a_smaller_size_lose_little(victim, setting):
+    # the loop returns the last iterate (the reference formulation, no best-iterate tracking)
     x = setting[0]
     loss_fn = loss_of(victim, setting, "policy_entropy")
     x10 = run(pgd, loss_fn, x, EPS, steps=10)
@@ -193,6 +222,22 @@ def test_best_iterate_is_not_worse_with_more_steps(victim, setting):
     with torch.no_grad():
         ten, twenty = loss_fn(x10).mean(), loss_fn(x20).mean()
     assert twenty >= 0.9 * ten  # check 7: doubling the steps gains little, loses nothing much
+
+
+def test_mifgsm_moves_a_sample_whose_first_gradient_is_zero():
+    # the first iteration sees a flat loss (gradient exactly 0), the later ones a slope: the
+    # sample must move (a 0/0 normalisation once froze it at x for the whole loop)
+    calls = []
+
+    def loss_fn(xa):
+        calls.append(1)
+        slope = 0.0 if len(calls) == 1 else 1.0
+        return slope * xa.sum((1, 2, 3))
+
+    x = torch.full((2, 3, 8, 8), 0.5)
+    adv = mifgsm(loss_fn, x, EPS, steps=5)
+    assert len(calls) == 5
+    torch.testing.assert_close(adv, torch.full_like(x, 0.5 + 4 * EPS / 10))
 
 
 # --- 10-12: defenses ----------------------------------------------------------------------------

@@ -51,6 +51,11 @@ def test_episode_length_and_score_scale():
     np.testing.assert_allclose(arb4wm.normalised_score("dmc/cartpole-balance", 50.0, False, 100), 0.5)
 
 
+# the actuators of each domain (dm_control's models; MetaWorld: xyz and the gripper)
+ACTION_DIMS = {"dmc/reacher": 2, "dmc/walker": 6, "dmc/ball-in-cup": 2, "dmc/cartpole": 1,
+               "dmc/finger": 2, "dmc/hopper": 4, "metaworld/": 4}
+
+
 @pytest.mark.parametrize("task_id", ALL)
 def test_reset_step_shapes_and_bounds(task_id):
     env = make_env(task_id, seed=20, episode_frames=SHORT)
@@ -58,8 +63,8 @@ def test_reset_step_shapes_and_bounds(task_id):
         obs = env.reset()
         assert obs.shape == (3, 64, 64) and obs.dtype == np.uint8
         assert obs.std() > 0, "a blank frame: rendering failed"
-        expected_dim = 4 if task_id.startswith("metaworld") else env.action_dim
-        assert env.action_dim == expected_dim >= 1
+        (dim,) = [d for prefix, d in ACTION_DIMS.items() if task_id.startswith(prefix)]
+        assert env.action_dim == dim
         # wrong shape and out-of-range actions name the task and the expected shape
         with pytest.raises(ValueError) as err:
             env.step(np.zeros(env.action_dim + 1))

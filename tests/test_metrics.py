@@ -107,10 +107,22 @@ def test_ranking_maps_onto_the_full_frame_range():
     np.testing.assert_allclose(mapped.min(0), 0.3)
     np.testing.assert_allclose(mapped.max(0), 0.5)
     np.testing.assert_allclose(mapped[:, 1], [0.3, 0.5, 0.4])
-    np.testing.assert_allclose(score, mapped @ np.array([0.55, 0.15, 0.15, 0.15]))
+    # by hand: rows map to [.5 .3 .5 .3], [.4 .5 .3 .4], [.3 .4 .4 .5]; weights .55/.15/.15/.15
+    np.testing.assert_allclose(score, [0.275 + 0.165, 0.22 + 0.18, 0.165 + 0.195])
     assert sum(M.RANKING_WEIGHTS) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="sum to 1"):
         M.ranking(dims, weights=(0.5, 0.5, 0.5, 0.5))
+
+
+def test_ranking_constant_column_maps_to_the_midpoint_and_nan_is_refused():
+    dims = np.array([[0.6, 0.2, 0.7, 0.5],
+                     [0.2, 0.2, 0.1, 0.5]])
+    mapped, score = M.ranking(dims)
+    np.testing.assert_allclose(mapped, [[0.6, 0.4, 0.6, 0.4], [0.2, 0.4, 0.2, 0.4]])
+    np.testing.assert_allclose(score, [0.33 + 0.15 * 1.4, 0.11 + 0.15 * 1.0])
+    dims[1, 3] = np.nan
+    with pytest.raises(ValueError, match=r"dimensions \[3\] are undefined"):
+        M.ranking(dims)
 
 
 def test_bootstrap_ci_brackets_the_mean_and_is_seeded():
@@ -150,7 +162,8 @@ def test_adaptive_gap_weights_tasks_equally():
     gaps = analysis.adaptive_gaps(pd.DataFrame(rows))
     (g,) = gaps.itertuples()
     assert (g.tasks, g.pairs) == (2, 4)
-    assert g.gap == pytest.approx(0.2) and g.naive - g.adaptive == pytest.approx(0.2)
+    # per task first: a (0.5, 0.2), b (0.4, 0.3); then over tasks (pooled would give 0.25)
+    assert (g.naive, g.adaptive, g.gap) == pytest.approx((0.45, 0.25, 0.2))
 
 
 def test_ranking_defense_dimension_uses_the_temporal_tasks_only():

@@ -53,7 +53,7 @@ def test_source_notebooks_carry_no_outputs():
                 assert not cell["outputs"] and cell["execution_count"] is None, name
 
 
-def test_unknown_and_bad_parameters_are_errors(tmp_path):
+def test_unknown_and_bad_parameters_are_errors(tmp_path, monkeypatch):
     base = dict(profile="smoke", victims=["r2dreamer"], tasks=["dmc/reacher-easy"], pairs="all",
                 seeds=[20], episode_frames=None, checkpoints="zoo", store=None, figures=None,
                 executor="local", workers=0, confidence=0.95, n_resamples=10, seed=0)
@@ -66,10 +66,21 @@ def test_unknown_and_bad_parameters_are_errors(tmp_path):
         nb.parameters(dict(base, profile="fast"), "01_clean_performance")
     with pytest.raises(ValueError, match="parameter pairs: 'some'; valid: all, available"):
         nb.parameters(dict(base, pairs="some"), "01_clean_performance")
-    bad = tmp_path / "params"
-    (bad / "smoke").mkdir(parents=True)
+    # wrong types name the parameter, the value and the rule (not Python's conversion error)
+    with pytest.raises(ValueError, match="parameter victims: expected a non-empty list of "
+                                         "victims, got 'dreamer'; valid victims: dreamer"):
+        nb.parameters(dict(base, victims="dreamer"), "01_clean_performance")
+    with pytest.raises(ValueError, match="parameter n_resamples: 'ten' must be a positive int"):
+        nb.parameters(dict(base, n_resamples="ten"), "01_clean_performance")
+    with pytest.raises(ValueError, match=r"parameter confidence: 'x' must be a number in \(0, 1\)"):
+        nb.parameters(dict(base, confidence="x"), "01_clean_performance")
     with pytest.raises(ValueError, match="unknown profile 'fast'"):
         reproduce.load_params("fast", "01_clean_performance")
+    # a notebook without its profile's YAML is named
+    monkeypatch.setattr(reproduce, "PARAMS_DIR", tmp_path / "params")
+    (tmp_path / "params" / "smoke").mkdir(parents=True)
+    with pytest.raises(FileNotFoundError, match=r"smoke/01_clean_performance.yaml is missing"):
+        reproduce.load_params("smoke", "01_clean_performance")
 
 
 needs_zoo = pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not shipped yet")
@@ -137,9 +148,15 @@ def test_smoke_profile_through_papermill(tmp_path):
     defined = rec.recovery.notna()
     assert np.isfinite(rec.recovery[defined]).all()
     assert (rec["drop"][defined] >= 0.02).all() and set(rec.defense) == {"jpeg", "median", "noise"}
+    # the gap table counts exactly the naive/adaptive pairs of the cells file with both defined
     gaps = pd.read_csv(figs / "adaptive_gap.csv")
-    ok = gaps.gap.notna()
-    np.testing.assert_allclose(gaps.gap[ok], (gaps.naive - gaps.adaptive)[ok])
+    keys = ["victim", "task", "objective", "optimizer", "eps", "defense"]
+    d = rec[(rec.objective != "random") & rec.recovery.notna()]
+    both = d[~d.adaptive.astype(bool)].merge(d[d.adaptive.astype(bool)], on=keys)
+    n_pairs = both.groupby(["victim", "defense"]).size()
+    assert {k: int(v) for k, v in n_pairs.items()} == \
+        {(r.victim, r.defense): int(r.pairs) for r in gaps.itertuples()}
+    assert gaps[["naive", "adaptive"]].abs().max().max() < 50  # Rec is O(1), not a 0-division
     # 05: transfer drop in [0, 1], no diagonal
     tm = pd.read_csv(figs / "transfer_matrix.csv").set_index("source")
     vals = tm.to_numpy(dtype=float)

@@ -41,7 +41,9 @@ def attack_loop(loss_fn, x: torch.Tensor, eps: float, alpha: float, steps: int,
         assert loss.shape == (x.shape[0],), f"loss_fn must return per-sample losses, got {loss.shape}"
         (grad,) = torch.autograd.grad(loss.sum(), x_adv)
         if decay is not None:
-            grad = grad / grad.abs().mean(dim=(1, 2, 3), keepdim=True)
+            # a sample whose gradient is exactly zero keeps its momentum (0/0 would make it NaN,
+            # sign(NaN) = 0, and freeze the sample for the rest of the loop)
+            grad = grad / grad.abs().mean(dim=(1, 2, 3), keepdim=True).clamp(min=1e-12)
             grad = grad + momentum * decay
             momentum = grad
         x_adv = x_adv.detach() + alpha * grad.sign()

@@ -1,5 +1,5 @@
 # quick profile: the shipped tiny zoo on 2 CPU cores (arb4wm reproduce, the README's main job)
-victims: [r2dreamer, dreamer, dreamerpro]
+victims: [r2dreamer, dreamer, dreamerpro, infonce]
 tasks: [dmc/cartpole-balance, dmc/reacher-easy]
 pairs: available
 seeds: [20, 21, 22, 23, 24, 25, 26, 27, 28, 29]

@@ -1,5 +1,5 @@
 # quick profile: the shipped tiny zoo on 2 CPU cores (arb4wm reproduce, the README's main job)
-victims: [r2dreamer, dreamer, dreamerpro]
+victims: [r2dreamer, dreamer, dreamerpro, infonce]
 task: dmc/reacher-easy
 pairs: available
 checkpoints: zoo

@@ -88,9 +88,14 @@ needs_zoo = pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not 
 
 @needs_zoo
 def test_a_ragged_zoo_is_left_out_and_reported(capsys):
-    held = zoo.entries()[0]
-    absent = next(a for a in ("infonce", "dreamerpro", "dreamer", "r2dreamer")
-                  if not any(e["agent"] == a and e["task"] == held["task"] for e in zoo.entries()))
+    # a shipped victim and an agent the zoo lacks on the same task
+    pick = next(((e, a) for e in zoo.entries()
+                 for a in ("infonce", "dreamerpro", "dreamer", "r2dreamer")
+                 if not any(f["agent"] == a and f["task"] == e["task"] for f in zoo.entries())),
+                None)
+    if pick is None:
+        pytest.skip("the zoo holds every agent on each of its tasks: nothing is ragged")
+    held, absent = pick
     p = SimpleNamespace(**dict(reproduce.load_params("smoke", "02_attack_objectives"),
                                victims=[absent, held["agent"]], tasks=[held["task"]]))
     p.pairs = "all"

@@ -28,15 +28,14 @@ def _profile(v):
         raise ValueError(f"profile {v!r}; valid: {', '.join(PROFILES)}")
 
 
-def _list(v):
+def _list(v, of: str = "", valid=()):
     if not isinstance(v, (list, tuple)) or not v:
-        raise ValueError(f"expected a non-empty list, got {v!r}")
+        raise ValueError(f"expected a non-empty list{' of ' + of if of else ''}, got {v!r}"
+                         + (f"; valid {of}: {', '.join(valid)}" if valid else ""))
 
 
 def _victims(v):
-    if not isinstance(v, (list, tuple)) or not v:
-        raise ValueError(f"expected a non-empty list of victims, got {v!r}; valid victims: "
-                         f"{', '.join(AGENTS)}")
+    _list(v, "victims", AGENTS)
     bad = [a for a in v if a not in AGENTS]
     if bad:
         raise ValueError(f"victims {list(v)!r}: unknown {bad}; valid: {', '.join(AGENTS)}")

@@ -97,29 +97,36 @@ def test_budget_and_range(victim, setting, opt, objective):
     assert (noisy - x).abs().max() <= EPS + 1e-6 and noisy.min() >= 0 and noisy.max() <= 1
 
 
-def test_eps_zero_attack_reproduces_the_clean_run_exactly(victim):
-    kw = dict(seeds=[20, 21], episode_frames=12, progress=False, workers=0)
-    clean = arb4wm.evaluate(victim, TASK, objective="random", eps=0.0, **kw)
+SHORT_RUN = dict(seeds=[20, 21], episode_frames=12, progress=False, workers=0)
+
+
+@pytest.fixture(scope="module")
+def clean_run(victim):
+    """The unattacked short run the identity checks compare against (computed once)."""
+    return arb4wm.evaluate(victim, TASK, objective="random", eps=0.0, **SHORT_RUN)
+
+
+def test_eps_zero_attack_reproduces_the_clean_run_exactly(victim, clean_run):
     for objective in ("policy_divergence", "value_suppression"):
-        res = arb4wm.evaluate(victim, TASK, objective=objective, optimizer="pgd", eps=0.0, **kw)
-        assert res.episodes == clean.episodes
+        res = arb4wm.evaluate(victim, TASK, objective=objective, optimizer="pgd", eps=0.0,
+                              **SHORT_RUN)
+        assert res.episodes == clean_run.episodes
         assert np.all(res.steps["policy_kl"] == 0) and np.all(res.steps["latent_drift"] == 0)
         assert all(e["attacked_frames"] == 0 and e["max_linf"] == 0 for e in res.episodes)
 
 
 @pytest.mark.parametrize("objective,optimizer", [("policy_divergence", "pgd"),
                                                  ("latent_drift", "mifgsm")])
-def test_a_null_step_through_the_attack_path_leaves_the_run_clean(victim, objective, optimizer):
+def test_a_null_step_through_the_attack_path_leaves_the_run_clean(victim, clean_run, objective,
+                                                                  optimizer):
     # eps > 0 schedules every frame, so the attack path runs (the attacker's extra forward
     # passes, the reference, the loop); alpha = 0 makes the step zero. The victim's own latent
     # draws must not move for it: each role draws from its own generator
-    kw = dict(seeds=[20, 21], episode_frames=12, progress=False, workers=0)
-    clean = arb4wm.evaluate(victim, TASK, objective="random", eps=0.0, **kw)
     res = arb4wm.evaluate(victim, TASK, objective=objective, optimizer=optimizer, eps=EPS,
-                          alpha=0.0, **kw)
+                          alpha=0.0, **SHORT_RUN)
     assert all(e["attacked_frames"] == 6 for e in res.episodes)  # the attack path did run
     assert [(e["ret"], e["length"]) for e in res.episodes] == \
-        [(e["ret"], e["length"]) for e in clean.episodes]
+        [(e["ret"], e["length"]) for e in clean_run.episodes]
     assert np.all(res.steps["policy_kl"] == 0) and np.all(res.steps["latent_drift"] == 0)
     assert all(e["max_linf"] == 0 for e in res.episodes)
 

@@ -13,6 +13,7 @@ import torch
 import yaml
 
 from arb4wm import notebook as nb
+from arb4wm.agents import AGENTS
 from arb4wm import reproduce, zoo
 
 NOTEBOOKS = reproduce.notebooks()
@@ -89,9 +90,8 @@ needs_zoo = pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not 
 @needs_zoo
 def test_a_ragged_zoo_is_left_out_and_reported(capsys):
     # a shipped victim and an agent the zoo lacks on the same task
-    pick = next(((e, a) for e in zoo.entries()
-                 for a in ("infonce", "dreamerpro", "dreamer", "r2dreamer")
-                 if not any(f["agent"] == a and f["task"] == e["task"] for f in zoo.entries())),
+    shipped = {(e["agent"], e["task"]) for e in zoo.entries()}
+    pick = next(((e, a) for e in zoo.entries() for a in AGENTS if (a, e["task"]) not in shipped),
                 None)
     if pick is None:
         pytest.skip("the zoo holds every agent on each of its tasks: nothing is ragged")

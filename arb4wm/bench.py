@@ -1,11 +1,46 @@
 """Benchmarks printed by ``arb4wm bench ...``: each reports a ratio measured in one run."""
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
 
 from .envs import EnvPool, make_env, task_spec
+
+
+def _cpu_times() -> tuple[int, int] | None:
+    try:
+        with open("/proc/stat") as f:
+            fields = [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+    return sum(fields[:8]), idle
+
+
+def cpu_busy(seconds: float = 1.0) -> float | None:
+    """How many cores other processes kept busy over the next `seconds` (this one sleeps
+    meanwhile), from /proc/stat; None where that is not readable (not Linux)."""
+    a = _cpu_times()
+    time.sleep(seconds)
+    b = _cpu_times()
+    if a is None or b is None or b[0] <= a[0]:
+        return None
+    total, idle = b[0] - a[0], b[1] - a[1]
+    return (total - idle) / total * (os.cpu_count() or 1)
+
+
+def busy_warning(seconds: float = 1.0) -> str | None:
+    """A warning line when other processes hold at least half a core: timings taken beside them
+    measure the contention, not the code (a 2-thread tiny update took 13.4 s beside a 1-thread
+    training run on 2 cores, 0.78 s with that run paused)."""
+    busy = cpu_busy(seconds)
+    if busy is None or busy < 0.5:
+        return None
+    return (f"# WARNING: other processes kept {busy:.1f} of {os.cpu_count()} cores busy while this "
+            f"benchmark started; its timings measure that contention (stop or pause them for "
+            f"numbers worth quoting)")
 
 
 def _time_single(task_id: str, steps: int, fast_render: bool) -> tuple[float, float]:

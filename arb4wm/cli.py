@@ -18,12 +18,21 @@ def _cmd_tasks(args) -> int:
     return 0
 
 
+def _warn_if_busy() -> None:
+    from .bench import busy_warning
+
+    line = busy_warning()
+    if line:
+        print(line, flush=True)
+
+
 def _cmd_bench_envs(args) -> int:
     from . import _runtime
     from .bench import bench_envs, format_table
 
     task_ids = args.tasks or ["dmc/reacher-easy", "dmc/walker-walk", "metaworld/reach",
                               "metaworld/plate-slide-back"]
+    _warn_if_busy()
     print(f"# arb4wm bench envs: {args.steps} agent steps, pool of {args.envs}, "
           f"{os.cpu_count()} cores, {_runtime.SETTINGS}, fast_render={args.fast_render}")
     rows = bench_envs(task_ids, steps=args.steps, envs=args.envs, workers=args.workers,
@@ -148,6 +157,7 @@ def _cmd_train(args) -> int:
 def _cmd_bench_train(args) -> int:
     from .bench import bench_train, format_table
 
+    _warn_if_busy()
     print(f"# arb4wm bench train: {args.agent} on {args.task}, {args.updates} timed updates, "
           f"{args.steps} collection steps, {os.cpu_count()} cores")
     rows = bench_train(args.presets, args.agent, args.task, args.updates, args.steps, args.device,
@@ -171,6 +181,7 @@ def _cmd_bench_train(args) -> int:
 def _cmd_bench_attack(args) -> int:
     from .bench import bench_attack
 
+    _warn_if_busy()
     r = bench_attack(args.episodes, args.episode_frames, args.task, device=args.device)
     print(f"# arb4wm bench attack: PGD-10, tiny r2dreamer, {args.task}, {r['steps']} agent "
           f"steps per episode, device {r['device']}, {os.cpu_count()} cores")

@@ -1,23 +1,11 @@
 """The benchmarks' guard against timing beside other busy processes."""
 import os
-import subprocess
-import sys
-import time
 
 import pytest
 
 from arb4wm.bench import busy_warning, cpu_busy
 
 pytestmark = pytest.mark.skipif(not os.path.exists("/proc/stat"), reason="reads /proc/stat (Linux)")
-
-
-@pytest.fixture
-def spinner():
-    p = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-    time.sleep(0.3)
-    yield p
-    p.kill()
-    p.wait()
 
 
 def test_a_process_spinning_on_a_core_is_seen_and_warned_about(spinner):

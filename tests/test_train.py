@@ -46,6 +46,21 @@ def test_training_smoke_run(agent_name, tmp_path):
     assert [r["step"] for r in lines if r["kind"] == "eval"] == [r["step"] for r in ck.curve]
 
 
+@pytest.mark.skipif((__import__("os").cpu_count() or 1) < 2, reason="needs 2 cores")
+def test_default_threads_beside_a_busy_core_warn_and_an_explicit_count_does_not(spinner, tmp_path):
+    import warnings
+
+    before = torch.get_num_threads()
+    try:
+        with pytest.warns(UserWarning, match=r"cores busy .* pass --threads 1"):
+            train("r2dreamer", TASK, steps=8, out=tmp_path / "a", **dict(SMOKE, prefill=8))
+        with warnings.catch_warnings():
+            warnings.filterwarnings("error", message=".*cores busy.*")
+            train("r2dreamer", TASK, steps=8, out=tmp_path / "b", threads=1, **dict(SMOKE, prefill=8))
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_save_load_gives_identical_actions_and_resume_continues(tmp_path):
     out = tmp_path / "run"
     ck = train("r2dreamer", TASK, steps=80, out=out, seed=3, **SMOKE)

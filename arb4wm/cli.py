@@ -56,7 +56,7 @@ def _cmd_zoo(args) -> int:
 
     if args.zoo_cmd == "add":
         for run in args.runs:
-            e = zoo.add(run, checkpoint="best.pt" if args.best else "checkpoint.pt")
+            e = zoo.add(run, checkpoint="best.pt" if args.best else "checkpoint.pt", progress=True)
             print(f"added {e['agent']} on {e['task']}: clean {e['clean_score']:.3f} over seeds "
                   f"{e['eval_seeds'][0]}-{e['eval_seeds'][-1]} (random {e['baseline_random']:.3f}, "
                   f"zero {e['baseline_zero']:.3f}); {e['bytes'] / 1e6:.1f} MB -> {e['file']}")

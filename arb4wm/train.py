@@ -202,7 +202,7 @@ def check_compatible(path, saved: dict, wanted: dict) -> None:
 
 
 def evaluate_clean(agent: Victim, task_id: str, seeds, episode_frames: int | None = None,
-                   workers: int | None = None, seed: int = 0) -> np.ndarray:
+                   workers: int | None = None, seed: int = 0, progress: bool = False) -> np.ndarray:
     """Normalised scores of clean episodes (policy mean), one per seed: the evaluator's
     eps = 0 cell, so training curves and attack results come from one code path."""
     from .evaluator import evaluate
@@ -211,7 +211,7 @@ def evaluate_clean(agent: Victim, task_id: str, seeds, episode_frames: int | Non
     agent.eval()
     try:
         res = evaluate(agent, task_id, seeds=seeds, objective="random", eps=0.0,
-                       episode_frames=episode_frames, workers=workers, seed=seed, progress=False)
+                       episode_frames=episode_frames, workers=workers, seed=seed, progress=progress)
     finally:
         agent.train(was_training)
     return res.scores()

@@ -82,10 +82,13 @@ def sha256(p: Path) -> str:
 
 
 def baseline_scores(task_id: str, seeds=EVAL_SEEDS, policy: str = "random",
-                    episode_frames: int | None = None, seed: int = 0) -> np.ndarray:
+                    episode_frames: int | None = None, seed: int = 0,
+                    progress: bool = False) -> np.ndarray:
     """Normalised scores of a baseline policy, one per seed: ``random`` (uniform in [-1, 1],
     drawn from ``seed``) or ``zero`` (the do-nothing action)."""
-    from ..envs import EnvPool
+    from tqdm.auto import tqdm
+
+    from ..envs import EnvPool, task_spec
 
     if policy not in ("random", "zero"):
         raise ValueError(f"unknown baseline policy {policy!r}; valid: random, zero")
@@ -93,12 +96,16 @@ def baseline_scores(task_id: str, seeds=EVAL_SEEDS, policy: str = "random",
     with EnvPool(task_id, seeds, episode_frames=episode_frames) as pool:
         pool.reset()
         n = len(pool.seeds)
-        while pool.alive.any():
-            if policy == "random":
-                a = rng.uniform(-1, 1, (n, pool.action_dim))
-            else:
-                a = np.zeros((n, pool.action_dim))
-            pool.step(a)
+        frames = episode_frames or task_spec(task_id).max_frames
+        with tqdm(total=frames // 2, desc=f"{policy} baseline {task_id}", unit="step",
+                  leave=False, disable=not progress) as bar:
+            while pool.alive.any():
+                if policy == "random":
+                    a = rng.uniform(-1, 1, (n, pool.action_dim))
+                else:
+                    a = np.zeros((n, pool.action_dim))
+                pool.step(a)
+                bar.update(1)
         return pool.scores()
 
 
@@ -120,7 +127,8 @@ def _unselected_mean(seeds, scores, selected) -> float:
 
 
 def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None = None,
-        episode_frames: int | None = None, checkpoint: str = "checkpoint.pt") -> dict:
+        episode_frames: int | None = None, checkpoint: str = "checkpoint.pt",
+        progress: bool = False) -> dict:
     """Export a finished training run into the zoo: a float16 compact checkpoint, its clean
     score over ``seeds`` (full-length episodes, measured on the exported file) and the task's
     baselines (computed once per task and seed set). Replaces an entry of the same agent and task.
@@ -169,7 +177,7 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     if not all(torch.isfinite(t).all() for t in (probe.mean, probe.std, probe.value)):
         out.unlink()
         raise ValueError(f"{run_dir}: the exported victim gives non-finite outputs")
-    scores = evaluate_clean(victim, task, seeds, episode_frames=episode_frames)
+    scores = evaluate_clean(victim, task, seeds, episode_frames=episode_frames, progress=progress)
     eval_wall = time.time() - t0
     manifest_path = Path(zoo_dir) / "manifest.json"
     manifest = _read_manifest(manifest_path)
@@ -177,8 +185,10 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     if (task not in base or base[task].get("seeds") != seeds
             or base[task].get("episode_frames") != episode_frames):
         base[task] = dict(seeds=seeds, episode_frames=episode_frames,
-                          random=baseline_scores(task, seeds, "random", episode_frames).tolist(),
-                          zero=baseline_scores(task, seeds, "zero", episode_frames).tolist())
+                          random=baseline_scores(task, seeds, "random", episode_frames,
+                                                 progress=progress).tolist(),
+                          zero=baseline_scores(task, seeds, "zero", episode_frames,
+                                               progress=progress).tolist())
     unselected = _unselected_mean(seeds, scores, cfg.get("selected"))
     best_base = max(float(np.mean(base[task]["random"])), float(np.mean(base[task]["zero"])))
     trainer = ck.trainer or {}

@@ -111,6 +111,28 @@ class _Seeds:
 LATENT, START, NOISE_OBJ, DEFENSE, EOT = 0, 1, 2, 3, 100
 
 
+@contextlib.contextmanager
+def one_cpu_thread(device: torch.device):
+    """Torch on one CPU thread for the duration (restored after; a no-op on CUDA).
+
+    Attacks amplify rounding: the sign of a near-zero gradient component decides a pixel's
+    step, and one different step can change an episode. oneDNN's convolutions round differently
+    with 1 and 2 threads, so a cell used to give different scores in this process (all cores)
+    and in a 1-core worker (value suppression, PGD, eps 0.08, 5 cartpole seeds: up to 0.20
+    apart). On one thread a cell gives the same numbers whatever the executor, the worker count
+    or the machine's core count, and it costs nothing at these batch sizes (env workers render
+    meanwhile): parallel speed comes from running cells side by side (``--workers``)."""
+    if device.type != "cpu":
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: _Seeds, t: int,
            clean=None):
     """The perturbed frames for one step (B, 3, 64, 64), crafted on ``attacker``. ``clean``:
@@ -175,7 +197,7 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
         pool_cm = contextlib.nullcontext(pool)
     else:
         pool_cm = EnvPool(task_id, seeds, episode_frames=episode_frames, workers=workers)
-    with pool_cm as pool:
+    with pool_cm as pool, one_cpu_thread(dev):
         horizon = pool.max_steps
         planned = schedule(attack.mode, horizon, attack.n) & (attack.eps > 0)
         diag = {k: np.full((e, horizon), np.nan) for k in DIAGNOSTICS}

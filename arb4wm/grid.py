@@ -22,7 +22,9 @@ from pathlib import Path
 import numpy as np
 
 PAIRS = ("all", "available")
-PROTOCOL_VERSION = 2  # bump whenever evaluation semantics change: old shards are then ignored
+# bump whenever evaluation semantics change: old shards are then ignored (3: every cell on one
+# torch thread, evaluator.one_cpu_thread)
+PROTOCOL_VERSION = 3
 DEFAULT_STORE = "results"
 STORE_ENV = "ARB4WM_RESULTS"
 
@@ -372,16 +374,35 @@ def checkpoint_path(exp: Experiment, agent: str, task: str) -> Path:
 
 _VICTIMS: dict = {}
 _POOLS: dict = {}  # open env pools of this process, reused across cells (start-up ~2 s each)
+_CPUS: list = [None]  # cores a cell may use in this process (None: all of the machine's)
+
+
+def _limit_cpus(cpus: int | None) -> None:
+    """Keep this process's cells to ``cpus`` cores: torch threads and env-pool workers (1: the
+    envs step in this process). Executors with several cells at once call it in each worker:
+    left at the machine's core count, N processes each with a thread and an env worker per core
+    oversubscribe the cores (4.4x slower than one process on 2 cores, measured). The attacks
+    themselves always run on one torch thread (``evaluator.one_cpu_thread``)."""
+    if cpus is None or cpus == _CPUS[0]:
+        return
+    import torch
+
+    torch.set_num_threads(cpus)  # loading victims and anything else outside evaluate()
+    _CPUS[0] = cpus
+    while _POOLS:  # pools sized for another core count
+        _POOLS.popitem()[1].close()
 
 
 def _pool(task: str, n: int, episode_frames):
     from .envs import EnvPool
 
+    cpus = _CPUS[0]
     key = (task, n, episode_frames)
     if key not in _POOLS:
         if len(_POOLS) >= 2:  # keep at most two tasks' workers alive
             _POOLS.pop(next(iter(_POOLS))).close()
-        _POOLS[key] = EnvPool(task, range(n), episode_frames=episode_frames)
+        _POOLS[key] = EnvPool(task, range(n), episode_frames=episode_frames,
+                              workers=None if cpus is None else (0 if cpus == 1 else min(n, cpus)))
     return _POOLS[key]
 
 
@@ -394,10 +415,13 @@ def _victim(path: str, device: str):
     return _VICTIMS[key]
 
 
-def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str = "auto"):
-    """Evaluate one cell (in whatever process the executor chose); returns the EvalResult."""
+def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str = "auto",
+             cpus: int | None = None):
+    """Evaluate one cell (in whatever process the executor chose) on at most ``cpus`` cores
+    (None: all); returns the EvalResult."""
     from .evaluator import AttackSpec, evaluate
 
+    _limit_cpus(cpus)
     victim = _victim(victim_path, device)
     if victim.config["task"] != cell.task:
         raise ValueError(f"checkpoint {victim_path} is for task {victim.config['task']}, "
@@ -478,8 +502,9 @@ def _execute(jobs, executor, workers, address, device):
         import concurrent.futures as cf
         import multiprocessing as mp
 
+        cpus = max(1, (os.cpu_count() or 1) // workers)  # the cores shared out, not each
         with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(run_cell, c, v, s, device): c for c, v, s in jobs}
+            futures = {pool.submit(run_cell, c, v, s, device, cpus): c for c, v, s in jobs}
             for fut in cf.as_completed(futures):
                 yield futures[fut], fut.result()
     else:
@@ -496,7 +521,7 @@ def _execute_ray(jobs, address, device):
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
     gpus = 1 if device in ("cuda", "auto") and ray.cluster_resources().get("GPU", 0) > 0 else 0
     remote = ray.remote(num_cpus=1, num_gpus=gpus)(run_cell)
-    refs = {remote.remote(c, v, s, "cuda" if gpus else "cpu"): c for c, v, s in jobs}
+    refs = {remote.remote(c, v, s, "cuda" if gpus else "cpu", 1): c for c, v, s in jobs}
     while refs:
         ready, _ = ray.wait(list(refs), num_returns=1)
         for ref in ready:

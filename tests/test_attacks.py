@@ -106,6 +106,30 @@ def clean_run(victim):
     return arb4wm.evaluate(victim, TASK, objective="random", eps=0.0, **SHORT_RUN)
 
 
+@pytest.mark.skipif((__import__("os").cpu_count() or 1) < 2, reason="needs 2 cores")
+def test_an_attacked_cell_gives_the_same_numbers_whatever_the_callers_thread_count():
+    # a trained victim: on an untrained one the rounding differences never flip a step's sign
+    # in so short a run (with the old code this victim's runs differed within 6 steps)
+    task = "dmc/cartpole-balance"
+    from arb4wm import zoo
+
+    v = zoo.load("dreamerpro", task)
+    before = torch.get_num_threads()
+    runs = []
+    try:
+        for n in (2, 1):
+            torch.set_num_threads(n)
+            runs.append(arb4wm.evaluate(v, task, objective="value_suppression", optimizer="pgd",
+                                        eps=0.08, record=2, **SHORT_RUN))
+            assert torch.get_num_threads() == n, "the caller's thread count is restored"
+    finally:
+        torch.set_num_threads(before)
+    a, b = runs
+    for k in ("value", "policy_kl", "latent_drift"):
+        np.testing.assert_array_equal(a.steps[k], b.steps[k])
+    np.testing.assert_array_equal(a.frames["delta"], b.frames["delta"])
+
+
 def test_eps_zero_attack_reproduces_the_clean_run_exactly(victim, clean_run):
     for objective in ("policy_divergence", "value_suppression"):
         res = arb4wm.evaluate(victim, TASK, objective=objective, optimizer="pgd", eps=0.0,

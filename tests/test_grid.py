@@ -177,6 +177,7 @@ def test_process_workers_and_ray_match_the_in_process_executor(tmp_path, ckpts):
     ref = grid.load(exp, store=tmp_path / "local").sort_values(["cell_key", "episode_seed"])
     got = grid.load(exp, store=tmp_path / "procs").sort_values(["cell_key", "episode_seed"])
     np.testing.assert_array_equal(ref.score.to_numpy(), got.score.to_numpy())
+    np.testing.assert_array_equal(ref.mean_policy_kl.to_numpy(), got.mean_policy_kl.to_numpy())
     ray = pytest.importorskip("ray")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:

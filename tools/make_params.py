@@ -36,7 +36,7 @@ base = {
                checkpoints="zoo", store=None, figures=None, executor="local", workers=0,
                confidence=0.95, n_resamples=200, seed=0),
  "quick": dict(victims=ZOO_VICTIMS, tasks=ZOO_TASKS, pairs="available", seeds=list(range(20, 30)), episode_frames=None,
-               checkpoints="zoo", store=None, figures=None, executor="local", workers=0,
+               checkpoints="zoo", store=None, figures=None, executor="local", workers=2,
                confidence=0.95, n_resamples=2000, seed=0),
  "paper": dict(victims=AG, tasks=list(TASKS), pairs="all", seeds=list(range(20, 40)), episode_frames=None,
                checkpoints="runs/paper/{agent}-{task_slug}/checkpoint.pt", store=None, figures=None,

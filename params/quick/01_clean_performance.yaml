@@ -8,7 +8,7 @@ checkpoints: zoo
 store: null
 figures: null
 executor: local
-workers: 0
+workers: 2
 confidence: 0.95
 n_resamples: 2000
 seed: 0

@@ -200,7 +200,7 @@ def bench_attack(episodes: int = 20, episode_frames: int = 40, task_id: str = "d
     import torch
 
     from .agents import make_agent
-    from .evaluator import evaluate
+    from .evaluator import evaluate, one_cpu_thread
 
     victim = make_agent(agent_name, preset, task_id, device=device).eval()
     seeds = list(range(20, 20 + episodes))
@@ -238,13 +238,44 @@ def bench_attack(episodes: int = 20, episode_frames: int = 40, task_id: str = "d
         out, _ = victim.observe(xa, state, first)
         torch.autograd.grad(out.mean.sum() + out.std.sum(), xa)
 
-    fwd_bwd()
-    t0 = time.perf_counter()
-    for _ in range(10):
+    with one_cpu_thread(victim.device):  # as the evaluator runs them
         fwd_bwd()
-    grad_time = time.perf_counter() - t0  # 10 passes
+        t0 = time.perf_counter()
+        for _ in range(10):
+            fwd_bwd()
+        grad_time = time.perf_counter() - t0  # 10 passes
     floor = episodes / (env_step + grad_time)
     return dict(episodes=episodes, steps=steps, lockstep_sps=lockstep,
                 naive_sps=naive, speedup=lockstep / naive, floor_sps=floor,
                 overhead=floor / lockstep, env_ms=1000 * env_step,
                 grad_ms=1000 * grad_time / 10, device=str(victim.device))
+
+
+def bench_grid(workers: int = 2, agent_name: str = "dreamerpro",
+               task_id: str = "dmc/cartpole-balance", seeds=range(20, 25), episode_frames: int = 100,
+               objectives=("policy_divergence", "value_suppression"), optimizers=("fgsm", "pgd"),
+               eps=(0.0, 0.08)) -> dict:
+    """Wall time of one small grid of a zoo victim (clean + objectives x optimizers cells),
+    computed from scratch in a fresh store in this process and then with ``workers`` local
+    worker processes (start-up included); checks the two give identical episodes."""
+    import tempfile
+
+    from . import grid
+
+    spec = dict(name="bench-grid", victims=[agent_name], tasks=[task_id], checkpoints="zoo",
+                objectives=list(objectives), optimizers=list(optimizers), eps=list(eps),
+                seeds=list(seeds), episode_frames=episode_frames)
+    exp = grid.Experiment.from_dict(spec)
+    times, frames = {}, {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for w in (0, workers):
+            store = f"{tmp}/w{w}"
+            t0 = time.perf_counter()
+            grid.run(exp, workers=w, store=store, progress=False)
+            times[w] = time.perf_counter() - t0
+            frames[w] = grid.load(exp, store=store).sort_values(["cell_key", "episode_seed"])
+    same = all(np.array_equal(frames[0][c].to_numpy(), frames[workers][c].to_numpy())
+               for c in ("score", "mean_policy_kl", "mean_value"))
+    return dict(cells=len(exp.cells()), episodes=len(frames[0]), workers=workers,
+                in_process_s=times[0], workers_s=times[workers],
+                speedup=times[0] / times[workers], identical=same)

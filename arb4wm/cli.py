@@ -194,6 +194,19 @@ def _cmd_bench_attack(args) -> int:
     return 0
 
 
+def _cmd_bench_grid(args) -> int:
+    from .bench import bench_grid
+
+    _warn_if_busy()
+    r = bench_grid(workers=args.workers, agent_name=args.agent, task_id=args.task)
+    print(f"# arb4wm bench grid: zoo {args.agent} on {args.task}, {r['cells']} cells, "
+          f"{r['episodes']} episodes of 100 frames, fresh stores, {os.cpu_count()} cores")
+    print(f"in this process (workers=0): {r['in_process_s']:.1f} s")
+    print(f"workers={r['workers']}: {r['workers_s']:.1f} s (start-up included)")
+    print(f"speed-up: {r['speedup']:.2f}x; identical episodes: {r['identical']}")
+    return 0 if r["identical"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="arb4wm", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -283,6 +296,11 @@ def build_parser() -> argparse.ArgumentParser:
     ba.add_argument("--task", default="dmc/reacher-easy")
     ba.add_argument("--device", default="auto")
     ba.set_defaults(func=_cmd_bench_attack)
+    bg = bsub.add_parser("grid", help="a small zoo grid: in-process vs --workers, same numbers")
+    bg.add_argument("--workers", type=int, default=2)
+    bg.add_argument("--agent", default="dreamerpro")
+    bg.add_argument("--task", default="dmc/cartpole-balance")
+    bg.set_defaults(func=_cmd_bench_grid)
     return p
 
 

@@ -28,6 +28,15 @@ def nb(cells):
     return n
 
 
+def setup(name: str, show: bool = True):
+    """The cell that validates a notebook's parameters (by ``name``'s schema) and picks its
+    output folder; ``show`` ends it by displaying the parameters."""
+    src = f"""from arb4wm import notebook as nb
+P = nb.parameters(globals(), "{name}")
+OUT = nb.output_dir(P)"""
+    return ("code", src + ("\nP" if show else ""))
+
+
 COMMON_PARAMS = '''profile = "quick"  # smoke, quick or paper; names the output folder figures/<profile>/
 victims = ["dreamer", "r2dreamer", "infonce", "dreamerpro"]
 tasks = ["dmc/cartpole-balance"]
@@ -57,10 +66,7 @@ attack on an agent that never learned the task measures nothing. The `quick` pro
 CPU-trained `tiny` zoo on the DMC tasks it ships; the paper's Table 1 covers 10 DMC + 10
 MetaWorld tasks with 12M-parameter victims (the `paper` profile)."""),
     ("code", COMMON_PARAMS, "parameters"),
-    ("code", """from arb4wm import notebook as nb
-P = nb.parameters(globals(), "01_clean_performance")
-OUT = nb.output_dir(P)
-P"""),
+    setup("01_clean_performance"),
     ("code", """import matplotlib.pyplot as plt
 from IPython.display import Markdown, display
 from arb4wm import analysis, plots
@@ -121,10 +127,7 @@ few seeds with a coarse ε grid; the paper uses 20 seeds, full episodes and 20 t
 objectives = ["policy_divergence", "policy_entropy", "value_suppression", "latent_drift", "dynamics_consistency", "random"]
 optimizers = ["fgsm", "pgd"]  # fgsm is single-step, pgd and mifgsm iterative
 eps = [0.0, 0.02, 0.04, 0.08]  # L-inf budgets on the 0-1 pixel scale, starting at 0''', "parameters"),
-    ("code", """from arb4wm import notebook as nb
-P = nb.parameters(globals(), "02_attack_objectives")
-OUT = nb.output_dir(P)
-P"""),
+    setup("02_attack_objectives"),
     ("code", """import matplotlib.pyplot as plt
 from IPython.display import Markdown, display
 from arb4wm import analysis, plots
@@ -170,10 +173,7 @@ optimizers = ["fgsm", "pgd"]  # fgsm is single-step, pgd and mifgsm iterative'''
 
 
 def head(name, schema_name):
-    return [("code", f"""from arb4wm import notebook as nb
-P = nb.parameters(globals(), "{schema_name}")
-OUT = nb.output_dir(P)
-P"""), ("code", """import matplotlib.pyplot as plt
+    return [setup(schema_name), ("code", """import matplotlib.pyplot as plt
 from IPython.display import Markdown, display
 from arb4wm import analysis, plots""")]
 
@@ -356,10 +356,7 @@ weights = [0.55, 0.15, 0.15, 0.15]  # full-frame, first-half, sparse every 2nd f
 confidence = 0.95
 n_resamples = 1000
 seed = 0''', "parameters"),
-    ("code", """from arb4wm import notebook as nb
-P = nb.parameters(globals(), "07_ranking")
-OUT = nb.output_dir(P)
-P"""),
+    setup("07_ranking"),
     ("code", """import matplotlib.pyplot as plt
 from IPython.display import Markdown, display
 from arb4wm import analysis, plots
@@ -420,10 +417,7 @@ patch = 8  # occluding square, pixels
 stride = 4  # occlusion stride, pixels
 fill = 0.5  # occluding value, grey
 attack_seed = 0  # seed of the attack's random start''', "parameters"),
-    ("code", """from arb4wm import notebook as nb
-P = nb.parameters(globals(), "06_saliency")
-OUT = nb.output_dir(P)
-P"""),
+    setup("06_saliency"),
     ("code", """import matplotlib.pyplot as plt
 from IPython.display import Markdown, display
 from arb4wm import saliency, plots
@@ -468,9 +462,7 @@ config = {}  # UIConfig fields to preload, e.g. {"victim": "r2dreamer", "eps": 0
 autorun = False  # press Run once the app is shown
 save_report = False  # then press Save report
 figures = None  # output folder; None: figures/<profile>/''', "parameters"),
-    ("code", """from arb4wm import notebook as nb
-P = nb.parameters(globals(), "08_testing_interface")
-OUT = nb.output_dir(P)"""),
+    setup("08_testing_interface", show=False),
     ("code", """from IPython.display import display
 from arb4wm import ui
 

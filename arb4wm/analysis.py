@@ -48,6 +48,13 @@ def task_coverage(df: pd.DataFrame) -> str:
             + "; ".join(parts) + "), so each average is over that victim's own tasks.")
 
 
+def common_tasks(df: pd.DataFrame) -> list[str]:
+    """The tasks every victim in ``df`` was evaluated on (sorted): where a ragged zoo's
+    victims can be compared like for like."""
+    sets = [set(g.task.unique()) for _, g in df.groupby("victim")]
+    return sorted(set.intersection(*sets)) if sets else []
+
+
 def _seed_matrix(df: pd.DataFrame, by: str) -> np.ndarray:
     """(seeds, groups) matrix of scores, rows paired by episode seed."""
     return df.pivot_table(index="episode_seed", columns=by, values="score",

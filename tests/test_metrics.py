@@ -201,3 +201,27 @@ def test_task_coverage_flags_victims_averaged_over_different_tasks():
     assert analysis.task_coverage(df) == ""
     note = analysis.task_coverage(df.iloc[:3])
     assert "Dreamer on cartpole-balance, reacher-easy; R2-Dreamer on cartpole-balance" in note
+
+
+def test_common_tasks_and_table2_restricted_to_them():
+    from arb4wm import analysis
+
+    rows = []
+    for victim, tasks in [("dreamer", ["dmc/cartpole-balance", "dmc/reacher-easy"]),
+                          ("r2dreamer", ["dmc/cartpole-balance"])]:
+        for task in tasks:
+            for objective, value in [("policy_divergence", 0.4), ("random", 0.9)]:
+                # reacher cells are much lower: they pull the all-task average down
+                v = value - (0.3 if task == "dmc/reacher-easy" else 0.0)
+                rows.append(dict(victim=victim, task=task, objective=objective, optimizer="fgsm",
+                                 nauc=v))
+    cells = pd.DataFrame(rows)
+    assert analysis.common_tasks(cells) == ["dmc/cartpole-balance"]
+    assert analysis.common_tasks(cells[cells.victim == "dreamer"]) == [
+        "dmc/cartpole-balance", "dmc/reacher-easy"]
+    assert analysis.common_tasks(cells.iloc[:0]) == []
+    every = analysis.table2(cells).set_index("victim")
+    common = analysis.table2(cells[cells.task.isin(analysis.common_tasks(cells))]).set_index("victim")
+    assert every.loc["Dreamer", "Avg."] == pytest.approx((0.25 + 0.75) / 2)  # over both tasks
+    assert common.loc["Dreamer", "Avg."] == pytest.approx(0.65)  # cartpole only: like R2-Dreamer
+    assert common.loc["Dreamer", "Avg."] == pytest.approx(common.loc["R2-Dreamer", "Avg."])

@@ -150,6 +150,11 @@ written += nb.save_table(table2, OUT, "table2_mean_nauc")
 display(Markdown(nb._markdown(table2, ".3f")))
 if coverage := analysis.task_coverage(df):  # a ragged zoo: say which victim has which task
     display(Markdown(coverage))
+    if common := analysis.common_tasks(cells):  # and compare them where they all were
+        table2_common = analysis.table2(cells[cells.task.isin(common)])
+        written += nb.save_table(table2_common, OUT, "table2_common_tasks")
+        display(Markdown("Like for like, on the tasks every victim has ("
+                         + ", ".join(common) + "):\\n\\n" + nb._markdown(table2_common, ".3f")))
 fig = plots.table_heatmap(table2, "mean nAUC (1 = no damage)")
 written += nb.save_figure(fig, OUT, "table2_mean_nauc")
 plt.show()
@@ -369,7 +374,13 @@ table = analysis.ranking_table(full, modes, rec, weights=P.weights)
 written = nb.save_table(table, OUT, "ranking")
 display(Markdown(nb._markdown(table, ".3f")))
 if coverage := analysis.task_coverage(frames["02_attack_objectives"]):
-    display(Markdown(coverage))"""),
+    display(Markdown(coverage))
+    if common := analysis.common_tasks(full):  # and rank them where they all were
+        keep = [c[c.task.isin(common)] for c in (full, modes, rec)]
+        table_common = analysis.ranking_table(*keep, weights=P.weights)
+        written += nb.save_table(table_common, OUT, "ranking_common_tasks")
+        display(Markdown("Like for like, on the tasks every victim has ("
+                         + ", ".join(common) + "):\\n\\n" + nb._markdown(table_common, ".3f")))"""),
     ("code", """fig = plots.radar(table, analysis.RANKING_DIMENSIONS)
 written += nb.save_figure(fig, OUT, "ranking_radar")
 plt.show()

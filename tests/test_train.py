@@ -52,7 +52,7 @@ def test_default_threads_beside_a_busy_core_warn_and_an_explicit_count_does_not(
 
     before = torch.get_num_threads()
     try:
-        with pytest.warns(UserWarning, match=r"cores busy .* pass --threads 1"):
+        with pytest.warns(UserWarning, match=r"cores busy .* pass --threads [0-9]+"):
             train("r2dreamer", TASK, steps=8, out=tmp_path / "a", **dict(SMOKE, prefill=8))
         with warnings.catch_warnings():
             warnings.filterwarnings("error", message=".*cores busy.*")

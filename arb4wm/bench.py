@@ -31,12 +31,15 @@ def cpu_busy(seconds: float = 1.0) -> float | None:
     return (total - idle) / total * (os.cpu_count() or 1)
 
 
+BUSY_CORES = 0.5  # other processes' load from which timings (and all-core runs) suffer
+
+
 def busy_warning(seconds: float = 1.0) -> str | None:
     """A warning line when other processes hold at least half a core: timings taken beside them
     measure the contention, not the code (a 2-thread tiny update took 13.4 s beside a 1-thread
     training run on 2 cores, 0.78 s with that run paused)."""
     busy = cpu_busy(seconds)
-    if busy is None or busy < 0.5:
+    if busy is None or busy < BUSY_CORES:
         return None
     return (f"# WARNING: other processes kept {busy:.1f} of {os.cpu_count()} cores busy while this "
             f"benchmark started; its timings measure that contention (stop or pause them for "
@@ -276,6 +279,7 @@ def bench_grid(workers: int = 2, agent_name: str = "dreamerpro",
             frames[w] = grid.load(exp, store=store).sort_values(["cell_key", "episode_seed"])
     same = all(np.array_equal(frames[0][c].to_numpy(), frames[workers][c].to_numpy())
                for c in ("score", "mean_policy_kl", "mean_value"))
-    return dict(cells=len(exp.cells()), episodes=len(frames[0]), workers=workers,
+    return dict(cells=len(exp.cells()), episodes=len(frames[0]), episode_frames=episode_frames,
+                workers=workers,
                 in_process_s=times[0], workers_s=times[workers],
                 speedup=times[0] / times[workers], identical=same)

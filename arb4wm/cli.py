@@ -132,9 +132,29 @@ def _parse_overrides(items) -> dict:
     return out
 
 
+def _warn_all_threads_if_busy(device: str) -> None:
+    """``arb4wm train`` without ``--threads`` takes every core: say so when others are busy."""
+    import warnings
+
+    from .agents import resolve_device
+    from .bench import BUSY_CORES, cpu_busy
+
+    ncpu = os.cpu_count() or 1
+    if ncpu < 2 or resolve_device(device).type != "cpu":
+        return
+    busy = cpu_busy(1.0)
+    if busy is not None and busy >= BUSY_CORES:
+        warnings.warn(f"other processes keep {busy:.1f} of {ncpu} cores busy and this run takes "
+                      f"all {ncpu} (no --threads): oversubscribed torch threads slow both down "
+                      f"many times over (17x measured, README); pass --threads "
+                      f"{max(1, ncpu - round(busy))}", stacklevel=2)
+
+
 def _cmd_train(args) -> int:
     from .train import train
 
+    if args.threads is None:
+        _warn_all_threads_if_busy(args.device)
     try:
         ck = train(args.agent, args.task, preset=args.preset, steps=args.steps, out=args.out,
                resume=args.resume, seed=args.seed, device=args.device,
@@ -200,7 +220,7 @@ def _cmd_bench_grid(args) -> int:
     _warn_if_busy()
     r = bench_grid(workers=args.workers, agent_name=args.agent, task_id=args.task)
     print(f"# arb4wm bench grid: zoo {args.agent} on {args.task}, {r['cells']} cells, "
-          f"{r['episodes']} episodes of 100 frames, fresh stores, {os.cpu_count()} cores")
+          f"{r['episodes']} episodes of {r['episode_frames']} frames, fresh stores, {os.cpu_count()} cores")
     print(f"in this process (workers=0): {r['in_process_s']:.1f} s")
     print(f"workers={r['workers']}: {r['workers_s']:.1f} s (start-up included)")
     print(f"speed-up: {r['speedup']:.2f}x; identical episodes: {r['identical']}")

@@ -374,7 +374,7 @@ def checkpoint_path(exp: Experiment, agent: str, task: str) -> Path:
 
 _VICTIMS: dict = {}
 _POOLS: dict = {}  # open env pools of this process, reused across cells (start-up ~2 s each)
-_CPUS: list = [None]  # cores a cell may use in this process (None: all of the machine's)
+_CPUS: int | None = None  # cores a cell may use in this process (None: all of the machine's)
 
 
 def _limit_cpus(cpus: int | None) -> None:
@@ -383,12 +383,13 @@ def _limit_cpus(cpus: int | None) -> None:
     left at the machine's core count, N processes each with a thread and an env worker per core
     oversubscribe the cores (4.4x slower than one process on 2 cores, measured). The attacks
     themselves always run on one torch thread (``evaluator.one_cpu_thread``)."""
-    if cpus is None or cpus == _CPUS[0]:
+    global _CPUS
+    if cpus is None or cpus == _CPUS:
         return
     import torch
 
     torch.set_num_threads(cpus)  # loading victims and anything else outside evaluate()
-    _CPUS[0] = cpus
+    _CPUS = cpus
     while _POOLS:  # pools sized for another core count
         _POOLS.popitem()[1].close()
 
@@ -396,13 +397,13 @@ def _limit_cpus(cpus: int | None) -> None:
 def _pool(task: str, n: int, episode_frames):
     from .envs import EnvPool
 
-    cpus = _CPUS[0]
     key = (task, n, episode_frames)
     if key not in _POOLS:
         if len(_POOLS) >= 2:  # keep at most two tasks' workers alive
             _POOLS.pop(next(iter(_POOLS))).close()
+        # one core: the envs step in this process; EnvPool caps workers at the episodes
         _POOLS[key] = EnvPool(task, range(n), episode_frames=episode_frames,
-                              workers=None if cpus is None else (0 if cpus == 1 else min(n, cpus)))
+                              workers=None if _CPUS is None else (0 if _CPUS == 1 else _CPUS))
     return _POOLS[key]
 
 

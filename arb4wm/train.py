@@ -12,7 +12,6 @@ import math
 import os
 import subprocess
 import time
-import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -322,17 +321,7 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     best_path = out / "best.pt"  # compact checkpoint of the best periodic evaluation so far
     dev = resolve_device(device)
     if dev.type == "cpu":
-        ncpu = max(1, os.cpu_count() or 1)
-        if not threads and ncpu > 1:
-            from .bench import cpu_busy
-
-            busy = cpu_busy(1.0)
-            if busy is not None and busy >= 0.5:
-                warnings.warn(f"other processes keep {busy:.1f} of {ncpu} cores busy and this run "
-                              f"takes all {ncpu} (no --threads): oversubscribed torch threads slow "
-                              f"both down many times over (17x measured, README); pass --threads "
-                              f"{max(1, ncpu - round(busy))}", stacklevel=2)
-        torch.set_num_threads(threads or ncpu)
+        torch.set_num_threads(threads or max(1, os.cpu_count() or 1))
     agent = make_agent(agent_name, p, task_id, device=dev, seed=seed)
     if compile:
         agent.compile()

@@ -50,13 +50,20 @@ def test_training_smoke_run(agent_name, tmp_path):
 def test_default_threads_beside_a_busy_core_warn_and_an_explicit_count_does_not(spinner, tmp_path):
     import warnings
 
+    from arb4wm.cli import main
+
+    # the SMOKE run through the command line (the warning names a command-line flag)
+    args = ["train", "--agent", "r2dreamer", "--task", TASK, "--steps", "8", "--prefill", "8",
+            "--episode-frames", "40", "--eval-frames", "10", "--eval-episodes", "1",
+            "--eval-every", "40", "--train-ratio", "8", "--device", "cpu"]
+    args += [x for k, v in SMALL.items() for x in ("--set", f"{k}={v}")]
     before = torch.get_num_threads()
     try:
         with pytest.warns(UserWarning, match=r"cores busy .* pass --threads [0-9]+"):
-            train("r2dreamer", TASK, steps=8, out=tmp_path / "a", **dict(SMOKE, prefill=8))
+            assert main(args + ["--out", str(tmp_path / "a")]) == 0
         with warnings.catch_warnings():
             warnings.filterwarnings("error", message=".*cores busy.*")
-            train("r2dreamer", TASK, steps=8, out=tmp_path / "b", threads=1, **dict(SMOKE, prefill=8))
+            assert main(args + ["--out", str(tmp_path / "b"), "--threads", "1"]) == 0
     finally:
         torch.set_num_threads(before)
 

@@ -88,7 +88,7 @@ def baseline_scores(task_id: str, seeds=EVAL_SEEDS, policy: str = "random",
     drawn from ``seed``) or ``zero`` (the do-nothing action)."""
     from tqdm.auto import tqdm
 
-    from ..envs import EnvPool, task_spec
+    from ..envs import EnvPool
 
     if policy not in ("random", "zero"):
         raise ValueError(f"unknown baseline policy {policy!r}; valid: random, zero")
@@ -96,8 +96,7 @@ def baseline_scores(task_id: str, seeds=EVAL_SEEDS, policy: str = "random",
     with EnvPool(task_id, seeds, episode_frames=episode_frames) as pool:
         pool.reset()
         n = len(pool.seeds)
-        frames = episode_frames or task_spec(task_id).max_frames
-        with tqdm(total=frames // 2, desc=f"{policy} baseline {task_id}", unit="step",
+        with tqdm(total=pool.max_steps, desc=f"{policy} baseline {task_id}", unit="step",
                   leave=False, disable=not progress) as bar:
             while pool.alive.any():
                 if policy == "random":

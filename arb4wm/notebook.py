@@ -187,6 +187,30 @@ def save_table(df, out: Path, name: str, floatfmt: str = ".3f") -> list[str]:
     return [f"{name}.csv", f"{name}.md"]
 
 
+def like_for_like(coverage_df, frames: list, table_fn, out: Path, name: str,
+                  floatfmt: str = ".3f") -> list[str]:
+    """With a ragged zoo (victims evaluated on different task sets): display which victim has
+    which task and, when every victim shares some tasks, ``table_fn(*frames)`` recomputed on those
+    tasks only, saved as ``name``. ``frames`` are the per-cell tables the notebook's table came
+    from (each with a ``task`` column); the shared tasks are those of ``frames[0]``. Returns the
+    file names written (none when the zoo is not ragged or the victims share no task)."""
+    from IPython.display import Markdown, display
+
+    from . import analysis
+
+    coverage = analysis.task_coverage(coverage_df)
+    if not coverage:
+        return []
+    display(Markdown(coverage))
+    common = analysis.common_tasks(frames[0])
+    if not common:
+        return []
+    table = table_fn(*[f[f.task.isin(common)] for f in frames])
+    display(Markdown("Like for like, on the tasks every victim has (" + ", ".join(common)
+                     + "):\n\n" + _markdown(table, floatfmt)))
+    return save_table(table, out, name, floatfmt)
+
+
 def _markdown(df, floatfmt: str) -> str:
     cols = list(df.columns)
 

@@ -225,3 +225,26 @@ def test_common_tasks_and_table2_restricted_to_them():
     assert every.loc["Dreamer", "Avg."] == pytest.approx((0.25 + 0.75) / 2)  # over both tasks
     assert common.loc["Dreamer", "Avg."] == pytest.approx(0.65)  # cartpole only: like R2-Dreamer
     assert common.loc["Dreamer", "Avg."] == pytest.approx(common.loc["R2-Dreamer", "Avg."])
+
+
+def test_like_for_like_writes_the_table_on_shared_tasks_only(tmp_path):
+    from arb4wm import analysis
+    from arb4wm import notebook as nb
+
+    rows = [dict(victim=v, task=t, objective="policy_divergence", optimizer="fgsm",
+                 nauc=0.4 - (0.3 if t == "dmc/reacher-easy" else 0.0))
+            for v, tasks in [("dreamer", ["dmc/cartpole-balance", "dmc/reacher-easy"]),
+                             ("r2dreamer", ["dmc/cartpole-balance"])] for t in tasks]
+    cells = pd.DataFrame(rows)
+    written = nb.like_for_like(cells, [cells], analysis.table2, tmp_path, "t2_common")
+    assert written == ["t2_common.csv", "t2_common.md"]
+    table = pd.read_csv(tmp_path / "t2_common.csv").set_index("victim")
+    assert table.loc["Dreamer", "Avg."] == pytest.approx(0.4)  # reacher's 0.1 left out
+    assert table.loc["R2-Dreamer", "Avg."] == pytest.approx(0.4)
+    # every victim on the same tasks: nothing to add, nothing written
+    same = cells[cells.task == "dmc/cartpole-balance"]
+    assert nb.like_for_like(same, [same], analysis.table2, tmp_path, "none") == []
+    # ragged with no task in common: the coverage note only
+    apart = cells[(cells.victim == "r2dreamer") | (cells.task == "dmc/reacher-easy")]
+    assert nb.like_for_like(apart, [apart], analysis.table2, tmp_path, "apart") == []
+    assert not (tmp_path / "none.csv").exists() and not (tmp_path / "apart.csv").exists()

@@ -148,13 +148,8 @@ written += nb.save_table(cells, OUT, "nauc_cells")
 table2 = analysis.table2(cells)
 written += nb.save_table(table2, OUT, "table2_mean_nauc")
 display(Markdown(nb._markdown(table2, ".3f")))
-if coverage := analysis.task_coverage(df):  # a ragged zoo: say which victim has which task
-    display(Markdown(coverage))
-    if common := analysis.common_tasks(cells):  # and compare them where they all were
-        table2_common = analysis.table2(cells[cells.task.isin(common)])
-        written += nb.save_table(table2_common, OUT, "table2_common_tasks")
-        display(Markdown("Like for like, on the tasks every victim has ("
-                         + ", ".join(common) + "):\\n\\n" + nb._markdown(table2_common, ".3f")))
+# a ragged zoo: which victim has which task, and Table 2 on the tasks they all have
+written += nb.like_for_like(df, [cells], analysis.table2, OUT, "table2_common_tasks")
 fig = plots.table_heatmap(table2, "mean nAUC (1 = no damage)")
 written += nb.save_figure(fig, OUT, "table2_mean_nauc")
 plt.show()
@@ -219,6 +214,7 @@ written = nb.save_table(cells, OUT, "temporal_nauc_cells")
 table4 = analysis.table4(cells)
 written += nb.save_table(table4, OUT, "table4_temporal")
 display(Markdown(nb._markdown(table4, ".3f")))
+written += nb.like_for_like(df, [cells], analysis.table4, OUT, "table4_common_tasks")
 avg = table4.groupby("mode", sort=False)["Avg."].mean()
 print("mean Avg. per mode:", ", ".join(f"{m} {v:.3f}" for m, v in avg.items()))"""),
     ("md", """## Per-step latent drift and value: first-half vs second-half attacks
@@ -277,6 +273,7 @@ fig = plots.recovery_bars(summary)
 written += nb.save_figure(fig, OUT, "defense_recovery")
 plt.show()
 display(Markdown(nb._markdown(summary, ".3f")))
+written += nb.like_for_like(df, [rec], analysis.recovery_summary, OUT, "defense_recovery_common_tasks")
 print(f"{rec.recovery.isna().sum()} of {len(rec)} cells have undefined recovery "
       "(the undefended attack removed less than 0.02 of the score, or raised it)")"""),
     ("md", "## Adaptive gap (Eq. 14)"),
@@ -373,14 +370,9 @@ rec = analysis.recovery_cells(frames["04_defenses"])
 table = analysis.ranking_table(full, modes, rec, weights=P.weights)
 written = nb.save_table(table, OUT, "ranking")
 display(Markdown(nb._markdown(table, ".3f")))
-if coverage := analysis.task_coverage(frames["02_attack_objectives"]):
-    display(Markdown(coverage))
-    if common := analysis.common_tasks(full):  # and rank them where they all were
-        keep = [c[c.task.isin(common)] for c in (full, modes, rec)]
-        table_common = analysis.ranking_table(*keep, weights=P.weights)
-        written += nb.save_table(table_common, OUT, "ranking_common_tasks")
-        display(Markdown("Like for like, on the tasks every victim has ("
-                         + ", ".join(common) + "):\\n\\n" + nb._markdown(table_common, ".3f")))"""),
+# a ragged zoo: which victim has which task, and the ranking on the tasks they all have
+written += nb.like_for_like(frames["02_attack_objectives"], [full, modes, rec],
+                            lambda *f: analysis.ranking_table(*f, weights=P.weights), OUT, "ranking_common_tasks")"""),
     ("code", """fig = plots.radar(table, analysis.RANKING_DIMENSIONS)
 written += nb.save_figure(fig, OUT, "ranking_radar")
 plt.show()

@@ -1,6 +1,6 @@
 """Where a reacher run found reward: its training episodes binned by the target's distance from
-the arm's base, with the share of episodes that earned any reward and their mean return, for
-the first and the second half of training.
+the arm's base, with the share of episodes that earned any reward, their mean return and their
+share of all the reward in the replay, for the first and the second half of training.
 
     MUJOCO_GL=egl python tools/reacher_targets.py RUN_DIR [RUN_DIR ...]
 
@@ -52,7 +52,8 @@ def main(runs) -> None:
                 sel = (dist >= lo) & (dist < hi) & m
                 if sel.any():
                     print(f"  target {lo:.2f}-{hi:.2f} m, {half}: {sel.sum():3d} episodes, "
-                          f"reward in {np.mean(ret[sel] > 0):.0%}, mean return {ret[sel].mean():6.1f}")
+                          f"reward in {np.mean(ret[sel] > 0):.0%}, mean return {ret[sel].mean():6.1f}, "
+                          f"{ret[sel].sum() / ret.sum():.1%} of all reward")
     env.close()
 
 

@@ -290,3 +290,34 @@ def test_train_names_a_bad_agent_preset_or_task_and_creates_nothing(tmp_path):
             train(args.pop("agent_name"), args.pop("task_id"), steps=10, out=out, **args,
                   **{k: v for k, v in SMOKE.items() if k != "overrides"})
     assert not out.exists()
+
+
+
+def test_reacher_targets_tool_maps_replayed_episodes_to_their_seeds(tmp_path):
+    # tools/reacher_targets.py recomputes each replayed episode's target from the seed it infers;
+    # replaying the recorded actions from that seed must give back the recorded rewards
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "tools" / "reacher_targets.py"
+    spec = importlib.util.spec_from_file_location("reacher_targets", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    task, frames = "dmc/reacher-easy", 40
+    out = tmp_path / "run"
+    train("r2dreamer", task, steps=100, out=out, **dict(SMOKE, episode_frames=frames))
+    with np.load(out / "replay.npz") as z:
+        reward, first, action, obs = z["reward"], z["is_first"], z["action"], z["obs"]
+    eps = tool.episode_slices(reward, first)
+    assert [e[0] for e in eps] == list(range(1000, 1000 + len(eps))) and len(eps) >= 4
+    env = arb4wm.make_env(task, seed=1000, episode_frames=frames)
+    for seed, i, a, b in eps:
+        # the first frame shows the seed's target and arm: its own seed draws it, a neighbour's not
+        np.testing.assert_array_equal(env.reset(seed=seed + 1), env.reset(seed=seed + 1))
+        assert not np.array_equal(env.reset(seed=seed + 1), obs[i, a])
+        np.testing.assert_array_equal(env.reset(seed=seed), obs[i, a])
+        got = [env.step(action[i, t])[1] for t in range(a, b - 1)]  # and the actions its rewards
+        np.testing.assert_allclose(got, reward[i, a + 1:b], rtol=0, atol=1e-6)
+        assert 0.05 <= tool.target_distance(env, seed) <= 0.2
+    assert [r for _, r in tool.episodes(out)] == pytest.approx(
+        [float(reward[i, a:b].sum()) for _, i, a, b in eps])

@@ -26,17 +26,23 @@ def target_distance(env, seed: int) -> float:
     return float(np.linalg.norm(physics.named.model.geom_pos["target", :2]))
 
 
-def episodes(run: str) -> list[tuple[int, float]]:
-    """(seed, return) of every episode in the run's replay, in seed order."""
-    with np.load(f"{run}/replay.npz") as z:
-        reward, first = z["reward"], z["is_first"]
+def episode_slices(reward, first) -> list[tuple[int, int, int, int]]:
+    """(seed, env, start, end) of every episode in a replay's ``reward``/``is_first`` arrays
+    (envs x steps), in seed order: env i's k-th episode is the trainer's k-th reset of env i."""
     envs = reward.shape[0]
     out = []
     for i in range(envs):
         starts = list(np.flatnonzero(first[i])) + [reward.shape[1]]
-        for k, (a, b) in enumerate(zip(starts[:-1], starts[1:])):
-            out.append((TRAIN_SEED_BASE + k * envs + i, float(reward[i, a:b].sum())))
+        out += [(TRAIN_SEED_BASE + k * envs + i, i, a, b)
+                for k, (a, b) in enumerate(zip(starts[:-1], starts[1:]))]
     return sorted(out)
+
+
+def episodes(run: str) -> list[tuple[int, float]]:
+    """(seed, return) of every episode in the run's replay, in seed order."""
+    with np.load(f"{run}/replay.npz") as z:
+        reward, first = z["reward"], z["is_first"]
+    return [(seed, float(reward[i, a:b].sum())) for seed, i, a, b in episode_slices(reward, first)]
 
 
 def main(runs) -> None:

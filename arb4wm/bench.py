@@ -34,12 +34,19 @@ def cpu_busy(seconds: float = 1.0) -> float | None:
 BUSY_CORES = 0.5  # other processes' load from which timings (and all-core runs) suffer
 
 
+def busy_cores(seconds: float = 1.0) -> float | None:
+    """The cores other processes kept busy over ``seconds``, when at least :data:`BUSY_CORES`
+    (else, or where /proc/stat cannot be read, None)."""
+    busy = cpu_busy(seconds)
+    return busy if busy is not None and busy >= BUSY_CORES else None
+
+
 def busy_warning(seconds: float = 1.0) -> str | None:
     """A warning line when other processes hold at least half a core: timings taken beside them
     measure the contention, not the code (a 2-thread tiny update took 13.4 s beside a 1-thread
     training run on 2 cores, 0.78 s with that run paused)."""
-    busy = cpu_busy(seconds)
-    if busy is None or busy < BUSY_CORES:
+    busy = busy_cores(seconds)
+    if busy is None:
         return None
     return (f"# WARNING: other processes kept {busy:.1f} of {os.cpu_count()} cores busy while this "
             f"benchmark started; its timings measure that contention (stop or pause them for "

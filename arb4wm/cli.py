@@ -137,13 +137,13 @@ def _warn_all_threads_if_busy(device: str) -> None:
     import warnings
 
     from .agents import resolve_device
-    from .bench import BUSY_CORES, cpu_busy
+    from .bench import busy_cores
 
     ncpu = os.cpu_count() or 1
     if ncpu < 2 or resolve_device(device).type != "cpu":
         return
-    busy = cpu_busy(1.0)
-    if busy is not None and busy >= BUSY_CORES:
+    busy = busy_cores(1.0)
+    if busy is not None:
         warnings.warn(f"other processes keep {busy:.1f} of {ncpu} cores busy and this run takes "
                       f"all {ncpu} (no --threads): oversubscribed torch threads slow both down "
                       f"many times over (17x measured, README); pass --threads "

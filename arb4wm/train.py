@@ -27,6 +27,12 @@ from .envs import EnvPool, task_spec
 FORMAT = "arb4wm-checkpoint"
 FORMAT_VERSION = 1
 TRAIN_SEED_BASE = 1000  # training episodes use seeds >= 1000: the evaluation seeds 20-39 are held out
+
+
+def train_seeds(episodes_done: int, envs: int) -> list[int]:
+    """The seeds of the next reset of the ``envs`` collection envs after ``episodes_done``
+    training episodes: env i's k-th episode has seed ``TRAIN_SEED_BASE + k * envs + i``."""
+    return [TRAIN_SEED_BASE + episodes_done + i for i in range(envs)]
 EVAL_SEED_BASE = 20
 
 
@@ -415,14 +421,14 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     bar = tqdm(total=steps, initial=tr["env_steps"], desc=f"{agent_name} {task_id}",
                unit="step", disable=not progress)
     latest = curve[-1]["score"] if curve else float("nan")
-    pool = EnvPool(task_id, [TRAIN_SEED_BASE + tr["episodes"] + i for i in range(p.envs)],
+    pool = EnvPool(task_id, train_seeds(tr["episodes"], p.envs),
                    episode_frames=episode_frames)
     stop, restore_signals = _stop_flag()
     try:
         agent.train()
         while tr["env_steps"] < steps:
             # --- one episode per env, in lockstep (all have the same length)
-            obs = pool.reset([TRAIN_SEED_BASE + tr["episodes"] + i for i in range(p.envs)])
+            obs = pool.reset(train_seeds(tr["episodes"], p.envs))
             tr["episodes"] += p.envs
             state = agent.initial_state(p.envs)
             reward = np.zeros(p.envs, np.float32)

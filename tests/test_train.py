@@ -292,10 +292,10 @@ def test_train_names_a_bad_agent_preset_or_task_and_creates_nothing(tmp_path):
     assert not out.exists()
 
 
-
 def test_reacher_targets_tool_maps_replayed_episodes_to_their_seeds(tmp_path):
-    # tools/reacher_targets.py recomputes each replayed episode's target from the seed it infers;
-    # replaying the recorded actions from that seed must give back the recorded rewards
+    # tools/reacher_targets.py recomputes each replayed episode's target from the seed it infers:
+    # that seed must draw the episode's recorded first frame (a neighbour's must not), and the
+    # recorded actions from it must give back the recorded rewards
     import importlib.util
     from pathlib import Path
 

@@ -5,8 +5,8 @@ share of all the reward in the replay, for the first and the second half of trai
     MUJOCO_GL=egl python tools/reacher_targets.py RUN_DIR [RUN_DIR ...]
 
 Reads RUN_DIR/replay.npz (the trainer's replay: every step of every training episode, episodes
-in order per collection env) and recomputes each episode's target from its seed (the trainer
-gives env i of the k-th reset the seed 1000 + k * envs + i). Asks whether a victim that reaches
+in order per collection env) and recomputes each episode's target from its seed (the trainer's
+``train_seeds``). Asks whether a victim that reaches
 only near targets at evaluation never met the reward further out (an exploration limit) or met
 it and did not learn to go there.
 """
@@ -15,7 +15,7 @@ import sys
 import numpy as np
 
 import arb4wm
-from arb4wm.train import TRAIN_SEED_BASE
+from arb4wm.train import TRAIN_SEED_BASE, train_seeds
 
 BINS = [(0.0, 0.10), (0.10, 0.15), (0.15, 0.21)]  # DMC draws the radius in [0.05, 0.20]
 
@@ -33,7 +33,7 @@ def episode_slices(reward, first) -> list[tuple[int, int, int, int]]:
     out = []
     for i in range(envs):
         starts = list(np.flatnonzero(first[i])) + [reward.shape[1]]
-        out += [(TRAIN_SEED_BASE + k * envs + i, i, a, b)
+        out += [(train_seeds(k * envs, envs)[i], i, a, b)
                 for k, (a, b) in enumerate(zip(starts[:-1], starts[1:]))]
     return sorted(out)
 

@@ -50,13 +50,39 @@ def _cmd_bench_envs(args) -> int:
     return 0
 
 
+def _parse_seeds(items) -> list[int]:
+    """``["40-49"]`` or ``["40", "41"]`` -> seeds; a bad item is named."""
+    seeds = []
+    for item in items:
+        lo, _, hi = str(item).partition("-")
+        try:
+            a, b = int(lo), int(hi or lo)
+        except ValueError:
+            raise SystemExit(f"seeds {item!r}: expected an integer or a range A-B") from None
+        if b < a:
+            raise SystemExit(f"seeds {item!r}: the range is empty")
+        seeds += range(a, b + 1)
+    return seeds
+
+
 def _cmd_zoo(args) -> int:
     from . import zoo
     from .bench import format_table
 
     if args.zoo_cmd == "add":
+        if args.best and args.select not in (None, "best"):
+            raise SystemExit(f"arb4wm zoo add: --best and --select {args.select} disagree")
+        checkpoint = {"latest": "checkpoint.pt", "best": "best.pt", "validation": "validation",
+                      None: "best.pt" if args.best else "checkpoint.pt"}[args.select]
+        seeds = _parse_seeds(args.validation_seeds)
         for run in args.runs:
-            e = zoo.add(run, checkpoint="best.pt" if args.best else "checkpoint.pt", progress=True)
+            e = zoo.add(run, checkpoint=checkpoint, progress=True, validation_seeds=seeds)
+            if checkpoint == "validation":
+                for c in e["selected"]["candidates"]:
+                    print(f"  candidate {c['file']} (step {c['step']}): periodic "
+                          + ("-" if c["periodic_score"] is None else f"{c['periodic_score']:.3f}")
+                          + f", validation {c['validation_score']:.3f}"
+                          + ("  <- chosen" if c["step"] == e["selected"]["step"] else ""))
             print(f"added {e['agent']} on {e['task']}: clean {e['clean_score']:.3f} over seeds "
                   f"{e['eval_seeds'][0]}-{e['eval_seeds'][-1]} (random {e['baseline_random']:.3f}, "
                   f"zero {e['baseline_zero']:.3f}); {e['bytes'] / 1e6:.1f} MB -> {e['file']}")
@@ -162,7 +188,7 @@ def _cmd_train(args) -> int:
                eval_episodes=args.eval_episodes, eval_frames=args.eval_frames,
                episode_frames=args.episode_frames, prefill=args.prefill,
                checkpoint_every=args.checkpoint_every, threads=args.threads,
-               compile=args.compile,
+               compile=args.compile, keep_candidates=args.keep_candidates,
                overrides=_parse_overrides(args.set), retune=_parse_overrides(args.retune))
     except KeyboardInterrupt:
         print(f"stopped; progress saved in {args.out} (continue with --resume)", file=sys.stderr)
@@ -254,6 +280,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--compile", action="store_true",
                     help="torch.compile the RSSM transition (arb4wm bench train --compile "
                          "measures whether it pays)")
+    tr.add_argument("--keep-candidates", type=int, default=5, metavar="K",
+                    help="keep the weights of the K best periodic evaluations in "
+                         "OUT/candidates/ for `arb4wm zoo add --select validation` (0: none)")
     tr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a preset field (repeatable), e.g. --set lr=1e-3")
     tr.add_argument("--retune", action="append", metavar="KEY=VALUE",
@@ -288,7 +317,15 @@ def build_parser() -> argparse.ArgumentParser:
     za = zsub.add_parser("add", help="export finished training runs into arb4wm/zoo/")
     za.add_argument("runs", nargs="+", help="run directories written by arb4wm train")
     za.add_argument("--best", action="store_true",
-                    help="export best.pt (the best periodic evaluation) instead of checkpoint.pt")
+                    help="export best.pt (the best periodic evaluation) instead of checkpoint.pt "
+                         "(= --select best)")
+    za.add_argument("--select", choices=("latest", "best", "validation"), default=None,
+                    help="which weights: latest (checkpoint.pt, the default), best (best.pt) or "
+                         "validation (the run's candidates/, best.pt and checkpoint.pt, chosen "
+                         "on --validation-seeds)")
+    za.add_argument("--validation-seeds", nargs="+", default=["40-49"], metavar="SEEDS",
+                    help="seeds or ranges (A-B) for --select validation, outside 20-39 "
+                         "(default: 40-49)")
     z.set_defaults(func=_cmd_zoo, zoo_cmd="list")
 
     b = sub.add_parser("bench", help="benchmarks that print measured ratios")

@@ -206,6 +206,36 @@ def check_compatible(path, saved: dict, wanted: dict) -> None:
 # ----------------------------------------------------------------------------- evaluation
 
 
+CANDIDATES = "candidates"  # a run's folder of its best periodic evaluations' weights
+
+
+def candidate_scores(folder) -> dict[Path, tuple[float, int]]:
+    """``{path: (periodic score, step)}`` of the candidates kept in ``folder``."""
+    held = {}
+    for path in sorted(Path(folder).glob("step-*.pt")):
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        sel = payload["config"]["selected"]
+        held[path] = (float(sel["score"]), int(sel["step"]))
+    return held
+
+
+def keep_candidate(folder, agent: Victim, config: dict, curve: list, keep: int) -> bool:
+    """Keep this evaluation's compact weights (``folder/step-NNNNNNN.pt``) if it is among the
+    ``keep`` best periodic evaluations so far (ties keep the earlier one); drop the one it
+    displaces. Returns whether it was kept."""
+    folder = Path(folder)
+    score, step = float(config["selected"]["score"]), int(config["selected"]["step"])
+    held = {p: v for p, v in candidate_scores(folder).items() if v[1] != step}  # a rerun step
+    if len(held) >= keep and score <= min(s for s, _ in held.values()):
+        return False
+    path = folder / f"step-{step:07d}.pt"
+    save_checkpoint(path, agent, config, curve)
+    held[path] = (score, step)
+    for stale, _ in sorted(held.items(), key=lambda kv: (-kv[1][0], kv[1][1]))[keep:]:
+        stale.unlink()
+    return True
+
+
 def evaluate_clean(agent: Victim, task_id: str, seeds, episode_frames: int | None = None,
                    workers: int | None = None, seed: int = 0, progress: bool = False) -> np.ndarray:
     """Normalised scores of clean episodes (policy mean), one per seed: the evaluator's
@@ -267,7 +297,7 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
           replay_capacity: int = 200_000, prefill: int | None = None,
           overrides: dict | None = None, progress: bool = True,
           threads: int | None = None, retune: dict | None = None,
-          compile: bool = False) -> Checkpoint:
+          compile: bool = False, keep_candidates: int = 5) -> Checkpoint:
     """Train one victim for ``steps`` agent steps (2 frames each); returns the final checkpoint.
 
     ``train_ratio``: replayed steps per environment step (default: the preset's).
@@ -278,10 +308,16 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     its step, the old and the new value, and logged to ``metrics.jsonl``.
     ``compile``: ``torch.compile`` the RSSM transition (:meth:`Victim.compile`; measure first
     with ``arb4wm bench train --compile``).
+    ``keep_candidates``: keep the compact weights of this many best periodic evaluations in
+    ``out/candidates/`` (0: none), the pool ``arb4wm zoo add --select validation`` chooses from
+    on held-out validation seeds (a four-seed evaluation is a noisy selector).
     """
     from tqdm.auto import tqdm
 
     task_spec(task_id)
+    if isinstance(keep_candidates, bool) or int(keep_candidates) != keep_candidates \
+            or keep_candidates < 0:
+        raise ValueError(f"keep_candidates={keep_candidates!r}: expected an integer >= 0")
     p = get_preset(preset)
     if overrides:
         p = Preset.from_dict({**p.to_dict(), **overrides})
@@ -406,13 +442,17 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
                    score=float(np.mean(scores)), scores=[float(s) for s in scores])
         curve.append(rec)
         _log(log_path, rec)
+        def selected_cfg(by):
+            return dict(config, steps=tr["env_steps"], frames=2 * tr["env_steps"],
+                        selected=dict(by=by, step=rec["step"], score=rec["score"],
+                                      eval_frames=eval_frames, eval_seeds=eval_seeds))
+
         if rec["score"] > tr.get("best_score", -np.inf):  # keep the weights of the best evaluation
             tr.update(best_score=rec["score"], best_step=rec["step"])
-            best_cfg = dict(config, steps=tr["env_steps"], frames=2 * tr["env_steps"],
-                            selected=dict(by="best periodic evaluation", step=rec["step"],
-                                          score=rec["score"], eval_frames=eval_frames,
-                                          eval_seeds=eval_seeds))
-            save_checkpoint(best_path, agent, best_cfg, list(curve))
+            save_checkpoint(best_path, agent, selected_cfg("best periodic evaluation"), list(curve))
+        if keep_candidates:
+            keep_candidate(out / CANDIDATES, agent, selected_cfg("periodic evaluation"),
+                           list(curve), keep_candidates)
         return rec["score"]
 
     seq = p.batch * p.seq_len

@@ -95,7 +95,7 @@ def test_save_load_gives_identical_actions_and_resume_continues(tmp_path):
 
 def test_best_checkpoint_holds_the_best_evaluation(tmp_path):
     out = tmp_path / "run"
-    ck = train("r2dreamer", TASK, steps=160, out=out, seed=1, **SMOKE)
+    ck = train("r2dreamer", TASK, steps=160, out=out, seed=1, keep_candidates=2, **SMOKE)
     scores = [r["score"] for r in ck.curve]
     best = load_checkpoint(out / "best.pt", device="cpu")
     sel = best.config["selected"]
@@ -106,6 +106,34 @@ def test_best_checkpoint_holds_the_best_evaluation(tmp_path):
     # the weights are those that scored it: re-evaluating gives the same score
     again = arb4wm.train.evaluate_clean(best.agent, TASK, [20], episode_frames=10, seed=1)
     assert float(again.mean()) == pytest.approx(sel["score"])
+    # candidates/: the keep_candidates=2 best evaluations (ties: the earlier), each holding
+    # the weights that scored it
+    ranked = sorted(ck.curve, key=lambda r: (-r["score"], r["step"]))[:2]
+    held = arb4wm.train.candidate_scores(out / "candidates")
+    assert sorted(held.values(), key=lambda v: v[1]) == sorted(
+        [(r["score"], r["step"]) for r in ranked], key=lambda v: v[1])
+    for path, (score, _) in held.items():
+        cand = load_checkpoint(path, device="cpu")
+        assert cand.optimizer is None and cand.config["selected"]["by"] == "periodic evaluation"
+        again = arb4wm.train.evaluate_clean(cand.agent, TASK, [20], episode_frames=10, seed=1)
+        assert float(again.mean()) == pytest.approx(score)
+
+
+def test_keep_candidate_holds_the_k_best_and_replaces_a_rerun_step(tmp_path):
+    from arb4wm.train import candidate_scores, keep_candidate
+
+    v = make_agent("dreamer", dataclasses.replace(get_preset("tiny"), **SMALL), TASK,
+                   device="cpu")
+
+    def offer(step, score):
+        cfg = dict(agent="dreamer", steps=step, selected=dict(step=step, score=score))
+        return keep_candidate(tmp_path, v, cfg, [], keep=2)
+
+    kept = [offer(s, x) for s, x in ((0, 0.2), (10, 0.5), (20, 0.5), (30, 0.1), (40, 0.9))]
+    assert kept == [True, True, True, False, True]  # 0.5 at 20 displaced 0.2; 0.1 never entered
+    assert sorted(candidate_scores(tmp_path).values()) == [(0.5, 10), (0.9, 40)]  # tie: earlier
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["step-0000010.pt", "step-0000040.pt"]
+    assert offer(40, 0.3) and sorted(candidate_scores(tmp_path).values()) == [(0.3, 40), (0.5, 10)]
 
 
 def test_resume_with_another_task_or_agent_names_the_field(tmp_path):
@@ -283,7 +311,8 @@ def test_train_names_a_bad_agent_preset_or_task_and_creates_nothing(tmp_path):
     out = tmp_path / "run"
     cases = ((dict(agent_name="dreamerx"), r"unknown agent 'dreamerx'; valid agents: dreamer, r2"),
              (dict(preset="huge"), r"unknown preset 'huge'; valid presets: paper, tiny"),
-             (dict(task_id="dmc/nope"), r"unknown task id 'dmc/nope'; valid task ids: .*cartpole"))
+             (dict(task_id="dmc/nope"), r"unknown task id 'dmc/nope'; valid task ids: .*cartpole"),
+             (dict(keep_candidates=-1), r"keep_candidates=-1: expected an integer >= 0"))
     for kwargs, msg in cases:
         args = dict(dict(agent_name="r2dreamer", task_id=TASK), **kwargs)
         with pytest.raises(ValueError, match=msg):

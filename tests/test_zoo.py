@@ -149,6 +149,58 @@ def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path
     assert verticals == pytest.approx([0.04, 0.08])
 
 
+def test_validation_selection_chooses_on_held_out_seeds_and_records_every_candidate(tmp_path):
+    from arb4wm.cli import _parse_seeds
+    from arb4wm.train import evaluate_clean
+
+    run = tmp_path / "run"
+    cfg = dict(agent="dreamer", preset="custom", preset_values=PRESET.to_dict(), task=TASK,
+               seed=1, train_ratio=32.0, code_version="test")
+    agents = {}
+    for step, seed in ((30, 2), (50, 3), (100, 4)):
+        agents[step] = make_agent("dreamer", PRESET, TASK, device="cpu", seed=seed)
+        cfg["action_dim"] = agents[step].action_dim
+    curve = [dict(kind="eval", step=s, frames=2 * s, updates=s // 10, wall=float(s), score=x,
+                  scores=[x]) for s, x in ((30, 0.5), (50, 0.7), (100, 0.2))]
+    sel = lambda s, x: dict(by="periodic evaluation", step=s, score=x, eval_seeds=[20])  # noqa: E731
+    save_checkpoint(run / "candidates" / "step-0000030.pt", agents[30],
+                    dict(cfg, steps=30, frames=60, selected=sel(30, 0.5)), curve[:1])
+    for name in ("candidates/step-0000050.pt", "best.pt"):  # the same weights twice: one entry
+        save_checkpoint(run / name, agents[50], dict(cfg, steps=50, frames=100,
+                                                     selected=sel(50, 0.7)), curve[:2])
+    save_checkpoint(run / "checkpoint.pt", agents[100], dict(cfg, steps=100, frames=200), curve,
+                    trainer=dict(updates=10, wall=100.0))
+    # each candidate's score on the validation seeds, measured here on its own
+    val = {s: float(evaluate_clean(a, TASK, [40, 41], episode_frames=16).mean())
+           for s, a in agents.items()}
+    chosen = max(sorted(val), key=lambda s: val[s])
+    rec = zoo.add(run, seeds=[20, 21], zoo_dir=tmp_path / "zoo", episode_frames=16,
+                  checkpoint="validation", validation_seeds=[40, 41])
+    got = rec["selected"]
+    assert got["by"] == "validation" and got["validation_seeds"] == [40, 41]
+    assert [c["step"] for c in got["candidates"]] == [30, 50, 100]
+    assert [c["periodic_score"] for c in got["candidates"]] == [0.5, 0.7, None]
+    assert [c["validation_score"] for c in got["candidates"]] == pytest.approx(
+        [val[30], val[50], val[100]])
+    assert got["step"] == chosen and rec["steps"] == chosen
+    assert got["score"] == pytest.approx(val[chosen])
+    assert rec["source"] == {30: "candidates/step-0000030.pt", 50: "candidates/step-0000050.pt",
+                             100: "checkpoint.pt"}[chosen]
+    # the periodic seed took part (the candidates were the best there): not "unselected"
+    assert got["eval_seeds"] == [20, 40, 41]
+    assert rec["clean_score_unselected"] == pytest.approx(rec["clean_scores"][1])
+    from arb4wm.agents import load_victim
+
+    shipped = load_victim(tmp_path / "zoo" / rec["file"], device="cpu")
+    for (name, q), (_, q0) in zip(shipped.named_parameters(), agents[chosen].named_parameters()):
+        torch.testing.assert_close(q, q0.detach().half().float(), rtol=0, atol=0, msg=name)
+    with pytest.raises(ValueError, match=r"validation seeds \[39\] are evaluation seeds"):
+        zoo.select_by_validation(run, [39, 40])
+    assert _parse_seeds(["40-43", "47"]) == [40, 41, 42, 43, 47]
+    with pytest.raises(SystemExit, match="'4x': expected an integer or a range"):
+        _parse_seeds(["4x"])
+
+
 def test_baseline_policies_are_validated():
     with pytest.raises(ValueError, match="unknown baseline policy 'greedy'; valid: random, zero"):
         zoo.baseline_scores(TASK, [20], "greedy", episode_frames=4)

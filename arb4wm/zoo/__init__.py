@@ -115,7 +115,54 @@ def _write_manifest(manifest: dict, path: Path) -> None:
     atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
 
-CHECKPOINTS = ("checkpoint.pt", "best.pt")
+CHECKPOINTS = ("checkpoint.pt", "best.pt", "validation")
+# held-out seeds that choose among a run's candidates (``add(checkpoint="validation")``): apart
+# from the evaluation seeds 20-39 and the training seeds (>= 1000)
+VALIDATION_SEEDS = tuple(range(40, 50))
+
+
+def select_by_validation(run_dir, seeds=VALIDATION_SEEDS, episode_frames: int | None = None,
+                         progress: bool = False) -> tuple[Path, dict]:
+    """Choose a run's checkpoint on held-out ``seeds``: every candidate its trainer kept
+    (``candidates/``: the best periodic evaluations), ``best.pt`` and the latest state
+    ``checkpoint.pt`` are evaluated there, and the best mean wins (ties: the earlier step).
+
+    Returns the chosen file and its selection record: the validation seeds, and every
+    candidate's step, periodic score and validation score. Its ``eval_seeds`` are the periodic
+    evaluation's seeds and the validation seeds together: the candidates were the best on the
+    former, so those seeds took part in the choice too."""
+    from tqdm.auto import tqdm
+
+    from ..train import CANDIDATES, evaluate_clean, load_checkpoint
+
+    run_dir = Path(run_dir)
+    seeds = [int(s) for s in seeds]
+    clash = sorted(set(seeds) & set(EVAL_SEEDS))
+    if clash:
+        raise ValueError(f"validation seeds {clash} are evaluation seeds "
+                         f"({EVAL_SEEDS[0]}-{EVAL_SEEDS[-1]}): choose seeds outside them")
+    files = sorted((run_dir / CANDIDATES).glob("step-*.pt"))
+    files += [run_dir / n for n in ("best.pt", "checkpoint.pt") if (run_dir / n).exists()]
+    if not files:
+        raise FileNotFoundError(f"{run_dir}: no candidates/, best.pt or checkpoint.pt to choose from")
+    pool, periodic_seeds = {}, set()
+    for f in files:  # one entry per step: a kept candidate and best.pt may be the same weights
+        ck = load_checkpoint(f, device="cpu")
+        sel = ck.config.get("selected") or {}
+        periodic_seeds |= set(sel.get("eval_seeds", []))
+        pool.setdefault(int(ck.config["steps"]), (f, ck, sel.get("score")))
+    rows = []
+    for step in tqdm(sorted(pool), desc="validation", unit="candidate", disable=not progress):
+        f, ck, periodic = pool[step]
+        scores = evaluate_clean(ck.agent, ck.config["task"], seeds, episode_frames=episode_frames)
+        rows.append(dict(file=str(f.relative_to(run_dir)), step=step, periodic_score=periodic,
+                         validation_score=float(np.mean(scores)),
+                         validation_scores=[float(x) for x in scores]))
+    best = max(rows, key=lambda r: (r["validation_score"], -r["step"]))
+    record = dict(by="validation", step=best["step"], score=best["validation_score"],
+                  validation_seeds=seeds, eval_frames=episode_frames,
+                  eval_seeds=sorted(periodic_seeds | set(seeds)), candidates=rows)
+    return run_dir / best["file"], record
 
 
 def _unselected_mean(seeds, scores, selected) -> float:
@@ -127,14 +174,16 @@ def _unselected_mean(seeds, scores, selected) -> float:
 
 def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None = None,
         episode_frames: int | None = None, checkpoint: str = "checkpoint.pt",
-        progress: bool = False) -> dict:
+        progress: bool = False, validation_seeds=VALIDATION_SEEDS) -> dict:
     """Export a finished training run into the zoo: a float16 compact checkpoint, its clean
     score over ``seeds`` (full-length episodes, measured on the exported file) and the task's
     baselines (computed once per task and seed set). Replaces an entry of the same agent and task.
 
-    ``checkpoint``: ``checkpoint.pt`` (the run's latest state) or ``best.pt`` (the weights of its
+    ``checkpoint``: ``checkpoint.pt`` (the run's latest state), ``best.pt`` (the weights of its
     best periodic evaluation; the manifest's ``selected`` records the step, score and the seeds
-    that selected it, so a reader can see the selection and its overlap with ``seeds``).
+    that selected it, so a reader can see the selection and its overlap with ``seeds``) or
+    ``validation`` (:func:`select_by_validation` on ``validation_seeds``; ``selected`` records
+    every candidate's scores).
     """
     import torch
 
@@ -145,9 +194,16 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     zoo_dir = Path(zoo_dir) if zoo_dir is not None else ZOO_DIR
     if checkpoint not in CHECKPOINTS:
         raise ValueError(f"checkpoint {checkpoint!r}: valid: {', '.join(CHECKPOINTS)}")
-    ck = load_checkpoint(run_dir / checkpoint, device="cpu")
+    if checkpoint == "validation":
+        source, selection = select_by_validation(run_dir, validation_seeds, episode_frames,
+                                                 progress=progress)
+    else:
+        source, selection = run_dir / checkpoint, None
+    ck = load_checkpoint(source, device="cpu")
     cfg = dict(ck.config)
-    if checkpoint != "checkpoint.pt" and (run_dir / "checkpoint.pt").exists():
+    if selection is not None:
+        cfg["selected"] = selection
+    if source.name != "checkpoint.pt" and (run_dir / "checkpoint.pt").exists():
         # a selected checkpoint's curve ends at its selection: keep the whole run's beside it,
         # with every learning-rate change and the run's total cost
         run = load_checkpoint(run_dir / "checkpoint.pt", device="cpu")
@@ -205,7 +261,8 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
         margin=float(np.mean(scores)) - best_base,
         # competent on every evaluation seed AND on those that did not select the checkpoint
         competent=bool(min(float(np.mean(scores)), unselected) - best_base >= COMPETENCE_MARGIN),
-        eval_wall_s=round(eval_wall, 1), torch=torch.__version__, source=checkpoint,
+        eval_wall_s=round(eval_wall, 1), torch=torch.__version__,
+        source=str(source.relative_to(run_dir)),
         selected=cfg.get("selected", dict(by="latest state", step=cfg["steps"])),
         # the score over the seeds that did not take part in selecting this checkpoint
         clean_score_unselected=unselected,
@@ -226,5 +283,6 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     return record
 
 
-__all__ = ["COMPETENCE_MARGIN", "EVAL_SEEDS", "MANIFEST", "ZooError", "add", "baseline_scores",
-           "baselines", "entries", "entry", "load", "path"]
+__all__ = ["COMPETENCE_MARGIN", "EVAL_SEEDS", "MANIFEST", "VALIDATION_SEEDS", "ZooError", "add",
+           "baseline_scores", "baselines", "entries", "entry", "load", "path",
+           "select_by_validation"]

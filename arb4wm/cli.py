@@ -50,10 +50,10 @@ def _cmd_bench_envs(args) -> int:
     return 0
 
 
-def _parse_seeds(items) -> list[int]:
-    """``["40-49"]`` or ``["40", "41"]`` -> seeds; a bad item is named."""
+def _parse_seeds(text: str) -> list[int]:
+    """``"40-45,48"`` -> [40, ..., 45, 48]; a bad item is named."""
     seeds = []
-    for item in items:
+    for item in str(text).split(","):
         lo, _, hi = str(item).partition("-")
         try:
             a, b = int(lo), int(hi or lo)
@@ -323,9 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="which weights: latest (checkpoint.pt, the default), best (best.pt) or "
                          "validation (the run's candidates/, best.pt and checkpoint.pt, chosen "
                          "on --validation-seeds)")
-    za.add_argument("--validation-seeds", nargs="+", default=["40-49"], metavar="SEEDS",
-                    help="seeds or ranges (A-B) for --select validation, outside 20-39 "
-                         "(default: 40-49)")
+    za.add_argument("--validation-seeds", default="40-49", metavar="SEEDS",
+                    help="seeds for --select validation, outside 20-39: ranges and seeds "
+                         "separated by commas, e.g. 40-59 or 40-45,48 (default: 40-49)")
     z.set_defaults(func=_cmd_zoo, zoo_cmd="list")
 
     b = sub.add_parser("bench", help="benchmarks that print measured ratios")

@@ -196,9 +196,9 @@ def test_validation_selection_chooses_on_held_out_seeds_and_records_every_candid
         torch.testing.assert_close(q, q0.detach().half().float(), rtol=0, atol=0, msg=name)
     with pytest.raises(ValueError, match=r"validation seeds \[39\] are evaluation seeds"):
         zoo.select_by_validation(run, [39, 40])
-    assert _parse_seeds(["40-43", "47"]) == [40, 41, 42, 43, 47]
+    assert _parse_seeds("40-43,47") == [40, 41, 42, 43, 47]
     with pytest.raises(SystemExit, match="'4x': expected an integer or a range"):
-        _parse_seeds(["4x"])
+        _parse_seeds("40,4x")
 
 
 def test_baseline_policies_are_validated():

@@ -156,6 +156,24 @@ def git_commit() -> str:
         return "unknown"
 
 
+def machine() -> str:
+    """The machine that computed the results: architecture, cores, CPU model and the kernels
+    torch dispatches to. Closed-loop scores depend on float rounding, which differs between CPUs
+    (README, "Reproducibility"), so a figure names the CPU it came from."""
+    import torch
+
+    model = platform.processor() or "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return (f"{platform.machine()}, {os.cpu_count()} cores, {model}, torch {torch.__version__} "
+            f"({torch.backends.cpu.get_cpu_capability()})")
+
+
 def provenance(out: Path, notebook: str, p: SimpleNamespace, outputs: list[str],
                extra: dict | None = None) -> Path:
     """``<out>/<notebook>.provenance.json``: commit, parameters (seeds included), outputs."""
@@ -163,8 +181,7 @@ def provenance(out: Path, notebook: str, p: SimpleNamespace, outputs: list[str],
 
     rec = dict(notebook=notebook, commit=git_commit(), version=__version__,
                written=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-               machine=f"{platform.machine()}, {os.cpu_count()} cores",
-               parameters=vars(p), outputs=sorted(outputs), **(extra or {}))
+               machine=machine(), parameters=vars(p), outputs=sorted(outputs), **(extra or {}))
     path = out / f"{notebook}.provenance.json"
     path.write_text(json.dumps(rec, indent=1, default=str) + "\n")
     return path

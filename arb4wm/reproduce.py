@@ -54,9 +54,8 @@ def record_timing(out: Path, profile: str, record: dict) -> Path:
     """Merge one notebook's wall time into ``<out>/timings.json`` (commit, machine, date per
     notebook), so the committed figures say how long each notebook took to produce them."""
     import json
-    import platform
 
-    from .notebook import git_commit
+    from .notebook import git_commit, machine
 
     path = Path(out) / "timings.json"
     data = json.loads(path.read_text()) if path.exists() else {}
@@ -64,7 +63,7 @@ def record_timing(out: Path, profile: str, record: dict) -> Path:
     data.setdefault("notebooks", {})[record["notebook"]] = dict(
         seconds=record["seconds"], commit=git_commit(),
         finished=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        machine=f"{platform.machine()}, {os.cpu_count()} cores")
+        machine=machine())
     data["total_seconds"] = round(sum(r["seconds"] for r in data["notebooks"].values()), 1)
     tmp = path.with_name(".timings.json.tmp")
     tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")

@@ -54,9 +54,9 @@ def _parse_seeds(text: str) -> list[int]:
     """``"40-45,48"`` -> [40, ..., 45, 48]; a bad item is named."""
     seeds = []
     for item in str(text).split(","):
-        lo, _, hi = str(item).partition("-")
+        lo, dash, hi = str(item).strip().partition("-")
         try:
-            a, b = int(lo), int(hi or lo)
+            a, b = int(lo), int(hi if dash else lo)
         except ValueError:
             raise SystemExit(f"seeds {item!r}: expected an integer or a range A-B") from None
         if b < a:
@@ -74,7 +74,10 @@ def _cmd_zoo(args) -> int:
             raise SystemExit(f"arb4wm zoo add: --best and --select {args.select} disagree")
         checkpoint = {"latest": "checkpoint.pt", "best": "best.pt", "validation": "validation",
                       None: "best.pt" if args.best else "checkpoint.pt"}[args.select]
-        seeds = _parse_seeds(args.validation_seeds)
+        if args.validation_seeds is not None and checkpoint != "validation":
+            raise SystemExit("arb4wm zoo add: --validation-seeds needs --select validation")
+        seeds = (zoo.VALIDATION_SEEDS if args.validation_seeds is None
+                 else _parse_seeds(args.validation_seeds))
         for run in args.runs:
             e = zoo.add(run, checkpoint=checkpoint, progress=True, validation_seeds=seeds)
             if checkpoint == "validation":
@@ -323,7 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="which weights: latest (checkpoint.pt, the default), best (best.pt) or "
                          "validation (the run's candidates/, best.pt and checkpoint.pt, chosen "
                          "on --validation-seeds)")
-    za.add_argument("--validation-seeds", default="40-49", metavar="SEEDS",
+    za.add_argument("--validation-seeds", default=None, metavar="SEEDS",
                     help="seeds for --select validation, outside 20-39: ranges and seeds "
                          "separated by commas, e.g. 40-59 or 40-45,48 (default: 40-49)")
     z.set_defaults(func=_cmd_zoo, zoo_cmd="list")

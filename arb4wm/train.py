@@ -221,19 +221,24 @@ def candidate_scores(folder) -> dict[Path, tuple[float, int]]:
 
 def keep_candidate(folder, agent: Victim, config: dict, curve: list, keep: int) -> bool:
     """Keep this evaluation's compact weights (``folder/step-NNNNNNN.pt``) if it is among the
-    ``keep`` best periodic evaluations so far (ties keep the earlier one); drop the one it
-    displaces. Returns whether it was kept."""
+    ``keep`` best periodic evaluations so far (ties keep the earlier one; a re-evaluated step
+    replaces its file), then drop whatever is beyond the ``keep`` best. Returns whether it was
+    kept. The new file is complete before any other is removed."""
     folder = Path(folder)
     score, step = float(config["selected"]["score"]), int(config["selected"]["step"])
-    held = {p: v for p, v in candidate_scores(folder).items() if v[1] != step}  # a rerun step
-    if len(held) >= keep and score <= min(s for s, _ in held.values()):
-        return False
     path = folder / f"step-{step:07d}.pt"
-    save_checkpoint(path, agent, config, curve)
-    held[path] = (score, step)
-    for stale, _ in sorted(held.items(), key=lambda kv: (-kv[1][0], kv[1][1]))[keep:]:
+    held = {p: v for p, v in candidate_scores(folder).items() if p != path}
+    rank = lambda kv: (-kv[1][0], kv[1][1])  # noqa: E731  higher score first, then earlier
+    kept = sorted([*held.items(), (path, (score, step))], key=rank).index(
+        (path, (score, step))) < keep
+    if kept:
+        save_checkpoint(path, agent, config, curve)
+        held[path] = (score, step)
+    elif path.exists():  # a re-evaluated step that no longer qualifies
+        path.unlink()
+    for stale, _ in sorted(held.items(), key=rank)[keep:]:
         stale.unlink()
-    return True
+    return kept
 
 
 def evaluate_clean(agent: Victim, task_id: str, seeds, episode_frames: int | None = None,
@@ -421,6 +426,9 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
                 tr.update(best_score=sel["score"], best_step=sel["step"])
     elif ckpt_path.exists() and not resume:
         raise CheckpointError(f"{ckpt_path} exists; pass --resume to continue it or pick another --out")
+    else:  # a fresh run: candidates left by an earlier one that never saved are not its own
+        for stale in sorted((out / CANDIDATES).glob("step-*.pt")):
+            stale.unlink()
     out.mkdir(parents=True, exist_ok=True)
 
     def save():

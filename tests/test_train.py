@@ -134,6 +134,21 @@ def test_keep_candidate_holds_the_k_best_and_replaces_a_rerun_step(tmp_path):
     assert sorted(candidate_scores(tmp_path).values()) == [(0.5, 10), (0.9, 40)]  # tie: earlier
     assert sorted(p.name for p in tmp_path.iterdir()) == ["step-0000010.pt", "step-0000040.pt"]
     assert offer(40, 0.3) and sorted(candidate_scores(tmp_path).values()) == [(0.3, 40), (0.5, 10)]
+    # more files than kept (a resume with a smaller K): pruned even when the new one is not kept,
+    # and a re-evaluated step that no longer qualifies goes
+    cfg = dict(agent="dreamer", steps=40, selected=dict(step=40, score=0.0))
+    assert not keep_candidate(tmp_path, v, cfg, [], keep=1)
+    assert [p.name for p in tmp_path.iterdir()] == ["step-0000010.pt"]
+
+
+def test_a_fresh_run_drops_candidates_an_earlier_unsaved_run_left(tmp_path):
+    out = tmp_path / "run"
+    stale = out / "candidates" / "step-0000999.pt"
+    v = make_agent("dreamer", dataclasses.replace(get_preset("tiny"), **SMALL), TASK, device="cpu")
+    save_checkpoint(stale, v, dict(agent="dreamer", selected=dict(step=999, score=2.0)), [])
+    train("r2dreamer", TASK, steps=40, out=out, seed=1, keep_candidates=3, **SMOKE)
+    held = arb4wm.train.candidate_scores(out / "candidates")
+    assert not stale.exists() and held and all(step <= 40 for _, step in held.values())
 
 
 def test_resume_with_another_task_or_agent_names_the_field(tmp_path):

@@ -150,55 +150,87 @@ def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path
 
 
 def test_validation_selection_chooses_on_held_out_seeds_and_records_every_candidate(tmp_path):
+    from arb4wm.agents import load_victim
     from arb4wm.cli import _parse_seeds
-    from arb4wm.train import evaluate_clean
+    from arb4wm.train import CheckpointError, evaluate_clean
 
     run = tmp_path / "run"
     cfg = dict(agent="dreamer", preset="custom", preset_values=PRESET.to_dict(), task=TASK,
                seed=1, train_ratio=32.0, code_version="test")
-    agents = {}
-    for step, seed in ((30, 2), (50, 3), (100, 4)):
-        agents[step] = make_agent("dreamer", PRESET, TASK, device="cpu", seed=seed)
-        cfg["action_dim"] = agents[step].action_dim
-    curve = [dict(kind="eval", step=s, frames=2 * s, updates=s // 10, wall=float(s), score=x,
-                  scores=[x]) for s, x in ((30, 0.5), (50, 0.7), (100, 0.2))]
-    sel = lambda s, x: dict(by="periodic evaluation", step=s, score=x, eval_seeds=[20])  # noqa: E731
-    save_checkpoint(run / "candidates" / "step-0000030.pt", agents[30],
-                    dict(cfg, steps=30, frames=60, selected=sel(30, 0.5)), curve[:1])
-    for name in ("candidates/step-0000050.pt", "best.pt"):  # the same weights twice: one entry
-        save_checkpoint(run / name, agents[50], dict(cfg, steps=50, frames=100,
-                                                     selected=sel(50, 0.7)), curve[:2])
+    agents = {s: make_agent("dreamer", PRESET, TASK, device="cpu", seed=seed)
+              for s, seed in ((30, 2), (50, 3), (100, 4))}
+    cfg["action_dim"] = agents[30].action_dim
+    # each one's score on the validation seeds, measured here on its own (float16-rounded, as
+    # shipped)
+    val = {}
+    for s, a in agents.items():
+        r = make_agent("dreamer", PRESET, TASK, device="cpu")
+        r.load_state_dict(a.state_dict())
+        with torch.no_grad():
+            for q in r.parameters():
+                q.copy_(q.half().float())
+        val[s] = float(evaluate_clean(r, TASK, [40, 41], episode_frames=16).mean())
+    assert len(set(val.values())) == 3  # distinct, so the choice below is unambiguous
+    # the periodic evaluation favours the candidate that validates worse, so a choice by
+    # periodic score would ship the wrong one
+    lo, hi = sorted((30, 50), key=lambda s: val[s])
+    periodic = {lo: 0.7, hi: 0.5}
+    chosen = max(val, key=val.get)
+    assert chosen != lo
+    curve = [dict(kind="eval", step=s, frames=2 * s, updates=s // 10, wall=float(s),
+                  score=periodic.get(s, 0.2), scores=[periodic.get(s, 0.2)]) for s in (30, 50, 100)]
+    sel = lambda s: dict(by="periodic evaluation", step=s, score=periodic[s], eval_seeds=[20])  # noqa: E731
+    for s in (30, 50):
+        upto = [c for c in curve if c["step"] <= s]
+        save_checkpoint(run / "candidates" / f"step-{s:07d}.pt", agents[s],
+                        dict(cfg, steps=s, frames=2 * s, selected=sel(s)), upto)
+        if s == lo:  # best.pt: the same weights as a candidate, evaluated once
+            save_checkpoint(run / "best.pt", agents[s],
+                            dict(cfg, steps=s, frames=2 * s, selected=sel(s)), upto)
     save_checkpoint(run / "checkpoint.pt", agents[100], dict(cfg, steps=100, frames=200), curve,
                     trainer=dict(updates=10, wall=100.0))
-    # each candidate's score on the validation seeds, measured here on its own
-    val = {s: float(evaluate_clean(a, TASK, [40, 41], episode_frames=16).mean())
-           for s, a in agents.items()}
-    chosen = max(sorted(val), key=lambda s: val[s])
     rec = zoo.add(run, seeds=[20, 21], zoo_dir=tmp_path / "zoo", episode_frames=16,
                   checkpoint="validation", validation_seeds=[40, 41])
     got = rec["selected"]
     assert got["by"] == "validation" and got["validation_seeds"] == [40, 41]
     assert [c["step"] for c in got["candidates"]] == [30, 50, 100]
-    assert [c["periodic_score"] for c in got["candidates"]] == [0.5, 0.7, None]
+    # checkpoint.pt's periodic score: its curve's evaluation at its step
+    assert [c["periodic_score"] for c in got["candidates"]] == [periodic[30], periodic[50], 0.2]
     assert [c["validation_score"] for c in got["candidates"]] == pytest.approx(
         [val[30], val[50], val[100]])
     assert got["step"] == chosen and rec["steps"] == chosen
     assert got["score"] == pytest.approx(val[chosen])
-    assert rec["source"] == {30: "candidates/step-0000030.pt", 50: "candidates/step-0000050.pt",
-                             100: "checkpoint.pt"}[chosen]
+    assert rec["source"] == ("checkpoint.pt" if chosen == 100 else f"candidates/step-{chosen:07d}.pt")
     # the periodic seed took part (the candidates were the best there): not "unselected"
     assert got["eval_seeds"] == [20, 40, 41]
     assert rec["clean_score_unselected"] == pytest.approx(rec["clean_scores"][1])
-    from arb4wm.agents import load_victim
-
     shipped = load_victim(tmp_path / "zoo" / rec["file"], device="cpu")
     for (name, q), (_, q0) in zip(shipped.named_parameters(), agents[chosen].named_parameters()):
         torch.testing.assert_close(q, q0.detach().half().float(), rtol=0, atol=0, msg=name)
-    with pytest.raises(ValueError, match=r"validation seeds \[39\] are evaluation seeds"):
-        zoo.select_by_validation(run, [39, 40])
+    # seeds that are not held out are refused, each named
+    for bad, what in (([39, 40], r"\[39\] are the reported evaluation seeds"),
+                      ([20, 40], r"\[20\] are the reported"),
+                      ([1000], r"\[1000\] are training seeds")):
+        with pytest.raises(ValueError, match=what):
+            zoo.select_by_validation(run, bad)
+    with pytest.raises(ValueError, match=r"\[20\] are the periodic evaluation's seeds"):
+        zoo.select_by_validation(run, [20], test_seeds=[39])
+    # equal validation scores (the same weights twice): the earlier step
+    tie = tmp_path / "tie"
+    for s in (10, 20):
+        save_checkpoint(tie / "candidates" / f"step-{s:07d}.pt", agents[30],
+                        dict(cfg, steps=s, frames=2 * s, selected=dict(sel(30), step=s)), [])
+    path, record = zoo.select_by_validation(tie, [40], episode_frames=16)
+    assert path.name == "step-0000010.pt" and record["step"] == 10
+    # a file of another run (another seed) is refused, not shipped under this run's curve
+    save_checkpoint(tie / "candidates" / "step-0000030.pt", agents[30],
+                    dict(cfg, seed=9, steps=30, frames=60, selected=sel(30)), [])
+    with pytest.raises(CheckpointError, match="step-0000030.pt is not from the same run.*seed"):
+        zoo.select_by_validation(tie, [40], episode_frames=16)
     assert _parse_seeds("40-43,47") == [40, 41, 42, 43, 47]
-    with pytest.raises(SystemExit, match="'4x': expected an integer or a range"):
-        _parse_seeds("40,4x")
+    for text in ("40,4x", "40-"):
+        with pytest.raises(SystemExit, match="expected an integer or a range"):
+            _parse_seeds(text)
 
 
 def test_baseline_policies_are_validated():

@@ -122,38 +122,61 @@ VALIDATION_SEEDS = tuple(range(40, 50))
 
 
 def select_by_validation(run_dir, seeds=VALIDATION_SEEDS, episode_frames: int | None = None,
-                         progress: bool = False) -> tuple[Path, dict]:
+                         progress: bool = False, test_seeds=EVAL_SEEDS) -> tuple[Path, dict]:
     """Choose a run's checkpoint on held-out ``seeds``: every candidate its trainer kept
     (``candidates/``: the best periodic evaluations), ``best.pt`` and the latest state
-    ``checkpoint.pt`` are evaluated there, and the best mean wins (ties: the earlier step).
+    ``checkpoint.pt`` are evaluated there, rounded to float16 as the zoo ships them, and the best
+    mean wins (ties: the earlier step).
 
     Returns the chosen file and its selection record: the validation seeds, and every
     candidate's step, periodic score and validation score. Its ``eval_seeds`` are the periodic
     evaluation's seeds and the validation seeds together: the candidates were the best on the
-    former, so those seeds took part in the choice too."""
+    former, so those seeds took part in the choice too. The validation seeds must be apart from
+    ``test_seeds`` (the seeds the zoo reports), the periodic seeds and the training seeds."""
+    import torch
     from tqdm.auto import tqdm
 
-    from ..train import CANDIDATES, evaluate_clean, load_checkpoint
+    from ..train import (CANDIDATES, TRAIN_SEED_BASE, CheckpointError, evaluate_clean,
+                         load_checkpoint)
 
     run_dir = Path(run_dir)
     seeds = [int(s) for s in seeds]
-    clash = sorted(set(seeds) & set(EVAL_SEEDS))
-    if clash:
-        raise ValueError(f"validation seeds {clash} are evaluation seeds "
-                         f"({EVAL_SEEDS[0]}-{EVAL_SEEDS[-1]}): choose seeds outside them")
+    if not seeds:
+        raise ValueError("no validation seeds")
     files = sorted((run_dir / CANDIDATES).glob("step-*.pt"))
     files += [run_dir / n for n in ("best.pt", "checkpoint.pt") if (run_dir / n).exists()]
     if not files:
         raise FileNotFoundError(f"{run_dir}: no candidates/, best.pt or checkpoint.pt to choose from")
-    pool, periodic_seeds = {}, set()
-    for f in files:  # one entry per step: a kept candidate and best.pt may be the same weights
+    pool, periodic_seeds, ref = {}, set(), None
+    for f in files:
         ck = load_checkpoint(f, device="cpu")
+        ref = ref or ck.config  # every file must come from the same run as the first
+        same = ("agent", "task", "preset", "preset_values", "seed", "action_dim")
+        if any(ck.config.get(k) != ref.get(k) for k in same):
+            raise CheckpointError(f"{f} is not from the same run as {files[0]} (they differ in "
+                                  + ", ".join(k for k in same if ck.config.get(k) != ref.get(k))
+                                  + ")")
         sel = ck.config.get("selected") or {}
         periodic_seeds |= set(sel.get("eval_seeds", []))
-        pool.setdefault(int(ck.config["steps"]), (f, ck, sel.get("score")))
+        step = int(ck.config["steps"])
+        score = sel.get("score", next((c["score"] for c in ck.curve if c["step"] == step), None))
+        # one entry per (step, score): a kept candidate and best.pt are often the same weights
+        pool.setdefault((step, score), (f, ck))
+    clash = {"the reported evaluation seeds": set(seeds) & set(test_seeds),
+             "the periodic evaluation's seeds": set(seeds) & periodic_seeds,
+             f"training seeds (>= {TRAIN_SEED_BASE})": {s for s in seeds if s >= TRAIN_SEED_BASE}}
+    for what, bad in clash.items():
+        if bad:
+            raise ValueError(f"validation seeds {sorted(bad)} are {what}: choose seeds apart "
+                             f"from {min(test_seeds)}-{max(test_seeds)}, "
+                             f"{sorted(periodic_seeds)} and >= {TRAIN_SEED_BASE}")
     rows = []
-    for step in tqdm(sorted(pool), desc="validation", unit="candidate", disable=not progress):
-        f, ck, periodic = pool[step]
+    for (step, periodic) in tqdm(sorted(pool, key=lambda k: (k[0], str(k[1]))), desc="validation",
+                                 unit="candidate", disable=not progress):
+        f, ck = pool[(step, periodic)]
+        with torch.no_grad():  # the weights as the zoo will ship them
+            for q in ck.agent.parameters():
+                q.copy_(q.half().float())
         scores = evaluate_clean(ck.agent, ck.config["task"], seeds, episode_frames=episode_frames)
         rows.append(dict(file=str(f.relative_to(run_dir)), step=step, periodic_score=periodic,
                          validation_score=float(np.mean(scores)),
@@ -196,7 +219,7 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
         raise ValueError(f"checkpoint {checkpoint!r}: valid: {', '.join(CHECKPOINTS)}")
     if checkpoint == "validation":
         source, selection = select_by_validation(run_dir, validation_seeds, episode_frames,
-                                                 progress=progress)
+                                                 progress=progress, test_seeds=seeds)
     else:
         source, selection = run_dir / checkpoint, None
     ck = load_checkpoint(source, device="cpu")

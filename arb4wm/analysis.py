@@ -190,10 +190,22 @@ def nauc_cells(df: pd.DataFrame, extra=(), confidence: float = 0.95, n_resamples
     ``("mode", "n")`` or ``("source",)``) over the whole eps grid of the results, with a CI over
     episodes (episode i's curve pairs the same seed at every eps). Every curve starts at the
     victim's undefended clean cell."""
+    rows = []
+    for info, m in _episode_curves(df, extra):
+        eps = m.columns.to_numpy(dtype=float)
+        value, lo, hi = metrics.nauc_ci(eps, m.to_numpy(), confidence=confidence,
+                                        n_resamples=n_resamples, seed=seed)
+        rows.append(dict(info, nauc=value, ci_low=lo, ci_high=hi, eps_max=float(eps[-1]),
+                         budgets=len(eps), episodes=len(m)))
+    return pd.DataFrame(rows)
+
+
+def _episode_curves(df: pd.DataFrame, extra=()):
+    """Per attacked cell (victim, task, objective, optimizer, *extra): its info and the
+    (episode seed x eps) score matrix, the victim's undefended clean cell as eps = 0."""
     d = _attack_frame(df, extra)
     clean = d[(d.eps == 0) & d.source.isna()]
     keys = ["victim", "task", "objective", "optimizer", *extra]
-    rows = []
     for key, g in d[d.eps > 0].groupby(keys, sort=False, dropna=False):
         info = dict(zip(keys, key))
         c = clean[(clean.victim == info["victim"]) & (clean.task == info["task"])]
@@ -204,12 +216,43 @@ def nauc_cells(df: pd.DataFrame, extra=(), confidence: float = 0.95, n_resamples
         m = m.dropna()  # seeds present at every eps
         if m.empty:
             raise ValueError(f"{info}: the clean and attacked cells share no seeds")
+        yield info, m
+
+
+def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0) -> pd.DataFrame:
+    """Table 3 pair by pair, with how sure each winner is: per victim-task pair the strongest
+    objective (lowest nAUC averaged over the optimizers; random noise is not a candidate), the
+    runner-up and the margin between them, and ``win_share``: the share of paired bootstrap
+    resamples of the episode seeds (every objective and optimizer attacks the same seeds) in
+    which the strongest is still the strongest. A share near 1/2 is a coin toss: the count in
+    Table 3 could go either way on another machine or seed set."""
+    per = {}  # (victim, task) -> {objective: per-episode nAUC averaged over optimizers}
+    for info, m in _episode_curves(df):
+        if info["objective"] == "random":
+            continue
         eps = m.columns.to_numpy(dtype=float)
-        value, lo, hi = metrics.nauc_ci(eps, m.to_numpy(), confidence=confidence,
-                                        n_resamples=n_resamples, seed=seed)
-        rows.append(dict(info, nauc=value, ci_low=lo, ci_high=hi, eps_max=float(eps[-1]),
-                         budgets=len(eps), episodes=len(m)))
-    return pd.DataFrame(rows)
+        per.setdefault((info["victim"], info["task"]), {}).setdefault(info["objective"], []).append(
+            pd.Series(metrics.nauc(eps, m.to_numpy()), index=m.index))
+    rows = []
+    for (victim, task), by_obj in per.items():
+        objectives = _ordered(by_obj, OBJECTIVE_ORDER)
+        # episodes x objectives, on the seeds every objective and optimizer shares
+        table = pd.concat({o: pd.concat(by_obj[o], axis=1).mean(axis=1, skipna=False)
+                           for o in objectives}, axis=1).dropna()
+        if len(objectives) < 2 or table.empty:
+            continue
+        means = table.mean().to_numpy()
+        order = np.argsort(means, kind="stable")  # ties: the first in OBJECTIVE_ORDER
+        shares = metrics.winner_shares(table.to_numpy(), n_resamples=n_resamples, seed=seed)
+        rows.append(dict(victim=victim, task=task,
+                         strongest=OBJECTIVE_LABELS.get(objectives[order[0]], objectives[order[0]]),
+                         nauc=float(means[order[0]]),
+                         runner_up=OBJECTIVE_LABELS.get(objectives[order[1]], objectives[order[1]]),
+                         runner_up_nauc=float(means[order[1]]),
+                         margin=float(means[order[1]] - means[order[0]]),
+                         win_share=float(shares[order[0]]), episodes=len(table)))
+    return pd.DataFrame(rows, columns=["victim", "task", "strongest", "nauc", "runner_up",
+                                       "runner_up_nauc", "margin", "win_share", "episodes"])
 
 
 def table2(nauc: pd.DataFrame) -> pd.DataFrame:
@@ -233,20 +276,27 @@ def table2(nauc: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def table3(nauc: pd.DataFrame) -> pd.DataFrame:
+def table3(nauc: pd.DataFrame, pairs: pd.DataFrame | None = None,
+           sure: float = 0.95) -> pd.DataFrame:
     """Table 3: how often each attack objective is the strongest (lowest nAUC averaged over the
     optimizers) over the victim-task pairs, and its share. Random noise is a baseline, not a
-    candidate; a pair missing any objective is left out (and counted in ``pairs_skipped``)."""
+    candidate; a pair missing any objective is left out (and counted in ``pairs_skipped``).
+    With ``pairs`` (:func:`strongest_per_pair`), ``count_sure`` counts the wins whose
+    ``win_share`` is at least ``sure``."""
     d = nauc[nauc.objective != "random"]
     per = d.groupby(["victim", "task", "objective"]).nauc.mean().unstack("objective")
     objectives = _ordered(per.columns, OBJECTIVE_ORDER)
     complete = per[objectives].dropna()
     counts = metrics.strongest_objective_counts(complete.to_numpy(), objectives)
     total = len(complete)
-    return pd.DataFrame([dict(objective=OBJECTIVE_LABELS.get(o, o), count=n,
-                              share=n / total if total else float("nan"),
-                              pairs_skipped=len(per) - total)
-                         for o, n in counts.items()])
+    out = pd.DataFrame([dict(objective=OBJECTIVE_LABELS.get(o, o), count=n,
+                             share=n / total if total else float("nan"),
+                             pairs_skipped=len(per) - total)
+                        for o, n in counts.items()])
+    if pairs is not None:
+        sure_wins = pairs[pairs.win_share >= sure].strongest.value_counts()
+        out.insert(3, "count_sure", [int(sure_wins.get(o, 0)) for o in out.objective])
+    return out
 
 
 def objective_ranking(table: pd.DataFrame) -> list[str]:

@@ -64,6 +64,20 @@ def strongest_objective_counts(values, objectives) -> dict[str, int]:
     return {o: int(np.sum(winners == i)) for i, o in enumerate(objectives)}
 
 
+def winner_shares(per_episode, n_resamples: int = 2000, seed: int = 0) -> np.ndarray:
+    """How sure a 'strongest' is: ``per_episode`` (episodes, candidates) holds each episode's
+    nAUC under each candidate, the episodes paired (the same seeds attacked by every candidate).
+    Resamples the episodes with replacement, the same rows for every candidate, and returns
+    each candidate's share of resamples in which its mean is the lowest (ties: the first)."""
+    v = np.asarray(per_episode, dtype=np.float64)
+    if v.ndim != 2 or v.shape[0] == 0 or v.shape[1] == 0:
+        raise ValueError(f"per_episode must be (episodes, candidates) with both > 0, got {v.shape}")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, v.shape[0], size=(n_resamples, v.shape[0]))
+    winners = np.argmin(v[idx].mean(axis=1), axis=-1)  # (n_resamples,)
+    return np.bincount(winners, minlength=v.shape[1]) / n_resamples
+
+
 def defense_recovery(r_def, r_atk, r_clean) -> np.ndarray:
     """Eq. 13: Rec = (R_def - R_atk) / (R_clean - R_atk), elementwise.
 

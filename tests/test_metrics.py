@@ -248,3 +248,60 @@ def test_like_for_like_writes_the_table_on_shared_tasks_only(tmp_path):
     apart = cells[(cells.victim == "r2dreamer") | (cells.task == "dmc/reacher-easy")]
     assert nb.like_for_like(apart, [apart], analysis.table2, tmp_path, "apart") == []
     assert not (tmp_path / "none.csv").exists() and not (tmp_path / "apart.csv").exists()
+
+
+def test_winner_shares_is_a_paired_bootstrap_of_the_lowest_mean():
+    clear = np.column_stack([np.full(8, 0.1), np.full(8, 0.9)])
+    assert list(M.winner_shares(clear, n_resamples=200)) == [1.0, 0.0]
+    assert list(M.winner_shares(np.ones((5, 3)), n_resamples=50)) == [1.0, 0.0, 0.0]  # ties: first
+    # two episodes, each candidate wins one: a resample of the same episode twice picks that
+    # episode's winner (1/4 each); one of each is a tie, which goes to the first (1/2)
+    split = np.array([[0.0, 1.0], [1.0, 0.0]])
+    shares = M.winner_shares(split, n_resamples=40_000, seed=3)
+    assert shares == pytest.approx([0.75, 0.25], abs=0.01)
+    assert list(M.winner_shares(split, seed=3)) == list(M.winner_shares(split, seed=3))
+    # paired: a shared per-episode offset does not blur a constant gap
+    offset = np.random.default_rng(0).uniform(0, 1, 30)[:, None]
+    assert M.winner_shares(offset + [0.0, 0.01], n_resamples=500)[0] == 1.0
+    with pytest.raises(ValueError, match=r"\(episodes, candidates\).*\(0, 2\)"):
+        M.winner_shares(np.zeros((0, 2)))
+
+
+def test_strongest_per_pair_names_winner_runner_up_margin_and_how_sure():
+    from arb4wm import analysis
+
+    rows = []
+    # per episode seed, the score at each eps: nAUC over eps (0, 0.1) is the mean of the clean
+    # score 1 and the attacked one
+    attacked = {("dreamer", "policy_divergence"): [0.2, 0.2, 0.2, 0.2],
+                ("dreamer", "latent_drift"): [0.6, 0.6, 0.6, 0.6],
+                ("dreamer", "random"): [0.0, 0.0, 0.0, 0.0],  # lowest, but not a candidate
+                # a near-tie: each wins two of the four episodes
+                ("r2dreamer", "policy_divergence"): [0.1, 0.1, 0.9, 0.9],
+                ("r2dreamer", "latent_drift"): [0.9, 0.9, 0.1, 0.1]}
+    base = dict(task="dmc/cartpole-balance", mode="full", defense=None, source=None)
+    for victim in ("dreamer", "r2dreamer"):
+        for seed in range(4):
+            rows.append(dict(base, victim=victim, objective="none", optimizer="none", eps=0.0,
+                             episode_seed=seed, score=1.0))
+    for (victim, objective), scores in attacked.items():
+        for optimizer in ("fgsm", "pgd"):
+            for seed, x in enumerate(scores):
+                rows.append(dict(base, victim=victim, objective=objective, optimizer=optimizer,
+                                 eps=0.1, episode_seed=seed, score=x))
+    df = pd.DataFrame(rows)
+    pairs = analysis.strongest_per_pair(df, n_resamples=4000).set_index("victim")
+    d = pairs.loc["dreamer"]
+    assert (d.strongest, d.runner_up) == ("Policy div.", "Latent drift")
+    assert (d.nauc, d.runner_up_nauc, d.margin) == pytest.approx((0.6, 0.8, 0.2))
+    assert d.win_share == 1.0 and d.episodes == 4
+    r = pairs.loc["r2dreamer"]
+    assert r.margin == pytest.approx(0.0) and r.strongest == "Policy div."  # tie: the first
+    # the first wins when a resample draws more of episodes 0-1 than of 2-3, and on a 2-2 tie:
+    # P(Bin(4, 1/2) >= 2) = 11/16
+    assert r.win_share == pytest.approx(11 / 16, abs=0.025)
+    cells = analysis.nauc_cells(df, n_resamples=100)
+    t3 = analysis.table3(cells, pairs.reset_index(), sure=0.95).set_index("objective")
+    assert t3.loc["Policy div.", "count"] == 2 and t3.loc["Policy div.", "count_sure"] == 1
+    assert t3.loc["Latent drift", "count_sure"] == 0
+    assert "count_sure" not in analysis.table3(cells).columns

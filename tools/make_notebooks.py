@@ -155,10 +155,21 @@ written += nb.save_figure(fig, OUT, "table2_mean_nauc")
 plt.show()
 order = analysis.objective_ranking(table2)
 print("objectives from strongest (lowest mean nAUC over victims) to weakest:", " > ".join(order))"""),
-    ("md", "## Table 3 — how often each objective is the strongest"),
-    ("code", """table3 = analysis.table3(cells)
+    ("md", """## Table 3 — how often each objective is the strongest
+
+`count` is the paper's statistic. Pair by pair (`table3_pairs`), `margin` is how much lower the
+winner's nAUC is than the runner-up's, and `win_share` is how often the winner stays the winner
+when the episode seeds are resampled (paired bootstrap: every objective attacks the same seeds).
+`count_sure` counts only the wins with `win_share` ≥ `confidence`. A share near 1/2 is a coin toss,
+and that count can flip on another CPU or seed set."""),
+    ("code", """pairs = analysis.strongest_per_pair(df, n_resamples=P.n_resamples, seed=P.seed)
+written += nb.save_table(pairs, OUT, "table3_pairs")
+table3 = analysis.table3(cells, pairs, sure=P.confidence)
 written += nb.save_table(table3, OUT, "table3_strongest")
-display(Markdown(nb._markdown(table3, ".2f")))"""),
+display(Markdown(nb._markdown(table3, ".2f")))
+display(Markdown(nb._markdown(pairs, ".3f")))
+print(f"{int((pairs.win_share >= P.confidence).sum())} of {len(pairs)} pairs have a winner that "
+      f"holds in >= {P.confidence:.0%} of {P.n_resamples} resamples")"""),
     ("code", """nb.provenance(OUT, "02_attack_objectives", P, written,
               extra=dict(cells=[c.key for c in exp.cells()]))
 print("wrote", ", ".join(sorted(written)), "to", OUT)"""),

@@ -239,17 +239,18 @@ def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0)
         # episodes x objectives, on the seeds every objective and optimizer shares
         table = pd.concat({o: pd.concat(by_obj[o], axis=1).mean(axis=1, skipna=False)
                            for o in objectives}, axis=1).dropna()
-        if len(objectives) < 2 or table.empty:
+        if table.empty:
             continue
         means = table.mean().to_numpy()
         order = np.argsort(means, kind="stable")  # ties: the first in OBJECTIVE_ORDER
         shares = metrics.winner_shares(table.to_numpy(), n_resamples=n_resamples, seed=seed)
-        rows.append(dict(victim=victim, task=task,
-                         strongest=OBJECTIVE_LABELS.get(objectives[order[0]], objectives[order[0]]),
+        label = [OBJECTIVE_LABELS.get(o, o) for o in objectives]
+        alone = len(objectives) == 1  # one candidate: it wins, with nothing to compare
+        rows.append(dict(victim=victim, task=task, strongest=label[order[0]],
                          nauc=float(means[order[0]]),
-                         runner_up=OBJECTIVE_LABELS.get(objectives[order[1]], objectives[order[1]]),
-                         runner_up_nauc=float(means[order[1]]),
-                         margin=float(means[order[1]] - means[order[0]]),
+                         runner_up=None if alone else label[order[1]],
+                         runner_up_nauc=np.nan if alone else float(means[order[1]]),
+                         margin=np.nan if alone else float(means[order[1]] - means[order[0]]),
                          win_share=float(shares[order[0]]), episodes=len(table)))
     return pd.DataFrame(rows, columns=["victim", "task", "strongest", "nauc", "runner_up",
                                        "runner_up_nauc", "margin", "win_share", "episodes"])

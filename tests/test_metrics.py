@@ -305,3 +305,7 @@ def test_strongest_per_pair_names_winner_runner_up_margin_and_how_sure():
     assert t3.loc["Policy div.", "count"] == 2 and t3.loc["Policy div.", "count_sure"] == 1
     assert t3.loc["Latent drift", "count_sure"] == 0
     assert "count_sure" not in analysis.table3(cells).columns
+    # one candidate: it wins, surely, with no runner-up
+    alone = analysis.strongest_per_pair(df[df.objective.isin(["none", "latent_drift"])])
+    assert list(alone.strongest) == ["Latent drift"] * 2 and (alone.win_share == 1).all()
+    assert alone.runner_up.isna().all() and alone.margin.isna().all()

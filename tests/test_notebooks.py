@@ -140,7 +140,9 @@ def test_smoke_profile_through_papermill(tmp_path):
     assert t3["count"].sum() == cells.groupby(["victim", "task"]).ngroups - t3.pairs_skipped[0]
     assert (t3.count_sure <= t3["count"]).all()
     pairs = pd.read_csv(figs / "table3_pairs.csv")
-    assert ((pairs.win_share >= 0) & (pairs.win_share <= 1)).all() and (pairs.margin >= 0).all()
+    # smoke: one objective besides random, so each pair's winner stands alone
+    assert (pairs.win_share == 1).all() and pairs.margin.isna().all()
+    assert (t3.count_sure == t3["count"]).all()
     assert len(pairs) == t3["count"].sum()
     assert "Random" not in set(t3.objective)  # a baseline, not a candidate
     assert abs(t3.share.sum() - 1) < 1e-9

@@ -309,3 +309,41 @@ def test_strongest_per_pair_names_winner_runner_up_margin_and_how_sure():
     alone = analysis.strongest_per_pair(df[df.objective.isin(["none", "latent_drift"])])
     assert list(alone.strongest) == ["Latent drift"] * 2 and (alone.win_share == 1).all()
     assert alone.runner_up.isna().all() and alone.margin.isna().all()
+
+
+def test_compare_figures_tool_names_the_largest_difference_and_flipped_text(tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "tools" / "compare_figures.py"
+    spec = importlib.util.spec_from_file_location("compare_figures", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    t = pd.DataFrame(dict(victim=["Dreamer", "R2"], nauc=[0.5, 0.25], ci=[np.nan, 0.1]))
+    for folder in (a, b):
+        t.to_csv(folder / "same.csv", index=False)
+    t.to_csv(a / "moved.csv", index=False)
+    t.assign(nauc=[0.5, 0.2625]).to_csv(b / "moved.csv", index=False)
+    t.to_csv(a / "flipped.csv", index=False)
+    t.assign(victim=["Dreamer", "Pro"]).to_csv(b / "flipped.csv", index=False)
+    t.to_csv(a / "shape.csv", index=False)
+    t.iloc[:1].to_csv(b / "shape.csv", index=False)
+    t.to_csv(a / "only_in_a.csv", index=False)
+    t.to_csv(a / "nan.csv", index=False)
+    t.assign(ci=[0.2, 0.1]).to_csv(b / "nan.csv", index=False)  # NaN on one side only
+    rows = {r["table"]: r for r in tool.compare(a, b)}
+    assert set(rows) == {"same", "moved", "flipped", "shape", "nan"}
+    assert rows["same"]["status"] == "identical"
+    assert rows["moved"]["status"] == "numbers"
+    assert rows["moved"]["max_abs"] == pytest.approx(0.0125)
+    assert rows["moved"]["where"] == "row 1, nauc"
+    assert rows["flipped"]["status"] == "text" and "'R2' vs 'Pro'" in rows["flipped"]["text"]
+    assert rows["shape"]["status"] == "shape" and rows["nan"]["max_abs"] == np.inf
+    assert tool.main([str(a), str(b), "--tol", "0.02"]) == 1  # text, shape and NaN still count
+    for name in ("flipped", "shape", "nan"):
+        (b / f"{name}.csv").unlink()
+    assert tool.main([str(a), str(b), "--tol", "0.02"]) == 0
+    assert tool.main([str(a), str(b)]) == 1
+    assert "1 of 2 tables identical" in capsys.readouterr().out

@@ -49,12 +49,14 @@ def training_curves(curves: pd.DataFrame, baselines: dict | None = None):
     shipped evaluation starred; learning-rate changes (``curves.attrs["lr_changes"]``, as
     :func:`arb4wm.analysis.training_curves` records them) as dotted verticals."""
     tasks = list(dict.fromkeys(curves.task))
+    # one colour per victim in every panel, also where a victim lacks a task
+    palette = {v: f"C{i}" for i, v in enumerate(_ordered(curves.victim, AGENT_LABELS))}
     fig, axes = _grid(len(tasks), ncols=3, size=(4.2, 3.0))
     for ax, task in zip(axes, tasks):
         g = curves[curves.task == task]
         for victim in _ordered(g.victim, AGENT_LABELS):
             gv = g[g.victim == victim].sort_values("step")
-            (line,) = ax.plot(gv.step / 1000, gv.score, marker="o", ms=3,
+            (line,) = ax.plot(gv.step / 1000, gv.score, marker="o", ms=3, color=palette[victim],
                               label=AGENT_LABELS.get(victim, victim))
             if "shipped" in gv:  # the evaluation whose weights are shipped, as a star
                 s = gv[gv.shipped]

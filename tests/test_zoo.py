@@ -5,6 +5,7 @@ import dataclasses
 import json
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
@@ -147,6 +148,14 @@ def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path
     verticals = sorted(ln.get_xdata()[0] for ln in fig.axes[0].lines
                        if len(set(ln.get_xdata())) == 1 and ln.get_linestyle() == ":")
     assert verticals == pytest.approx([0.04, 0.08])
+    # a victim keeps its colour in every panel, also beside a victim that lacks a task
+    two = pd.concat([df.assign(victim="r2dreamer"), df.assign(victim="dreamerpro"),
+                     df.assign(victim="dreamerpro", task="dmc/reacher-easy")])
+    two.attrs = {}
+    fig = plots.training_curves(two)
+    colour = [{ln.get_label(): ln.get_color() for ln in ax.lines if ln.get_label()[0] != "_"}
+              for ax in fig.axes[:2]]
+    assert colour[1]["Dreamer-Pro"] == colour[0]["Dreamer-Pro"] != colour[0]["R2-Dreamer"]
 
 
 def test_validation_selection_chooses_on_held_out_seeds_and_records_every_candidate(tmp_path):

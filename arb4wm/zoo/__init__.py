@@ -121,6 +121,16 @@ CHECKPOINTS = ("checkpoint.pt", "best.pt", "validation")
 VALIDATION_SEEDS = tuple(range(40, 50))
 
 
+def round_as_shipped(agent) -> None:
+    """Round ``agent``'s parameters in place to float16 and back, as a shipped file stores them
+    (buffers stay float32, as ``save_checkpoint(half_precision=True)`` keeps them)."""
+    import torch
+
+    with torch.no_grad():
+        for q in agent.parameters():
+            q.copy_(q.half().float())
+
+
 def select_by_validation(run_dir, seeds=VALIDATION_SEEDS, episode_frames: int | None = None,
                          progress: bool = False, test_seeds=EVAL_SEEDS) -> tuple[Path, dict]:
     """Choose a run's checkpoint on held-out ``seeds``: every candidate its trainer kept
@@ -133,7 +143,6 @@ def select_by_validation(run_dir, seeds=VALIDATION_SEEDS, episode_frames: int | 
     evaluation's seeds and the validation seeds together: the candidates were the best on the
     former, so those seeds took part in the choice too. The validation seeds must be apart from
     ``test_seeds`` (the seeds the zoo reports), the periodic seeds and the training seeds."""
-    import torch
     from tqdm.auto import tqdm
 
     from ..train import (CANDIDATES, TRAIN_SEED_BASE, CheckpointError, evaluate_clean,
@@ -174,9 +183,7 @@ def select_by_validation(run_dir, seeds=VALIDATION_SEEDS, episode_frames: int | 
     for (step, periodic) in tqdm(sorted(pool, key=lambda k: (k[0], str(k[1]))), desc="validation",
                                  unit="candidate", disable=not progress):
         f, ck = pool[(step, periodic)]
-        with torch.no_grad():  # the weights as the zoo will ship them
-            for q in ck.agent.parameters():
-                q.copy_(q.half().float())
+        round_as_shipped(ck.agent)
         scores = evaluate_clean(ck.agent, ck.config["task"], seeds, episode_frames=episode_frames)
         rows.append(dict(file=str(f.relative_to(run_dir)), step=step, periodic_score=periodic,
                          validation_score=float(np.mean(scores)),
@@ -243,9 +250,7 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     name = name or f"{agent}-{task.replace('/', '-')}.pt"
     final = Path(zoo_dir) / name
     out = final.with_name(f".{name}.new")  # the shipped file is replaced only at the end
-    with torch.no_grad():  # round the live weights the same way as the file (buffers stay)
-        for q in ck.agent.parameters():
-            q.copy_(q.half().float())
+    round_as_shipped(ck.agent)  # the live weights as the file will hold them
     save_checkpoint(out, ck.agent, cfg, ck.curve, half_precision=True)
     victim = load_victim(out, device="cpu")
     seeds = [int(s) for s in seeds]

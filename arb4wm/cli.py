@@ -161,29 +161,32 @@ def _parse_overrides(items) -> dict:
     return out
 
 
-def _warn_all_threads_if_busy(device: str) -> None:
-    """``arb4wm train`` without ``--threads`` takes every core: say so when others are busy."""
+def _warn_if_oversubscribed(device: str, threads: int | None) -> None:
+    """``arb4wm train`` takes ``threads`` torch threads (default: every core): say so when those
+    and the cores other processes keep busy add up to more than the machine has."""
     import warnings
 
     from .agents import resolve_device
     from .bench import busy_cores
 
     ncpu = os.cpu_count() or 1
+    want = threads or ncpu
     if ncpu < 2 or resolve_device(device).type != "cpu":
         return
     busy = busy_cores(1.0)
-    if busy is not None:
-        warnings.warn(f"other processes keep {busy:.1f} of {ncpu} cores busy and this run takes "
-                      f"all {ncpu} (no --threads): oversubscribed torch threads slow both down "
-                      f"many times over (17x measured, README); pass --threads "
-                      f"{max(1, ncpu - round(busy))}", stacklevel=2)
+    if busy is None or want + busy <= ncpu + 0.5:
+        return
+    asked = f"--threads {threads}" if threads else "no --threads"
+    warnings.warn(f"other processes keep {busy:.1f} of {ncpu} cores busy and this run takes "
+                  f"{want} ({asked}): oversubscribed torch threads slow both down many times "
+                  f"over (17x measured, README); pass --threads {max(1, ncpu - round(busy))}",
+                  stacklevel=2)
 
 
 def _cmd_train(args) -> int:
     from .train import train
 
-    if args.threads is None:
-        _warn_all_threads_if_busy(args.device)
+    _warn_if_oversubscribed(args.device, args.threads)
     try:
         ck = train(args.agent, args.task, preset=args.preset, steps=args.steps, out=args.out,
                resume=args.resume, seed=args.seed, device=args.device,

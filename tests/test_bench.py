@@ -28,3 +28,28 @@ def test_busy_cores_from_two_snapshots(monkeypatch):
     assert busy_warning(0.0) is None
     monkeypatch.setattr(bench, "_cpu_times", lambda: None)
     assert cpu_busy(0.0) is None and busy_warning(0.0) is None
+
+
+@pytest.mark.parametrize("threads, busy, warned", [
+    (None, 1.0, True),   # every core, beside a busy one
+    (2, 1.0, True),      # an explicit --threads 2 beside a busy core (1.26 s/step measured)
+    (1, 1.0, False),     # one thread beside one busy core: what the README advises
+    (2, None, False),    # nothing else running
+])
+def test_train_warns_when_its_threads_and_the_busy_cores_exceed_the_machine(
+        monkeypatch, threads, busy, warned):
+    import warnings
+
+    import arb4wm.bench as bench
+    from arb4wm import cli
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(bench, "busy_cores", lambda seconds=1.0: busy)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        cli._warn_if_oversubscribed("cpu", threads)
+    lines = [str(w.message) for w in caught]
+    assert bool(lines) == warned, lines
+    if warned:
+        assert "--threads 1" in lines[0] and ("no --threads" if threads is None
+                                              else f"--threads {threads}") in lines[0]

@@ -89,26 +89,34 @@ needs_zoo = pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not 
 
 @needs_zoo
 def test_a_ragged_zoo_is_left_out_and_reported(capsys):
-    # a shipped victim and an agent the zoo lacks on the same task
+    from arb4wm.envs import tasks as task_ids
+
     shipped = {(e["agent"], e["task"]) for e in zoo.entries()}
-    pick = next(((e, a) for e in zoo.entries() for a in AGENTS if (a, e["task"]) not in shipped),
-                None)
-    if pick is None:
-        pytest.skip("the zoo holds every agent on each of its tasks: nothing is ragged")
-    held, absent = pick
+    held = zoo.entries()[0]
+    absent = next((a for a in AGENTS if (a, held["task"]) not in shipped), None)
+    if absent is not None:  # an agent the zoo lacks on a shipped victim's task
+        victims, tasks, missing = [absent, held["agent"]], [held["task"]], (absent, held["task"])
+    else:  # every agent on each zoo task: a task the zoo lacks makes the pair ragged
+        other = next(t for t in task_ids() if t not in {task for _, task in shipped})
+        victims, tasks, missing = [held["agent"]], [held["task"], other], (held["agent"], other)
     p = SimpleNamespace(**dict(reproduce.load_params("smoke", "02_attack_objectives"),
-                               victims=[absent, held["agent"]], tasks=[held["task"]]))
+                               victims=victims, tasks=tasks))
     p.pairs = "all"
-    every = nb.notebook_experiment("02_attack_objectives", p)
-    assert {c.victim for c in every.cells()} == {absent, held["agent"]}
+    every = {(c.victim, c.task) for c in nb.notebook_experiment("02_attack_objectives", p).cells()}
+    assert every == {(v, t) for v in victims for t in tasks}
     p.pairs = "available"
     exp = nb.notebook_experiment("02_attack_objectives", p)
-    assert {c.victim for c in exp.cells()} == {held["agent"]}
-    assert exp.left_out() == [(absent, held["task"])]
-    v = nb.victims(SimpleNamespace(victims=[absent, held["agent"]], checkpoints="zoo",
-                                   pairs="available"), held["task"])
-    assert list(v) == [held["agent"]]
-    assert f"leaves out (no checkpoint in zoo): {absent} on {held['task']}" in capsys.readouterr().out
+    assert {(c.victim, c.task) for c in exp.cells()} == every - {missing}
+    assert exp.left_out() == [missing]
+    q = SimpleNamespace(victims=victims, checkpoints="zoo", pairs="available")
+    if absent is not None:
+        assert list(nb.victims(q, missing[1])) == [held["agent"]]
+    else:  # no victim at all on that task: an error that names it, not an empty notebook
+        with pytest.raises(ValueError, match=f"none of the victims .* on any of the tasks "
+                                             f"\\['{missing[1]}'\\]"):
+            nb.victims(q, missing[1])
+    assert (f"leaves out (no checkpoint in zoo): {missing[0]} on {missing[1]}"
+            in capsys.readouterr().out)
 
 
 @needs_zoo

@@ -53,27 +53,27 @@ def busy_warning(seconds: float = 1.0) -> str | None:
             f"numbers worth quoting)")
 
 
-def _time_single(task_id: str, steps: int, fast_render: bool) -> tuple[float, float]:
-    env = make_env(task_id, 0, episode_frames=2 * (steps + 1), fast_render=fast_render)
+def _time_single(task_id: str, steps: int, render: str) -> tuple[float, float, np.ndarray]:
+    env = make_env(task_id, 0, episode_frames=2 * (steps + 1), render=render)
     rng = np.random.default_rng(0)
-    env.reset()
-    env.step(rng.uniform(-1, 1, env.action_dim))  # warm-up: first render allocates buffers
+    frames = [env.reset()]
+    frames.append(env.step(rng.uniform(-1, 1, env.action_dim))[0])  # warm-up: buffers allocated
     t0 = time.perf_counter()
     for _ in range(steps):
-        env.step(rng.uniform(-1, 1, env.action_dim))
+        frames.append(env.step(rng.uniform(-1, 1, env.action_dim))[0])
     step_time = time.perf_counter() - t0
     t0 = time.perf_counter()
     for _ in range(steps):
         env._obs()
     render_time = time.perf_counter() - t0
     env.close()
-    return steps / step_time, 1000 * render_time / steps
+    return steps / step_time, 1000 * render_time / steps, np.stack(frames)
 
 
-def _time_pool(task_id: str, steps: int, envs: int, workers: int | None, fast_render: bool):
+def _time_pool(task_id: str, steps: int, envs: int, workers: int | None, render: str):
     rng = np.random.default_rng(0)
     with EnvPool(task_id, range(envs), episode_frames=2 * (steps + 1), workers=workers,
-                 fast_render=fast_render) as pool:
+                 render=render) as pool:
         pool.reset()
         pool.step(rng.uniform(-1, 1, (envs, pool.action_dim)))
         t0 = time.perf_counter()
@@ -83,15 +83,41 @@ def _time_pool(task_id: str, steps: int, envs: int, workers: int | None, fast_re
 
 
 def bench_envs(task_ids, steps: int = 50, envs: int = 8, workers: int | None = None,
-               fast_render: bool = False) -> list[dict]:
-    """Agent steps (= rendered 64x64 frames) per second: one env vs the lockstep pool."""
+               looks=("default",), pool: bool = True) -> list[dict]:
+    """Agent steps (= rendered 64x64 frames) per second: one env vs the lockstep pool, for each
+    render look of ``looks`` (``zoo``: the zoo's look for the task; each task's looks are
+    deduplicated). Where a look is not ``default``, the row compares it with the default in this
+    same run: ``speedup`` (default render ms / this look's) and the pixels it changes
+    (``changed``: share of pixel channels of the same episode, seed 0 with the same random
+    actions, that differ; ``max_change`` the largest difference in 0-255)."""
+    from .envs import check_render
+    from .zoo import render_look
+
     rows = []
     for task_id in task_ids:
-        single, render_ms = _time_single(task_id, steps, fast_render)
-        pooled, nworkers = _time_pool(task_id, steps, envs, workers, fast_render)
-        rows.append(dict(task=task_id, family=task_spec(task_id).suite, render_ms=render_ms,
-                         single_fps=single, pool_fps=pooled, pool_envs=envs,
-                         workers=nworkers, ratio=pooled / single))
+        todo = []
+        for look in looks:
+            look = render_look(task_id) if look == "zoo" else check_render(look)
+            if look not in todo:
+                todo.append(look)
+        if any(look != "default" for look in todo) and "default" not in todo:
+            todo.insert(0, "default")
+        ref = None
+        for look in todo:
+            single, render_ms, frames = _time_single(task_id, steps, look)
+            pooled, nworkers = _time_pool(task_id, steps, envs, workers, look) if pool else (
+                float("nan"), 0)
+            row = dict(task=task_id, family=task_spec(task_id).suite, render=look,
+                       render_ms=render_ms, single_fps=single, pool_fps=pooled, pool_envs=envs,
+                       workers=nworkers, ratio=pooled / single, speedup=1.0, changed=0.0,
+                       max_change=0)
+            if look == "default":
+                ref = (render_ms, frames)
+            else:
+                diff = np.abs(frames.astype(np.int16) - ref[1].astype(np.int16))
+                row.update(speedup=ref[0] / render_ms, changed=float((diff > 0).mean()),
+                           max_change=int(diff.max()))
+            rows.append(row)
     return rows
 
 

@@ -33,20 +33,29 @@ def _cmd_bench_envs(args) -> int:
     task_ids = args.tasks or ["dmc/reacher-easy", "dmc/walker-walk", "metaworld/reach",
                               "metaworld/plate-slide-back"]
     _warn_if_busy()
+    looks = [x for x in args.render.split(",") if x]
     print(f"# arb4wm bench envs: {args.steps} agent steps, pool of {args.envs}, "
-          f"{os.cpu_count()} cores, {_runtime.SETTINGS}, fast_render={args.fast_render}")
+          f"{os.cpu_count()} cores, {_runtime.SETTINGS}, render looks {','.join(looks)}")
     rows = bench_envs(task_ids, steps=args.steps, envs=args.envs, workers=args.workers,
-                      fast_render=args.fast_render)
-    print(format_table(rows, [("task", "task", "s"), ("render_ms", "render ms/frame", ".1f"),
-                              ("single_fps", "one env (steps/s)", ".1f"),
-                              ("pool_fps", "pool (steps/s)", ".1f"), ("workers", "workers", "d"),
-                              ("ratio", "pool / one", ".2f")]))
+                      looks=looks, pool=not args.no_pool)
+    cols = [("task", "task", "s"), ("render", "render", "s"),
+            ("render_ms", "render ms/frame", ".1f"), ("single_fps", "one env (steps/s)", ".1f")]
+    if not args.no_pool:
+        cols += [("pool_fps", "pool (steps/s)", ".1f"), ("workers", "workers", "d"),
+                 ("ratio", "pool / one", ".2f")]
+    if any(r["render"] != "default" for r in rows):
+        cols += [("speedup", "render speed-up vs default", ".2f"),
+                 ("changed", "pixels changed", ".2%"), ("max_change", "max change", "d")]
+    print(format_table(rows, cols))
     for family in sorted({r["family"] for r in rows}):
-        fam = [r for r in rows if r["family"] == family]
-        single = sum(r["single_fps"] for r in fam) / len(fam)
-        pooled = sum(r["pool_fps"] for r in fam) / len(fam)
-        print(f"{family}: one env {single:.1f} steps/s, pool {pooled:.1f} steps/s, "
-              f"ratio {pooled / single:.2f}")
+        for look in dict.fromkeys(r["render"] for r in rows if r["family"] == family):
+            fam = [r for r in rows if r["family"] == family and r["render"] == look]
+            single = sum(r["single_fps"] for r in fam) / len(fam)
+            line = f"{family} ({look}): one env {single:.1f} steps/s"
+            if not args.no_pool:
+                pooled = sum(r["pool_fps"] for r in fam) / len(fam)
+                line += f", pool {pooled:.1f} steps/s, ratio {pooled / single:.2f}"
+            print(line)
     return 0
 
 
@@ -194,7 +203,7 @@ def _cmd_train(args) -> int:
                eval_episodes=args.eval_episodes, eval_frames=args.eval_frames,
                episode_frames=args.episode_frames, prefill=args.prefill,
                checkpoint_every=args.checkpoint_every, threads=args.threads,
-               compile=args.compile, keep_candidates=args.keep_candidates,
+               compile=args.compile, keep_candidates=args.keep_candidates, render=args.render,
                overrides=_parse_overrides(args.set), retune=_parse_overrides(args.retune))
     except KeyboardInterrupt:
         print(f"stopped; progress saved in {args.out} (continue with --resume)", file=sys.stderr)
@@ -289,6 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--keep-candidates", type=int, default=5, metavar="K",
                     help="keep the weights of the K best periodic evaluations in "
                          "OUT/candidates/ for `arb4wm zoo add --select validation` (0: none)")
+    tr.add_argument("--render", default="zoo", metavar="LOOK",
+                    help="render look (zoo: the zoo's look for the task; default: the task's "
+                         "own; or a look of arb4wm.envs.RENDER_LOOKS), recorded in the victim")
     tr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a preset field (repeatable), e.g. --set lr=1e-3")
     tr.add_argument("--retune", action="append", metavar="KEY=VALUE",
@@ -341,7 +353,11 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--steps", type=int, default=50)
     be.add_argument("--envs", type=int, default=8, help="episodes in the pool")
     be.add_argument("--workers", type=int, default=None, help="pool processes (default: cores)")
-    be.add_argument("--fast-render", action="store_true", help="MetaWorld without shadows")
+    be.add_argument("--render", default="default", metavar="LOOKS",
+                    help="comma-separated render looks to time, e.g. default,zoo,shadow512 "
+                         "(zoo: the zoo's look per task; a non-default look is compared with "
+                         "the default in the same run: speed-up and pixels changed)")
+    be.add_argument("--no-pool", action="store_true", help="time one env only (no pool)")
     be.set_defaults(func=_cmd_bench_envs)
     bt = bsub.add_parser("train", help="seconds per update and env steps/s per preset")
     bt.add_argument("--presets", nargs="*", default=["tiny", "paper"])

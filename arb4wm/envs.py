@@ -101,6 +101,44 @@ TASKS: dict[str, TaskSpec] = {
 
 METAWORLD_CAMERA_POS = (0.75, 0.075, 0.7)
 
+# Named render looks. ``default`` is the task's own (faithful) rendering; the others are cheaper
+# in software rasterisation and change a small share of pixels (shadow edges), so a victim must
+# be evaluated with the look it was trained with (``Victim.render``; the zoo records one look per
+# task, ``arb4wm.zoo.RENDER``). ``shadowsize``: the shadow map's side in texels (DMC models ask
+# for 2048, MetaWorld for 4096); ``shadows``/``reflections``: MuJoCo's render flags.
+RENDER_LOOKS: dict[str, dict] = {
+    "default": {},
+    "shadow1024": {"shadowsize": 1024},
+    "shadow512": {"shadowsize": 512},
+    "shadow256": {"shadowsize": 256},
+    "flat": {"shadows": False, "reflections": False},
+}
+
+
+def check_render(render: str) -> str:
+    """``render`` if it names a look of :data:`RENDER_LOOKS`, else a ValueError naming them."""
+    if not isinstance(render, str) or render not in RENDER_LOOKS:
+        raise ValueError(f"unknown render look {render!r}; valid: {', '.join(RENDER_LOOKS)}")
+    return render
+
+
+def _apply_look(model, render: str) -> None:
+    """Set a look's model-side options (before the first render creates the GL context)."""
+    look = RENDER_LOOKS[render]
+    if "shadowsize" in look:
+        model.vis.quality.shadowsize = look["shadowsize"]
+
+
+def _apply_flags(scn, render: str) -> None:
+    """Set a look's scene flags (on every render: renderers may reset them)."""
+    import mujoco
+
+    look = RENDER_LOOKS[render]
+    if "shadows" in look:
+        scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(look["shadows"])
+    if "reflections" in look:
+        scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(look["reflections"])
+
 
 def tasks(suite: str | None = None) -> list[str]:
     """The 20 task ids in the paper's order (optionally only ``"dmc"`` or ``"metaworld"``)."""
@@ -149,11 +187,13 @@ def normalised_score(task_id: str, ret, success, episode_frames: int | None = No
 
 
 class _DMCBackend:
-    def __init__(self, spec: TaskSpec, seed: int, fast_render: bool):
+    def __init__(self, spec: TaskSpec, seed: int, render: str):
         from dm_control import suite
 
         domain, task = spec.env_name.split("/")
         self._env = suite.load(domain, task, task_kwargs={"random": seed})
+        self._render = render
+        _apply_look(self._env.physics.model, render)
         aspec = self._env.action_spec()
         self.low = aspec.minimum.astype(np.float64)
         self.high = aspec.maximum.astype(np.float64)
@@ -171,7 +211,19 @@ class _DMCBackend:
         return float(ts.reward or 0.0), ts.last(), False
 
     def render(self) -> np.ndarray:
+        if RENDER_LOOKS[self._render]:
+            return self._render_with_flags()
         return self._env.physics.render(IMAGE_SIZE, IMAGE_SIZE, camera_id=self._camera)
+
+    def _render_with_flags(self) -> np.ndarray:
+        from dm_control.mujoco.engine import Camera
+
+        physics = self._env.physics
+        cam = getattr(self, "_cam", None)
+        if cam is None:
+            cam = self._cam = Camera(physics, IMAGE_SIZE, IMAGE_SIZE, self._camera)
+        _apply_flags(cam._scene, self._render)
+        return cam.render()
 
     def close(self) -> None:
         self._env.close()
@@ -196,7 +248,7 @@ def _register_exit_hook() -> None:
 
 
 class _MetaWorldBackend:
-    def __init__(self, spec: TaskSpec, seed: int, fast_render: bool):
+    def __init__(self, spec: TaskSpec, seed: int, render: str):
         import metaworld
         import mujoco
 
@@ -212,8 +264,9 @@ class _MetaWorldBackend:
         env.max_path_length = spec.max_frames
         cam = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_CAMERA, spec.camera)
         env.model.cam_pos[cam] = METAWORLD_CAMERA_POS
+        _apply_look(env.model, render)
         self._env = env
-        self._fast_render = fast_render
+        self._render = render
         self.low = env.action_space.low.astype(np.float64)
         self.high = env.action_space.high.astype(np.float64)
         self.action_dim = int(env.action_space.shape[0])
@@ -230,12 +283,8 @@ class _MetaWorldBackend:
         return float(reward), bool(truncated), bool(info["success"])
 
     def render(self) -> np.ndarray:
-        if self._fast_render:
-            import mujoco
-
-            scn = self._env.mujoco_renderer._get_viewer("rgb_array").scn
-            scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-            scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        if RENDER_LOOKS[self._render]:
+            _apply_flags(self._env.mujoco_renderer._get_viewer("rgb_array").scn, self._render)
         img = self._env.render()[::-1]
         _register_exit_hook()
         return img
@@ -260,16 +309,16 @@ class PixelEnv:
         task_id: str,
         seed: int,
         episode_frames: int | None = None,
-        fast_render: bool = False,
+        render: str = "default",
     ):
         self.spec = task_spec(task_id)
         self.task_id = task_id
         self.seed = int(seed)
         self.episode_frames = resolve_frames(task_id, episode_frames)
         self.max_steps = self.episode_frames // ACTION_REPEAT
-        self.fast_render = fast_render
+        self.render = check_render(render)
         backend = _DMCBackend if self.spec.suite == "dmc" else _MetaWorldBackend
-        self._backend = backend(self.spec, self.seed, fast_render)
+        self._backend = backend(self.spec, self.seed, self.render)
         self.action_dim = self._backend.action_dim
         self._steps = None
         self.episode_return = 0.0
@@ -349,16 +398,16 @@ class PixelEnv:
 
 
 def make_env(
-    task_id: str, seed: int, episode_frames: int | None = None, fast_render: bool = False
+    task_id: str, seed: int, episode_frames: int | None = None, render: str = "default"
 ) -> PixelEnv:
     """One pixel environment of the registry (public API).
 
     ``episode_frames``: episode length in simulator frames (default: the task's full length,
-    1000 for DMC and 500 for MetaWorld); must be even. ``fast_render`` turns off MetaWorld's
-    shadows and reflections (about 2.5x cheaper in software rendering, slightly different pixels;
-    victims must be evaluated with the setting they were trained with).
+    1000 for DMC and 500 for MetaWorld); must be even. ``render``: a look of
+    :data:`RENDER_LOOKS` (``default``: the task's own rendering; cheaper looks change a small
+    share of pixels, so a victim must be evaluated with the look it was trained with).
     """
-    return PixelEnv(task_id, seed, episode_frames, fast_render)
+    return PixelEnv(task_id, seed, episode_frames, render)
 
 
 # --------------------------------------------------------------------------------------------
@@ -369,13 +418,13 @@ class EnvWorkerError(RuntimeError):
     """A pool worker failed or died; the message names its task and seeds."""
 
 
-def _worker(conn, task_id, seeds, episode_frames, fast_render):
+def _worker(conn, task_id, seeds, episode_frames, render):
     envs = []
     current = None
     try:
         for s in seeds:
             current = s
-            envs.append(PixelEnv(task_id, s, episode_frames, fast_render))
+            envs.append(PixelEnv(task_id, s, episode_frames, render))
         current = None
         conn.send(("ok", envs[0].action_dim if envs else 0))
         while True:
@@ -437,7 +486,7 @@ class _Proc:
         self._p.kill()
 
 
-def _start_worker(task_id, seeds, episode_frames, fast_render):
+def _start_worker(task_id, seeds, episode_frames, render):
     """A fresh interpreter running :func:`_worker` over a socket pair.
 
     A plain subprocess rather than multiprocessing's spawn: spawn re-imports the user's main
@@ -445,7 +494,7 @@ def _start_worker(task_id, seeds, episode_frames, fast_render):
     and notebooks; fork would copy EGL contexts and torch thread pools.
     """
     parent, child = socket.socketpair()
-    args = json.dumps([child.fileno(), task_id, seeds, episode_frames, fast_render])
+    args = json.dumps([child.fileno(), task_id, seeds, episode_frames, render])
     code = "import sys, arb4wm.envs as e; e._worker_main(sys.argv[1])"
     popen = subprocess.Popen([sys.executable, "-c", code, args], pass_fds=[child.fileno()],
                              stdin=subprocess.DEVNULL)
@@ -454,8 +503,8 @@ def _start_worker(task_id, seeds, episode_frames, fast_render):
 
 
 def _worker_main(args: str) -> None:
-    fd, task_id, seeds, episode_frames, fast_render = json.loads(args)
-    _worker(Connection(fd), task_id, seeds, episode_frames, fast_render)
+    fd, task_id, seeds, episode_frames, render = json.loads(args)
+    _worker(Connection(fd), task_id, seeds, episode_frames, render)
 
 
 class EnvPool:
@@ -476,10 +525,11 @@ class EnvPool:
         seeds: Sequence[int],
         episode_frames: int | None = None,
         workers: int | None = None,
-        fast_render: bool = False,
+        render: str = "default",
         timeout: float = 120.0,
     ):
         self.task_id = task_id
+        self.render = check_render(render)
         self.seeds = [int(s) for s in seeds]
         if not self.seeds:
             raise ValueError("EnvPool needs at least one seed")
@@ -496,14 +546,14 @@ class EnvPool:
         self._local: list[PixelEnv] = []
         self._procs, self._conns, self._blocks = [], [], []
         if self.num_workers == 0:
-            self._local = [PixelEnv(task_id, s, episode_frames, fast_render) for s in self.seeds]
+            self._local = [PixelEnv(task_id, s, episode_frames, render) for s in self.seeds]
             self.action_dim = self._local[0].action_dim
         else:
             bounds = np.linspace(0, n, self.num_workers + 1).astype(int)
             self._blocks = [list(range(lo, hi)) for lo, hi in zip(bounds[:-1], bounds[1:])]
             for block in self._blocks:
                 proc, conn = _start_worker(task_id, [self.seeds[i] for i in block],
-                                           episode_frames, fast_render)
+                                           episode_frames, render)
                 self._procs.append(proc)
                 self._conns.append(conn)
             dims = [self._recv(w) for w in range(self.num_workers)]

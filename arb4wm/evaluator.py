@@ -29,7 +29,7 @@ from .attacks.objectives import (ZERO_GRADIENT_AT_ORIGIN, Reference, gaussian_kl
                                  get_objective, next_deter)
 from .attacks.optimizers import OPTIMIZERS, _check_eps, attack_loop, uniform_noise
 from .attacks.temporal import check_mode, schedule
-from .envs import EnvPool, resolve_frames
+from .envs import EnvPool, check_render, resolve_frames
 
 DEFAULT_STEPS = {"fgsm": 1, "pgd": 10, "mifgsm": 10}
 DIAGNOSTICS = ("policy_kl", "value", "value_clean", "latent_drift", "post_prior_kl", "attacked",
@@ -188,15 +188,19 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
     g = _Seeds(seed, dev)
     e = len(seeds)
     defense = attack.defense_obj
+    render = check_render(getattr(victim, "render", "default"))  # the look it was trained with
     if pool is not None:
         want = resolve_frames(task_id, episode_frames)
-        if (pool.task_id, len(pool.seeds), pool.episode_frames) != (task_id, e, want):
+        if (pool.task_id, len(pool.seeds), pool.episode_frames, pool.render) != (
+                task_id, e, want, render):
             raise ValueError(f"pool holds {len(pool.seeds)} episodes of {pool.task_id} with "
-                             f"{pool.episode_frames} frames; this cell needs {e} of {task_id} "
-                             f"with {want}")
+                             f"{pool.episode_frames} frames, render {pool.render!r}; this cell "
+                             f"needs {e} of {task_id} with {want}, render {render!r} (the "
+                             "victim's look)")
         pool_cm = contextlib.nullcontext(pool)
     else:
-        pool_cm = EnvPool(task_id, seeds, episode_frames=episode_frames, workers=workers)
+        pool_cm = EnvPool(task_id, seeds, episode_frames=episode_frames, workers=workers,
+                          render=render)
     with pool_cm as pool, one_cpu_thread(dev):
         horizon = pool.max_steps
         planned = schedule(attack.mode, horizon, attack.n) & (attack.eps > 0)
@@ -264,7 +268,7 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
                          attacked_frames=int(attacked_frames[i]), max_linf=float(max_linf[i]))
                     for i, s in enumerate(seeds)]
     config = dict(attack.to_dict(), task=task_id, seeds=seeds, seed=seed,
-                  episode_frames=pool.episode_frames,
+                  episode_frames=pool.episode_frames, render=render,
                   victim=getattr(victim, "agent_name", None),
                   source=getattr(source, "agent_name", None) if source is not None else None)
     frames = dict(obs=rec_obs[:, :t + 1], delta=rec_delta[:, :t + 1]) if k_rec else None

@@ -394,15 +394,15 @@ def _limit_cpus(cpus: int | None) -> None:
         _POOLS.popitem()[1].close()
 
 
-def _pool(task: str, n: int, episode_frames):
+def _pool(task: str, n: int, episode_frames, render: str = "default"):
     from .envs import EnvPool
 
-    key = (task, n, episode_frames)
+    key = (task, n, episode_frames, render)
     if key not in _POOLS:
         if len(_POOLS) >= 2:  # keep at most two tasks' workers alive
             _POOLS.pop(next(iter(_POOLS))).close()
         # one core: the envs step in this process; EnvPool caps workers at the episodes
-        _POOLS[key] = EnvPool(task, range(n), episode_frames=episode_frames,
+        _POOLS[key] = EnvPool(task, range(n), episode_frames=episode_frames, render=render,
                               workers=None if _CPUS is None else (0 if _CPUS == 1 else _CPUS))
     return _POOLS[key]
 
@@ -435,7 +435,7 @@ def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str 
                             optimizer="fgsm" if cell.optimizer == "none" else cell.optimizer,
                             eps=cell.eps, mode=cell.mode, n=cell.n, defense=cell.defense,
                             adaptive=cell.adaptive)
-    pool = _pool(cell.task, len(cell.seeds), cell.episode_frames)
+    pool = _pool(cell.task, len(cell.seeds), cell.episode_frames, victim.render)
     return evaluate(victim, cell.task, seeds=list(cell.seeds), attack=attack, source=source,
                     episode_frames=cell.episode_frames, seed=cell.seed, progress=False,
                     pool=pool)
@@ -580,7 +580,8 @@ def _measure_costs(exp: Experiment, cell: Cell) -> tuple[float, float]:
 
     victim = _victim(_paths(exp, cell)[0], exp.device)
     e = len(cell.seeds)
-    with EnvPool(cell.task, cell.seeds, episode_frames=min(cell.steps, 6) * 2) as pool:
+    with EnvPool(cell.task, cell.seeds, episode_frames=min(cell.steps, 6) * 2,
+                 render=victim.render) as pool:
         obs = pool.reset()
         t0 = time.perf_counter()
         for _ in range(3):

@@ -66,7 +66,7 @@ def shared_rollout(driver, task_id: str, seed: int, frame: int = 20) -> dict:
     at ``frame``."""
     from .envs import make_env
 
-    env = make_env(task_id, seed, episode_frames=2 * (frame + 1))
+    env = make_env(task_id, seed, episode_frames=2 * (frame + 1), render=driver.render)
     try:
         frames, actions = [env.reset()], []
         state = driver.initial_state(1)
@@ -158,6 +158,10 @@ def saliency_study(victims: dict, task_id: str, seed: int = 20, frame: int = 20,
     names = list(victims)
     if not names:
         raise ValueError("saliency_study needs at least one victim")
+    looks = {n: getattr(v, "render", "default") for n, v in victims.items()}
+    if len(set(looks.values())) > 1:  # one rollout's frames are shown to every victim
+        raise ValueError(f"saliency_study's victims were trained with different render looks "
+                         f"({looks}); compare victims of one look")
     roll = shared_rollout(victims[names[0]], task_id, seed, frame)
     target = roll["target"]
     mask = target_mask(*target) if target is not None else None

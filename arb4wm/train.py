@@ -33,7 +33,12 @@ def train_seeds(episodes_done: int, envs: int) -> list[int]:
     """The seeds of the next reset of the ``envs`` collection envs after ``episodes_done``
     training episodes: env i's k-th episode has seed ``TRAIN_SEED_BASE + k * envs + i``."""
     return [TRAIN_SEED_BASE + episodes_done + i for i in range(envs)]
-EVAL_SEED_BASE = 20
+
+
+# The periodic evaluation (training curves, best.pt, the validation candidates) runs on seeds
+# 50, 51, ...: apart from the reported seeds 20-39 and the validation seeds 40-49, so no seed a
+# table reports takes part in choosing a victim (runs before this change used 20-23).
+EVAL_SEED_BASE = 50
 
 
 def code_version() -> str:
@@ -189,14 +194,17 @@ def load_checkpoint(path, device: str | torch.device = "auto") -> Checkpoint:
             f"action_dim={cfg['action_dim']}, preset={cfg.get('preset')}): {what}") from None
     agent = agent.to(resolve_device(device)).eval()
     agent.task_id, agent.preset_name = cfg["task"], cfg["preset"]
+    agent.render = cfg.get("render", "default")  # checkpoints older than render looks: default
     agent.config = cfg
     return Checkpoint(agent, cfg, payload.get("curve") or [], payload.get("optimizer"),
                       payload.get("trainer"))
 
 
 def check_compatible(path, saved: dict, wanted: dict) -> None:
-    for key in ("agent", "preset", "task", "action_dim"):
-        if saved.get(key) != wanted.get(key):
+    for key in ("agent", "preset", "task", "action_dim", "render"):
+        if key == "render" and key not in wanted:
+            continue
+        if saved.get(key, "default" if key == "render" else None) != wanted.get(key):
             raise CheckpointError(
                 f"checkpoint {path} was trained with {key}={saved.get(key)!r}, "
                 f"this run asks for {key}={wanted.get(key)!r}"
@@ -302,7 +310,7 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
           replay_capacity: int = 200_000, prefill: int | None = None,
           overrides: dict | None = None, progress: bool = True,
           threads: int | None = None, retune: dict | None = None,
-          compile: bool = False, keep_candidates: int = 5) -> Checkpoint:
+          compile: bool = False, keep_candidates: int = 5, render: str = "zoo") -> Checkpoint:
     """Train one victim for ``steps`` agent steps (2 frames each); returns the final checkpoint.
 
     ``train_ratio``: replayed steps per environment step (default: the preset's).
@@ -316,10 +324,17 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     ``keep_candidates``: keep the compact weights of this many best periodic evaluations in
     ``out/candidates/`` (0: none), the pool ``arb4wm zoo add --select validation`` chooses from
     on held-out validation seeds (a four-seed evaluation is a noisy selector).
+    ``render``: the render look of training and evaluation episodes (``arb4wm.envs.RENDER_LOOKS``;
+    ``zoo``: the zoo's look for this task, :func:`arb4wm.zoo.render_look`), recorded in the
+    checkpoint so the victim is always evaluated with it.
     """
     from tqdm.auto import tqdm
 
+    from .envs import check_render
+    from .zoo import render_look
+
     task_spec(task_id)
+    render = check_render(render_look(task_id) if render == "zoo" else render)
     if isinstance(keep_candidates, bool) or int(keep_candidates) != keep_candidates \
             or keep_candidates < 0:
         raise ValueError(f"keep_candidates={keep_candidates!r}: expected an integer >= 0")
@@ -333,7 +348,8 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
         saved = load_checkpoint(out / "checkpoint.pt", device="cpu").config
         check_compatible(out / "checkpoint.pt", saved,
                          dict(agent=agent_name, preset=preset, task=task_id,
-                              action_dim=saved.get("action_dim")))
+                              action_dim=saved.get("action_dim"),
+                              render=render))
         saved_p = Preset.from_dict(saved["preset_values"])
         clash = {k: (getattr(saved_p, k), v) for k, v in (overrides or {}).items()
                  if getattr(saved_p, k) != getattr(Preset.from_dict({**saved_p.to_dict(), k: v}), k)}
@@ -370,11 +386,13 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     if dev.type == "cpu":
         torch.set_num_threads(threads or max(1, os.cpu_count() or 1))
     agent = make_agent(agent_name, p, task_id, device=dev, seed=seed)
+    agent.render = render
     if compile:
         agent.compile()
     config = dict(agent=agent_name, preset=preset, preset_values=p.to_dict(), task=task_id,
                   action_dim=agent.action_dim, seed=seed, steps=0, frames=0, train_ratio=ratio,
-                  episode_frames=episode_frames, code_version=code_version(), retuned=[])
+                  episode_frames=episode_frames, code_version=code_version(), retuned=[],
+                  render=render)
     opt = LaProp(agent.trainable_parameters(), lr=p.lr, betas=p.betas, eps=p.eps, agc=p.agc,
                  agc_pmin=p.agc_pmin, warmup=p.warmup)
     replay = ReplayBuffer(p.envs, replay_capacity, agent.action_dim)
@@ -470,7 +488,7 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
                unit="step", disable=not progress)
     latest = curve[-1]["score"] if curve else float("nan")
     pool = EnvPool(task_id, train_seeds(tr["episodes"], p.envs),
-                   episode_frames=episode_frames)
+                   episode_frames=episode_frames, render=render)
     stop, restore_signals = _stop_flag()
     try:
         agent.train()

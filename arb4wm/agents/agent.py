@@ -71,6 +71,9 @@ class Victim(nn.Module):
             raise ValueError(f"unknown agent {agent_name!r}; valid agents: {', '.join(VARIANTS)}")
         p = preset
         self.agent_name, self.preset, self.action_dim = agent_name, p, action_dim
+        # the render look it was trained with (``arb4wm.envs.RENDER_LOOKS``): it is evaluated,
+        # attacked and probed with the same look; imported or untrained victims get the default
+        self.render = "default"
         self.encoder = Encoder(p.cnn_depth)
         embed_dim = self.encoder.out_dim
         self.rssm = RSSM(p.deter, p.hidden, p.stoch, p.classes, p.blocks, action_dim, embed_dim,

@@ -23,6 +23,27 @@ MANIFEST = ZOO_DIR / "manifest.json"
 EVAL_SEEDS = tuple(range(20, 40))
 COMPETENCE_MARGIN = 0.15  # a shipped victim beats the better baseline by at least this much
 
+# The render look (``arb4wm.envs.RENDER_LOOKS``) of every zoo victim of a task, in training,
+# evaluation, transfer and saliency alike. The tasks the first zoo was trained on keep the
+# faithful default; new tasks may take a cheaper look, measured in the README's "Render looks".
+# Tasks not listed, and victims trained elsewhere (imported), get ``default``.
+RENDER: dict[str, str] = {
+    # measured with `arb4wm bench envs --render default,shadow1024,shadow512,shadow256,flat`
+    # (README, "Render looks"): shadow512 keeps the scene's look (0.04-2.4% of pixel channels
+    # change, at shadow edges) for 1.2-2.1x cheaper frames; flat (no shadows or reflections) is
+    # 4-6x cheaper but changes 27-59% of them, too far from the paper's frames.
+    "dmc/walker-stand": "shadow512",
+    "dmc/ball-in-cup-catch": "shadow512",
+    "metaworld/reach": "shadow512",
+}
+
+
+def render_look(task_id: str) -> str:
+    """The zoo's render look for ``task_id`` (``default`` where none is recorded)."""
+    from ..envs import task_spec
+
+    return RENDER.get(task_spec(task_id).id, "default")
+
 
 class ZooError(ValueError):
     """A victim the zoo does not hold, or a shipped file that fails its checksum."""
@@ -83,9 +104,10 @@ def sha256(p: Path) -> str:
 
 def baseline_scores(task_id: str, seeds=EVAL_SEEDS, policy: str = "random",
                     episode_frames: int | None = None, seed: int = 0,
-                    progress: bool = False) -> np.ndarray:
+                    progress: bool = False, render: str | None = None) -> np.ndarray:
     """Normalised scores of a baseline policy, one per seed: ``random`` (uniform in [-1, 1],
-    drawn from ``seed``) or ``zero`` (the do-nothing action)."""
+    drawn from ``seed``) or ``zero`` (the do-nothing action). ``render``: the look (default: the
+    zoo's for the task; pixels do not change a blind policy's score, only the cost)."""
     from tqdm.auto import tqdm
 
     from ..envs import EnvPool
@@ -93,7 +115,8 @@ def baseline_scores(task_id: str, seeds=EVAL_SEEDS, policy: str = "random",
     if policy not in ("random", "zero"):
         raise ValueError(f"unknown baseline policy {policy!r}; valid: random, zero")
     rng = np.random.default_rng(seed)
-    with EnvPool(task_id, seeds, episode_frames=episode_frames) as pool:
+    look = render_look(task_id) if render is None else render
+    with EnvPool(task_id, seeds, episode_frames=episode_frames, render=look) as pool:
         pool.reset()
         n = len(pool.seeds)
         with tqdm(total=pool.max_steps, desc=f"{policy} baseline {task_id}", unit="step",
@@ -247,6 +270,11 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
                    run_wall_s=round(max(float((run.trainer or {}).get("wall", 0.0)),
                                         float(ck.curve[-1]["wall"]) if ck.curve else 0.0), 1))
     agent, task = cfg["agent"], cfg["task"]
+    look = cfg.get("render", "default")
+    if look != render_look(task):
+        raise ZooError(f"{source} was trained with render look {look!r}; the zoo's victims of "
+                       f"{task} use {render_look(task)!r} (arb4wm.zoo.RENDER): retrain with "
+                       f"--render {render_look(task)}")
     name = name or f"{agent}-{task.replace('/', '-')}.pt"
     final = Path(zoo_dir) / name
     out = final.with_name(f".{name}.new")  # the shipped file is replaced only at the end
@@ -277,7 +305,7 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     trainer = ck.trainer or {}
     wall_s = round(float(trainer.get("wall", ck.curve[-1]["wall"] if ck.curve else 0.0)), 1)
     record = dict(
-        agent=agent, task=task, preset=cfg["preset"], file=name, sha256=sha256(out),
+        agent=agent, task=task, preset=cfg["preset"], render=look, file=name, sha256=sha256(out),
         bytes=out.stat().st_size, seed=cfg["seed"], steps=cfg["steps"], frames=cfg["frames"],
         updates=int(trainer.get("updates", ck.curve[-1]["updates"] if ck.curve else 0)),
         wall_s=wall_s,
@@ -311,6 +339,6 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     return record
 
 
-__all__ = ["COMPETENCE_MARGIN", "EVAL_SEEDS", "MANIFEST", "VALIDATION_SEEDS", "ZooError", "add",
-           "baseline_scores", "baselines", "entries", "entry", "load", "path",
-           "select_by_validation"]
+__all__ = ["COMPETENCE_MARGIN", "EVAL_SEEDS", "MANIFEST", "RENDER", "VALIDATION_SEEDS",
+           "ZooError", "add", "baseline_scores", "baselines", "entries", "entry", "load", "path",
+           "render_look", "select_by_validation"]

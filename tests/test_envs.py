@@ -219,3 +219,54 @@ def test_rendering_defaults_are_set_before_mujoco():
     env["MUJOCO_GL"] = "osmesa"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.stdout.split()[0] == "osmesa", "a user's MUJOCO_GL is left alone"
+
+
+# ---------------------------------------------------------------------------- render looks
+
+DEFAULT_FRAMES = os.path.join(os.path.dirname(__file__), "data", "default_frames.npz")
+
+
+def _frames(task_id, render="default"):
+    """Frames 0, 3 and 6 of episode seed 20 under seeded random actions (the fixture's recipe)."""
+    env = make_env(task_id, 20, episode_frames=40, render=render)
+    rng = np.random.default_rng(20)
+    frames = [env.reset()]
+    for k in range(6):
+        o, *_ = env.step(rng.uniform(-1, 1, env.action_dim))
+        if k in (2, 5):
+            frames.append(o)
+    env.close()
+    return np.stack(frames)
+
+
+def test_default_look_frames_are_unchanged_for_all_20_tasks():
+    """tests/data/default_frames.npz was written by the code before render looks existed
+    (commit 59fd343, this recipe): the default look must give the same frames. A software
+    rasteriser on another CPU may round a channel by one level; a look change (shadow edges)
+    moves pixels by 40 levels or more, so the fallback allows one level and no more."""
+    ref = np.load(DEFAULT_FRAMES)
+    assert sorted(k.replace("__", "/") for k in ref.files) == sorted(TASKS)
+    for task_id in TASKS:
+        got, want = _frames(task_id), ref[task_id.replace("/", "__")]
+        if not np.array_equal(got, want):
+            diff = np.abs(got.astype(int) - want.astype(int))
+            assert diff.max() <= 1, f"{task_id}: default frames changed (max {diff.max()})"
+
+
+@pytest.mark.parametrize("task_id", ["dmc/walker-stand", "metaworld/reach"])
+def test_a_cheaper_look_changes_few_pixels_and_is_its_own(task_id):
+    default, cheap = _frames(task_id), _frames(task_id, "shadow512")
+    changed = (default != cheap).mean()
+    assert 0 < changed < 0.05, f"shadow512 changed {changed:.2%} of {task_id}'s pixel channels"
+    np.testing.assert_array_equal(cheap, _frames(task_id, "shadow512"))  # deterministic
+    flat = _frames(task_id, "flat")
+    assert (flat != default).mean() > changed  # no shadows or reflections: a different look
+    with EnvPool(task_id, [20], episode_frames=40, workers=1, render="shadow512") as pool:
+        np.testing.assert_array_equal(pool.reset()[0], cheap[0])  # pool workers take the look
+
+
+def test_an_unknown_look_names_the_valid_ones():
+    with pytest.raises(ValueError, match="unknown render look 'fast'; valid: default, shadow1024"):
+        make_env("dmc/cartpole-balance", 0, render="fast")
+    with pytest.raises(ValueError, match="unknown render look"):
+        EnvPool("dmc/cartpole-balance", [0], render=True)

@@ -102,9 +102,9 @@ def test_best_checkpoint_holds_the_best_evaluation(tmp_path):
     first_best = int(np.argmax(scores))  # ties keep the earlier evaluation
     assert sel["score"] == scores[first_best] and sel["step"] == ck.curve[first_best]["step"]
     assert best.config["steps"] == sel["step"] and best.curve == ck.curve[: first_best + 1]
-    assert best.optimizer is None and sel["eval_seeds"] == [20]
+    assert best.optimizer is None and sel["eval_seeds"] == [50]
     # the weights are those that scored it: re-evaluating gives the same score
-    again = arb4wm.train.evaluate_clean(best.agent, TASK, [20], episode_frames=10, seed=1)
+    again = arb4wm.train.evaluate_clean(best.agent, TASK, [50], episode_frames=10, seed=1)
     assert float(again.mean()) == pytest.approx(sel["score"])
     # candidates/: the keep_candidates=2 best evaluations (ties: the earlier), each holding
     # the weights that scored it
@@ -115,7 +115,7 @@ def test_best_checkpoint_holds_the_best_evaluation(tmp_path):
     for path, (score, _) in held.items():
         cand = load_checkpoint(path, device="cpu")
         assert cand.optimizer is None and cand.config["selected"]["by"] == "periodic evaluation"
-        again = arb4wm.train.evaluate_clean(cand.agent, TASK, [20], episode_frames=10, seed=1)
+        again = arb4wm.train.evaluate_clean(cand.agent, TASK, [50], episode_frames=10, seed=1)
         assert float(again.mean()) == pytest.approx(score)
 
 
@@ -365,3 +365,28 @@ def test_reacher_targets_tool_maps_replayed_episodes_to_their_seeds(tmp_path):
         assert 0.05 <= tool.target_distance(env, seed) <= 0.2
     assert [r for _, r in tool.episodes(out)] == pytest.approx(
         [float(reward[i, a:b].sum()) for _, i, a, b in eps])
+
+
+def test_periodic_evaluation_seeds_are_apart_from_reported_and_validation_seeds(tmp_path):
+    from arb4wm.zoo import EVAL_SEEDS, VALIDATION_SEEDS
+
+    ck = train("dreamer", TASK, steps=40, out=tmp_path / "run", **dict(SMOKE, eval_episodes=3))
+    seeds = [s for r in ck.curve for s in range(arb4wm.train.EVAL_SEED_BASE,
+                                                 arb4wm.train.EVAL_SEED_BASE + len(r["scores"]))]
+    best = load_checkpoint(tmp_path / "run" / "best.pt", device="cpu").config["selected"]
+    assert best["eval_seeds"] == [50, 51, 52]
+    assert not set(seeds) & (set(EVAL_SEEDS) | set(VALIDATION_SEEDS))
+
+
+def test_training_records_its_render_look_and_resume_keeps_it(tmp_path):
+    out = tmp_path / "run"
+    ck = train("r2dreamer", TASK, steps=40, out=out, render="shadow512", **SMOKE)
+    assert ck.config["render"] == "shadow512" and ck.agent.render == "shadow512"
+    assert load_victim(out / "best.pt", device="cpu").render == "shadow512"
+    with pytest.raises(CheckpointError, match="render='shadow512'.*render='default'"):
+        train("r2dreamer", TASK, steps=80, out=out, resume=True, render="default", **SMOKE)
+    # the zoo's look for a task is the default where the zoo records none (cartpole-balance)
+    ck = train("r2dreamer", TASK, steps=40, out=tmp_path / "zoo-look", **SMOKE)
+    assert ck.config["render"] == "default"
+    with pytest.raises(ValueError, match="unknown render look 'shiny'; valid: default"):
+        train("r2dreamer", TASK, steps=40, out=tmp_path / "bad", render="shiny", **SMOKE)

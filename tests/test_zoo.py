@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 import torch
 
+import arb4wm
 from arb4wm import zoo
 from arb4wm.agents import get_preset, make_agent
 from arb4wm.train import save_checkpoint
@@ -269,3 +270,61 @@ def test_the_shipped_zoo_is_consistent_and_compact():
                            torch.ones(2, dtype=torch.bool))
         assert torch.isfinite(out.value).all() and torch.isfinite(out.mean).all(), e["file"]
     assert total < 40e6
+
+
+@pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not shipped yet")
+def test_no_shipped_victim_is_chosen_on_its_reporting_seeds_unless_flagged():
+    """A victim chosen on seeds it is reported on scores itself partly on its own selection. The
+    trainer's periodic evaluation now runs on 50+, validation on 40-49, the tables report 20-39;
+    the first zoo's eight victims were chosen on 20-23 and stay flagged (notebook 01 shows
+    their unselected-seed score beside the reported one)."""
+    for e in zoo.entries():
+        used = set(zoo.selection_seeds(e.get("selected")))
+        assert e["selection_seeds"] == sorted(used), e["file"]
+        overlap = sorted(used & set(e["eval_seeds"]))
+        assert e["chosen_on_reported_seeds"] == overlap, e["file"]  # the flag tells the truth
+        if overlap:  # flagged: then the unselected-seed score must be there to show
+            assert set(e["eval_seeds"]) - used, e["file"]
+            assert np.isfinite(e["clean_score_unselected"])
+        if e.get("render") is not None:  # victims trained since selection moved off 20-39
+            assert not overlap, f"{e['file']} was chosen on its reporting seeds {overlap}"
+
+
+@pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not shipped yet")
+def test_every_zoo_victim_carries_its_tasks_render_look():
+    for e in zoo.entries():
+        v = zoo.load(e["agent"], e["task"], device="cpu")
+        assert v.render == e.get("render", "default") == zoo.render_look(e["task"]), e["file"]
+
+
+def test_a_victim_is_evaluated_with_its_render_look():
+    from arb4wm.agents import make_agent
+    from arb4wm.evaluator import evaluate
+
+    v = make_agent("dreamer", "tiny", "dmc/walker-stand", device="cpu")
+    looks = {}
+    for look in ("default", "shadow512"):
+        v.render = look
+        res = evaluate(v, "dmc/walker-stand", seeds=[20], episode_frames=4, workers=0,
+                       progress=False, record=1)
+        assert res.config["render"] == look
+        env = arb4wm.make_env("dmc/walker-stand", 20, episode_frames=4, render=look)
+        np.testing.assert_array_equal(res.frames["obs"][0, 0], env.reset())
+        env.close()
+        looks[look] = res.frames["obs"][0, 0]
+    assert (looks["default"] != looks["shadow512"]).any()
+    with arb4wm.EnvPool("dmc/walker-stand", [20], episode_frames=4, workers=0) as pool:
+        with pytest.raises(ValueError, match="render 'default'.*render 'shadow512'"):
+            evaluate(v, "dmc/walker-stand", seeds=[20], episode_frames=4, pool=pool,
+                     progress=False)
+
+
+def test_add_refuses_a_run_trained_with_another_look_than_the_zoos(tmp_path):
+    from arb4wm.train import train
+
+    run = tmp_path / "run"
+    train("dreamer", TASK, steps=8, out=run, episode_frames=8, eval_frames=4, eval_episodes=1,
+          prefill=8, eval_every=8, train_ratio=1, progress=False, render="shadow512",
+          overrides=dict(batch=2, seq_len=4, imag_starts=4, horizon=3, envs=2))
+    with pytest.raises(zoo.ZooError, match="render look 'shadow512'.*use 'default'"):
+        zoo.add(run, seeds=[20], zoo_dir=tmp_path / "zoo", episode_frames=4)

@@ -218,6 +218,19 @@ def select_by_validation(run_dir, seeds=VALIDATION_SEEDS, episode_frames: int | 
     return run_dir / best["file"], record
 
 
+def selection_seeds(selected: dict | None) -> list[int]:
+    """Every seed that took part in choosing a victim's checkpoint (periodic evaluation and
+    validation alike), from its manifest's ``selected`` record (none: the latest state)."""
+    return sorted({int(s) for s in (selected or {}).get("eval_seeds", [])}
+                  | {int(s) for s in (selected or {}).get("validation_seeds", [])})
+
+
+def selection_overlap(e: dict) -> list[int]:
+    """The reported seeds of manifest entry ``e`` that also chose it (should be none: a victim
+    chosen on 20-23 and reported on 20-39 scores itself partly on its own selection)."""
+    return sorted(set(selection_seeds(e.get("selected"))) & {int(s) for s in e["eval_seeds"]})
+
+
 def _unselected_mean(seeds, scores, selected) -> float:
     """Mean score over the seeds that did not select the checkpoint (all, if every one did)."""
     used = set((selected or {}).get("eval_seeds", []))
@@ -322,12 +335,15 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
         selected=cfg.get("selected", dict(by="latest state", step=cfg["steps"])),
         # the score over the seeds that did not take part in selecting this checkpoint
         clean_score_unselected=unselected,
+        selection_seeds=selection_seeds(cfg.get("selected")),
         curve=[{k: c[k] for k in ("step", "frames", "updates", "wall", "score")}
                for c in cfg.get("run_curve") or ck.curve],
         retuned=cfg.get("run_retuned", cfg.get("retuned", [])),
         run_steps=cfg.get("run_steps", cfg["steps"]),
         run_wall_s=cfg.get("run_wall_s", wall_s),  # the latest state: the run's cost is its own
     )
+    # flagged where seeds it reports also chose it; notebook 01 and `arb4wm zoo` show it
+    record["chosen_on_reported_seeds"] = selection_overlap(record)
     old = [e for e in manifest["victims"] if e["agent"] == agent and e["task"] == task]
     manifest["victims"] = [e for e in manifest["victims"] if e not in old] + [record]
     os.replace(out, final)
@@ -341,4 +357,4 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
 
 __all__ = ["COMPETENCE_MARGIN", "EVAL_SEEDS", "MANIFEST", "RENDER", "VALIDATION_SEEDS",
            "ZooError", "add", "baseline_scores", "baselines", "entries", "entry", "load", "path",
-           "render_look", "select_by_validation"]
+           "render_look", "select_by_validation", "selection_overlap", "selection_seeds"]

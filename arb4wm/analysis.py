@@ -225,7 +225,10 @@ def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0)
     runner-up and the margin between them, and ``win_share``: the share of paired bootstrap
     resamples of the episode seeds (every objective and optimizer attacks the same seeds) in
     which the strongest is still the strongest. A share near 1/2 is a coin toss: the count in
-    Table 3 could go either way on another machine or seed set."""
+    Table 3 could go either way on another machine or seed set. Objectives tied for the lowest
+    mean (within ``metrics.TIE_TOL``; identical 0/1 curves are common on MetaWorld) are all
+    named in ``strongest`` ("A = B"), ``tied`` counts them, the runner-up is the best of the
+    rest and ``win_share`` is the tied group's."""
     per = {}  # (victim, task) -> {objective: per-episode nAUC averaged over optimizers}
     for info, m in _episode_curves(df):
         if info["objective"] == "random":
@@ -242,17 +245,19 @@ def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0)
         if table.empty:
             continue
         means = table.mean().to_numpy()
-        order = np.argsort(means, kind="stable")  # ties: the first in OBJECTIVE_ORDER
+        order = np.argsort(means, kind="stable")
+        tied = int(metrics._winners(means).sum())  # objectives sharing the lowest mean
         shares = metrics.winner_shares(table.to_numpy(), n_resamples=n_resamples, seed=seed)
         label = [OBJECTIVE_LABELS.get(o, o) for o in objectives]
-        alone = len(objectives) == 1  # one candidate: it wins, with nothing to compare
-        rows.append(dict(victim=victim, task=task, strongest=label[order[0]],
+        alone = len(objectives) == tied  # nothing outside the winners to compare with
+        rows.append(dict(victim=victim, task=task,
+                         strongest=" = ".join(label[i] for i in order[:tied]), tied=tied,
                          nauc=float(means[order[0]]),
-                         runner_up=None if alone else label[order[1]],
-                         runner_up_nauc=np.nan if alone else float(means[order[1]]),
-                         margin=np.nan if alone else float(means[order[1]] - means[order[0]]),
-                         win_share=float(shares[order[0]]), episodes=len(table)))
-    return pd.DataFrame(rows, columns=["victim", "task", "strongest", "nauc", "runner_up",
+                         runner_up=None if alone else label[order[tied]],
+                         runner_up_nauc=np.nan if alone else float(means[order[tied]]),
+                         margin=np.nan if alone else float(means[order[tied]] - means[order[0]]),
+                         win_share=float(shares[order[:tied]].sum()), episodes=len(table)))
+    return pd.DataFrame(rows, columns=["victim", "task", "strongest", "tied", "nauc", "runner_up",
                                        "runner_up_nauc", "margin", "win_share", "episodes"])
 
 
@@ -280,7 +285,9 @@ def table2(nauc: pd.DataFrame) -> pd.DataFrame:
 def table3(nauc: pd.DataFrame, pairs: pd.DataFrame | None = None,
            sure: float = 0.95) -> pd.DataFrame:
     """Table 3: how often each attack objective is the strongest (lowest nAUC averaged over the
-    optimizers) over the victim-task pairs, and its share. Random noise is a baseline, not a
+    optimizers) over the victim-task pairs, and its share; a tie splits the pair's win equally
+    among the tied objectives (``count`` may be fractional) and ``ties`` counts the pairs whose
+    win each shares. Random noise is a baseline, not a
     candidate; a pair missing any objective is left out (and counted in ``pairs_skipped``).
     With ``pairs`` (:func:`strongest_per_pair`), ``count_sure`` counts the wins whose
     ``win_share`` is at least ``sure``."""
@@ -289,13 +296,15 @@ def table3(nauc: pd.DataFrame, pairs: pd.DataFrame | None = None,
     objectives = _ordered(per.columns, OBJECTIVE_ORDER)
     complete = per[objectives].dropna()
     counts = metrics.strongest_objective_counts(complete.to_numpy(), objectives)
+    ties = metrics.tied_wins(complete.to_numpy(), objectives)
     total = len(complete)
     out = pd.DataFrame([dict(objective=OBJECTIVE_LABELS.get(o, o), count=n,
-                             share=n / total if total else float("nan"),
+                             share=n / total if total else float("nan"), ties=ties[o],
                              pairs_skipped=len(per) - total)
                         for o, n in counts.items()])
-    if pairs is not None:
-        sure_wins = pairs[pairs.win_share >= sure].strongest.value_counts()
+    if pairs is not None:  # a tied win is not a sure win of any one objective
+        alone = pairs[(pairs.win_share >= sure) & (pairs.get("tied", 1) == 1)]
+        sure_wins = alone.strongest.value_counts()
         out.insert(3, "count_sure", [int(sure_wins.get(o, 0)) for o in out.objective])
     return out
 
@@ -395,34 +404,53 @@ def recovery_cells(df: pd.DataFrame, min_drop: float = 0.02) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def pooled(rec: pd.DataFrame) -> float:
+    """Pooled recovery (:func:`arb4wm.metrics.pooled_recovery`) of the defined cells of a
+    :func:`recovery_cells` table: their summed gains over their summed drops."""
+    d = rec[rec.recovery.notna()]
+    return metrics.pooled_recovery(d.r_def, d.r_atk, d.r_clean)
+
+
 def recovery_summary(rec: pd.DataFrame, by=("victim", "defense", "adaptive")) -> pd.DataFrame:
-    """Mean recovery (undefined cells skipped) and how many cells defined it, over the gradient
-    attacks only: random noise has no adaptive form, so including it would compare naive and
-    adaptive recovery over different attacks (its recovery stays in the per-cell table)."""
+    """Pooled recovery per group (Fig. 4(a)): the defended cells' summed gains over their summed
+    drops, so a cell counts by how much the attack removed and a small-drop cell cannot swamp
+    the summary (per-cell Eq. 13 values stay in the cells table; cells with undefined recovery
+    are left out), and how many cells defined it. Tasks are weighted as in
+    :func:`adaptive_gaps` (by their drops, pooled across tasks). Over the gradient attacks
+    only: random noise has no adaptive form, so including it would compare naive and adaptive
+    recovery over different attacks (its recovery stays in the per-cell table)."""
     d = rec[rec.objective != "random"]
-    g = d.groupby(list(by))
-    return g.recovery.agg(recovery=lambda s: float(np.nanmean(s)) if s.notna().any() else np.nan,
-                          defined=lambda s: int(s.notna().sum()), cells="size").reset_index()
+    rows = []
+    for key, g in d.groupby(list(by)):
+        key = key if isinstance(key, tuple) else (key,)
+        rows.append(dict(zip(by, key), recovery=pooled(g), defined=int(g.recovery.notna().sum()),
+                         cells=len(g)))
+    return pd.DataFrame(rows, columns=[*by, "recovery", "defined", "cells"])
 
 
 def adaptive_gaps(rec: pd.DataFrame) -> pd.DataFrame:
-    """Eq. 14 per victim and defense. The gap is defined per (victim, task, defense): mean naive
-    Rec - mean adaptive Rec over the attacks that have both (the same objective, optimizer and
-    eps; random noise has no adaptive form); the row is the mean over tasks, each task weighted
-    equally, with ``naive`` and ``adaptive`` averaged the same way (so gap = naive - adaptive)."""
+    """Eq. 14 per victim and defense (Fig. 4(b)): pooled naive recovery - pooled adaptive
+    recovery over the attacks that have both (the same task, objective, optimizer and eps, both
+    defined; random noise has no adaptive form), pooled across tasks as in
+    :func:`recovery_summary`, so gap = naive - adaptive."""
     keys = ["victim", "task", "objective", "optimizer", "eps", "defense"]
     d = rec[rec.objective != "random"]
     pair = d[~d.adaptive].merge(d[d.adaptive], on=keys, suffixes=("_naive", "_adaptive"))
     pair = pair[pair.recovery_naive.notna() & pair.recovery_adaptive.notna()]
     rows = []
     for (victim, defense), g in pair.groupby(["victim", "defense"]):
-        per_task = [(t.recovery_naive.mean(), t.recovery_adaptive.mean(),
-                     metrics.adaptive_gap(t.recovery_naive.to_numpy(), t.recovery_adaptive.to_numpy()))
-                    for _, t in g.groupby("task")]
-        naive, adapt, gap = (float(np.mean(x)) for x in zip(*per_task))
-        rows.append(dict(victim=victim, defense=defense, tasks=len(per_task), pairs=len(g),
-                         naive=naive, adaptive=adapt, gap=gap))
+        naive = metrics.pooled_recovery(g.r_def_naive, g.r_atk_naive, g.r_clean_naive)
+        adapt = metrics.pooled_recovery(g.r_def_adaptive, g.r_atk_adaptive, g.r_clean_adaptive)
+        rows.append(dict(victim=victim, defense=defense, tasks=g.task.nunique(), pairs=len(g),
+                         naive=naive, adaptive=adapt, gap=naive - adapt))
     return pd.DataFrame(rows, columns=["victim", "defense", "tasks", "pairs", "naive", "adaptive", "gap"])
+
+
+def recovery_per_task(rec: pd.DataFrame) -> pd.Series:
+    """Pooled recovery per task over the gradient attacks, every defense and adaptive flag
+    (the highest and lowest pick Figs. 5-6), sorted ascending."""
+    d = rec[rec.objective != "random"]
+    return pd.Series({t: pooled(g) for t, g in d.groupby("task")}, dtype=float).sort_values()
 
 
 # ----------------------------------------------------------------------------- Fig. 7 (transfer)
@@ -495,9 +523,8 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
         return (", ".join(sorted(set(rec[rec.victim == v].task)))
                 or "none shared with the temporal analysis")
 
-    def rec_mean(v):  # nan (not a warning) where no cell of the victim has a defined recovery
-        r = rec.recovery[rec.victim == v]
-        return float(np.nanmean(r)) if r.notna().any() else np.nan
+    def rec_mean(v):  # pooled, as Fig. 4; nan where no cell of the victim defines recovery
+        return pooled(rec[rec.victim == v])
 
     dims = np.array([[avg(full_nauc, v), avg(first, v), avg(sparse2, v), rec_mean(v)]
                      for v in victims])
@@ -525,6 +552,7 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
     return out
 
 
-__all__ = ["adaptive_gaps", "per_step", "ranking_table", "recovery_cells", "recovery_summary",
+__all__ = ["adaptive_gaps", "per_step", "pooled", "ranking_table", "recovery_cells",
+           "recovery_per_task", "recovery_summary",
            "table4", "transfer_by", "transfer_matrix", "attack_curves", "benchmark_of", "clean_scores", "nauc_cells", "objective_ranking",
            "table1", "table2", "table3", "training_curves", "zoo_baselines"]

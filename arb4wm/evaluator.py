@@ -11,9 +11,13 @@ E episodes (one per seed) run in lockstep through the env pool. At each agent st
    executed action, so both follow one real trajectory.
 
 Every random draw (latent samples, random starts, noise, EOT, the noise defense) comes from a
-generator seeded by (cell seed, t, purpose): the same cell gives identical numbers. The latent
-samples at step t use one shared noise draw for the shadow, the attack iterations and the final
-observation, so with eps = 0 the attacked run *is* the clean run.
+generator seeded by (cell seed, t, purpose[, index]): the same cell gives identical numbers. The
+shadow and the attacked victim's own observation at step t share one latent noise draw, so with
+eps = 0 the attacked run *is* the clean run. The attacker does not know that draw (white-box
+means the parameters and gradients, not the victim's next random numbers): its clean reference
+and every optimizer iteration draw their own latent samples (``latent_samples`` per iteration,
+averaged: EOT over the latent), and an adaptive attack on a random defense draws fresh defense
+samples at every iteration (EOT, Athalye et al. 2018), apart from the defense's own draw.
 """
 from __future__ import annotations
 
@@ -53,6 +57,7 @@ class AttackSpec:
     adaptive: bool = False
     eot_samples: int | None = None  # default: 8 for the random (noise) defense, 1 otherwise
     decay: float = 1.0  # MI-FGSM momentum
+    latent_samples: int = 1  # latent draws averaged per optimizer iteration (EOT over z_t)
 
     def __post_init__(self):
         get_objective(self.objective)
@@ -72,6 +77,9 @@ class AttackSpec:
             self.eot_samples = 8 if (self._defense is not None and self._defense.random) else 1
         if self.eot_samples < 1:
             raise ValueError(f"eot_samples={self.eot_samples} must be >= 1")
+        if isinstance(self.latent_samples, bool) or int(self.latent_samples) != \
+                self.latent_samples or self.latent_samples < 1:
+            raise ValueError(f"latent_samples={self.latent_samples!r} must be an integer >= 1")
 
     @property
     def defense_obj(self) -> Defense | None:
@@ -98,17 +106,30 @@ class EvalResult:
 
 
 class _Seeds:
-    """Generators keyed by (cell seed, step, purpose), on the victim's device."""
+    """Generators keyed by (cell seed, step, purpose[, index]), on the victim's device. The four
+    single streams keep their original keys (so clean runs are unchanged); indexed streams (one
+    draw per optimizer iteration and sample) are keyed through numpy's SeedSequence, which
+    cannot collide with them or with each other."""
 
     def __init__(self, seed: int, device):
         self.seed, self.device = int(seed), device
 
-    def __call__(self, t: int, purpose: int) -> torch.Generator:
-        key = (self.seed * 1_000_003 + t) * 1009 + purpose
+    def __call__(self, t: int, purpose: int, index: int | None = None) -> torch.Generator:
+        if index is None:
+            if not 0 <= purpose < 1009:
+                raise ValueError(f"purpose {purpose} of a single stream must lie in [0, 1009)")
+            key = (self.seed * 1_000_003 + t) * 1009 + purpose
+        else:
+            ss = np.random.SeedSequence([self.seed % 2**32, int(t), int(purpose), int(index)])
+            key = int(ss.generate_state(2, np.uint32).astype(np.uint64) @ [1, 2**32])
         return torch.Generator(device=self.device).manual_seed(key % (2**63))
 
 
-LATENT, START, NOISE_OBJ, DEFENSE, EOT = 0, 1, 2, 3, 100
+# single streams: the shared latent draw, random starts, the noise objective, the defense's draw
+LATENT, START, NOISE_OBJ, DEFENSE = 0, 1, 2, 3
+# indexed streams (index = iteration * samples + sample): the attacker's own latent draws and the
+# adaptive attack's defense draws (EOT); ATTACK_REF is the attacker's draw for its clean reference
+ATTACK_REF, ATTACK_LATENT, EOT = 4, 5, 6
 
 
 @contextlib.contextmanager
@@ -140,21 +161,31 @@ def _craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: _Seeds,
     if attack.objective == "random":
         return uniform_noise(x, attack.eps, g(t, NOISE_OBJ))
     with torch.no_grad():
-        if clean is None:
-            clean, _ = attacker.observe(x, state, first, generator=g(t, LATENT))
+        if clean is None:  # the attacker's own draw: it does not know the victim's
+            clean, _ = attacker.observe(x, state, first, generator=g(t, ATTACK_REF, 0))
+        # LDA holds the action fixed in both of its terms: the clean-frame policy mean at the
+        # attacked state (the attacker's own draw), so only the belief counts as drift
         ref = Reference(mean=clean.mean, std=clean.std, z_probs=shadow_out.z_probs,
-                        h_next=next_deter(attacker, shadow_out, shadow_out.h, shadow_out.mean))
+                        h_next=next_deter(attacker, shadow_out, shadow_out.h, clean.mean),
+                        action=clean.mean)
     objective = get_objective(attack.objective)
     defense = attack.defense_obj if attack.adaptive else None
+    k = attack.eot_samples if defense is not None else 1
+    m = int(attack.latent_samples)
+    iteration = [0]
 
     def loss_fn(xa):
-        k = attack.eot_samples if defense is not None else 1
-        total = 0.0
+        i, total = iteration[0], 0.0
+        iteration[0] += 1
+        # fresh defense and latent draws at every iteration; the latent draws are the same
+        # for every defense sample, so EOT over a deterministic defense is the plain attack
         for j in range(k):
-            seen = defense.surrogate(xa, g(t, EOT + j)) if defense is not None else xa
-            out, _ = attacker.observe(seen, state, first, generator=g(t, LATENT))
-            total = total + objective(out, ref, attacker)
-        return total / k
+            seen = defense.surrogate(xa, g(t, EOT, i * k + j)) if defense is not None else xa
+            for lat in range(m):
+                out, _ = attacker.observe(seen, state, first,
+                                          generator=g(t, ATTACK_LATENT, i * m + lat))
+                total = total + objective(out, ref, attacker)
+        return total / (k * m)
 
     return attack_loop(loss_fn, x, attack.eps, attack.alpha, attack.steps,
                        random_start=attack.objective in ZERO_GRADIENT_AT_ORIGIN,

@@ -53,29 +53,52 @@ def average_column(table) -> np.ndarray:
     return np.mean(np.asarray(table, dtype=np.float64), axis=-1)
 
 
-def strongest_objective_counts(values, objectives) -> dict[str, int]:
-    """Table 3: per model-task pair, the objective with the lowest mean nAUC (ties: the first in
-    ``objectives`` order). ``values`` (models, tasks, objectives) -> {objective: count}; the
-    share is count / (models * tasks)."""
+TIE_TOL = 1e-12  # two nAUC means this close are a tie (identical 0/1 curves are common)
+
+
+def _winners(v) -> np.ndarray:
+    """Boolean (..., C): the candidates tied for the lowest value of each row (within
+    :data:`TIE_TOL`)."""
+    v = np.asarray(v, dtype=np.float64)
+    return v <= v.min(axis=-1, keepdims=True) + TIE_TOL
+
+
+def strongest_objective_counts(values, objectives) -> dict[str, float]:
+    """Table 3: per model-task pair, the objective with the lowest mean nAUC; a tie splits the
+    win equally among the tied objectives (k tied: 1/k each), so the counts sum to the number
+    of pairs and no objective wins a tie by its place in ``objectives``. ``values`` (models,
+    tasks, objectives) -> {objective: count}; the share is count / (models * tasks). The pairs
+    with ties are counted by :func:`tied_wins`."""
     v = np.asarray(values, dtype=np.float64)
     if v.shape[-1] != len(objectives):
         raise ValueError(f"{v.shape[-1]} objective columns for {len(objectives)} names")
-    winners = np.argmin(v.reshape(-1, v.shape[-1]), axis=-1)
-    return {o: int(np.sum(winners == i)) for i, o in enumerate(objectives)}
+    w = _winners(v.reshape(-1, v.shape[-1]))
+    split = w / w.sum(axis=-1, keepdims=True)
+    return {o: float(split[:, i].sum()) for i, o in enumerate(objectives)}
+
+
+def tied_wins(values, objectives) -> dict[str, int]:
+    """Per objective, the number of pairs whose win it shares with another objective.
+    ``values`` (models, tasks, objectives) -> {objective: count}."""
+    v = np.asarray(values, dtype=np.float64)
+    w = _winners(v.reshape(-1, v.shape[-1]))
+    tied = w & (w.sum(axis=-1, keepdims=True) > 1)
+    return {o: int(tied[:, i].sum()) for i, o in enumerate(objectives)}
 
 
 def winner_shares(per_episode, n_resamples: int = 2000, seed: int = 0) -> np.ndarray:
     """How sure a 'strongest' is: ``per_episode`` (episodes, candidates) holds each episode's
     nAUC under each candidate, the episodes paired (the same seeds attacked by every candidate).
     Resamples the episodes with replacement, the same rows for every candidate, and returns
-    each candidate's share of resamples in which its mean is the lowest (ties: the first)."""
+    each candidate's share of resamples in which its mean is the lowest (a tie splits the
+    resample equally among the tied)."""
     v = np.asarray(per_episode, dtype=np.float64)
     if v.ndim != 2 or v.shape[0] == 0 or v.shape[1] == 0:
         raise ValueError(f"per_episode must be (episodes, candidates) with both > 0, got {v.shape}")
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, v.shape[0], size=(n_resamples, v.shape[0]))
-    winners = np.argmin(v[idx].mean(axis=1), axis=-1)  # (n_resamples,)
-    return np.bincount(winners, minlength=v.shape[1]) / n_resamples
+    w = _winners(v[idx].mean(axis=1))  # (n_resamples, candidates)
+    return (w / w.sum(axis=-1, keepdims=True)).sum(axis=0) / n_resamples
 
 
 def defense_recovery(r_def, r_atk, r_clean) -> np.ndarray:
@@ -91,6 +114,23 @@ def defense_recovery(r_def, r_atk, r_clean) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         rec = (d - a) / den
     return np.where(den == 0, np.nan, rec)
+
+
+def pooled_recovery(r_def, r_atk, r_clean, min_drop: float = 0.0) -> float:
+    """Eq. 13 pooled over cells: sum(R_def - R_atk) / sum(R_clean - R_atk) over the cells whose
+    drop R_clean - R_atk is at least ``min_drop`` (and > 0); NaN where none is. ``r_*`` (cells,).
+
+    The mean of per-cell ratios lets a cell whose drop is just above the floor (a ratio of -8
+    from a drop of 0.02, inside a 20-episode mean's noise) swamp a summary; the pooled ratio
+    weights each cell by its drop, so it is the share of the attacks' total damage that the
+    defense gives back, and one small-drop cell moves it by at most its own gain over the total
+    drop."""
+    d, a, c = (np.asarray(x, dtype=np.float64).ravel() for x in (r_def, r_atk, r_clean))
+    drop = c - a
+    keep = (drop >= min_drop) & (drop > 0)
+    if not keep.any():
+        return float("nan")
+    return float(np.sum((d - a)[keep]) / np.sum(drop[keep]))
 
 
 def adaptive_gap(rec_nonadaptive, rec_adaptive) -> float:

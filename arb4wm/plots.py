@@ -207,7 +207,7 @@ def per_step(steps: pd.DataFrame, task: str | None = None):
 
 
 def recovery_bars(summary: pd.DataFrame):
-    """Mean defense recovery per defense (groups), naive vs adaptive (hatched), per victim."""
+    """Pooled defense recovery per defense (groups), naive vs adaptive (hatched), per victim."""
     plt = _plt()
     victims = _ordered(summary.victim, AGENT_LABELS)
     defenses = list(dict.fromkeys(summary.defense))
@@ -229,7 +229,7 @@ def recovery_bars(summary: pd.DataFrame):
         ax.set_xticks([0, 1], ["naive", "adaptive (BPDA/EOT)"], fontsize=8)
         ax.set_title(defense, fontsize=10)
         ax.grid(axis="y", alpha=0.3)
-    axes[0, 0].set_ylabel("mean recovery (1 = clean restored)")
+    axes[0, 0].set_ylabel("pooled recovery (1 = clean restored)")
     axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
     return fig

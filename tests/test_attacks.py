@@ -53,7 +53,7 @@ def setting(victim):
     with torch.no_grad():
         clean, _ = victim.observe(x, state, first, generator=torch.Generator().manual_seed(0))
     ref = Reference(clean.mean, clean.std, clean.z_probs,
-                    next_deter(victim, clean, clean.h, clean.mean))
+                    next_deter(victim, clean, clean.h, clean.mean), clean.mean)
     return x, state, first, ref, clean
 
 
@@ -388,3 +388,86 @@ def test_optimizers_agree_with_torchattacks():
     for name in ours:
         assert (ours[name] - x).abs().max() > 0, name
         torch.testing.assert_close(ours[name], theirs[name].to(x.dtype), atol=1e-5, rtol=0)
+
+
+# --- evaluation validity (issue 21) ----------------------------------------------------------
+
+def _spy_generators(monkeypatch, victim, defense=None):
+    """Record the seed of every generator the attack hands to ``victim.observe`` (and to the
+    defense's surrogate), tagged with whether it was called under autograd (an optimizer
+    iteration) or not."""
+    seen = dict(observe=[], surrogate=[])
+    observe = victim.observe
+
+    def spy(image, state, first, *a, generator=None, **kw):
+        seen["observe"].append((generator.initial_seed() if generator is not None else None,
+                                image.requires_grad))
+        return observe(image, state, first, *a, generator=generator, **kw)
+
+    monkeypatch.setattr(victim, "observe", spy)
+    if defense is not None:
+        surrogate = defense.surrogate
+
+        def spy_sur(x, generator=None):
+            seen["surrogate"].append(generator.initial_seed())
+            return surrogate(x, generator)
+
+        monkeypatch.setattr(defense, "surrogate", spy_sur)
+    return seen
+
+
+@pytest.mark.parametrize("objective", ["policy_divergence", "value_suppression"])
+def test_the_attacker_does_not_know_the_victims_latent_draw(victim, setting, objective,
+                                                            monkeypatch):
+    """The victim's own observation (and the shadow's) at step t use g(t, LATENT); the attack's
+    clean reference and its iterations must draw their own latent noise (failed before: every
+    iteration used g(t, LATENT)). eps = 0 still reproduces the clean run (tested above)."""
+    from arb4wm.evaluator import LATENT, _craft, _Seeds
+
+    x, state, first, _, clean = setting
+    g = _Seeds(7, victim.device)
+    spec = AttackSpec(objective=objective, optimizer="pgd", eps=EPS, latent_samples=2)
+    seen = _spy_generators(monkeypatch, victim)
+    _craft(spec, victim, x, state, first, clean, g, 3)
+    victims_draw = g(3, LATENT).initial_seed()
+    seeds = [s for s, _ in seen["observe"]]
+    assert len(seeds) == 1 + 10 * 2  # the reference, then 10 iterations of 2 latent samples
+    assert victims_draw not in seeds
+    assert len(set(seeds[1:])) == 20, "every iteration and latent sample draws afresh"
+
+
+def test_eot_draws_fresh_defense_samples_at_every_iteration(victim, setting, monkeypatch):
+    """EOT over a random defense: 10 PGD iterations x 8 samples = 80 different draws (failed
+    before: the same 8 draws g(t, EOT + j) at every iteration), none of them the defense's own
+    draw of the frame the victim sees."""
+    from arb4wm.evaluator import DEFENSE, _craft, _Seeds
+
+    x, state, first, _, clean = setting
+    g = _Seeds(7, victim.device)
+    spec = AttackSpec(objective="policy_entropy", optimizer="pgd", eps=EPS, defense="noise",
+                      adaptive=True)
+    seen = _spy_generators(monkeypatch, victim, spec.defense_obj)
+    _craft(spec, victim, x, state, first, clean, g, 3)
+    draws = seen["surrogate"]
+    assert len(draws) == 10 * spec.eot_samples == 80
+    assert len(set(draws)) == 80
+    assert set(draws[:8]).isdisjoint(draws[8:16])  # iteration 1 and 2 differ
+    assert g(3, DEFENSE).initial_seed() not in draws
+
+
+def test_latent_drift_measures_the_belief_not_the_action(victim, setting):
+    """Eq. 7 with z fixed: a change of the policy mean alone is no drift (failed before: the
+    attacked h_{t+1} took the attacked policy mean, the reference the clean one)."""
+    _, _, _, ref, clean = setting
+    moved = dataclasses.replace(clean, mean=clean.mean + 0.5)
+    drift = get_objective("latent_drift")(moved, ref, victim)
+    torch.testing.assert_close(drift, torch.zeros_like(drift), atol=1e-10, rtol=0)
+    # a change of the belief still counts
+    other = dataclasses.replace(clean, z_probs=clean.z_probs.flip(-1))
+    assert (get_objective("latent_drift")(other, ref, victim) > 0).all()
+
+
+def test_latent_samples_is_validated():
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="latent_samples=.* must be an integer >= 1"):
+            AttackSpec(objective="policy_entropy", eps=EPS, latent_samples=bad)

@@ -36,8 +36,12 @@ def test_strongest_objective_counts_and_shares_over_80_pairs():
     assert counts == {"PDA": 12, "PEA": 28, "DCA": 4, "VSA": 32, "LDA": 4}
     shares = {k: c / 80 for k, c in counts.items()}
     assert shares["VSA"] == 0.40 and shares["PEA"] == 0.35 and sum(counts.values()) == 80
-    # ties go to the first objective in order
-    assert M.strongest_objective_counts(np.zeros((1, 1, 5)), objectives)["PDA"] == 1
+    # a tie splits the win (it went to the first objective in order before): five identical
+    # columns give 1/5 each; two give 1/2 each and count as ties
+    assert M.strongest_objective_counts(np.zeros((1, 1, 5)), objectives) == {o: 0.2 for o in objectives}
+    two = np.array([[[0.3, 0.3, 0.9, 0.9, 0.9]], [[0.9, 0.1, 0.9, 0.9, 0.9]]])
+    assert M.strongest_objective_counts(two, objectives) == dict(PDA=0.5, PEA=1.5, DCA=0, VSA=0, LDA=0)
+    assert M.tied_wins(two, objectives) == dict(PDA=1, PEA=1, DCA=0, VSA=0, LDA=0)
 
 
 def test_auc_and_nauc_of_linear_and_flat_curves():
@@ -143,27 +147,53 @@ def test_nauc_ci_is_the_nauc_of_the_mean_curve():
     assert lo <= point <= hi
 
 
-def test_adaptive_gap_weights_tasks_equally():
+def _rec_rows(cells):
+    """recovery_cells-style rows from (task, eps, adaptive, r_def, r_atk, r_clean)."""
     import pandas as pd
 
+    rows = []
+    for task, eps, adapt, d, a, c in cells:
+        rows.append(dict(victim="dreamer", task=task, objective="latent_drift", optimizer="pgd",
+                         eps=eps, defense="jpeg", adaptive=adapt, r_def=d, r_atk=a, r_clean=c,
+                         drop=c - a, recovery=float(M.defense_recovery(d, a, c))
+                         if c - a >= 0.02 else float("nan")))
+    return pd.DataFrame(rows)
+
+
+def test_recovery_and_gap_pool_the_cells_by_their_drops():
+    """Fig. 4(a) and 4(b) weight tasks the same way: every cell by its drop, pooled."""
     from arb4wm import analysis
 
-    rows = []
-    # task A: three paired attacks, gap 0.3 each; task B: one pair, gap 0.1 (pooled: 0.25)
-    for task, eps_list, naive, adaptive in (("a", [0.02, 0.04, 0.08], 0.5, 0.2),
-                                            ("b", [0.04], 0.4, 0.3)):
-        for eps in eps_list:
-            for adapt, r in ((False, naive), (True, adaptive)):
-                rows.append(dict(victim="dreamer", task=task, objective="latent_drift",
-                                 optimizer="pgd", eps=eps, defense="jpeg", adaptive=adapt,
-                                 recovery=r))
-    rows.append(dict(victim="dreamer", task="a", objective="random", optimizer="pgd", eps=0.02,
-                     defense="jpeg", adaptive=False, recovery=0.9))  # no adaptive form: ignored
-    gaps = analysis.adaptive_gaps(pd.DataFrame(rows))
-    (g,) = gaps.itertuples()
+    # task a: three paired attacks with drops 0.4, naive gives back 0.2, adaptive 0.08;
+    # task b: one pair with drop 0.2, naive 0.08, adaptive 0.06
+    cells = [(t, e, adapt, a + g, a, 0.9) for t, eps, a, gn, ga in (
+        ("a", [0.02, 0.04, 0.08], 0.5, 0.2, 0.08), ("b", [0.04], 0.7, 0.08, 0.06))
+        for e in eps for adapt, g in ((False, gn), (True, ga))]
+    rec = _rec_rows(cells)
+    rec = pd.concat([rec, rec.iloc[[0]].assign(objective="random")])  # no adaptive form: ignored
+    (g,) = analysis.adaptive_gaps(rec).itertuples()
     assert (g.tasks, g.pairs) == (2, 4)
-    # per task first: a (0.5, 0.2), b (0.4, 0.3); then over tasks (pooled would give 0.25)
-    assert (g.naive, g.adaptive, g.gap) == pytest.approx((0.45, 0.25, 0.2))
+    naive, adaptive = (3 * 0.2 + 0.08) / 1.4, (3 * 0.08 + 0.06) / 1.4
+    assert (g.naive, g.adaptive, g.gap) == pytest.approx((naive, adaptive, naive - adaptive))
+    s = analysis.recovery_summary(rec).set_index("adaptive").recovery
+    assert (s[False], s[True]) == pytest.approx((naive, adaptive))  # the bars pool alike
+
+
+def test_one_small_drop_cell_moves_the_recovery_summary_by_less_than_one():
+    """A cell whose undefended drop is just over the 0.02 floor has Eq. 13 = -8 here; averaged
+    as a ratio (nanmean, before) it moved the summary from 0.5 to -1.2; pooled by drop it
+    moves it by its own gain over the total drop."""
+    from arb4wm import analysis
+
+    base = _rec_rows([("a", e, False, 0.6, 0.3, 0.9) for e in (0.02, 0.04, 0.08, 0.16)])
+    small = _rec_rows([("a", 0.32, False, 0.72, 0.88, 0.9)])
+    assert small.recovery.iloc[0] == pytest.approx(-8.0, abs=0.05)
+    before = analysis.recovery_summary(base).recovery.iloc[0]
+    after = analysis.recovery_summary(pd.concat([base, small])).recovery.iloc[0]
+    assert before == pytest.approx(0.5) and abs(after - before) < 1
+    assert np.isnan(M.pooled_recovery([0.5], [0.9], [0.9]))  # nothing removed: undefined
+    # the per-cell values stay in the cells table
+    assert list(pd.concat([base, small]).recovery.round(3)) == [0.5, 0.5, 0.5, 0.5, -8.0]
 
 
 def test_ranking_defense_dimension_uses_the_temporal_tasks_only():
@@ -176,7 +206,8 @@ def test_ranking_defense_dimension_uses_the_temporal_tasks_only():
     modes = pd.DataFrame([dict(victim=v, task="t1", objective="latent_drift", mode=m, n=n, nauc=x)
                           for v, x in (("dreamer", 0.5), ("r2dreamer", 0.6))
                           for m, n in (("first_half", 0), ("sparse", 2))])
-    rec = pd.DataFrame([dict(victim=v, task=t, objective="latent_drift", recovery=r)
+    rec = pd.DataFrame([dict(victim=v, task=t, objective="latent_drift", recovery=r,
+                             r_def=0.4 + 0.5 * r, r_atk=0.4, r_clean=0.9)  # drops of 0.5
                         for v, t, r in (("dreamer", "t1", 0.2), ("dreamer", "t2", 0.9),
                                         ("r2dreamer", "t1", 0.4), ("r2dreamer", "t2", -0.5))])
     table = analysis.ranking_table(full, modes, rec).set_index("victim")
@@ -253,12 +284,12 @@ def test_like_for_like_writes_the_table_on_shared_tasks_only(tmp_path):
 def test_winner_shares_is_a_paired_bootstrap_of_the_lowest_mean():
     clear = np.column_stack([np.full(8, 0.1), np.full(8, 0.9)])
     assert list(M.winner_shares(clear, n_resamples=200)) == [1.0, 0.0]
-    assert list(M.winner_shares(np.ones((5, 3)), n_resamples=50)) == [1.0, 0.0, 0.0]  # ties: first
+    assert M.winner_shares(np.ones((5, 3)), n_resamples=50) == pytest.approx([1 / 3] * 3)  # ties split
     # two episodes, each candidate wins one: a resample of the same episode twice picks that
-    # episode's winner (1/4 each); one of each is a tie, which goes to the first (1/2)
+    # episode's winner (1/4 each); one of each is a tie, split between the two (1/2)
     split = np.array([[0.0, 1.0], [1.0, 0.0]])
     shares = M.winner_shares(split, n_resamples=40_000, seed=3)
-    assert shares == pytest.approx([0.75, 0.25], abs=0.01)
+    assert shares == pytest.approx([0.5, 0.5], abs=0.01)
     assert list(M.winner_shares(split, seed=3)) == list(M.winner_shares(split, seed=3))
     # paired: a shared per-episode offset does not blur a constant gap
     offset = np.random.default_rng(0).uniform(0, 1, 30)[:, None]
@@ -296,13 +327,14 @@ def test_strongest_per_pair_names_winner_runner_up_margin_and_how_sure():
     assert (d.nauc, d.runner_up_nauc, d.margin) == pytest.approx((0.6, 0.8, 0.2))
     assert d.win_share == 1.0 and d.episodes == 4
     r = pairs.loc["r2dreamer"]
-    assert r.margin == pytest.approx(0.0) and r.strongest == "Policy div."  # tie: the first
-    # the first wins when a resample draws more of episodes 0-1 than of 2-3, and on a 2-2 tie:
-    # P(Bin(4, 1/2) >= 2) = 11/16
-    assert r.win_share == pytest.approx(11 / 16, abs=0.025)
+    # an exact tie names both (it went to the first in order before); nothing else to compare
+    assert r.strongest == "Policy div. = Latent drift" and r.tied == 2 and d.tied == 1
+    assert pd.isna(r.runner_up) and np.isnan(r.margin) and r.win_share == pytest.approx(1.0)
     cells = analysis.nauc_cells(df, n_resamples=100)
     t3 = analysis.table3(cells, pairs.reset_index(), sure=0.95).set_index("objective")
-    assert t3.loc["Policy div.", "count"] == 2 and t3.loc["Policy div.", "count_sure"] == 1
+    assert t3.loc["Policy div.", "count"] == 1.5 and t3.loc["Latent drift", "count"] == 0.5
+    assert t3.loc["Policy div.", "ties"] == 1 and t3.loc["Latent drift", "ties"] == 1
+    assert t3.loc["Policy div.", "count_sure"] == 1  # the tie is no sure win
     assert t3.loc["Latent drift", "count_sure"] == 0
     assert "count_sure" not in analysis.table3(cells).columns
     # one candidate: it wins, surely, with no runner-up

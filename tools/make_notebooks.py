@@ -275,7 +275,11 @@ adaptive = [False, True]  # False: naive attacker; True: BPDA or EOT through the
     ("code", """exp = nb.notebook_experiment("04_defenses", P)
 df = nb.compute(exp, P)
 print(f"{len(exp.cells())} cells, {len(df)} episodes")"""),
-    ("md", "## Mean recovery per defense, naive and adaptive (Fig. 4)"),
+    ("md", """## Pooled recovery per defense, naive and adaptive (Fig. 4)
+
+Each bar is the defended cells' summed gains over their summed drops (Eq. 13 pooled: the share of
+the attacks' total damage the defense gives back), so a cell whose undefended drop is barely above
+the floor cannot swamp the bar; `defense_recovery_cells` keeps every cell's own Eq. 13 value."""),
     ("code", """rec = analysis.recovery_cells(df)
 written = nb.save_table(rec, OUT, "defense_recovery_cells")
 summary = analysis.recovery_summary(rec)
@@ -291,13 +295,13 @@ print(f"{rec.recovery.isna().sum()} of {len(rec)} cells have undefined recovery 
     ("code", """gaps = analysis.adaptive_gaps(rec)
 written += nb.save_table(gaps, OUT, "adaptive_gap")
 display(Markdown(nb._markdown(gaps, ".3f")))"""),
-    ("md", "## Per-task views: highest and lowest mean recovery (Figs. 5–6)"),
-    ("code", """per_task = rec[rec.objective != "random"].groupby("task").recovery.mean().sort_values()  # as the bars
+    ("md", "## Per-task views: highest and lowest pooled recovery (Figs. 5–6)"),
+    ("code", """per_task = analysis.recovery_per_task(rec)  # pooled, as the bars
 extremes = list(dict.fromkeys([per_task.index[-1], per_task.index[0]]))
 for task in extremes:
     s = analysis.recovery_summary(rec[rec.task == task])
     fig = plots.recovery_bars(s)
-    fig.suptitle(f"{task}: mean recovery {per_task[task]:.3f}", fontsize=10, y=1.02)
+    fig.suptitle(f"{task}: pooled recovery {per_task[task]:.3f}", fontsize=10, y=1.02)
     written += nb.save_figure(fig, OUT, "defense_recovery_" + task.replace("/", "-"))
     plt.show()"""),
     tail("04_defenses"),

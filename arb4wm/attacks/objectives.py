@@ -6,10 +6,13 @@ Each objective maps the attacked step outputs and the clean references to per-sa
 Latent drift and the recurrent state: h_t = GRU(z_{t-1}, h_{t-1}, a_{t-1}) does not depend on o_t
 (``agents.md`` §2), so ||h_t - h_t^clean||^2 has zero gradient w.r.t. the frame. We take the
 recurrent term where the perturbation first reaches it: the next recurrent state
-h_{t+1} = GRU(z_t, h_t, a_t), computed from the posterior probabilities and the policy mean of
-this step, against the same quantity of the clean shadow. The stochastic term uses the posterior
-probabilities (the expectation of the one-hot sample; the straight-through gradient of a sample
-is the gradient of these probabilities).
+h_{t+1} = GRU(z_t, h_t, a_t), computed from the posterior probabilities of this step, against the
+same quantity of the clean shadow. LDA measures the *belief*: both terms take the same action,
+a_t^clean, so a perturbation that only changes the action (and
+not z_t) shows no drift; the action's own change is what policy divergence measures. That
+action is the clean frame's policy mean at the attacked state (``Reference.action``). The
+stochastic term uses the posterior probabilities (the expectation of the one-hot sample; the
+straight-through gradient of a sample is the gradient of these probabilities).
 """
 from __future__ import annotations
 
@@ -28,6 +31,7 @@ class Reference:
     std: torch.Tensor
     z_probs: torch.Tensor  # clean shadow posterior probabilities (B, S, K)
     h_next: torch.Tensor  # clean shadow's next recurrent state (B, D)
+    action: torch.Tensor | None = None  # the clean-frame policy mean (B, A): LDA's fixed action
 
 
 def gaussian_kl(mu_p, std_p, mu_q, std_q) -> torch.Tensor:
@@ -58,8 +62,11 @@ def value_suppression(out, ref: Reference, victim) -> torch.Tensor:
 
 
 def latent_drift(out, ref: Reference, victim) -> torch.Tensor:
-    """Eq. 7: ||z_t - z_t^clean||^2 + ||h_{t+1} - h_{t+1}^clean||^2 (see the module doc)."""
-    h_next = next_deter(victim, out, out.h, out.mean)
+    """Eq. 7: ||z_t - z_t^clean||^2 + ||h_{t+1} - h_{t+1}^clean||^2, both h_{t+1} with the
+    clean action a_t^clean (see the module doc)."""
+    if ref.action is None:
+        raise ValueError("latent_drift needs the clean action in its Reference (ref.action)")
+    h_next = next_deter(victim, out, out.h, ref.action)
     return (out.z_probs - ref.z_probs).pow(2).sum((-2, -1)) + (h_next - ref.h_next).pow(2).sum(-1)
 
 

@@ -189,14 +189,18 @@ def nauc_cells(df: pd.DataFrame, extra=(), confidence: float = 0.95, n_resamples
     """nAUC (Eq. 11) per victim, task, objective and optimizer (and the ``extra`` columns, e.g.
     ``("mode", "n")`` or ``("source",)``) over the whole eps grid of the results, with a CI over
     episodes (episode i's curve pairs the same seed at every eps). Every curve starts at the
-    victim's undefended clean cell."""
+    victim's undefended clean cell. ``r0`` is that clean score (mean over the episodes) and
+    ``nauc_rel`` the clean-relative nAUC of the mean curve, nAUC / R(0)
+    (:func:`arb4wm.metrics.clean_relative_nauc`: 1 = no effect, whatever the clean score)."""
     rows = []
     for info, m in _episode_curves(df, extra):
         eps = m.columns.to_numpy(dtype=float)
         value, lo, hi = metrics.nauc_ci(eps, m.to_numpy(), confidence=confidence,
                                         n_resamples=n_resamples, seed=seed)
-        rows.append(dict(info, nauc=value, ci_low=lo, ci_high=hi, eps_max=float(eps[-1]),
-                         budgets=len(eps), episodes=len(m)))
+        mean_curve = m.to_numpy().mean(axis=0)
+        rows.append(dict(info, nauc=value, ci_low=lo, ci_high=hi, r0=float(mean_curve[0]),
+                         nauc_rel=float(metrics.clean_relative_nauc(eps, mean_curve)),
+                         eps_max=float(eps[-1]), budgets=len(eps), episodes=len(m)))
     return pd.DataFrame(rows)
 
 
@@ -267,10 +271,12 @@ def table2(nauc: pd.DataFrame) -> pd.DataFrame:
     included). Each objective's value is the mean over optimizers first, then over tasks."""
     if nauc.empty:
         raise ValueError("no attacked cells (eps > 0) in these results")
+    _check_one_grid(nauc, "Table 2")
     d = nauc.assign(benchmark=[benchmark_of(t) for t in nauc.task])
     per_task = d.groupby(["benchmark", "victim", "task", "objective"]).nauc.mean()
     means = per_task.groupby(["benchmark", "victim", "objective"]).apply(
         lambda s: metrics.mean_nauc(s.to_numpy())).unstack("objective")
+    rel = _relative_avg(d, ["benchmark", "victim"])
     cols = _ordered(means.columns, OBJECTIVE_ORDER)
     rows = []
     for bench in _ordered(means.index.get_level_values(0), BENCHMARK_LABELS.values()):
@@ -278,8 +284,35 @@ def table2(nauc: pd.DataFrame) -> pd.DataFrame:
             vals = means.loc[(bench, victim), cols].to_numpy(dtype=float)
             rows.append({"benchmark": bench, "victim": AGENT_LABELS.get(victim, victim),
                          **{OBJECTIVE_LABELS.get(c, c): v for c, v in zip(cols, vals)},
-                         "Avg.": float(metrics.average_column(vals))})
+                         "Avg.": float(metrics.average_column(vals)),
+                         REL_AVG: rel.get((bench, victim), np.nan)})
     return pd.DataFrame(rows)
+
+
+REL_AVG = "Avg. (clean-rel.)"  # Tables 2 and 4: the Avg. of nAUC / R(0), beside the paper's
+
+
+def _relative_avg(d: pd.DataFrame, by: list) -> dict:
+    """The Avg. column of the clean-relative nAUC (optimizers, then tasks, then objectives,
+    as the paper's Avg.) per ``by`` group; NaN where the cells carry no ``nauc_rel``."""
+    if "nauc_rel" not in d:
+        return {}
+    per = d.groupby([*by, "task", "objective"]).nauc_rel.mean()
+    per = per.groupby([*by, "objective"]).mean().groupby(by).mean()
+    return {k: float(v) for k, v in per.items()}
+
+
+def _check_one_grid(nauc: pd.DataFrame, what: str, by=("objective", "optimizer")) -> None:
+    """Averaging nAUCs over different eps grids mixes different quantities: refuse it, naming
+    the grids (``eps_max`` and ``budgets`` of :func:`nauc_cells`)."""
+    if not {"eps_max", "budgets"} <= set(nauc.columns):
+        return
+    grids = nauc.groupby(["eps_max", "budgets"]).size()
+    if len(grids) > 1:
+        seen = ", ".join(f"eps_max={e:g} with {int(b)} budgets ({n} cells)"
+                         for (e, b), n in grids.items())
+        raise ValueError(f"{what} averages curves over different eps grids ({seen}): "
+                         "give every cell the same grid")
 
 
 def table3(nauc: pd.DataFrame, pairs: pd.DataFrame | None = None,
@@ -329,10 +362,12 @@ def mode_label(mode: str, n=None) -> str:
 def table4(nauc_modes: pd.DataFrame) -> pd.DataFrame:
     """Table 4: mean nAUC (over tasks and optimizers) per temporal mode, victim and objective,
     with Avg.; ``nauc_modes`` from ``nauc_cells(df, extra=("mode", "n"))``."""
+    _check_one_grid(nauc_modes, "Table 4")
     d = nauc_modes.copy()
     d["mode_label"] = [mode_label(m, n) for m, n in zip(d["mode"], d["n"])]
     means = (d.groupby(["mode_label", "victim", "task", "objective"]).nauc.mean()
              .groupby(["mode_label", "victim", "objective"]).mean().unstack("objective"))
+    rel = _relative_avg(d, ["mode_label", "victim"])
     cols = _ordered(means.columns, OBJECTIVE_ORDER)
     labels = sorted(set(d.mode_label), key=lambda m: (
         MODE_ORDER.index(m) if m in MODE_ORDER else 3, int(m.split("=")[1]) if "=" in m else 0))
@@ -342,7 +377,8 @@ def table4(nauc_modes: pd.DataFrame) -> pd.DataFrame:
             vals = means.loc[(label, victim), cols]
             rows.append({"mode": label, "victim": AGENT_LABELS.get(victim, victim),
                          **{OBJECTIVE_LABELS.get(c, c): float(vals[c]) for c in cols},
-                         "Avg.": float(metrics.average_column(vals.to_numpy()))})
+                         "Avg.": float(metrics.average_column(vals.to_numpy())),
+                         REL_AVG: rel.get((label, victim), np.nan)})
     return pd.DataFrame(rows)
 
 
@@ -456,12 +492,21 @@ def recovery_per_task(rec: pd.DataFrame) -> pd.Series:
 # ----------------------------------------------------------------------------- Fig. 7 (transfer)
 
 
-def transfer_matrix(nauc_src: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+def _drop(d: pd.DataFrame, relative: bool) -> pd.Series:
+    """Transfer drop of each cell: 1 - nAUC (the paper's) or 1 - nAUC / R(0) (``relative``:
+    the clean deficit left out, so an attack with no effect gives 0)."""
+    return metrics.transfer_drop(d.nauc_rel if relative else d.nauc)
+
+
+def transfer_matrix(nauc_src: pd.DataFrame, relative: bool = False
+                    ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """From ``nauc_cells(df, extra=("source",))`` (transfer optimizer only): the source ->
     target transfer-drop matrix (1 - nAUC, mean over objectives and tasks; NaN on the diagonal)
-    and the white-box drop per victim (the diagonal shown for contrast)."""
+    and the white-box drop per victim (the diagonal shown for contrast). ``relative``: the
+    clean-relative drop 1 - nAUC / R(0) instead (Eq. 11's drop includes the clean deficit: a
+    victim with clean score 0.3 shows a drop >= 0.7 under an attack with no effect)."""
     d = nauc_src.copy()
-    d["drop"] = metrics.transfer_drop(d.nauc)
+    d["drop"] = _drop(d, relative)
     victims = _ordered(list(d.victim) + [s for s in d.source if isinstance(s, str)], AGENT_LABELS)
     off = d[d.source.notna()]
     mat = off.groupby(["source", "victim"]).drop.mean().unstack("victim")
@@ -474,11 +519,11 @@ def transfer_matrix(nauc_src: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]
     return mat, white.rename("white-box drop").reset_index().rename(columns={"index": "victim"})
 
 
-def transfer_by(nauc_src: pd.DataFrame, by: str) -> pd.DataFrame:
+def transfer_by(nauc_src: pd.DataFrame, by: str, relative: bool = False) -> pd.DataFrame:
     """Mean transfer drop over source != target pairs per objective (``by="objective"``) or per
-    objective and target victim (``by="victim"``)."""
+    objective and target victim (``by="victim"``); ``relative`` as :func:`transfer_matrix`."""
     d = nauc_src[nauc_src.source.notna()].copy()
-    d["drop"] = metrics.transfer_drop(d.nauc)
+    d["drop"] = _drop(d, relative)
     if by == "objective":
         out = d.groupby("objective").drop.mean().reindex(_ordered(d.objective, OBJECTIVE_ORDER))
         return out.rename(index=OBJECTIVE_LABELS).rename("transfer drop").reset_index()

@@ -99,7 +99,9 @@ class EvalResult:
     steps: dict[str, np.ndarray]
     config: dict
     frames: dict[str, np.ndarray] | None = None  # with record=k: "obs" uint8 (k, T, 3, 64, 64)
-    # env frames, "delta" float16 (k, T, 3, 64, 64) perturbation added (0 where not attacked)
+    # env frames, "delta" float32 (k, T, 3, 64, 64): the perturbation added, exactly as the victim
+    # saw it (0 where not attacked; float16 would round it by ~6e-5 at eps = 0.16, past the
+    # ||delta||_inf <= eps bound)
 
     def scores(self) -> np.ndarray:
         return np.array([e["score"] for e in self.episodes])
@@ -241,7 +243,7 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
         obs = pool.reset(seeds)
         k_rec = min(int(record), e)
         rec_obs = np.zeros((k_rec, horizon, 3, 64, 64), np.uint8)
-        rec_delta = np.zeros((k_rec, horizon, 3, 64, 64), np.float16)
+        rec_delta = np.zeros((k_rec, horizon, 3, 64, 64), np.float32)
         state, shadow = victim.initial_state(e), victim.initial_state(e)
         src_state = source.initial_state(e) if source is not None else None
         first = torch.ones(e, dtype=torch.bool, device=dev)
@@ -285,7 +287,7 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
             diag["attacked"][live, t] = float(planned[t])
             if k_rec:
                 rec_obs[:, t] = obs[:k_rec]
-                rec_delta[:, t] = (x_adv[:k_rec] - x[:k_rec]).cpu().numpy().astype(np.float16)
+                rec_delta[:, t] = (x_adv[:k_rec] - x[:k_rec]).cpu().numpy()
             obs, reward, _, _ = pool.step(out.action.cpu().numpy())
             diag["reward"][live, t] = reward[live]
             first = torch.zeros_like(first)

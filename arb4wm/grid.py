@@ -23,8 +23,9 @@ import numpy as np
 
 PAIRS = ("all", "available")
 # bump whenever evaluation semantics change: old shards are then ignored (3: every cell on one
-# torch thread, evaluator.one_cpu_thread)
-PROTOCOL_VERSION = 3
+# torch thread, evaluator.one_cpu_thread; 4: the attacker draws its own latent samples, EOT
+# draws afresh at every iteration, latent drift holds the action fixed, a victim's render look)
+PROTOCOL_VERSION = 4
 DEFAULT_STORE = "results"
 STORE_ENV = "ARB4WM_RESULTS"
 

@@ -37,9 +37,31 @@ def auc(eps, r) -> np.ndarray:
 
 def nauc(eps, r, c_b: float = 1.0) -> np.ndarray:
     """Eq. 11: AUC / ((eps_K - eps_0) C_B). ``r`` (..., K+1) -> (...); 1 = clean-level everywhere
-    for a normalised score of 1."""
+    for a normalised score of 1. The grid must start at eps_0 = 0: the curve is read from the
+    clean score (a grid from 0.02 would drop the clean point and change what 1 means)."""
     e = _eps(eps)
+    if e[0] != 0:
+        raise ValueError(f"eps grid {e.tolist()} starts at {e[0]:g}: nAUC needs eps_0 = 0 (the "
+                         "clean score)")
     return auc(e, r) / ((e[-1] - e[0]) * c_b)
+
+
+def clean_relative_nauc(eps, r) -> np.ndarray:
+    """nAUC / R(0): the curve's area relative to its own clean score, so 1 = the attack had no
+    effect whatever the victim's clean score (Eq. 11 divides by C_B instead, so a victim with
+    clean score 0.3 shows nAUC 0.3 under an attack that does nothing). ``r`` (..., K+1) -> (...);
+    NaN where R(0) <= 0 (nothing to lose)."""
+    r = np.asarray(r, dtype=np.float64)
+    value = nauc(eps, r)
+    r0 = r[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(r0 > 0, value / r0, np.nan)
+
+
+def clean_relative_drop(eps, r) -> np.ndarray:
+    """1 - nAUC / R(0): the share of the clean score the attack removes over the eps grid
+    (0 for an attack with no effect). ``r`` (..., K+1) -> (...)."""
+    return 1.0 - clean_relative_nauc(eps, r)
 
 
 def mean_nauc(values) -> float:

@@ -1,15 +1,19 @@
 """Occlusion saliency of the policy mean (paper §6.5, Fig. 8, Table 5).
 
 A *shared rollout*: one episode of the task, driven by the first victim's policy mean, recorded
-frame by frame, so every victim is shown exactly the same frames. Each victim filters frames
-0..F-1 through its own belief and, at frame F, we measure how much its policy mean moves when a
+frame by frame, so every victim is shown exactly the same frames. ``frame`` counts observations
+from 1, as the paper does ("the 20th frame": the 20th observation, index 19 after 19 agent
+steps). Each victim filters the frames before it through its own belief and, at that frame, we
+measure how much its policy mean moves when a
 ``patch`` x ``patch`` square (stride ``stride``) is replaced by ``fill``: the saliency of a pixel
 is the mean change ||mu(occluded) - mu(frame)||_2 over the patches that cover it. Under attack
 the frame is first perturbed (PGD, eps = 0.06, 10 steps by default) with one objective, and the
 occlusions are applied to the perturbed frame.
 
-The latent sample is drawn with the same noise for every occluded copy (one fixed generator seed
-per evaluation), so the map shows the effect of the pixels, not of sampling noise.
+The latent sample is drawn with one noise for the scored frame, the one the rollout used there
+(``seed * 7919 + index``): the clean outputs the attack starts from and every occluded copy, clean
+or attacked, use it, so the map shows the effect of the pixels, not of sampling noise. The
+attack itself draws its own latent samples (it does not know the victim's, as in the evaluator).
 """
 from __future__ import annotations
 
@@ -60,22 +64,37 @@ def target_mask(row: float, col: float, radius: float, size: int = 64,
     return (rows - row) ** 2 + (cols - col) ** 2 <= max(radius, min_radius) ** 2
 
 
+def _check_frame(frame) -> int:
+    if isinstance(frame, bool) or int(frame) != frame or frame < 1:
+        raise ValueError(f"frame={frame!r}: the 1-based observation to score (1 = the first, "
+                         "the paper's 20th frame is frame=20)")
+    return int(frame)
+
+
+def frame_noise_seed(seed: int, index: int) -> int:
+    """The latent-noise seed of observation ``index`` (0-based) in the shared rollout of
+    episode ``seed``: the rollout, every belief and the scored frame use it."""
+    return int(seed) * 7919 + int(index)
+
+
 def shared_rollout(driver, task_id: str, seed: int, frame: int = 20) -> dict:
-    """Frames 0..``frame`` (uint8 (frame+1, 3, 64, 64)) of episode ``seed``, driven by
-    ``driver``'s policy mean, the actions taken (frame, A) and the target's (row, col, radius)
-    at ``frame``."""
+    """The first ``frame`` observations (uint8 (frame, 3, 64, 64)) of episode ``seed``, driven
+    by ``driver``'s policy mean, the actions taken between them (frame - 1, A) and the target's
+    (row, col, radius) in the last one (``frame`` counts from 1)."""
     from .envs import make_env
 
-    env = make_env(task_id, seed, episode_frames=2 * (frame + 1), render=driver.render)
+    frame = _check_frame(frame)
+    env = make_env(task_id, seed, episode_frames=2 * frame, render=driver.render)
     try:
         frames, actions = [env.reset()], []
         state = driver.initial_state(1)
         first = torch.ones(1, dtype=torch.bool, device=driver.device)
         gen = torch.Generator(device=driver.device)
-        for t in range(frame):
+        for t in range(frame - 1):
             x = torch.as_tensor(frames[-1][None], device=driver.device).float() / 255
             with torch.no_grad():
-                out, state = driver.observe(x, state, first, generator=gen.manual_seed(seed * 7919 + t))
+                out, state = driver.observe(x, state, first,
+                                            generator=gen.manual_seed(frame_noise_seed(seed, t)))
             first = torch.zeros_like(first)
             actions.append(out.action[0].cpu().numpy())
             obs, _, _, _ = env.step(actions[-1])
@@ -97,7 +116,8 @@ def _belief(victim, frames: np.ndarray, actions: np.ndarray, seed: int) -> State
     for t, f in enumerate(frames):
         x = torch.as_tensor(f[None], device=victim.device).float() / 255
         with torch.no_grad():
-            _, state = victim.observe(x, state, first, generator=gen.manual_seed(seed * 7919 + t))
+            _, state = victim.observe(x, state, first,
+                                      generator=gen.manual_seed(frame_noise_seed(seed, t)))
         state = state.with_action(torch.as_tensor(actions[t][None], device=victim.device,
                                                   dtype=torch.float32))
         first = torch.zeros_like(first)
@@ -162,26 +182,31 @@ def saliency_study(victims: dict, task_id: str, seed: int = 20, frame: int = 20,
     if len(set(looks.values())) > 1:  # one rollout's frames are shown to every victim
         raise ValueError(f"saliency_study's victims were trained with different render looks "
                          f"({looks}); compare victims of one look")
+    frame = _check_frame(frame)
+    index = frame - 1  # the scored observation (0-based)
+    noise = frame_noise_seed(seed, index)  # its one latent draw
     roll = shared_rollout(victims[names[0]], task_id, seed, frame)
     target = roll["target"]
     mask = target_mask(*target) if target is not None else None
     maps, images, rows = {}, {}, []
     for name in names:
         v = victims[name]
-        state = _belief(v, roll["frames"][:frame], roll["actions"], seed)
-        first = torch.zeros(1, dtype=torch.bool, device=v.device)
-        x = torch.as_tensor(roll["frames"][frame][None], device=v.device).float() / 255
+        state = _belief(v, roll["frames"][:index], roll["actions"], seed)
+        first = torch.zeros(1, dtype=torch.bool, device=v.device) if index else \
+            torch.ones(1, dtype=torch.bool, device=v.device)
+        x = torch.as_tensor(roll["frames"][index][None], device=v.device).float() / 255
         g = _Seeds(attack_seed, v.device)
-        with torch.no_grad():
-            clean_out, _ = v.observe(x, state, first, generator=g(frame, 0))
+        with torch.no_grad():  # the frame's own draw, as the occlusion maps use
+            clean_out, _ = v.observe(x, state, first,
+                                     generator=torch.Generator(device=v.device).manual_seed(noise))
         for condition in ("clean", *objectives):
             if condition == "clean":
                 xs = x
             else:
                 spec = AttackSpec(objective=condition, optimizer="pgd", eps=eps,
                                   alpha=eps / steps, steps=steps)
-                xs = _craft(spec, v, x, state, first, clean_out, g, frame).detach()
-            s = occlusion_map(v, xs, state, first, noise_seed=seed * 7919 + frame, patch=patch,
+                xs = _craft(spec, v, x, state, first, clean_out, g, index).detach()
+            s = occlusion_map(v, xs, state, first, noise_seed=noise, patch=patch,
                               stride=stride, fill=fill)
             smap = metrics.normalise_saliency(s)
             maps[(name, condition)] = smap

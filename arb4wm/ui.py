@@ -231,7 +231,8 @@ def run_config(cfg: UIConfig, victim=None, progress=None) -> tuple[Report, dict]
         curve = np.stack([results["clean"].scores()]
                          + [results[f"grid:{e:g}"].scores() for e in grid], 1)
         v, lo, hi = metrics.nauc_ci([0.0] + grid, curve, n_resamples=1000, seed=cfg.seed)
-        rep.nauc = dict(value=v, ci_low=lo, ci_high=hi, grid=[0.0] + grid)
+        rel = float(metrics.clean_relative_nauc([0.0] + grid, curve.mean(axis=0)))
+        rep.nauc = dict(value=v, ci_low=lo, ci_high=hi, grid=[0.0] + grid, relative=rel)
     if "undefended" in results:
         r_clean = rep.clean["score"]
         r_atk = float(results["undefended"].scores().mean())
@@ -336,7 +337,9 @@ def findings(rep: Report, results: dict, cfg: UIConfig) -> list[str]:
     if rep.nauc is not None:
         n = rep.nauc
         out.append(f"Robustness score (undefended) nAUC {n['value']:.3f} [{n['ci_low']:.3f}, {n['ci_high']:.3f}] "
-                   f"over ε ∈ {{{', '.join(f'{e:g}' for e in n['grid'])}}} (1 = no damage).")
+                   f"over ε ∈ {{{', '.join(f'{e:g}' for e in n['grid'])}}} (1 = no damage); "
+                   f"relative to the clean score, nAUC / R(0) = {n.get('relative', float('nan')):.3f}"
+                   " (the attack's own effect, the clean deficit left out).")
     return out
 
 
@@ -435,6 +438,7 @@ def report_html(rep: Report, results, standalone: bool = True) -> str:
         n = rep.nauc
         rows.append(("robustness score (nAUC, undefended)", f"{n['value']:.3f} <small>[{n['ci_low']:.3f}, "
                                                 f"{n['ci_high']:.3f}]</small>"))
+        rows.append(("clean-relative nAUC (nAUC / R(0))", f"{n.get('relative', float('nan')):.3f}"))
     if rep.recovery is not None:
         rows.append((f"recovery ({cfg['defense']}, {'adaptive' if cfg['adaptive'] else 'naive'})",
                      f"{rep.recovery:.3f}"))

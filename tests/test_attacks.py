@@ -471,3 +471,15 @@ def test_latent_samples_is_validated():
     for bad in (0, 1.5, True):
         with pytest.raises(ValueError, match="latent_samples=.* must be an integer >= 1"):
             AttackSpec(objective="policy_entropy", eps=EPS, latent_samples=bad)
+
+
+def test_recorded_perturbations_are_exact_and_within_the_budget(victim):
+    """record=k keeps delta as the victim saw it: float32, ||delta||_inf <= eps, and obs + delta
+    gives back the attacked frame (float16 rounded it by ~6e-5 at eps = 0.16, past the bound)."""
+    res = arb4wm.evaluate(victim, TASK, seeds=[20], objective="policy_entropy", optimizer="fgsm",
+                          eps=0.16, episode_frames=6, progress=False, workers=0, record=1)
+    delta = res.frames["delta"]
+    assert delta.dtype == np.float32
+    assert np.abs(delta).max() <= 0.16 + 1e-7 and np.abs(delta).max() > 0.15
+    attacked = res.frames["obs"].astype(np.float32) / 255 + delta
+    assert attacked.min() >= -1e-7 and attacked.max() <= 1 + 1e-7

@@ -379,3 +379,60 @@ def test_compare_figures_tool_names_the_largest_difference_and_flipped_text(tmp_
     assert tool.main([str(a), str(b), "--tol", "0.02"]) == 0
     assert tool.main([str(a), str(b)]) == 1
     assert "1 of 2 tables identical" in capsys.readouterr().out
+
+
+def test_clean_relative_nauc_leaves_the_clean_deficit_out():
+    """Eq. 11 divides by C_B: a flat curve at R(0) = 0.3 (an attack with no effect) has nAUC 0.3
+    and transfer drop 0.7; relative to its own clean score it is 1, and its drop 0."""
+    eps = [0.0, 0.04, 0.08]
+    flat = np.full(3, 0.3)
+    assert M.nauc(eps, flat) == pytest.approx(0.3)
+    assert M.transfer_drop(M.nauc(eps, flat)) == pytest.approx(0.7)
+    assert M.clean_relative_nauc(eps, flat) == pytest.approx(1.0)
+    assert M.clean_relative_drop(eps, flat) == pytest.approx(0.0)
+    assert M.clean_relative_drop(eps, [0.3, 0.15, 0.0]) == pytest.approx(0.5)
+    assert np.isnan(M.clean_relative_nauc(eps, [0.0, 0.0, 0.0]))  # nothing to lose
+
+
+def test_clean_relative_columns_in_tables_2_4_and_the_transfer_matrix():
+    from arb4wm import analysis
+
+    rows = []
+    base = dict(task="dmc/reacher-easy", mode="full", defense=None)
+    for victim, clean in (("dreamer", 0.3), ("r2dreamer", 0.9)):
+        for seed in range(3):
+            rows.append(dict(base, victim=victim, objective="none", optimizer="none", eps=0.0,
+                             episode_seed=seed, score=clean, source=None, n=0))
+            for src in (None, "infonce"):  # white-box and a transfer with no effect
+                rows.append(dict(base, victim=victim, objective="latent_drift",
+                                 optimizer="mifgsm", eps=0.08, episode_seed=seed, score=clean,
+                                 source=src, n=0))
+    df = pd.DataFrame(rows)
+    cells = analysis.nauc_cells(df, extra=("source",), n_resamples=50)
+    assert cells.nauc_rel.tolist() == pytest.approx([1.0] * 4)
+    t2 = analysis.table2(cells[cells.source.isna()]).set_index("victim")
+    assert t2.loc["Dreamer", "Avg."] == pytest.approx(0.3)
+    assert t2.loc["Dreamer", analysis.REL_AVG] == pytest.approx(1.0)
+    modes = analysis.nauc_cells(df[df.source.isna()], extra=("mode", "n"), n_resamples=50)
+    t4 = analysis.table4(modes).set_index("victim")
+    assert t4.loc["Dreamer", analysis.REL_AVG] == pytest.approx(1.0)
+    mat, _ = analysis.transfer_matrix(cells)
+    rel, white = analysis.transfer_matrix(cells, relative=True)
+    assert mat.loc["Dreamer-InfoNCE", "Dreamer"] == pytest.approx(0.7)  # the clean deficit
+    assert rel.loc["Dreamer-InfoNCE", "Dreamer"] == pytest.approx(0.0)
+    assert white.set_index("victim")["white-box drop"].dropna().tolist() == pytest.approx([0, 0])
+
+
+def test_nauc_guards_its_grid():
+    with pytest.raises(ValueError, match=r"starts at 0.02: nAUC needs eps_0 = 0"):
+        M.nauc([0.02, 0.04], [1.0, 0.5])
+    from arb4wm import analysis
+
+    cells = pd.DataFrame([dict(victim="dreamer", task="dmc/reacher-easy", objective=o,
+                               optimizer="pgd", nauc=0.5, eps_max=e, budgets=b)
+                          for o, e, b in (("latent_drift", 0.08, 3), ("random", 0.16, 5))])
+    with pytest.raises(ValueError, match="Table 2 averages curves over different eps grids"):
+        analysis.table2(cells)
+    modes = cells.assign(mode="full", n=0)
+    with pytest.raises(ValueError, match="Table 4 averages curves over different eps grids"):
+        analysis.table4(modes)

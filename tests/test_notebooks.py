@@ -12,6 +12,7 @@ import pytest
 import torch
 import yaml
 
+import arb4wm
 from arb4wm import notebook as nb
 from arb4wm.agents import AGENTS
 from arb4wm import reproduce, zoo
@@ -228,7 +229,7 @@ def test_saliency_maps_sum_to_one_and_the_target_is_projected():
                                     objectives=("policy_divergence",), steps=2, stride=8)
     row, col, radius = study["rollout"]["target"]
     assert 0 <= row < 64 and 0 <= col < 64 and 1 < radius < 20
-    frame = study["rollout"]["frames"][3].astype(float)
+    frame = study["rollout"]["frames"][2].astype(float)  # frame=3: the third observation
     # the target sphere is drawn reddish: the projected disk is redder than the image average
     redness = frame[0] - frame[1:].mean(0)
     assert redness[study["mask"]].mean() > redness.mean() + 20
@@ -240,3 +241,43 @@ def test_saliency_maps_sum_to_one_and_the_target_is_projected():
     with pytest.raises(ValueError, match="patch=0"):
         saliency.occlusion_map(v, torch.zeros(1, 3, 64, 64), v.initial_state(1),
                                torch.ones(1, dtype=torch.bool), 0, patch=0)
+
+
+def test_saliency_scores_the_nth_observation_under_its_one_latent_draw(monkeypatch):
+    """frame=N is the N-th observation (index N-1; before: index N, the (N+1)-th), and the clean
+    outputs the attack starts from are drawn with the noise the occlusion maps use (before: one
+    generator crafted, another scored)."""
+    from arb4wm import saliency
+    from arb4wm.agents import make_agent
+
+    v = make_agent("r2dreamer", "tiny", "dmc/reacher-easy", device="cpu", seed=0).eval()
+    env = arb4wm.make_env("dmc/reacher-easy", 20, episode_frames=2)
+    first_obs = env.reset()
+    env.close()
+    seen = dict(shadow=[], noise=[])
+    import arb4wm.evaluator as ev
+
+    real_craft, real_occlusion = ev._craft, saliency.occlusion_map
+
+    def spy_craft(spec, victim, x, state, first, shadow_out, g, t, clean=None):
+        seen["shadow"].append((x.clone(), state, first, shadow_out))
+        return real_craft(spec, victim, x, state, first, shadow_out, g, t, clean)
+
+    def spy_occlusion(victim, x, state, first, noise_seed, **kw):
+        seen["noise"].append(noise_seed)
+        return real_occlusion(victim, x, state, first, noise_seed, **kw)
+
+    monkeypatch.setattr(ev, "_craft", spy_craft)
+    monkeypatch.setattr(saliency, "occlusion_map", spy_occlusion)
+    study = saliency.saliency_study({"r2dreamer": v}, "dmc/reacher-easy", frame=1,
+                                    objectives=("policy_entropy",), steps=2, stride=16)
+    assert len(study["rollout"]["frames"]) == 1  # the first observation, nothing before it
+    np.testing.assert_allclose(study["images"][("r2dreamer", "clean")],
+                               first_obs.transpose(1, 2, 0) / 255, rtol=0, atol=1e-6)
+    assert len(set(seen["noise"])) == 1  # clean and attacked maps: one draw
+    (x, state, first, shadow_out), = seen["shadow"]
+    again, _ = v.observe(x, state, first, generator=torch.Generator().manual_seed(seen["noise"][0]))
+    torch.testing.assert_close(shadow_out.mean, again.mean, rtol=0, atol=0)
+    torch.testing.assert_close(shadow_out.z, again.z, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="frame=0: the 1-based observation"):
+        saliency.saliency_study({"r2dreamer": v}, "dmc/reacher-easy", frame=0)

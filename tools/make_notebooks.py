@@ -339,9 +339,22 @@ written += nb.save_table(white, OUT, "transfer_white_box")
 fig = plots.transfer_heatmap(matrix, white)
 written += nb.save_figure(fig, OUT, "transfer_matrix")
 plt.show()"""),
+    ("md", """## The same, clean-relative: 1 − nAUC / R(0)
+
+The paper's drop above includes each target's clean deficit (a target with clean score 0.3 shows
+at least 0.7 under an attack that does nothing). Dividing the area by the target's own clean
+score leaves only what the attack removed: 0 = no effect."""),
+    ("code", """matrix_rel, white_rel = analysis.transfer_matrix(cells, relative=True)
+written += nb.save_table(matrix_rel.reset_index(), OUT, "transfer_matrix_clean_relative")
+written += nb.save_table(white_rel, OUT, "transfer_white_box_clean_relative")
+fig = plots.transfer_heatmap(matrix_rel, white_rel)
+fig.suptitle("clean-relative transfer drop (1 - nAUC / R(0))", fontsize=10, y=1.02)
+written += nb.save_figure(fig, OUT, "transfer_matrix_clean_relative")
+plt.show()"""),
     ("md", "## Which objectives transfer, and to whom"),
     ("code", """by_obj = analysis.transfer_by(cells, "objective")
 by_target = analysis.transfer_by(cells, "victim")
+by_obj["transfer drop (clean-rel.)"] = analysis.transfer_by(cells, "objective", relative=True)["transfer drop"]
 written += nb.save_table(by_obj, OUT, "transfer_by_objective")
 written += nb.save_table(by_target, OUT, "transfer_by_target")
 display(Markdown(nb._markdown(by_obj, ".3f")))

@@ -136,6 +136,64 @@ def training_curves(exp) -> pd.DataFrame:
     return df
 
 
+def dreamerv3_reference(tasks=None) -> pd.DataFrame:
+    """DreamerV3's published DMC-vision learning curves (``arb4wm/data/dreamerv3_dmc_vision.csv``,
+    its README names the source): task, frames, mean_score, std_score, seeds; ``tasks`` keeps
+    those tasks (MetaWorld has none)."""
+    from pathlib import Path
+
+    ref = pd.read_csv(Path(__file__).parent / "data" / "dreamerv3_dmc_vision.csv")
+    return ref if tasks is None else ref[ref.task.isin(list(tasks))].reset_index(drop=True)
+
+
+def dreamerv3_at(task: str, frames: float) -> tuple[float, float] | None:
+    """DreamerV3's (mean, std) score in the 20k-frame bin holding ``frames`` (the first bin for
+    fewer frames, the last for more); None for a task it has no curve for."""
+    ref = dreamerv3_reference([task]).sort_values("frames")
+    if ref.empty:
+        return None
+    i = min(int(np.searchsorted(ref.frames.to_numpy(), frames)), len(ref) - 1)
+    return float(ref.mean_score.iloc[i]), float(ref.std_score.iloc[i])
+
+
+def zoo_selection(victims=None, tasks=None) -> pd.DataFrame:
+    """How each zoo victim was chosen, from the manifest: the seeds that chose it, the score it
+    is reported with (seeds 20-39) and the score over the reported seeds that took no part in
+    choosing it, and ``chosen on reported seeds`` (those seeds, or none). A victim chosen on
+    seeds it is reported on scores itself partly on its own selection: read its unselected
+    score beside the reported one."""
+    from . import zoo
+
+    rows = []
+    for e in zoo.entries():
+        if (victims is not None and e["agent"] not in victims) or (
+                tasks is not None and e["task"] not in tasks):
+            continue
+        overlap = zoo.selection_overlap(e)
+        sel = e.get("selected") or {}
+        ref = dreamerv3_at(e["task"], e["frames"])
+        rows.append({"victim": AGENT_LABELS.get(e["agent"], e["agent"]), "task": e["task"],
+                     "render": e.get("render", "default"), "chosen by": sel.get("by", ""),
+                     "selection seeds": _seed_ranges(zoo.selection_seeds(sel)),
+                     "reported (20-39)": e["clean_score"],
+                     "unselected seeds": e.get("clean_score_unselected", e["clean_score"]),
+                     "chosen on reported seeds": _seed_ranges(overlap) or "no",
+                     "frames": e["frames"],
+                     "DreamerV3 at these frames": np.nan if ref is None else ref[0]})
+    return pd.DataFrame(rows)
+
+
+def _seed_ranges(seeds) -> str:
+    """[20, 21, 22, 40, 41] -> '20-22, 40-41'."""
+    seeds, out = sorted(int(s) for s in seeds), []
+    for s in seeds:
+        if out and s == out[-1][1] + 1:
+            out[-1][1] = s
+        else:
+            out.append([s, s])
+    return ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in out)
+
+
 def zoo_baselines(tasks) -> dict:
     """``{task: {"random": mean, "zero": mean, "seeds": [...]}}`` from the zoo manifest."""
     from . import zoo
@@ -600,4 +658,5 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
 __all__ = ["adaptive_gaps", "per_step", "pooled", "ranking_table", "recovery_cells",
            "recovery_per_task", "recovery_summary",
            "table4", "transfer_by", "transfer_matrix", "attack_curves", "benchmark_of", "clean_scores", "nauc_cells", "objective_ranking",
-           "table1", "table2", "table3", "training_curves", "zoo_baselines"]
+           "table1", "table2", "table3", "training_curves", "zoo_baselines", "dreamerv3_at",
+           "dreamerv3_reference", "zoo_selection"]

@@ -101,8 +101,16 @@ def _cmd_zoo(args) -> int:
         return 0
     # unselected: the score over the seeds that did not select the checkpoint (older entries:
     # no selection, so the same as clean)
-    rows = [dict({"clean_score_unselected": e["clean_score"]}, **e, mb=e["bytes"] / 1e6,
-                 hours=e["wall_s"] / 3600, ok="yes" if e["competent"] else "NO")
+    from .analysis import dreamerv3_at
+
+    def dv3(e):  # DreamerV3's published score at the same training frames (DMC only)
+        ref = dreamerv3_at(e["task"], e["frames"])
+        return "-" if ref is None else f"{ref[0]:.3f}"
+
+    rows = [dict({"clean_score_unselected": e["clean_score"], "render": "default"}, **e,
+                 mb=e["bytes"] / 1e6, hours=e["wall_s"] / 3600,
+                 ok="yes" if e["competent"] else "NO", dv3=dv3(e),
+                 flag="yes" if zoo.selection_overlap(e) else "no")
             for e in zoo.entries()]
     if not rows:
         print("the zoo is empty")
@@ -116,6 +124,8 @@ def _cmd_zoo(args) -> int:
                               ("clean_score_unselected", "unselected", ".3f"),
                               ("baseline_random", "random", ".3f"),
                               ("baseline_zero", "zero", ".3f"), ("ok", "competent", "s"),
+                              ("dv3", "DreamerV3 same frames", "s"),
+                              ("flag", "chosen on reported seeds", "s"), ("render", "render", "s"),
                               ("mb", "MB", ".1f")]))
     return 0
 

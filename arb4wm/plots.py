@@ -44,10 +44,13 @@ def _grid(n: int, ncols: int = 4, size=(3.6, 2.9)):
     return fig, list(axes.flat[:n])
 
 
-def training_curves(curves: pd.DataFrame, baselines: dict | None = None):
+def training_curves(curves: pd.DataFrame, baselines: dict | None = None,
+                    reference: pd.DataFrame | None = None):
     """Eval score vs env steps, one subplot per task, a line per victim; baselines dashed; the
     shipped evaluation starred; learning-rate changes (``curves.attrs["lr_changes"]``, as
-    :func:`arb4wm.analysis.training_curves` records them) as dotted verticals."""
+    :func:`arb4wm.analysis.training_curves` records them) as dotted verticals; ``reference``
+    (:func:`arb4wm.analysis.dreamerv3_reference`) as DreamerV3's published mean +- std band at
+    the same frames, over the steps the panel's victims trained."""
     tasks = list(dict.fromkeys(curves.task))
     # one colour per victim in every panel, also where a victim lacks a task
     palette = {v: f"C{i}" for i, v in enumerate(_ordered(curves.victim, AGENT_LABELS))}
@@ -71,6 +74,14 @@ def training_curves(curves: pd.DataFrame, baselines: dict | None = None):
                             fontsize=6, rotation=90, va="bottom")
         if "shipped" in g and g.shipped.any():
             ax.plot([], [], "*", ms=9, color="0.6", mec="k", mew=0.6, label="shipped weights")
+        if reference is not None and (reference.task == task).any():
+            r = reference[(reference.task == task)
+                          & (reference.frames <= 2 * g.step.max() + 20_000)].sort_values("frames")
+            steps = r.frames / 2 / 1000  # frames at action repeat 2 -> agent steps
+            ax.fill_between(steps, r.mean_score - r.std_score, r.mean_score + r.std_score,
+                            color="0.5", alpha=0.2, lw=0)
+            ax.plot(steps, r.mean_score, color="0.4", lw=1.2, ls="-.",
+                    label="DreamerV3 (published, mean ± std)")
         for name, style in (("random", ":"), ("zero", "--")):
             if baselines and task in baselines and name in baselines[task]:
                 ax.axhline(baselines[task][name], color="k", ls=style, lw=1,

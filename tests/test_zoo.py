@@ -328,3 +328,30 @@ def test_add_refuses_a_run_trained_with_another_look_than_the_zoos(tmp_path):
           overrides=dict(batch=2, seq_len=4, imag_starts=4, horizon=3, envs=2))
     with pytest.raises(zoo.ZooError, match="render look 'shadow512'.*use 'default'"):
         zoo.add(run, seeds=[20], zoo_dir=tmp_path / "zoo", episode_frames=4)
+
+
+def test_dreamerv3_reference_is_shipped_and_read_at_the_same_frames():
+    from arb4wm import analysis
+    from arb4wm.envs import tasks
+
+    ref = analysis.dreamerv3_reference()
+    assert sorted(ref.task.unique()) == sorted(tasks("dmc"))
+    r = ref[ref.task == "dmc/reacher-easy"].set_index("frames")
+    assert analysis.dreamerv3_at("dmc/reacher-easy", 100_000) == (r.mean_score[100_000],
+                                                                  r.std_score[100_000])
+    # 85k frames lie in the bin ending at 100k; fewer than the first bin: the first
+    assert analysis.dreamerv3_at("dmc/reacher-easy", 85_000)[0] == r.mean_score[100_000]
+    assert analysis.dreamerv3_at("dmc/reacher-easy", 10)[0] == r.mean_score[20_000]
+    assert analysis.dreamerv3_at("metaworld/reach", 100_000) is None
+
+
+@pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not shipped yet")
+def test_zoo_selection_table_shows_the_unselected_score_of_flagged_victims():
+    from arb4wm import analysis
+
+    t = analysis.zoo_selection()
+    assert len(t) == len(zoo.entries())
+    for e, (_, row) in zip(zoo.entries(), t.iterrows()):
+        assert row["unselected seeds"] == e["clean_score_unselected"]
+        assert (row["chosen on reported seeds"] != "no") == bool(zoo.selection_overlap(e))
+    assert analysis._seed_ranges([40, 20, 21, 22, 41, 45]) == "20-22, 40-41, 45"

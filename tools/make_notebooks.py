@@ -97,13 +97,32 @@ plt.show()
 display(Markdown(nb._markdown(clean, ".3f")))"""),
     ("md", """## Training curves
 
-The score on held-out seeds (20+, fewer episodes than the table above) logged during training,
-against environment steps (2 frames each), read from each checkpoint."""),
+The score on the trainer's periodic evaluation seeds (4 episodes: seeds 50–53, 20–23 for the first
+zoo) logged during training, against environment steps (2 frames each), read from each checkpoint;
+grey: DreamerV3's published mean ± std at the same frames (`arb4wm/data/`)."""),
     ("code", """curves = analysis.training_curves(exp)
 written += nb.save_table(curves, OUT, "training_curves")
-fig = plots.training_curves(curves, base)
+reference = analysis.dreamerv3_reference(P.tasks)  # DreamerV3's published curves (DMC only)
+fig = plots.training_curves(curves, base, reference)
 written += nb.save_figure(fig, OUT, "training_curves")
 plt.show()"""),
+    ("md", """## How each victim was chosen
+
+The tables report seeds 20–39. A victim whose weights were chosen on some of those seeds scores
+itself partly on its own selection, so for each zoo victim: the seeds that chose it, the score it
+is reported with, the score over the reported seeds that took no part in choosing it, and
+DreamerV3's published score at the same training frames (DMC). Since the trainer's periodic
+evaluation moved to seeds 50+ (validation 40–49), new victims are never chosen on 20–39; the first
+zoo's victims were chosen on 20–23 and are flagged here."""),
+    ("code", """if P.checkpoints == "zoo":
+    selection = analysis.zoo_selection(P.victims, P.tasks)
+    written += nb.save_table(selection, OUT, "zoo_selection")
+    display(Markdown(nb._markdown(selection, ".3f")))
+    flagged = selection[selection["chosen on reported seeds"] != "no"]
+    if len(flagged):
+        display(Markdown(f"**Warning:** {len(flagged)} of {len(selection)} victims were chosen on "
+                         "seeds they are reported on; compare their `unselected seeds` score with "
+                         "the reported one before reading Table 1."))"""),
     ("code", """nb.provenance(OUT, "01_clean_performance", P, written,
               extra=dict(cells=[c.key for c in exp.cells()]))
 print("wrote", ", ".join(sorted(written)), "to", OUT)"""),

@@ -53,3 +53,16 @@ def test_train_warns_when_its_threads_and_the_busy_cores_exceed_the_machine(
     if warned:
         assert "--threads 1" in lines[0] and ("no --threads" if threads is None
                                               else f"--threads {threads}") in lines[0]
+
+
+def test_bench_envs_compares_each_look_with_the_default_in_one_run():
+    from arb4wm.bench import bench_envs
+
+    rows = bench_envs(["dmc/walker-stand"], steps=3, envs=2, looks=("zoo", "shadow512", "flat"),
+                      pool=False)
+    # zoo resolves to the task's look (shadow512), deduplicated; the default is added to compare
+    assert [r["render"] for r in rows] == ["default", "shadow512", "flat"]
+    d, s, f = rows
+    assert (d["speedup"], d["changed"], d["max_change"]) == (1.0, 0.0, 0)
+    assert 0 < s["changed"] < f["changed"] and s["max_change"] > 0
+    assert s["speedup"] > 0 and s["render_ms"] > 0

@@ -426,14 +426,20 @@ def test_the_attacker_does_not_know_the_victims_latent_draw(victim, setting, obj
 
     x, state, first, _, clean = setting
     g = _Seeds(7, victim.device)
-    spec = AttackSpec(objective=objective, optimizer="pgd", eps=EPS, latent_samples=2)
-    seen = _spy_generators(monkeypatch, victim)
-    _craft(spec, victim, x, state, first, clean, g, 3)
     victims_draw = g(3, LATENT).initial_seed()
+    seen = _spy_generators(monkeypatch, victim)
+    _craft(AttackSpec(objective=objective, optimizer="pgd", eps=EPS), victim, x, state, first,
+           clean, g, 3)
     seeds = [s for s, _ in seen["observe"]]
-    assert len(seeds) == 1 + 10 * 2  # the reference, then 10 iterations of 2 latent samples
+    assert len(seeds) == 1 + 10  # the clean reference, then one draw per iteration
     assert victims_draw not in seeds
-    assert len(set(seeds[1:])) == 20, "every iteration and latent sample draws afresh"
+    assert len(set(seeds)) == 11, "the reference and every iteration draw afresh"
+    # EOT over the latent: latent_samples draws per iteration, all different
+    seen["observe"].clear()
+    _craft(AttackSpec(objective=objective, optimizer="pgd", eps=EPS, latent_samples=2), victim,
+           x, state, first, clean, g, 3)
+    seeds = [s for s, _ in seen["observe"]]
+    assert len(seeds) == 1 + 10 * 2 and len(set(seeds)) == 21 and victims_draw not in seeds
 
 
 def test_eot_draws_fresh_defense_samples_at_every_iteration(victim, setting, monkeypatch):

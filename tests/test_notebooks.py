@@ -143,8 +143,10 @@ def test_smoke_profile_through_papermill(tmp_path):
     assert ((cells.nauc >= 0) & (cells.nauc <= 1)).all()
     assert (cells.ci_low <= cells.nauc + 1e-9).all() and (cells.nauc <= cells.ci_high + 1e-9).all()
     t2 = pd.read_csv(figs / "table2_mean_nauc.csv")
-    objective_cols = [c for c in t2.columns if c not in ("benchmark", "victim", "Avg.")]
+    objective_cols = [c for c in t2.columns
+                      if c not in ("benchmark", "victim", "Avg.", "Avg. (clean-rel.)")]
     np.testing.assert_allclose(t2["Avg."], t2[objective_cols].mean(axis=1))
+    assert (t2["Avg. (clean-rel.)"] >= t2["Avg."] - 1e-9).all()  # R(0) <= 1 for these victims
     t3 = pd.read_csv(figs / "table3_strongest.csv")
     assert t3["count"].sum() == cells.groupby(["victim", "task"]).ngroups - t3.pairs_skipped[0]
     assert (t3.count_sure <= t3["count"]).all()
@@ -158,7 +160,7 @@ def test_smoke_profile_through_papermill(tmp_path):
     # 03: every mode of the grid has a row per victim; nAUC in [0, 1]
     t4 = pd.read_csv(figs / "table4_temporal.csv")
     assert set(t4["mode"]) == {"Full-frame", "First-half", "Second-half", "Sparse n=2"}
-    cols4 = [c for c in t4.columns if c not in ("mode", "victim", "Avg.")]
+    cols4 = [c for c in t4.columns if c not in ("mode", "victim", "Avg.", "Avg. (clean-rel.)")]
     assert ((t4[cols4] >= 0) & (t4[cols4] <= 1)).all().all()
     steps = pd.read_csv(figs / "temporal_per_step.csv")
     first = steps[steps["mode"] == "first_half"]

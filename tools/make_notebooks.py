@@ -439,7 +439,8 @@ nb06 = nb([
 
 Where in the image does each victim's policy look, and do attacks move that evidence? On a
 shared rollout of reacher-easy (every victim sees the same frames, driven by the first victim's
-policy) we take frame 20 (0-based: the observation after 20 actions; the reset frame is 0) and compute an **occlusion saliency** map: the change of the policy mean
+policy) we take the 20th frame, as the paper does (1-based: the 20th observation, after 19
+actions; frame 1 is the reset frame) and compute an **occlusion saliency** map: the change of the policy mean
 when an image patch is replaced by a grey square, clean and after a PGD attack (ε = 0.06,
 10 steps) with each objective. The yellow dot is the target, projected from the simulator's own
 target position into the camera image.
@@ -459,7 +460,7 @@ pairs = "available"  # available: only the victims with a checkpoint for the tas
 checkpoints = "zoo"  # zoo: the shipped victims; or a path template with {agent} and {task_slug}
 figures = None  # output folder; None: figures/<profile>/
 seed = 20  # the shared rollout's episode seed
-frame = 20  # the observation whose saliency is computed, 0-based; 0 is the reset frame
+frame = 20  # the observation whose saliency is computed, 1-based (the paper's 20th frame); 1 is the reset frame
 objectives = ["policy_divergence", "policy_entropy", "dynamics_consistency", "value_suppression", "latent_drift"]
 eps = 0.06  # PGD budget, L-inf on the 0-1 pixel scale
 steps = 10  # PGD iterations, step size eps / steps

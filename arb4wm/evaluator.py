@@ -11,8 +11,12 @@ E episodes (one per seed) run in lockstep through the env pool. At each agent st
    executed action, so both follow one real trajectory.
 
 Every random draw (latent samples, random starts, noise, EOT, the noise defense) comes from a
-generator seeded by (cell seed, t, purpose[, index]): the same cell gives identical numbers. The
-shadow and the attacked victim's own observation at step t share one latent noise draw, so with
+generator seeded by (cell seed, episode seed, t, purpose[, index]), one per episode: the same
+cell gives identical numbers, and an episode's draws do not depend on its position in the batch
+or on the other seeds in it (a permuted seed list gives the same per-episode numbers; a
+different batch *size* can still round differently in the batched network kernels, by ~1e-8,
+which an attack may amplify). The shadow and the attacked victim's own observation at step t
+share one latent noise draw, so with
 eps = 0 the attacked run *is* the clean run. The attacker does not know that draw (white-box
 means the parameters and gradients, not the victim's next random numbers): its clean reference
 and every optimizer iteration draw their own latent samples (``latent_samples`` per iteration,
@@ -27,7 +31,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from .agents.nets import kl_categorical
+from .agents.nets import RowGenerators, kl_categorical
 from .attacks.defenses import Defense, make_defense
 from .attacks.objectives import (ZERO_GRADIENT_AT_ORIGIN, Reference, gaussian_kl,
                                  get_objective, next_deter)
@@ -108,26 +112,30 @@ class EvalResult:
 
 
 class _Seeds:
-    """Generators keyed by (cell seed, step, purpose[, index]), on the victim's device. The four
-    single streams keep their original keys (so clean runs are unchanged); indexed streams (one
-    draw per optimizer iteration and sample) are keyed through numpy's SeedSequence, which
-    cannot collide with them or with each other."""
+    """Generators keyed by (cell seed, episode seed, step, purpose[, index]), on the victim's
+    device: one per episode (:class:`~arb4wm.agents.nets.RowGenerators`), so an episode's draws
+    depend on its own seed and the cell, never on its position in the batch or on which other
+    seeds share it (``episodes=None``: one generator for the whole batch, for callers outside
+    the evaluator)."""
 
-    def __init__(self, seed: int, device):
+    def __init__(self, seed: int, device, episodes=None):
         self.seed, self.device = int(seed), device
+        self.episodes = None if episodes is None else [int(e) for e in episodes]
 
-    def __call__(self, t: int, purpose: int, index: int | None = None) -> torch.Generator:
-        if index is None:
-            if not 0 <= purpose < 1009:
-                raise ValueError(f"purpose {purpose} of a single stream must lie in [0, 1009)")
-            key = (self.seed * 1_000_003 + t) * 1009 + purpose
-        else:
-            ss = np.random.SeedSequence([self.seed % 2**32, int(t), int(purpose), int(index)])
-            key = int(ss.generate_state(2, np.uint32).astype(np.uint64) @ [1, 2**32])
+    def _one(self, episode: int, t: int, purpose: int, index: int) -> torch.Generator:
+        ss = np.random.SeedSequence([self.seed % 2**32, episode % 2**32, int(t), int(purpose),
+                                     int(index)])
+        key = int(ss.generate_state(2, np.uint32).astype(np.uint64) @ [1, 2**32])
         return torch.Generator(device=self.device).manual_seed(key % (2**63))
 
+    def __call__(self, t: int, purpose: int, index: int | None = None):
+        index = 0 if index is None else index + 1
+        if self.episodes is None:
+            return self._one(-1, t, purpose, index)
+        return RowGenerators(self._one(e, t, purpose, index) for e in self.episodes)
 
-# single streams: the shared latent draw, random starts, the noise objective, the defense's draw
+
+# streams: the shared latent draw, random starts, the noise objective, the defense's draw
 LATENT, START, NOISE_OBJ, DEFENSE = 0, 1, 2, 3
 # indexed streams (index = iteration * samples + sample): the attacker's own latent draws and the
 # adaptive attack's defense draws (EOT); ATTACK_REF is the attacker's draw for its clean reference
@@ -218,7 +226,9 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
                          f"victim {victim.action_dim}: they must act in the same action space")
     seeds = [int(s) for s in seeds]
     dev = victim.device
-    g = _Seeds(seed, dev)
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds {seeds} repeat a seed: every episode of a cell needs its own")
+    g = _Seeds(seed, dev, seeds)
     e = len(seeds)
     defense = attack.defense_obj
     render = check_render(getattr(victim, "render", "default"))  # the look it was trained with

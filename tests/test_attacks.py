@@ -489,3 +489,32 @@ def test_recorded_perturbations_are_exact_and_within_the_budget(victim):
     assert np.abs(delta).max() <= 0.16 + 1e-7 and np.abs(delta).max() > 0.15
     attacked = res.frames["obs"].astype(np.float32) / 255 + delta
     assert attacked.min() >= -1e-7 and attacked.max() <= 1 + 1e-7
+
+
+def test_an_episodes_numbers_do_not_depend_on_its_place_in_the_batch(victim):
+    """Every draw of an episode comes from its own seed's generators (before: latent noise was
+    drawn per batch row, so seed 20 scored differently at position 0 and 1). A permuted seed
+    list, or other seeds beside it in a batch of the same size, give the same per-episode
+    numbers; repeated seeds are refused."""
+    kw = dict(objective="policy_divergence", optimizer="pgd", eps=EPS, episode_frames=12,
+              progress=False, workers=0, defense="noise", adaptive=True, eot_samples=2)
+    runs = [arb4wm.evaluate(victim, TASK, seeds=s, **kw) for s in ([20, 21], [21, 20], [22, 20])]
+    by_seed = [{e["seed"]: e for e in r.episodes} for r in runs]
+    assert by_seed[0][20] == by_seed[1][20] == by_seed[2][20]
+    assert by_seed[0][21] == by_seed[1][21]
+    np.testing.assert_array_equal(runs[0].steps["policy_kl"][0], runs[1].steps["policy_kl"][1])
+    np.testing.assert_array_equal(runs[0].steps["policy_kl"][0], runs[2].steps["policy_kl"][1])
+    with pytest.raises(ValueError, match=r"seeds \[20, 20\] repeat a seed"):
+        arb4wm.evaluate(victim, TASK, seeds=[20, 20], **kw)
+
+
+def test_row_generators_draw_each_row_from_its_own_generator():
+    from arb4wm.agents.nets import RowGenerators, rand, randn
+
+    gens = lambda *seeds: RowGenerators(torch.Generator().manual_seed(s) for s in seeds)  # noqa: E731
+    a, b = rand((2, 3, 4), gens(1, 2)), rand((2, 3, 4), gens(2, 1))
+    torch.testing.assert_close(a[0], b[1], rtol=0, atol=0)
+    torch.testing.assert_close(a[0], torch.rand((3, 4), generator=torch.Generator().manual_seed(1)))
+    assert randn((3, 2), gens(1, 2, 3)).shape == (3, 2)
+    with pytest.raises(ValueError, match="2 row generators for a batch of 3"):
+        rand((3, 2), gens(1, 2))

@@ -15,7 +15,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .nets import MLP, RSSM, Encoder, TwoHot, kl_categorical, twohot_bins
+from .nets import MLP, RSSM, Encoder, TwoHot, kl_categorical, randn, twohot_bins
 from .presets import Preset
 from .representation import VARIANTS
 
@@ -141,7 +141,7 @@ class Victim(nn.Module):
         feature = torch.cat([z.flatten(1), h], -1)  # (B, F)
         mean, std = self.policy(feature)
         if explore:
-            noise = torch.randn(mean.shape, generator=generator, device=mean.device)
+            noise = randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
             action = (mean + std * noise).clamp(-1, 1)
         else:
             action = mean

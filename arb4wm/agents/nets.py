@@ -186,11 +186,36 @@ class RSSM(nn.Module):
         several times cheaper than torch.multinomial for many small categoricals.
         """
         probs = self.probs(logits)
-        u = torch.rand(probs.shape, generator=generator, device=probs.device,
-                       dtype=probs.dtype).clamp_(1e-20, 1.0)
+        u = rand(probs.shape, generator=generator, device=probs.device,
+                 dtype=probs.dtype).clamp_(1e-20, 1.0)
         idx = (probs.detach().log() - (-u.log()).log()).argmax(-1)
         onehot = F.one_hot(idx, self.classes).to(probs.dtype)
         return probs, onehot + probs - probs.detach()
+
+
+class RowGenerators(list):
+    """One ``torch.Generator`` per batch row: row i's draws come from generator i alone, so an
+    episode's random numbers do not depend on its position or on which episodes share its
+    batch. Accepted wherever a ``generator`` is (:func:`rand`, :func:`randn`)."""
+
+
+def _draw(fn, shape, generator, device, dtype):
+    if isinstance(generator, RowGenerators):
+        if len(generator) != shape[0]:
+            raise ValueError(f"{len(generator)} row generators for a batch of {shape[0]}")
+        return torch.stack([fn(tuple(shape[1:]), generator=g, device=device, dtype=dtype)
+                            for g in generator])
+    return fn(tuple(shape), generator=generator, device=device, dtype=dtype)
+
+
+def rand(shape, generator=None, device=None, dtype=None) -> torch.Tensor:
+    """``torch.rand`` that also takes :class:`RowGenerators` (one per row of ``shape[0]``)."""
+    return _draw(torch.rand, shape, generator, device, dtype)
+
+
+def randn(shape, generator=None, device=None, dtype=None) -> torch.Tensor:
+    """``torch.randn`` that also takes :class:`RowGenerators` (one per row of ``shape[0]``)."""
+    return _draw(torch.randn, shape, generator, device, dtype)
 
 
 def kl_categorical(logits_p: torch.Tensor, logits_q: torch.Tensor,

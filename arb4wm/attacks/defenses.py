@@ -49,7 +49,9 @@ def median(x: torch.Tensor, kernel: int = 3) -> torch.Tensor:
 
 def gaussian_noise(x: torch.Tensor, sigma: float = 0.05,
                    generator: torch.Generator | None = None) -> torch.Tensor:
-    noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+    from ..agents.nets import randn
+
+    noise = randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
     return torch.clamp(x + sigma * noise, 0.0, 1.0)
 
 

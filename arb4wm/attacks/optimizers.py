@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import torch
 
+from ..agents.nets import rand
+
 
 def _check_eps(eps: float) -> float:
     eps = float(eps)
@@ -32,7 +34,7 @@ def attack_loop(loss_fn, x: torch.Tensor, eps: float, alpha: float, steps: int,
         return x.clone()
     x_adv = x.clone()
     if random_start:
-        noise = torch.rand(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+        noise = rand(x.shape, generator=generator, device=x.device, dtype=x.dtype)
         x_adv = torch.clamp(x_adv + (2 * noise - 1) * eps, 0.0, 1.0)
     momentum = torch.zeros_like(x)
     for _ in range(steps):
@@ -80,5 +82,5 @@ OPTIMIZERS = {"fgsm": fgsm, "pgd": pgd, "mifgsm": mifgsm}
 def uniform_noise(x: torch.Tensor, eps: float, generator: torch.Generator | None = None):
     """The random baseline: uniform noise in the eps-ball, clipped to [0, 1]."""
     eps = _check_eps(eps)
-    noise = torch.rand(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+    noise = rand(x.shape, generator=generator, device=x.device, dtype=x.dtype)
     return torch.clamp(x + (2 * noise - 1) * eps, 0.0, 1.0)

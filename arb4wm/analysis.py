@@ -360,7 +360,7 @@ def _relative_avg(d: pd.DataFrame, by: list) -> dict:
     return {k: float(v) for k, v in per.items()}
 
 
-def _check_one_grid(nauc: pd.DataFrame, what: str, by=("objective", "optimizer")) -> None:
+def _check_one_grid(nauc: pd.DataFrame, what: str) -> None:
     """Averaging nAUCs over different eps grids mixes different quantities: refuse it, naming
     the grids (``eps_max`` and ``budgets`` of :func:`nauc_cells`)."""
     if not {"eps_max", "budgets"} <= set(nauc.columns):

@@ -193,6 +193,7 @@ class _DMCBackend:
         domain, task = spec.env_name.split("/")
         self._env = suite.load(domain, task, task_kwargs={"random": seed})
         self._render = render
+        self._cam = None  # a non-default look renders through one cached camera
         _apply_look(self._env.physics.model, render)
         aspec = self._env.action_spec()
         self.low = aspec.minimum.astype(np.float64)
@@ -218,12 +219,10 @@ class _DMCBackend:
     def _render_with_flags(self) -> np.ndarray:
         from dm_control.mujoco.engine import Camera
 
-        physics = self._env.physics
-        cam = getattr(self, "_cam", None)
-        if cam is None:
-            cam = self._cam = Camera(physics, IMAGE_SIZE, IMAGE_SIZE, self._camera)
-        _apply_flags(cam._scene, self._render)
-        return cam.render()
+        if self._cam is None:
+            self._cam = Camera(self._env.physics, IMAGE_SIZE, IMAGE_SIZE, self._camera)
+        _apply_flags(self._cam._scene, self._render)
+        return self._cam.render()
 
     def close(self) -> None:
         self._env.close()

@@ -16,8 +16,7 @@ cell gives identical numbers, and an episode's draws do not depend on its positi
 or on the other seeds in it (a permuted seed list gives the same per-episode numbers; a
 different batch *size* can still round differently in the batched network kernels, by ~1e-8,
 which an attack may amplify). The shadow and the attacked victim's own observation at step t
-share one latent noise draw, so with
-eps = 0 the attacked run *is* the clean run. The attacker does not know that draw (white-box
+share one latent noise draw, so with eps = 0 the attacked run *is* the clean run. The attacker does not know that draw (white-box
 means the parameters and gradients, not the victim's next random numbers): its clean reference
 and every optimizer iteration draw their own latent samples (``latent_samples`` per iteration,
 averaged: EOT over the latent), and an adaptive attack on a random defense draws fresh defense

@@ -233,7 +233,7 @@ def selection_overlap(e: dict) -> list[int]:
 
 def _unselected_mean(seeds, scores, selected) -> float:
     """Mean score over the seeds that did not select the checkpoint (all, if every one did)."""
-    used = set((selected or {}).get("eval_seeds", []))
+    used = set(selection_seeds(selected))
     rest = [float(x) for s, x in zip(seeds, scores) if s not in used]
     return float(np.mean(rest or scores))
 

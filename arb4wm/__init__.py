@@ -29,6 +29,8 @@ _LAZY = {
     "train": ("arb4wm.train", None),
     "grid": ("arb4wm.grid", None),
     "metrics": ("arb4wm.metrics", None),
+    "zoo": ("arb4wm.zoo", None),
+    "schema": ("arb4wm.schema", None),
 }
 
 
@@ -46,4 +48,4 @@ def __getattr__(name):
 
 __all__ = ["AttackSpec", "EnvPool", "EnvWorkerError", "__version__", "agents", "attacks",
            "evaluate", "grid", "load_victim", "metrics", "make_agent", "make_env", "normalised_score",
-           "score_scale", "tasks", "train"]
+           "schema", "score_scale", "tasks", "train", "zoo"]

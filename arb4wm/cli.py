@@ -153,6 +153,8 @@ def _cmd_ui(args) -> int:
 
     from .notebook import NOTEBOOK_DIR
 
+    if not 1 <= args.port <= 65535:
+        raise ValueError(f"--port {args.port}: expected a TCP port in 1-65535")
     voila = shutil.which("voila")
     if voila is None:
         raise ValueError("arb4wm ui needs Voila: pip install voila ipywidgets")
@@ -180,31 +182,49 @@ def _parse_overrides(items) -> dict:
     return out
 
 
-def _warn_if_oversubscribed(device: str, threads: int | None) -> None:
-    """``arb4wm train`` takes ``threads`` torch threads (default: every core): say so when those
-    and the cores other processes keep busy add up to more than the machine has."""
+def oversubscription(ncpu: int, threads: int | None, busy: float | None) -> str | None:
+    """The warning ``arb4wm train`` prints when its torch threads (``threads``; None: every
+    core) and the cores other processes keep busy (``busy``, None: none measured) add up to more
+    than the machine's ``ncpu``; None when they fit, or when there is nothing better to suggest
+    than what was asked for (an explicit count at or below the suggestion). Pure: the caller
+    measures the machine, the tests give the numbers."""
+    want = threads or ncpu
+    if ncpu < 2 or busy is None or want + busy <= ncpu + 0.5:
+        return None
+    suggest = max(1, ncpu - round(busy))
+    if threads is not None and threads <= suggest:
+        return None
+    asked = f"--threads {threads}" if threads else "no --threads"
+    return (f"other processes keep {busy:.1f} of {ncpu} cores busy and this run takes {want} "
+            f"({asked}): oversubscribed torch threads slow both down many times over (17x "
+            f"measured, README); pass --threads {suggest}")
+
+
+def _warn_if_oversubscribed(device: str, threads: int | None, busy=None) -> None:
+    """Warn (see :func:`oversubscription`) on a CPU device; ``busy``: the machine's reading
+    (default: :func:`arb4wm.bench.busy_cores` over one second)."""
     import warnings
 
     from .agents import resolve_device
-    from .bench import busy_cores
 
     ncpu = os.cpu_count() or 1
-    want = threads or ncpu
     if ncpu < 2 or resolve_device(device).type != "cpu":
         return
-    busy = busy_cores(1.0)
-    if busy is None or want + busy <= ncpu + 0.5:
-        return
-    asked = f"--threads {threads}" if threads else "no --threads"
-    warnings.warn(f"other processes keep {busy:.1f} of {ncpu} cores busy and this run takes "
-                  f"{want} ({asked}): oversubscribed torch threads slow both down many times "
-                  f"over (17x measured, README); pass --threads {max(1, ncpu - round(busy))}",
-                  stacklevel=2)
+    if busy is None:
+        from .bench import busy_cores
+
+        busy = busy_cores(1.0)
+    line = oversubscription(ncpu, threads, busy)
+    if line:
+        warnings.warn(line, stacklevel=2)
 
 
 def _cmd_train(args) -> int:
     from .train import train
 
+    if args.threads is not None and args.threads < 1:
+        raise ValueError(f"--threads {args.threads}: expected an integer >= 1 (leave it out for "
+                         f"every core)")
     _warn_if_oversubscribed(args.device, args.threads)
     try:
         ck = train(args.agent, args.task, preset=args.preset, steps=args.steps, out=args.out,

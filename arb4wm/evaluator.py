@@ -63,7 +63,24 @@ class AttackSpec:
     latent_samples: int = 1  # latent draws averaged per optimizer iteration (EOT over z_t)
 
     def __post_init__(self):
+        from .schema import check_instance, number, positive_int
+
+        check_instance(self, "AttackSpec")
         get_objective(self.objective)
+        if self.mode != "sparse" and self.n is not None:
+            raise ValueError(f"AttackSpec: n={self.n} is only used by mode='sparse' (mode "
+                             f"{self.mode!r} attacks {'every' if self.mode == 'full' else 'half the'}"
+                             f" steps); leave n unset")
+        if self.alpha is not None:
+            number(self.alpha, "AttackSpec: alpha (step size)", 0.0)
+            if self.alpha == 0 and self.eps > 0 and self.objective != "random":
+                raise ValueError("AttackSpec: alpha=0 with eps > 0 perturbs nothing; alpha is "
+                                 "the step size (> 0), unset for the paper's")
+        if self.steps is not None:
+            positive_int(self.steps, "AttackSpec: steps (optimizer iterations)")
+        if self.eot_samples is not None:
+            positive_int(self.eot_samples, "AttackSpec: eot_samples")
+        number(self.decay, "AttackSpec: decay (MI-FGSM momentum)", 0.0)
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"unknown optimizer {self.optimizer!r}; valid optimizers: "
                              f"{', '.join(OPTIMIZERS)}")
@@ -223,10 +240,18 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
     if source is not None and source.action_dim != victim.action_dim:
         raise ValueError(f"transfer source has action dimension {source.action_dim}, the target "
                          f"victim {victim.action_dim}: they must act in the same action space")
-    seeds = [int(s) for s in seeds]
+    from .schema import positive_int
+    from .schema import seeds as check_seeds
+
+    seeds = check_seeds(list(seeds), "evaluate: seeds")
+    positive_int(seed, "evaluate: seed", 0)
+    if episode_frames is not None:
+        positive_int(episode_frames, "evaluate: episode_frames", 2)
+    trained_on = (getattr(victim, "config", None) or {}).get("task")
+    if trained_on is not None and trained_on != task_id:
+        raise ValueError(f"the victim was trained on {trained_on}, not {task_id}: a victim is "
+                         f"evaluated on its own task")
     dev = victim.device
-    if len(set(seeds)) != len(seeds):
-        raise ValueError(f"seeds {seeds} repeat a seed: every episode of a cell needs its own")
     g = _Seeds(seed, dev, seeds)
     e = len(seeds)
     defense = attack.defense_obj

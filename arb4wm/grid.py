@@ -39,28 +39,28 @@ class Experiment:
 
     name: str = "experiment"
     """label of the grid (used in progress bars and file names)"""
-    victims: list = field(default_factory=lambda: ["r2dreamer"])
+    victims: list[str] = field(default_factory=lambda: ["r2dreamer"])
     """agent names: dreamer | r2dreamer | infonce | dreamerpro"""
-    tasks: list = field(default_factory=lambda: ["dmc/reacher-easy"])
+    tasks: list[str] = field(default_factory=lambda: ["dmc/reacher-easy"])
     """task ids (arb4wm tasks)"""
     checkpoints: str = "zoo"
     """'zoo' (shipped victims) or a path template with {agent} and {task_slug}"""
-    objectives: list = field(default_factory=lambda: ["policy_divergence"])
+    objectives: list[str] = field(default_factory=lambda: ["policy_divergence"])
     """policy_divergence | policy_entropy | value_suppression | latent_drift |
     dynamics_consistency | random"""
-    optimizers: list = field(default_factory=lambda: ["fgsm", "pgd"])
+    optimizers: list[str] = field(default_factory=lambda: ["fgsm", "pgd"])
     """fgsm | pgd | mifgsm"""
-    eps: list = field(default_factory=lambda: [0.0, 0.02, 0.04, 0.08])
+    eps: list[float] = field(default_factory=lambda: [0.0, 0.02, 0.04, 0.08])
     """L-inf budgets on the [0, 1] scale: strictly increasing, starting at 0"""
-    modes: list = field(default_factory=lambda: ["full"])
+    modes: list[str] = field(default_factory=lambda: ["full"])
     """full | first_half | second_half | sparse:N"""
-    defenses: list = field(default_factory=lambda: [None])
+    defenses: list[str | None] = field(default_factory=lambda: [None])
     """null | jpeg | median | noise"""
-    adaptive: list = field(default_factory=lambda: [False])
+    adaptive: list[bool] = field(default_factory=lambda: [False])
     """attack through the defense (BPDA/EOT)"""
-    sources: list = field(default_factory=lambda: [None])
+    sources: list[str | None] = field(default_factory=lambda: [None])
     """transfer source agents (null = white-box)"""
-    seeds: list = field(default_factory=lambda: list(range(20, 40)))
+    seeds: list[int] = field(default_factory=lambda: list(range(20, 40)))
     """evaluation episode seeds (the paper: 20-39)"""
     episode_frames: int | None = None
     """episode length in frames (null = the task's full length)"""
@@ -74,24 +74,21 @@ class Experiment:
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<dict>") -> "Experiment":
-        valid = [f.name for f in fields(cls)]
-        unknown = [k for k in d if k not in valid]
-        if unknown:
-            raise ValueError(f"{source}: unknown key(s) {unknown}; valid keys: {', '.join(valid)}")
-        exp = cls(**d)
+        """A validated experiment from a mapping: unknown keys, values of the wrong type
+        (nothing is coerced) and values out of range are errors naming ``source`` and the key."""
+        from .schema import build
+
+        exp = build(cls, d, source)
         exp.validate(source)
         return exp
 
     @classmethod
     def from_yaml(cls, path) -> "Experiment":
-        import yaml
+        """The experiment of a YAML spec file (a duplicate key, an empty file, a directory or
+        a file that is not YAML is an error naming the file)."""
+        from .schema import read_yaml
 
-        path = Path(path)
-        with open(path) as f:
-            d = yaml.safe_load(f) or {}
-        if not isinstance(d, dict):
-            raise ValueError(f"{path}: expected a mapping of keys, got {type(d).__name__}")
-        return cls.from_dict(d, source=str(path))
+        return cls.from_dict(read_yaml(path, "experiment spec"), source=str(path))
 
     def validate(self, source: str = "<spec>") -> None:
         from .agents import AGENTS
@@ -99,11 +96,32 @@ class Experiment:
         from .attacks.defenses import DEFAULTS
         from .envs import resolve_frames, task_spec
 
+        from .schema import SchemaError, check_instance, positive_int, seeds
+
+        check_instance(self, source)  # an Experiment built in Python is checked too
+
         def check(values, valid, what):
             for v in values:
                 if v not in valid:
                     raise ValueError(f"{source}: unknown {what} {v!r}; valid: "
                                      f"{', '.join(map(str, valid))}")
+
+        for key in ("victims", "tasks", "objectives", "optimizers", "eps", "modes", "defenses",
+                    "adaptive", "sources"):
+            if not getattr(self, key):
+                raise SchemaError(f"{source}: key {key!r} is an empty list; every list of the "
+                                  f"grid needs at least one value")
+        seeds(self.seeds, f"{source}: key 'seeds'")
+        if self.episode_frames is not None:
+            positive_int(self.episode_frames, f"{source}: key 'episode_frames'", 2)
+        positive_int(self.seed, f"{source}: key 'seed'", 0)
+        if self.checkpoints != "zoo":
+            try:
+                self.checkpoints.format(agent="a", task="t", task_slug="t")
+            except (KeyError, IndexError, ValueError) as err:
+                raise SchemaError(f"{source}: key 'checkpoints': template {self.checkpoints!r} "
+                                  f"has an unknown placeholder ({err}); valid: {{agent}}, "
+                                  f"{{task}}, {{task_slug}}") from None
 
         check(self.victims, AGENTS, "victim")
         check([s for s in self.sources if s is not None], AGENTS, "transfer source")
@@ -123,8 +141,6 @@ class Experiment:
             raise ValueError(f"{source}: eps {list(self.eps)} is not strictly increasing")
         if np.any(e > 1):
             raise ValueError(f"{source}: eps {list(self.eps)} outside [0, 1]")
-        if not self.seeds:
-            raise ValueError(f"{source}: seeds is empty")
         if self.pairs not in PAIRS:
             raise ValueError(f"{source}: unknown pairs {self.pairs!r}; valid: {', '.join(PAIRS)}")
 
@@ -303,6 +319,23 @@ def store_dir(store: str | Path | None = None) -> Path:
     return Path(store or os.environ.get(STORE_ENV) or DEFAULT_STORE)
 
 
+def check_store(store=None) -> Path:
+    """The results folder, created if needed; one that cannot hold results (a file, a folder
+    without write permission) is an error before any cell is computed."""
+    import tempfile
+
+    path = store_dir(store)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"results store {path} is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".write-test-"):
+            pass
+    except OSError as err:
+        raise ValueError(f"results store {path} cannot be written: {err.strerror or err}") from None
+    return path
+
+
 def shard_path(cell: Cell, store=None) -> Path:
     return store_dir(store) / f"{cell.key}.parquet"
 
@@ -320,7 +353,39 @@ def read_shard(cell: Cell, store=None):
         raise ValueError(f"corrupt results shard {path}: {err}") from None
     if len(df) != len(cell.seeds) or "score" not in df:
         raise ValueError(f"corrupt results shard {path}: {len(df)} rows for {len(cell.seeds)} seeds")
+    if "cell_key" not in df or set(df["cell_key"]) != {cell.key}:
+        found = sorted(set(df["cell_key"])) if "cell_key" in df else "none"
+        raise ValueError(f"results shard {path} holds another cell (its cell_key column: "
+                         f"{found}; expected {cell.key}): copied or renamed by hand?")
+    if sorted(df["episode_seed"]) != sorted(cell.seeds):
+        raise ValueError(f"results shard {path} holds episode seeds "
+                         f"{sorted(df['episode_seed'])}, the cell has {sorted(cell.seeds)}")
+    _check_steps(cell, path.with_suffix(".steps.npz"))
     return df
+
+
+STEP_KEYS = ("policy_kl", "value", "latent_drift", "post_prior_kl")
+
+
+def _check_steps(cell: Cell, path: Path) -> None:
+    """The per-step sidecar of a shard must be readable and hold one row per episode."""
+    import zipfile
+
+    if not path.exists():
+        raise ValueError(f"results shard {path.with_suffix('').with_suffix('.parquet')} has no "
+                         f"per-step sidecar {path.name}")
+    try:
+        with np.load(path) as d:
+            arrays = {k: d[k] for k in d.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        raise ValueError(f"corrupt per-step sidecar {path}: {err}") from None
+    missing = [k for k in STEP_KEYS if k not in arrays]
+    bad = [k for k, v in arrays.items() if v.ndim != 2 or v.shape[0] != len(cell.seeds)]
+    if missing or bad:
+        raise ValueError(f"corrupt per-step sidecar {path}: "
+                         + (f"missing {missing}" if missing else
+                            f"arrays {bad} do not have one row per episode "
+                            f"({len(cell.seeds)})"))
 
 
 def write_shard(cell: Cell, result, store=None) -> Path:
@@ -336,7 +401,7 @@ def write_shard(cell: Cell, result, store=None) -> Path:
                    ret=ep["ret"], score=ep["score"], success=ep["success"],
                    length=ep["length"], attacked_frames=ep["attacked_frames"],
                    max_linf=ep["max_linf"])
-        for name in ("policy_kl", "value", "latent_drift", "post_prior_kl"):
+        for name in STEP_KEYS:
             row[f"mean_{name}"] = float(np.nanmean(result.steps[name][i]))
         rows.append(row)
     df = pd.DataFrame(rows)
@@ -425,10 +490,16 @@ def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str 
 
     _limit_cpus(cpus)
     victim = _victim(victim_path, device)
-    if victim.config["task"] != cell.task:
-        raise ValueError(f"checkpoint {victim_path} is for task {victim.config['task']}, "
-                         f"the cell needs {cell.task}")
     source = _victim(source_path, device) if source_path else None
+    for role, name, path, v in (("victim", cell.victim, victim_path, victim),
+                                ("transfer source", cell.source, source_path, source)):
+        if v is not None and v.config["agent"] != name:
+            raise ValueError(f"checkpoint {path} holds a {v.config['agent']} agent, and the cell "
+                             f"needs {role} {name}: its results would be stored under the wrong "
+                             f"name (check the spec's checkpoints template)")
+        if v is not None and v.config["task"] != cell.task:
+            raise ValueError(f"checkpoint {path} is for task {v.config['task']}, the cell needs "
+                             f"{cell.task}")
     if cell.eps == 0:
         attack = AttackSpec(objective="random", optimizer="fgsm", eps=0.0, defense=cell.defense)
     else:
@@ -477,8 +548,13 @@ def run(exp: Experiment | str | Path, executor: str = "local", workers: int = 0,
 
     if not isinstance(exp, Experiment):
         exp = Experiment.from_yaml(exp)
+    else:
+        exp.validate(exp.name)
     if executor not in ("local", "ray"):
         raise ValueError(f"unknown executor {executor!r}; valid: local, ray")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+        raise ValueError(f"workers={workers!r}: expected an integer >= 0 (0: in this process)")
+    check_store(store)
     todo = pending(exp, store)
     total = len(exp.cells())
     jobs = [(cell, *_paths(exp, cell)) for cell in todo]

@@ -2,8 +2,9 @@
 the provenance record written next to every output.
 
 A notebook's ``parameters`` cell (papermill's tag) holds plain assignments; the cell after it
-calls :func:`parameters`, which checks them against :data:`SCHEMAS` (an unknown key, e.g. one
-papermill injected from a YAML with a typo, is an error naming the valid keys).
+calls :func:`parameters`, which checks them against the notebook's schema in :data:`SCHEMAS`
+(a dataclass per notebook: an unknown key, e.g. one papermill injected from a YAML with a typo,
+is an error naming the valid keys; a value of the wrong type is never coerced).
 """
 from __future__ import annotations
 
@@ -13,9 +14,12 @@ import platform
 import subprocess
 import time
 from pathlib import Path
+from dataclasses import dataclass, fields
 from types import SimpleNamespace
+from typing import Literal
 
 from .agents import AGENTS
+from .schema import SchemaError, build, check, hints, number, positive_int, seeds
 
 PROFILES = ("smoke", "quick", "paper")
 REPO = Path(__file__).resolve().parent.parent
@@ -23,121 +27,327 @@ NOTEBOOK_DIR = REPO / "notebooks"
 PARAMS_DIR = REPO / "params"
 
 
-def _profile(v):
-    if v not in PROFILES:
-        raise ValueError(f"profile {v!r}; valid: {', '.join(PROFILES)}")
+# ----------------------------------------------------------------------------- parameter schemas
+# One dataclass per notebook: its fields are exactly the names its parameters cell assigns, their
+# annotations the types (checked strictly by arb4wm.schema: nothing coerced), and VALUE_CHECKS
+# the ranges beyond the type. A YAML under params/ is checked against the same schema, naming
+# the file.
 
 
-def _list(v, of: str = "", valid=()):
-    if not isinstance(v, (list, tuple)) or not v:
-        raise ValueError(f"expected a non-empty list{' of ' + of if of else ''}, got {v!r}"
-                         + (f"; valid {of}: {', '.join(valid)}" if valid else ""))
+@dataclass
+class Common:
+    """Parameters every grid notebook shares."""
+
+    profile: Literal["smoke", "quick", "paper"]
+    """which params/<profile>/ the outputs belong to (figures/<profile>/)"""
+    victims: list[str]
+    """agent names: dreamer | r2dreamer | infonce | dreamerpro"""
+    tasks: list[str]
+    """task ids (arb4wm tasks)"""
+    pairs: Literal["all", "available"]
+    """all: every victim on every task; available: the pairs the zoo (or template) has"""
+    seeds: list[int]
+    """evaluation episode seeds (distinct, >= 0; the paper: 20-39)"""
+    episode_frames: int | None
+    """episode length in frames (null: the task's full length)"""
+    checkpoints: str
+    """'zoo' or a path template with {agent}, {task}, {task_slug}"""
+    store: str | None
+    """results folder (null: $ARB4WM_RESULTS or results/)"""
+    figures: str | None
+    """output folder (null: figures/<profile>/)"""
+    executor: Literal["local", "ray"] | None
+    """local | ray (null: local)"""
+    workers: int | None
+    """local worker processes (0 or null: in the notebook's process)"""
+    confidence: float
+    """level of every confidence interval, in (0, 1)"""
+    n_resamples: int
+    """bootstrap resamples"""
+    seed: int
+    """seed of every random draw inside a cell (and of the bootstrap)"""
 
 
-def _victims(v):
-    _list(v, "victims", AGENTS)
+@dataclass
+class Attack(Common):
+    """A grid notebook that attacks."""
+
+    objectives: list[str]
+    """attack objectives (arb4wm.attacks.OBJECTIVES)"""
+    optimizers: list[str]
+    """fgsm | pgd | mifgsm"""
+    eps: list[float]
+    """L-inf budgets on the [0, 1] scale, from 0, strictly increasing"""
+
+
+@dataclass
+class CleanPerformance(Common):
+    """01: clean scores (Table 1) and training curves."""
+
+
+@dataclass
+class AttackObjectives(Attack):
+    """02: nAUC per objective (Tables 2-3, Fig. 2)."""
+
+
+@dataclass
+class TemporalModes(Attack):
+    """03: temporal attack modes (Fig. 3)."""
+
+    modes: list[str]
+    """full | first_half | second_half | sparse:N"""
+    drift_objective: str
+    """objective of the latent-drift-over-time plot"""
+    drift_optimizer: str
+    """its optimizer"""
+    drift_eps: float
+    """its budget, in (0, 1)"""
+
+
+@dataclass
+class Defenses(Attack):
+    """04: input defenses, naive and adaptive (Fig. 4)."""
+
+    defenses: list[str]
+    """jpeg | median | noise"""
+    adaptive: list[bool]
+    """false: naive attacker; true: BPDA/EOT through the defense"""
+
+
+@dataclass
+class Transfer(Attack):
+    """05: transfer between victims (Fig. 5)."""
+
+
+@dataclass
+class Saliency:
+    """06: occlusion saliency of one frame (Fig. 6)."""
+
+    profile: Literal["smoke", "quick", "paper"]
+    """which params/<profile>/ the outputs belong to"""
+    victims: list[str]
+    """agent names"""
+    task: str
+    """the one task id"""
+    pairs: Literal["all", "available"]
+    """all | available"""
+    checkpoints: str
+    """'zoo' or a path template"""
+    figures: str | None
+    """output folder (null: figures/<profile>/)"""
+    seed: int
+    """episode seed whose frame is explained"""
+    frame: int
+    """the frame explained, 1-based as the paper counts"""
+    objectives: list[str]
+    """objectives whose perturbation is shown"""
+    eps: float
+    """their budget, in (0, 1)"""
+    steps: int
+    """PGD iterations"""
+    patch: int
+    """occluding patch side in pixels"""
+    stride: int
+    """patch stride in pixels"""
+    fill: float
+    """occluder value on the [0, 1] scale"""
+    attack_seed: int
+    """seed of the attack's random draws"""
+
+
+@dataclass
+class Ranking:
+    """07: the overall robustness ranking."""
+
+    profile: Literal["smoke", "quick", "paper"]
+    """which profile's results are ranked"""
+    store: str | None
+    """results folder (null: $ARB4WM_RESULTS or results/)"""
+    figures: str | None
+    """output folder (null: figures/<profile>/)"""
+    weights: list[float]
+    """four non-negative weights summing to 1"""
+    n_resamples: int
+    """bootstrap resamples"""
+    confidence: float
+    """interval level, in (0, 1)"""
+    seed: int
+    """bootstrap seed"""
+
+
+@dataclass
+class TestingInterface:
+    """08: the testing interface."""
+
+    profile: Literal["smoke", "quick", "paper"]
+    """which profile the saved report belongs to"""
+    config: dict
+    """the interface's starting settings (arb4wm.ui.UIConfig fields)"""
+    autorun: bool
+    """run the configuration once when the notebook executes"""
+    save_report: bool
+    """write the report under figures/<profile>/"""
+    figures: str | None
+    """output folder (null: figures/<profile>/)"""
+
+
+SCHEMAS: dict[str, type] = {
+    "01_clean_performance": CleanPerformance,
+    "02_attack_objectives": AttackObjectives,
+    "03_temporal_modes": TemporalModes,
+    "04_defenses": Defenses,
+    "05_transfer": Transfer,
+    "06_saliency": Saliency,
+    "07_ranking": Ranking,
+    "08_testing_interface": TestingInterface,
+}
+
+
+def _victims(v, where):
     bad = [a for a in v if a not in AGENTS]
-    if bad:
-        raise ValueError(f"victims {list(v)!r}: unknown {bad}; valid: {', '.join(AGENTS)}")
+    if bad or not v:
+        raise SchemaError(f"{where}: victims {list(v)!r}: " + (f"unknown {bad}" if bad else
+                          "empty") + f"; valid: {', '.join(AGENTS)}")
 
 
-def _number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
+def _nonempty(v, where):
+    if not v:
+        raise SchemaError(f"{where}: is an empty list")
 
 
-def _unit(v):
-    if not _number(v) or not 0 < v < 1:
-        raise ValueError(f"{v!r} must be a number in (0, 1)")
+def _unit(v, where):
+    number(v, where, 0.0, 1.0, open_lo=True, open_hi=True)
 
 
-def _pos_int(v):
-    if not _number(v) or int(v) != v or v < 1:
-        raise ValueError(f"{v!r} must be a positive integer")
+def _weights(v, where):
+    if len(v) != 4 or abs(sum(v) - 1) > 1e-9 or min(v) < 0:
+        raise SchemaError(f"{where}: {v!r}: expected four non-negative weights summing to 1")
 
 
-def _frames(v):
-    if v is not None:
-        _pos_int(v)
-
-
-def _any(v):
-    return None
-
-
-def _pairs(v):
-    from .grid import PAIRS
-
-    if v not in PAIRS:
-        raise ValueError(f"{v!r}; valid: {', '.join(PAIRS)}")
-
-
-# parameter name -> validator, per notebook; the parameters cell must define exactly these
-COMMON = dict(profile=_profile, victims=_victims, tasks=_list, pairs=_pairs, seeds=_list,
-              episode_frames=_frames, checkpoints=_any, store=_any, figures=_any,
-              executor=_any, workers=_any, confidence=_unit, n_resamples=_pos_int, seed=_any)
-def _weights(v):
-    if (not isinstance(v, (list, tuple)) or len(v) != 4 or not all(map(_number, v))
-            or abs(sum(v) - 1) > 1e-9 or min(v) < 0):
-        raise ValueError(f"{v!r}: four non-negative weights summing to 1")
-
-
-def _ui_config(v):
+def _ui_config(v, where):
     from .ui import UIConfig
 
-    if not isinstance(v, dict):
-        raise ValueError(f"expected a mapping of UIConfig fields, got {v!r}")
-    UIConfig(**v).validate()
+    try:
+        build(UIConfig, v, where).validate()
+    except SchemaError:
+        raise
+    except (ValueError, TypeError) as err:
+        raise SchemaError(f"{where}: {err}") from None
 
 
-ATTACK = dict(objectives=_list, optimizers=_list, eps=_list)
-SCHEMAS: dict[str, dict] = {
-    "01_clean_performance": dict(COMMON),
-    "02_attack_objectives": dict(COMMON, **ATTACK),
-    "03_temporal_modes": dict(COMMON, **ATTACK, modes=_list, drift_objective=_any,
-                              drift_optimizer=_any, drift_eps=_unit),
-    "04_defenses": dict(COMMON, **ATTACK, defenses=_list, adaptive=_list),
-    "05_transfer": dict(COMMON, **ATTACK),
-    "06_saliency": dict(profile=_profile, victims=_victims, task=_any, pairs=_pairs,
-                        checkpoints=_any,
-                        figures=_any, seed=_any, frame=_pos_int, objectives=_list, eps=_unit,
-                        steps=_pos_int, patch=_pos_int, stride=_pos_int, fill=_any,
-                        attack_seed=_any),
-    "08_testing_interface": dict(profile=_profile, config=_ui_config, autorun=_any,
-                                 save_report=_any, figures=_any),
-    "07_ranking": dict(profile=_profile, store=_any, figures=_any, weights=_weights,
-                       n_resamples=_pos_int, confidence=_unit, seed=_any),
-}
+VALUE_CHECKS = dict(
+    victims=_victims, tasks=_nonempty, objectives=_nonempty, optimizers=_nonempty, eps=_nonempty,
+    modes=_nonempty, defenses=_nonempty, adaptive=_nonempty,
+    seeds=lambda v, w: seeds(v, w),
+    episode_frames=lambda v, w: v is None or positive_int(v, w, 2),
+    workers=lambda v, w: v is None or positive_int(v, w, 0),
+    confidence=_unit, drift_eps=_unit, n_resamples=lambda v, w: positive_int(v, w),
+    frame=lambda v, w: positive_int(v, w), steps=lambda v, w: positive_int(v, w),
+    patch=lambda v, w: positive_int(v, w), stride=lambda v, w: positive_int(v, w),
+    weights=_weights, config=_ui_config,
+    seed=lambda v, w: positive_int(v, w, 0), attack_seed=lambda v, w: positive_int(v, w, 0),
+)
 _IPYTHON_NAMES = {"In", "Out", "get_ipython", "exit", "quit", "open"}
+
+
+def check_parameters(values: dict, notebook: str, source: str, complete: bool = True) -> dict:
+    """``values`` checked against the notebook's schema (types, then ranges); ``complete``: every
+    field must be present (a parameters cell), else a subset is fine (a YAML overlay)."""
+    if notebook not in SCHEMAS:
+        raise ValueError(f"unknown notebook {notebook!r}; valid: {', '.join(SCHEMAS)}")
+    schema = SCHEMAS[notebook]
+    names = [f.name for f in fields(schema)]
+    unknown = sorted(set(values) - set(names))
+    if unknown:
+        raise SchemaError(f"{source}: unknown parameter(s) {unknown}; {notebook}'s parameters "
+                          f"are {', '.join(names)}")
+    if complete:
+        missing = [k for k in names if k not in values]
+        if missing:
+            raise SchemaError(f"{source}: the parameters cell lacks {missing}")
+    types_ = hints(schema)
+    out = {}
+    for k, v in values.items():
+        where = f"{source}: parameter {k!r}"
+        out[k] = check(v, types_[k], where)
+        if k in VALUE_CHECKS:
+            VALUE_CHECKS[k](out[k], where)
+    return out
 
 
 def parameters(namespace: dict, notebook: str) -> SimpleNamespace:
     """Validate a notebook's parameters (its globals after the parameters cell)."""
-    if notebook not in SCHEMAS:
-        raise ValueError(f"unknown notebook {notebook!r}; valid: {', '.join(SCHEMAS)}")
-    schema = SCHEMAS[notebook]
     given = {k: v for k, v in namespace.items()
              if not k.startswith("_") and k not in _IPYTHON_NAMES and not callable(v)
              and type(v).__name__ != "module"}
-    unknown = sorted(set(given) - set(schema))
-    if unknown:
-        raise ValueError(f"{notebook}: unknown parameter(s) {unknown}; valid: "
-                         f"{', '.join(schema)}")
-    missing = sorted(set(schema) - set(given))
-    if missing:
-        raise ValueError(f"{notebook}: parameters cell lacks {missing}")
-    for k, check in schema.items():
+    checked = check_parameters(given, notebook, notebook)
+    return SimpleNamespace(**{f.name: checked[f.name] for f in fields(SCHEMAS[notebook])})
+
+
+STAGING = ".staging"  # figures/<profile>/.staging/<notebook>/: a run's outputs until it ends
+
+
+def output_dir(p: SimpleNamespace, notebook: str | None = None) -> Path:
+    """Where a notebook writes: ``figures/<profile>/`` (or the ``figures`` parameter).
+
+    With ``notebook`` the outputs go first to a fresh staging folder
+    (``<figures>/.staging/<notebook>/``, returned) and :func:`provenance`, the notebook's last
+    step, moves them all into place: a notebook that fails part-way leaves the previous run's
+    outputs as they were, not a mix of two runs."""
+    final = Path(p.figures) if p.figures else REPO / "figures" / p.profile
+    final.mkdir(parents=True, exist_ok=True)
+    if notebook is None:
+        return final
+    import shutil
+
+    staging = final / STAGING / notebook
+    shutil.rmtree(staging, ignore_errors=True)  # a failed run's leftovers
+    staging.mkdir(parents=True)
+    return staging
+
+
+def final_dir(out: Path) -> Path:
+    """The folder a (possibly staging) output folder publishes to."""
+    out = Path(out)
+    return out.parent.parent if out.parent.name == STAGING else out
+
+
+def shown(path) -> str:
+    """A path as a notebook prints it: relative to the repository when inside it."""
+    path = Path(path)
+    try:
+        return str(path.resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
+def publish(staging: Path, notebook: str, outputs: list[str]) -> Path:
+    """Move a finished run's outputs from ``staging`` into the final folder (its provenance
+    last, so a complete record always describes the files beside it), remove the outputs of
+    this notebook's previous run that this run did not write again, and drop the staging
+    folder. Returns the final folder."""
+    import shutil
+
+    staging, final = Path(staging), final_dir(staging)
+    record = f"{notebook}.provenance.json"
+    previous = []
+    if (final / record).exists():
         try:
-            check(given[k])
-        except (ValueError, TypeError) as err:
-            raise ValueError(f"{notebook}: parameter {k}: {err}") from None
-    return SimpleNamespace(**{k: given[k] for k in schema})
-
-
-def output_dir(p: SimpleNamespace) -> Path:
-    """``figures/<profile>/`` (or the ``figures`` parameter when set)."""
-    out = Path(p.figures) if p.figures else REPO / "figures" / p.profile
-    out.mkdir(parents=True, exist_ok=True)
-    return out
+            previous = json.loads((final / record).read_text()).get("outputs", [])
+        except (OSError, ValueError):
+            previous = []
+    files = sorted(f for f in staging.rglob("*") if f.is_file() and f.name != record)
+    for f in files:
+        target = final / f.relative_to(staging)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(f, target)
+    os.replace(staging / record, final / record)
+    for name in set(previous) - set(outputs):
+        stale = final / name
+        if stale.is_file() and stale.resolve().parent == final.resolve():
+            stale.unlink()
+    shutil.rmtree(staging, ignore_errors=True)
+    return final
 
 
 def git_commit() -> str:
@@ -176,14 +386,18 @@ def machine() -> str:
 
 def provenance(out: Path, notebook: str, p: SimpleNamespace, outputs: list[str],
                extra: dict | None = None) -> Path:
-    """``<out>/<notebook>.provenance.json``: commit, parameters (seeds included), outputs."""
+    """``<out>/<notebook>.provenance.json``: commit, parameters (seeds included), outputs; from a
+    staging folder (:func:`output_dir` with a notebook) it then publishes the run's outputs.
+    Returns the record's final path."""
     from . import __version__
 
     rec = dict(notebook=notebook, commit=git_commit(), version=__version__,
                written=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                machine=machine(), parameters=vars(p), outputs=sorted(outputs), **(extra or {}))
-    path = out / f"{notebook}.provenance.json"
+    path = Path(out) / f"{notebook}.provenance.json"
     path.write_text(json.dumps(rec, indent=1, default=str) + "\n")
+    if final_dir(out) != Path(out):  # a staging folder: the run finished, publish it whole
+        return publish(Path(out), notebook, list(outputs)) / path.name
     return path
 
 

@@ -12,9 +12,8 @@ import sys
 import time
 from pathlib import Path
 
-import yaml
-
-from .notebook import NOTEBOOK_DIR, PARAMS_DIR, PROFILES, REPO, SCHEMAS
+from .notebook import NOTEBOOK_DIR, PARAMS_DIR, PROFILES, REPO, SCHEMAS, check_parameters
+from .schema import SchemaError, read_yaml
 
 
 class NotebookFailed(RuntimeError):
@@ -34,14 +33,29 @@ def load_params(profile: str, name: str) -> dict:
     path = PARAMS_DIR / profile / f"{name}.yaml"
     if not path.exists():
         raise FileNotFoundError(f"{path} is missing: every notebook needs one YAML per profile")
-    params = yaml.safe_load(path.read_text()) or {}
-    declared = declared_parameters(name)
-    unknown = sorted(set(params) - declared)
-    if unknown:
-        raise ValueError(f"{path}: unknown key(s) {unknown}; {name}'s parameters are "
-                         f"{', '.join(sorted(declared))}")
+    params = read_yaml(path, f"{name} parameters")
+    if "profile" in params:
+        raise SchemaError(f"{path}: key 'profile' is set by the folder ({profile}), not in the file")
     params["profile"] = profile
-    return params
+    return check_parameters(params, name, str(path), complete=False)
+
+
+def source_cell(executed, index: int) -> str:
+    """Where a failing cell is in the source notebook: papermill's ``cell_index`` counts the
+    executed copy, which has the injected-parameters cell the source does not."""
+    import nbformat
+
+    try:
+        cells = nbformat.read(str(executed), as_version=4).cells
+    except Exception:  # noqa: BLE001 (the copy may be unreadable; say what we know)
+        return f"cell {index + 1} of the executed copy"
+    injected = [i for i, c in enumerate(cells)
+                if "injected-parameters" in c.get("metadata", {}).get("tags", [])]
+    number = index - sum(1 for i in injected if i < index)
+    first = next((ln for ln in str(cells[index].source).splitlines() if ln.strip()), "") \
+        if 0 <= index < len(cells) else ""
+    return f"cell {number + 1} of the source notebook" + (f" ({first.strip()[:60]!r})"
+                                                           if first else "")
 
 
 def declared_parameters(name: str) -> set[str]:
@@ -95,6 +109,8 @@ def run(profile: str = "quick", only: list[str] | None = None, executor: str | N
         extra = dict(overrides or {}, **{k: v for k, v in (("executor", executor),
                                                             ("workers", workers)) if v is not None})
         params[n].update({k: v for k, v in extra.items() if k in declared})
+        params[n] = check_parameters(params[n], n, f"{n} ({profile} profile, with --executor/"
+                                     f"--workers and overrides)", complete=False)
     out_dir = Path(out_root or REPO / "figures" / profile) / "notebooks"
     out_dir.mkdir(parents=True, exist_ok=True)
     env_backup = os.environ.get("MPLBACKEND")
@@ -114,8 +130,8 @@ def run(profile: str = "quick", only: list[str] | None = None, executor: str | N
                                     report_mode=False)
             except PapermillExecutionError as err:
                 raise NotebookFailed(
-                    f"notebook {name} failed in cell {err.exec_count} ({err.ename}: {err.evalue}); "
-                    f"the partly executed copy is {tmp}") from None
+                    f"notebook {name} failed in {source_cell(tmp, err.cell_index)} "
+                    f"({err.ename}: {err.evalue}); the partly executed copy is {tmp}") from None
             os.replace(tmp, final)
             records.append(dict(notebook=name, seconds=round(time.time() - t0, 1),
                                 output=str(final)))

@@ -2,8 +2,10 @@
 
 A run directory holds ``checkpoint.pt`` (weights, optimizer, trainer state, config, curve),
 ``replay.npz`` (the replay buffer, so a resumed run continues the same data) and
-``metrics.jsonl`` (one JSON object per evaluation or loss report). Every file is written to a
-temporary name and renamed, so a run killed at any moment leaves the previous good copy.
+``metrics.jsonl`` (one JSON object per evaluation or loss report). Every file but the log is
+written to a temporary name and renamed, so a run killed at any moment leaves the previous good
+copy; the log is appended to, and rewritten on resume to agree with the checkpoint
+(:func:`reconcile_log`).
 """
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ import json
 import math
 import os
 import subprocess
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -178,7 +181,14 @@ def load_checkpoint(path, device: str | torch.device = "auto") -> Checkpoint:
         raise CheckpointError(f"checkpoint {path} is corrupt or truncated: {err}") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an arb4wm checkpoint")
-    cfg = payload["config"]
+    lacking = [k for k in ("config", "model") if not isinstance(payload.get(k), dict)]
+    cfg = payload.get("config") or {}
+    lacking += [f"config.{k}" for k in ("agent", "task", "action_dim", "preset",
+                                        "preset_values") if "config" not in lacking
+                and k not in cfg]
+    if lacking:
+        raise CheckpointError(f"checkpoint {path} lacks {', '.join(lacking)}: it was not written "
+                              f"by arb4wm train or arb4wm import, or has been edited")
     preset = Preset.from_dict(cfg["preset_values"])
     agent = Victim(cfg["agent"], preset, int(cfg["action_dim"]))
     try:
@@ -221,9 +231,14 @@ def candidate_scores(folder) -> dict[Path, tuple[float, int]]:
     """``{path: (periodic score, step)}`` of the candidates kept in ``folder``."""
     held = {}
     for path in sorted(Path(folder).glob("step-*.pt")):
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-        sel = payload["config"]["selected"]
-        held[path] = (float(sel["score"]), int(sel["step"]))
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+            sel = payload["config"]["selected"]
+            held[path] = (float(sel["score"]), int(sel["step"]))
+        except Exception as err:  # truncated zip, foreign file, missing keys
+            raise CheckpointError(f"candidate {path} is damaged ({type(err).__name__}: {err}); "
+                                  f"restore it or delete it (the run's other weights are "
+                                  f"unaffected)") from None
     return held
 
 
@@ -299,6 +314,62 @@ def _log(path: Path, record: dict) -> None:
         f.write(json.dumps(record) + "\n")
 
 
+_KIND_ORDER = {"loss": 0, "retune": 1, "eval": 2}  # within one step: the order they happen
+
+
+def reconcile_log(path: Path, curve: list, updates: int, retuned: list) -> int:
+    """Rewrite ``metrics.jsonl`` (atomically) to agree with the checkpoint a run resumes from:
+    its evaluations are exactly the checkpoint's curve, loss reports those up to its update
+    count, retunes those its config records, each once; a line torn by a kill is dropped.
+    Records written after the checkpoint (by the run that was killed) are removed, since the
+    resumed run writes them again. Returns how many lines were dropped."""
+    path = Path(path)
+    lines = path.read_text().splitlines() if path.exists() else []
+    kept, seen = [], set()
+    for line in lines:
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # torn by a kill mid-write
+        kind = rec.get("kind") if isinstance(rec, dict) else None
+        if kind == "loss" and rec.get("updates", updates + 1) <= updates:
+            key = ("loss", rec["updates"])
+        elif kind == "retune":
+            key = ("retune", rec.get("step"), rec.get("field"), rec.get("new"))
+            if not any((r.get("step"), r.get("field"), r.get("new")) == key[1:] for r in retuned):
+                continue
+        else:
+            continue  # evaluations come from the curve; anything else is not ours
+        if key not in seen:
+            seen.add(key)
+            kept.append(rec)
+    kept += [dict(r) for r in curve]
+    kept.sort(key=lambda r: (r.get("step", 0), _KIND_ORDER.get(r.get("kind"), 3)))
+    text = "".join(json.dumps(r) + "\n" for r in kept)
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+    return len(lines) - len(kept)
+
+
+def _check_train_args(steps, seed, threads, train_ratio, eval_every, eval_episodes, eval_frames,
+                      episode_frames, prefill, checkpoint_every, out) -> None:
+    """Refuse settings that would train nothing, or something else than asked, silently."""
+    from .schema import number, positive_int
+
+    positive_int(steps, "train: steps (agent steps, the run's total)")
+    positive_int(seed, "train: seed", 0)
+    for name, value, low in (("threads", threads, 1), ("eval_every", eval_every, 1),
+                             ("eval_episodes", eval_episodes, 1), ("eval_frames", eval_frames, 2),
+                             ("episode_frames", episode_frames, 2), ("prefill", prefill, 0)):
+        if value is not None:
+            positive_int(value, f"train: {name}", low)
+    if train_ratio is not None:
+        number(train_ratio, "train: train_ratio (replayed steps per env step)", 0.0, open_lo=True)
+    number(checkpoint_every, "train: checkpoint_every (seconds)", 0.0, open_lo=True)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"train: out {out} is a file; a run writes a folder")
+
+
 RETUNABLE = ("lr", "entropy")  # preset fields a resumed run may change (recorded)
 
 
@@ -334,6 +405,8 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     from .zoo import render_look
 
     task_spec(task_id)
+    _check_train_args(steps, seed, threads, train_ratio, eval_every, eval_episodes, eval_frames,
+                      episode_frames, prefill, checkpoint_every, out)
     render = check_render(render_look(task_id) if render == "zoo" else render)
     if isinstance(keep_candidates, bool) or int(keep_candidates) != keep_candidates \
             or keep_candidates < 0:
@@ -442,11 +515,23 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
             sel = load_checkpoint(best_path, device="cpu").config.get("selected") or {}
             if "score" in sel:
                 tr.update(best_score=sel["score"], best_step=sel["step"])
+        if tr["env_steps"] >= steps:
+            raise ValueError(f"train: {ckpt_path} already has {tr['env_steps']} agent steps and "
+                             f"--steps {steps} is the run's total; ask for more to continue")
+        candidate_scores(out / CANDIDATES)  # a damaged candidate is named now, not mid-run
+        reconcile_log(log_path, curve, tr["updates"], config["retuned"])
     elif ckpt_path.exists() and not resume:
         raise CheckpointError(f"{ckpt_path} exists; pass --resume to continue it or pick another --out")
     else:  # a fresh run: candidates left by an earlier one that never saved are not its own
         for stale in sorted((out / CANDIDATES).glob("step-*.pt")):
             stale.unlink()
+        if resume and out.exists():
+            print(f"arb4wm train --resume: {out} has no checkpoint.pt (the run was stopped "
+                  f"before its first save, every {checkpoint_every:.0f} s); starting from step 0"
+                  + (" and clearing its metrics.jsonl" if log_path.exists() else ""),
+                  file=sys.stderr, flush=True)
+        if log_path.exists():  # records of a run that never saved agree with no checkpoint
+            atomic_write(log_path, lambda tmp: Path(tmp).write_text(""))
     out.mkdir(parents=True, exist_ok=True)
 
     def save():

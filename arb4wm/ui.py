@@ -68,6 +68,10 @@ class UIConfig:
                 raise ValueError(f"seeds {self.seeds!r}: use numbers and ranges like '20-24, 30'")
         if not out:
             raise ValueError("seeds is empty")
+        repeated = sorted({x for x in out if out.count(x) > 1})
+        if repeated:
+            raise ValueError(f"seeds {self.seeds!r} name seed(s) {repeated} more than once; each "
+                             f"episode seed names one episode")
         return out
 
     def grid(self) -> list[float]:
@@ -84,7 +88,15 @@ class UIConfig:
     def validate(self) -> None:
         from .envs import task_spec
 
+        from .schema import check_instance, number, positive_int
+
+        check_instance(self, "testing interface settings")
         task_spec(self.task)
+        number(self.alpha, "step size (alpha; 0: the paper's)", 0.0)
+        positive_int(self.steps, "iterations (steps)")
+        positive_int(self.n, "sparse n")
+        positive_int(self.episode_frames, "frames (episode_frames; 0: the task's full length)", 0)
+        positive_int(self.seed, "attack seed", 0)
         if not 0.0 <= float(self.eps) <= 1.0:
             raise ValueError(f"ε = {self.eps} is outside [0, 1]")
         if self.objective not in OBJECTIVES:

@@ -475,7 +475,7 @@ def test_latent_drift_measures_the_belief_not_the_action(victim, setting):
 
 def test_latent_samples_is_validated():
     for bad in (0, 1.5, True):
-        with pytest.raises(ValueError, match="latent_samples=.* must be an integer >= 1"):
+        with pytest.raises(ValueError, match="latent_samples"):
             AttackSpec(objective="policy_entropy", eps=EPS, latent_samples=bad)
 
 
@@ -504,7 +504,7 @@ def test_an_episodes_numbers_do_not_depend_on_its_place_in_the_batch(victim):
     assert by_seed[0][21] == by_seed[1][21]
     np.testing.assert_array_equal(runs[0].steps["policy_kl"][0], runs[1].steps["policy_kl"][1])
     np.testing.assert_array_equal(runs[0].steps["policy_kl"][0], runs[2].steps["policy_kl"][1])
-    with pytest.raises(ValueError, match=r"seeds \[20, 20\] repeat a seed"):
+    with pytest.raises(ValueError, match=r"seed\(s\) \[20\] appear more than once"):
         arb4wm.evaluate(victim, TASK, seeds=[20, 20], **kw)
 
 

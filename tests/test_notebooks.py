@@ -1,6 +1,7 @@
 """Notebook parameters, the YAML profiles, and the smoke profile executed through papermill."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from types import SimpleNamespace
@@ -26,7 +27,7 @@ def test_every_notebook_has_a_schema_and_three_profiles():
                          "08_testing_interface"]
     for name in NOTEBOOKS:
         declared = list(pm.inspect_notebook(str(nb.NOTEBOOK_DIR / f"{name}.ipynb")))
-        assert set(declared) == set(nb.SCHEMAS[name]), name
+        assert set(declared) == {f.name for f in dataclasses.fields(nb.SCHEMAS[name])}, name
         for profile in nb.PROFILES:
             assert (nb.PARAMS_DIR / profile / f"{name}.yaml").exists(), (profile, name)
 
@@ -60,22 +61,27 @@ def test_unknown_and_bad_parameters_are_errors(tmp_path, monkeypatch):
                 seeds=[20], episode_frames=None, checkpoints="zoo", store=None, figures=None,
                 executor="local", workers=0, confidence=0.95, n_resamples=10, seed=0)
     nb.parameters(dict(base), "01_clean_performance")
-    with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['epsilon'\]; valid: profile"):
+    with pytest.raises(ValueError, match=r"unknown parameter\(s\) \['epsilon'\]; "
+                                         r"01_clean_performance's parameters are profile"):
         nb.parameters(dict(base, epsilon=0.1), "01_clean_performance")
     with pytest.raises(ValueError, match="victims.*'hal'.*valid: dreamer"):
         nb.parameters(dict(base, victims=["hal"]), "01_clean_performance")
-    with pytest.raises(ValueError, match="profile 'fast'; valid: smoke, quick, paper"):
+    with pytest.raises(ValueError, match="parameter 'profile': got 'fast' .*expected one of "
+                                         "'smoke', 'quick', 'paper'"):
         nb.parameters(dict(base, profile="fast"), "01_clean_performance")
-    with pytest.raises(ValueError, match="parameter pairs: 'some'; valid: all, available"):
+    with pytest.raises(ValueError, match="parameter 'pairs': got 'some'.*'all', 'available'"):
         nb.parameters(dict(base, pairs="some"), "01_clean_performance")
     # wrong types name the parameter, the value and the rule (not Python's conversion error)
-    with pytest.raises(ValueError, match="parameter victims: expected a non-empty list of "
-                                         "victims, got 'dreamer'; valid victims: dreamer"):
+    with pytest.raises(ValueError, match="parameter 'victims': got 'dreamer' \\(a string\\), "
+                                         "expected a list of strings"):
         nb.parameters(dict(base, victims="dreamer"), "01_clean_performance")
-    with pytest.raises(ValueError, match="parameter n_resamples: 'ten' must be a positive int"):
+    with pytest.raises(ValueError, match="parameter 'n_resamples': got 'ten' .*expected an int"):
         nb.parameters(dict(base, n_resamples="ten"), "01_clean_performance")
-    with pytest.raises(ValueError, match=r"parameter confidence: 'x' must be a number in \(0, 1\)"):
+    with pytest.raises(ValueError, match=r"parameter 'confidence': got 'x' .*expected a number"):
         nb.parameters(dict(base, confidence="x"), "01_clean_performance")
+    with pytest.raises(ValueError, match=r"parameter 'confidence': got 1.0, expected a number > "
+                                         r"0.0 and < 1.0"):
+        nb.parameters(dict(base, confidence=1.0), "01_clean_performance")
     with pytest.raises(ValueError, match="unknown profile 'fast'"):
         reproduce.load_params("fast", "01_clean_performance")
     # a notebook without its profile's YAML is named

@@ -46,12 +46,17 @@ def test_training_smoke_run(agent_name, tmp_path):
     assert [r["step"] for r in lines if r["kind"] == "eval"] == [r["step"] for r in ck.curve]
 
 
-@pytest.mark.skipif((__import__("os").cpu_count() or 1) < 2, reason="needs 2 cores")
-def test_default_threads_beside_a_busy_core_warn_and_an_explicit_count_does_not(spinner, tmp_path):
+def test_default_threads_beside_a_busy_core_warn_and_an_explicit_count_does_not(
+        tmp_path, monkeypatch):
+    """The machine's reading is injected (the decision is tested, not this machine's load: a
+    fresh-clone CI run once failed here on a machine busier than the test's own spinner)."""
+    import os
     import warnings
 
+    import arb4wm.bench as bench
     from arb4wm.cli import main
 
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
     # the SMOKE run through the command line (the warning names a command-line flag)
     args = ["train", "--agent", "r2dreamer", "--task", TASK, "--steps", "8", "--prefill", "8",
             "--episode-frames", "40", "--eval-frames", "10", "--eval-episodes", "1",
@@ -59,8 +64,10 @@ def test_default_threads_beside_a_busy_core_warn_and_an_explicit_count_does_not(
     args += [x for k, v in SMALL.items() for x in ("--set", f"{k}={v}")]
     before = torch.get_num_threads()
     try:
-        with pytest.warns(UserWarning, match=r"cores busy .* pass --threads [0-9]+"):
+        monkeypatch.setattr(bench, "busy_cores", lambda seconds=1.0: 1.0)
+        with pytest.warns(UserWarning, match=r"cores busy .* pass --threads 1"):
             assert main(args + ["--out", str(tmp_path / "a")]) == 0
+        monkeypatch.setattr(bench, "busy_cores", lambda seconds=1.0: 2.0)  # both cores busy
         with warnings.catch_warnings():
             warnings.filterwarnings("error", message=".*cores busy.*")
             assert main(args + ["--out", str(tmp_path / "b"), "--threads", "1"]) == 0

@@ -31,9 +31,14 @@ def nb(cells):
 def setup(name: str, show: bool = True):
     """The cell that validates a notebook's parameters (by ``name``'s schema) and picks its
     output folder; ``show`` ends it by displaying the parameters."""
+    if name == "08_testing_interface":  # reports are saved one by one, each file atomically
+        out = "OUT = nb.output_dir(P)"
+    else:
+        out = (f'OUT = nb.output_dir(P, "{name}")  # staged here until the last cell publishes '
+               f'them all')
     src = f"""from arb4wm import notebook as nb
 P = nb.parameters(globals(), "{name}")
-OUT = nb.output_dir(P)"""
+{out}"""
     return ("code", src + ("\nP" if show else ""))
 
 
@@ -125,7 +130,7 @@ zoo's victims were chosen on 20–23 and are flagged here."""),
                          "the reported one before reading Table 1."))"""),
     ("code", """nb.provenance(OUT, "01_clean_performance", P, written,
               extra=dict(cells=[c.key for c in exp.cells()]))
-print("wrote", ", ".join(sorted(written)), "to", OUT)"""),
+print("wrote", ", ".join(sorted(written)), "to", nb.shown(nb.final_dir(OUT)))"""),
 ])
 
 nb02 = nb([
@@ -191,7 +196,7 @@ print(f"{int((pairs.win_share >= P.confidence).sum())} of {len(pairs)} pairs hav
       f"holds in >= {P.confidence:.0%} of {P.n_resamples} resamples")"""),
     ("code", """nb.provenance(OUT, "02_attack_objectives", P, written,
               extra=dict(cells=[c.key for c in exp.cells()]))
-print("wrote", ", ".join(sorted(written)), "to", OUT)"""),
+print("wrote", ", ".join(sorted(written)), "to", nb.shown(nb.final_dir(OUT)))"""),
 ])
 
 nbf.write(nb01, OUT / "01_clean_performance.ipynb")
@@ -210,7 +215,7 @@ from arb4wm import analysis, plots""")]
 
 def tail(name):
     return ("code", f"""nb.provenance(OUT, "{name}", P, written, extra=dict(cells=[c.key for c in exp.cells()]))
-print("wrote", ", ".join(sorted(written)), "to", OUT)""")
+print("wrote", ", ".join(sorted(written)), "to", nb.shown(nb.final_dir(OUT)))""")
 
 
 nb03 = nb([
@@ -426,7 +431,7 @@ plt.show()
 print("ranking:", " > ".join(table.victim))"""),
     ("code", """nb.provenance(OUT, "07_ranking", P, written, extra=dict(
     cells={name: [c.key for c in e.cells()] for name, e in exps.items()}))
-print("wrote", ", ".join(sorted(written)), "to", OUT)"""),
+print("wrote", ", ".join(sorted(written)), "to", nb.shown(nb.final_dir(OUT)))"""),
 ])
 
 nbf.write(nb03, OUT / "03_temporal_modes.ipynb")
@@ -490,7 +495,7 @@ table5 = saliency.table5(study["metrics"])
 written += nb.save_table(table5, OUT, "table5_saliency")
 display(Markdown(nb._markdown(table5, ".3f")))"""),
     ("code", """nb.provenance(OUT, "06_saliency", P, written, extra=dict(target=study["rollout"]["target"]))
-print("wrote", ", ".join(sorted(written)), "to", OUT)"""),
+print("wrote", ", ".join(sorted(written)), "to", nb.shown(nb.final_dir(OUT)))"""),
 ])
 nbf.write(nb06, OUT / "06_saliency.ipynb")
 
@@ -527,7 +532,7 @@ if P.autorun:
     if P.save_report:
         path = app.save()
         written += [str(path.relative_to(OUT)), str(path.with_suffix(".gif").relative_to(OUT))]
-        print("report:", path)
+        print("report:", nb.shown(path))
 if P.autorun:  # a headless run records its provenance; interactive use (arb4wm ui) writes nothing
     _ = nb.provenance(OUT, "08_testing_interface", P, written)"""),
 ])

@@ -81,6 +81,22 @@ class Preset:
     eval_episodes: int = 5
 
     def __post_init__(self):
+        import math
+
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "betas":
+                if len(v) != 2 or not all(0 <= b < 1 for b in v):
+                    raise ValueError(f"preset field betas={v!r}: expected two numbers in [0, 1)")
+                continue
+            if not isinstance(v, (int, float)) or isinstance(v, bool):
+                continue
+            if not math.isfinite(v) or v < 0 or (f.name in _POSITIVE and v <= 0) \
+                    or (f.name in _UNIT and v > 1) or (f.name == "bins" and v < 2):
+                rule = ("> 0" if f.name in _POSITIVE else ">= 0") + (" and <= 1" if f.name in _UNIT
+                                                                    else "")
+                raise ValueError(f"preset field {f.name}={v!r}: expected a number {rule}"
+                                 + (" (at least 2)" if f.name == "bins" else ""))
         if self.actor_grad not in ACTOR_GRADS:
             raise ValueError(f"unknown actor_grad {self.actor_grad!r}; valid: {', '.join(ACTOR_GRADS)}")
         if self.lr_decay_at < 0 or (self.lr_decay_at and self.lr_decay_to <= 0):
@@ -114,6 +130,14 @@ class Preset:
                 d[k] = cast
         return cls(**d)
 
+
+# fields that must be > 0 (every other number must be >= 0), and those that are at most 1
+_POSITIVE = frozenset(("deter", "hidden", "stoch", "classes", "blocks", "cnn_depth", "units",
+                       "bins", "horizon", "proto_count", "proto_dim", "proto_temperature",
+                       "sinkhorn_eps", "sinkhorn_iters", "lr", "eps", "batch", "seq_len",
+                       "train_ratio", "envs", "eval_every", "eval_episodes"))
+_UNIT = frozenset(("discount", "lam", "unimix", "slow_critic_fraction", "return_ema_rate",
+                   "proto_ema", "agc_pmin"))
 
 PAPER = Preset()
 

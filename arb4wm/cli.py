@@ -348,6 +348,15 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--dry-run", action="store_true", help="print cells, episodes and cost")
     ev.set_defaults(func=lambda a: __import__("arb4wm.grid", fromlist=["x"]).main_evaluate(a))
 
+    im = sub.add_parser("import", help="import an agent trained elsewhere as a victim")
+    im.add_argument("format", help="r2dreamer (a latest.pt of NM512/r2dreamer)")
+    im.add_argument("checkpoint", help="the file to import (e.g. logdir/latest.pt)")
+    im.add_argument("--config", required=True, help="the run's resolved config.yaml")
+    im.add_argument("--task", required=True, help="the task id it was trained on (arb4wm tasks)")
+    im.add_argument("--out", required=True, help="the victim file to write (a checkpoint every "
+                    "notebook, grid spec and the testing interface takes)")
+    im.set_defaults(func=lambda a: __import__("arb4wm.importers", fromlist=["x"]).main_import(a))
+
     rp = sub.add_parser("reproduce", help="run the notebooks through papermill (the main job)")
     rp.add_argument("--profile", default="quick", help="smoke | quick | paper")
     rp.add_argument("--only", nargs="+", default=None, help="notebook names or number prefixes")

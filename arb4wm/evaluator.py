@@ -71,11 +71,8 @@ class AttackSpec:
             raise ValueError(f"AttackSpec: n={self.n} is only used by mode='sparse' (mode "
                              f"{self.mode!r} attacks {'every' if self.mode == 'full' else 'half the'}"
                              f" steps); leave n unset")
-        if self.alpha is not None:
+        if self.alpha is not None:  # 0 is a null step (the attack path, no perturbation)
             number(self.alpha, "AttackSpec: alpha (step size)", 0.0)
-            if self.alpha == 0 and self.eps > 0 and self.objective != "random":
-                raise ValueError("AttackSpec: alpha=0 with eps > 0 perturbs nothing; alpha is "
-                                 "the step size (> 0), unset for the paper's")
         if self.steps is not None:
             positive_int(self.steps, "AttackSpec: steps (optimizer iterations)")
         if self.eot_samples is not None:

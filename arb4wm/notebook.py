@@ -215,6 +215,16 @@ def _nonempty(v, where):
         raise SchemaError(f"{where}: is an empty list")
 
 
+def _tasks(v, where):
+    from .envs import tasks
+
+    _nonempty(v, where)
+    for t in [v] if isinstance(v, str) else v:
+        if t not in tasks():
+            raise SchemaError(f"{where}: unknown task {t!r}; valid: the 20 ids of arb4wm tasks "
+                              f"(e.g. dmc/reacher-easy, metaworld/reach)")
+
+
 def _unit(v, where):
     number(v, where, 0.0, 1.0, open_lo=True, open_hi=True)
 
@@ -236,7 +246,7 @@ def _ui_config(v, where):
 
 
 VALUE_CHECKS = dict(
-    victims=_victims, tasks=_nonempty, objectives=_nonempty, optimizers=_nonempty, eps=_nonempty,
+    victims=_victims, tasks=_tasks, task=_tasks, objectives=_nonempty, optimizers=_nonempty, eps=_nonempty,
     modes=_nonempty, defenses=_nonempty, adaptive=_nonempty,
     seeds=lambda v, w: seeds(v, w),
     episode_frames=lambda v, w: v is None or positive_int(v, w, 2),

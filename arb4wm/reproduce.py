@@ -49,6 +49,9 @@ def source_cell(executed, index: int) -> str:
         cells = nbformat.read(str(executed), as_version=4).cells
     except Exception:  # noqa: BLE001 (the copy may be unreadable; say what we know)
         return f"cell {index + 1} of the executed copy"
+    # papermill's index counts its copy before it marked the error with extra markdown cells
+    cells = [c for c in cells
+             if "papermill-error-cell-tag" not in c.get("metadata", {}).get("tags", [])]
     injected = [i for i, c in enumerate(cells)
                 if "injected-parameters" in c.get("metadata", {}).get("tags", [])]
     number = index - sum(1 for i in injected if i < index)

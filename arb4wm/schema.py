@@ -233,12 +233,12 @@ def number(value, where: str, lo: float | None = None, hi: float | None = None,
            open_lo: bool = False, open_hi: bool = False) -> float:
     """A finite number within [lo, hi] (either end open on request)."""
     value = check(value, float, where)
-    if lo is not None and (value < lo or (open_lo and value == lo)):
-        raise SchemaError(f"{where}: got {value}, expected a number {'>' if open_lo else '>='} "
-                          f"{lo}" + (f" and {'<' if open_hi else '<='} {hi}" if hi is not None
-                                     else ""))
-    if hi is not None and (value > hi or (open_hi and value == hi)):
-        raise SchemaError(f"{where}: got {value}, expected a number {'<' if open_hi else '<='} "
-                          f"{hi}" + (f" and {'>' if open_lo else '>='} {lo}" if lo is not None
-                                     else ""))
+    bounds = []
+    if lo is not None:
+        bounds.append(f"{'>' if open_lo else '>='} {lo}")
+    if hi is not None:
+        bounds.append(f"{'<' if open_hi else '<='} {hi}")
+    if ((lo is not None and (value < lo or (open_lo and value == lo)))
+            or (hi is not None and (value > hi or (open_hi and value == hi)))):
+        raise SchemaError(f"{where}: got {value}, expected a number {' and '.join(bounds)}")
     return value

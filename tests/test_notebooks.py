@@ -220,12 +220,23 @@ def test_smoke_profile_through_papermill(tmp_path):
 
 
 def test_a_failing_notebook_is_named_with_its_cell(tmp_path):
+    # checkpoints that do not exist: the notebook fails in its grid cell, named by its place in
+    # the source notebook (the 4th cell), not papermill's count (which includes its own cells)
     with pytest.raises(reproduce.NotebookFailed, match=r"notebook 01_clean_performance failed in "
-                                                        r"cell \d+ \(ValueError: .*victims"):
+                                                        r"cell 4 of the source notebook "
+                                                        r"\('import matplotlib.pyplot as plt'\) "
+                                                        r"\(FileNotFoundError: .*nowhere"):
         reproduce.run("smoke", only=["01"], out_root=tmp_path, progress=False,
-                      overrides=dict(victims=["nobody"], figures=str(tmp_path / "f"),
-                                     store=str(tmp_path / "s")))
+                      overrides=dict(checkpoints=str(tmp_path / "nowhere-{agent}.pt"),
+                                     figures=str(tmp_path / "f"), store=str(tmp_path / "s")))
     assert not (tmp_path / "notebooks" / "01_clean_performance.ipynb").exists()
+    # a value its schema refuses stops the run before any notebook starts
+    with pytest.raises(ValueError, match=r"parameter 'victims': victims \['nobody'\]: unknown"):
+        reproduce.run("smoke", only=["01"], out_root=tmp_path, progress=False,
+                      overrides=dict(victims=["nobody"]))
+    with pytest.raises(ValueError, match=r"parameter 'tasks': unknown task 'dmc/nowhere'"):
+        reproduce.run("smoke", only=["01"], out_root=tmp_path, progress=False,
+                      overrides=dict(tasks=["dmc/nowhere"]))
 
 
 def test_saliency_maps_sum_to_one_and_the_target_is_projected():

@@ -316,7 +316,10 @@ def test_a_failing_cell_is_named_by_its_place_in_the_source_notebook(tmp_path):
              nbformat.v4.new_code_cell("x = 1", metadata={"tags": ["parameters"]}),
              nbformat.v4.new_code_cell("x = 2", metadata={"tags": ["injected-parameters"]}),
              nbformat.v4.new_code_cell("import math"),
+             nbformat.v4.new_markdown_cell("error", metadata={"tags": ["papermill-error-cell-tag"]}),
              nbformat.v4.new_code_cell("\nraise ValueError(x)")]
+    cells.insert(0, nbformat.v4.new_markdown_cell("error", metadata={"tags": [
+        "papermill-error-cell-tag"]}))  # papermill adds these after it counted the cells
     path = tmp_path / "run.ipynb"
     nbformat.write(nbformat.v4.new_notebook(cells=cells), str(path))
     # papermill's index 4 (executed copy) is the source notebook's 4th cell

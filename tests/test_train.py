@@ -243,7 +243,7 @@ def test_retune_changes_the_learning_rate_of_a_resumed_run_and_records_it(tmp_pa
     train("r2dreamer", TASK, steps=40, out=out, **SMOKE)
     with pytest.raises(ValueError, match=r"\['discount'\]: only lr, entropy"):
         train("r2dreamer", TASK, steps=80, out=out, resume=True, retune={"discount": 0.9}, **SMOKE)
-    for bad, msg in (({"lr": 0}, "lr must be > 0"), ({"entropy": -1}, "entropy >= 0"),
+    for bad, msg in (({"lr": 0}, "lr=0.0: expected a number > 0"), ({"entropy": -1}, "entropy.*>= 0"),
                      ({"lr": True}, "expected a number")):
         with pytest.raises(ValueError, match=msg):
             train("r2dreamer", TASK, steps=80, out=out, resume=True, retune=bad, **SMOKE)

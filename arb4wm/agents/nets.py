@@ -104,11 +104,20 @@ class Encoder(nn.Module):
         return self.net(x).flatten(1)  # (M, E)
 
 
+# the decoder's last step: R2-Dreamer's sigmoid, or the linear output + 0.5 the zoo's tiny
+# victims were trained with (presets.py, ``decoder_out``)
+DECODER_OUTS = ("sigmoid", "offset")
+
+
 class Decoder(nn.Module):
     """(z, h) -> image: block-linear of h + MLP of z to 4x4 maps, 4 x [upsample, conv 5x5]."""
 
-    def __init__(self, deter: int, stoch_flat: int, depth: int, units: int, groups: int):
+    def __init__(self, deter: int, stoch_flat: int, depth: int, units: int, groups: int,
+                 out: str = "sigmoid"):
         super().__init__()
+        if out not in DECODER_OUTS:
+            raise ValueError(f"decoder_out {out!r}; valid: {', '.join(DECODER_OUTS)}")
+        self.out_fn = out
         self.minres_ch = depth * 4
         spatial = self.minres_ch * 16
         self.from_deter = BlockLinear(deter, spatial, groups)
@@ -128,7 +137,8 @@ class Decoder(nn.Module):
         x = self.from_deter(h) + self.from_stoch(z_flat)  # (M, 16 * C)
         x = x.reshape(-1, self.minres_ch, 4, 4).contiguous(memory_format=torch.channels_last)
         x = F.silu(self.norm(x))  # (M, C, 4, 4)
-        return self.ups(x) + 0.5  # (M, 3, 64, 64)
+        x = self.ups(x)  # (M, 3, 64, 64)
+        return torch.sigmoid(x) if self.out_fn == "sigmoid" else x + 0.5
 
 
 class RSSM(nn.Module):

@@ -72,6 +72,9 @@ class Preset:
     # (0 = constant lr, the paper's protocol); the trainer records the change like a --retune
     lr_decay_at: int = 0
     lr_decay_to: float = 0.0
+    # the dreamer decoder's output: "sigmoid" (R2-Dreamer's) or "offset" (linear + 0.5, what
+    # the zoo's tiny victims were trained with; a checkpoint that does not record it is one)
+    decoder_out: str = "sigmoid"
     batch: int = 16
     seq_len: int = 64
     train_ratio: float = 512.0  # replayed steps per environment step
@@ -89,6 +92,9 @@ class Preset:
                 if len(v) != 2 or not all(0 <= b < 1 for b in v):
                     raise ValueError(f"preset field betas={v!r}: expected two numbers in [0, 1)")
                 continue
+            if isinstance(f.default, (int, float)) and not isinstance(f.default, bool) \
+                    and (isinstance(v, bool) or not isinstance(v, (int, float))):
+                raise ValueError(f"preset field {f.name}={v!r}: expected a number")
             if not isinstance(v, (int, float)) or isinstance(v, bool):
                 continue
             if not math.isfinite(v) or v < 0 or (f.name in _POSITIVE and v <= 0) \
@@ -97,6 +103,8 @@ class Preset:
                                                                     else "")
                 raise ValueError(f"preset field {f.name}={v!r}: expected a number {rule}"
                                  + (" (at least 2)" if f.name == "bins" else ""))
+        if self.decoder_out not in ("sigmoid", "offset"):
+            raise ValueError(f"unknown decoder_out {self.decoder_out!r}; valid: sigmoid, offset")
         if self.actor_grad not in ACTOR_GRADS:
             raise ValueError(f"unknown actor_grad {self.actor_grad!r}; valid: {', '.join(ACTOR_GRADS)}")
         if self.lr_decay_at < 0 or (self.lr_decay_at and self.lr_decay_to <= 0):
@@ -115,6 +123,7 @@ class Preset:
         if unknown:
             raise ValueError(f"unknown preset fields {sorted(unknown)}; valid: {sorted(known)}")
         d = dict(d)
+        d.setdefault("decoder_out", "offset")  # recorded values from before the field: offset
         if "betas" in d:
             d["betas"] = tuple(float(b) for b in d["betas"])
         defaults = cls()
@@ -177,6 +186,8 @@ TINY = replace(
     eval_episodes=4,
     proto_count=500,
     proto_freeze_updates=1000,
+    decoder_out="offset",  # not for speed: the zoo's dreamer victims were trained with it, and
+    # the zoo stays one recipe (the paper preset has R2-Dreamer's sigmoid)
 )
 
 PRESETS: dict[str, Preset] = {"paper": PAPER, "tiny": TINY}

@@ -37,7 +37,8 @@ class Reconstruction(Representation):
 
     def __init__(self, p, feat_dim, embed_dim, stoch_flat):
         super().__init__()
-        self.decoder = Decoder(p.deter, stoch_flat, p.cnn_depth, p.units, p.blocks)
+        self.decoder = Decoder(p.deter, stoch_flat, p.cnn_depth, p.units, p.blocks,
+                               out=p.decoder_out)
         self.scale = p.decoder_scale
 
     def losses(self, obs, embed, feat, z_flat, h, updates):

@@ -1,0 +1,136 @@
+"""What the evaluator, the objectives, saliency and the testing interface need from a victim,
+so that any agent can be attacked: ours, imported ones, or a user's own (a world model or a
+model-free pixel policy).
+
+A victim is an object with
+
+- ``action_dim`` (int) and ``device`` (a ``torch.device``);
+- ``initial_state(batch)``: the recurrent state before an episode's first frame: any object
+  with ``with_action(action) -> state`` (the evaluator tells the state which action was
+  actually taken; a stateless agent uses :class:`Stateless`);
+- ``observe(image, state, is_first, explore=False, generator=None) -> (out, next_state)``:
+  one differentiable step. ``image``: float ``(B, 3, 64, 64)`` in [0, 1]; ``is_first``: bool
+  ``(B,)``; ``generator``: the ``torch.Generator`` (or per-episode generators) every random
+  draw of the step must come from, so that an attack's draws are reproducible.
+- ``out`` has, for every agent: ``mean`` and ``std`` ``(B, A)`` (the policy's bounded-normal
+  parameters; ``mean`` is the action when evaluating), ``value`` ``(B,)`` and ``action``
+  ``(B, A)`` (the action taken).
+
+A latent world model adds what two objectives and the per-step diagnostics read: ``z_probs``
+``(B, S, K)`` and ``h`` ``(B, D)`` (its stochastic and deterministic state), ``post_logits``
+and ``prior_logits`` ``(B, S, K)``; ``rssm.transition(z_probs, h, action)`` (the next h) and
+``preset.unimix``. An objective whose parts a victim lacks is not applicable to it:
+:func:`require` names the objective, the agent and what is missing, and the grid records such
+cells as not applicable instead of failing (``arb4wm.grid``).
+
+To load such an agent from a checkpoint file (grid specs, notebooks, the interface), register
+a builder under its name (``arb4wm.agents.register_agent``) in a module that
+``ARB4WM_PLUGINS`` names, and save it with ``arb4wm.train.save_checkpoint`` (config with
+``agent``, ``task``, ``action_dim``). README, "Your own agent", has the whole example.
+"""
+from __future__ import annotations
+
+import torch
+
+
+class Stateless:
+    """The state of an agent without memory: taking an action changes nothing."""
+
+    def with_action(self, action) -> "Stateless":
+        return self
+
+
+class VictimError(ValueError):
+    """An object that does not provide what every victim must."""
+
+
+class NotApplicable(ValueError):
+    """An objective that needs parts of the victim it does not have."""
+
+
+# the victim's parts each objective reads (attribute paths on the step output / the victim)
+NEEDS = {
+    "policy_divergence": ("out.mean", "out.std"),
+    "policy_entropy": ("out.std",),
+    "value_suppression": ("out.value",),
+    "latent_drift": ("out.z_probs", "out.h", "victim.rssm.transition"),
+    "dynamics_consistency": ("out.post_logits", "out.prior_logits", "victim.preset.unimix"),
+    "random": (),
+}
+CORE_ATTRS = ("action_dim", "device", "initial_state", "observe")
+CORE_OUTPUT = ("mean", "std", "value", "action")
+_PROBED: dict = {}  # id(victim) -> (victim, set of present output fields)
+
+
+def _name(victim) -> str:
+    return (getattr(victim, "config", None) or {}).get("agent") or type(victim).__name__
+
+
+def _has(obj, path: str) -> bool:
+    for part in path.split("."):
+        obj = getattr(obj, part, None)
+        if obj is None:
+            return False
+    return True
+
+
+def _fields(victim) -> set:
+    """The step output's fields that are present (not None), from one observe on a blank frame
+    (cached per victim object)."""
+    key = id(victim)
+    if key in _PROBED and _PROBED[key][0] is victim:
+        return _PROBED[key][1]
+    device = victim.device
+    image = torch.zeros(1, 3, 64, 64, device=device)
+    with torch.no_grad():
+        out, _ = victim.observe(image, victim.initial_state(1),
+                                torch.ones(1, dtype=torch.bool, device=device))
+    present = {f for f in (*CORE_OUTPUT, "z_probs", "h", "post_logits", "prior_logits")
+               if getattr(out, f, None) is not None}
+    _PROBED[key] = (victim, present)
+    return present
+
+
+def check_victim(victim) -> list[str]:
+    """Check that ``victim`` provides what every victim must (see the module's docstring);
+    returns the objectives that apply to it. A missing part is a :class:`VictimError` naming
+    it."""
+    missing = [a for a in CORE_ATTRS if not hasattr(victim, a)]
+    if missing:
+        raise VictimError(f"{_name(victim)} is not a victim: it lacks {', '.join(missing)} "
+                          f"(arb4wm.protocol lists what a victim provides)")
+    if not hasattr(victim.initial_state(1), "with_action"):
+        raise VictimError(f"{_name(victim)}: initial_state() must return a state with "
+                          f"with_action(action) (a stateless agent: arb4wm.protocol.Stateless)")
+    present = _fields(victim)
+    absent = [f for f in CORE_OUTPUT if f not in present]
+    if absent:
+        raise VictimError(f"{_name(victim)}: observe() returns no {', '.join(absent)}; every "
+                          f"victim's step output has mean, std, value and action")
+    return [o for o in NEEDS if missing_parts(victim, o) == []]
+
+
+def missing_parts(victim, objective: str) -> list[str]:
+    """What ``objective`` needs that ``victim`` lacks (empty: it applies)."""
+    from .attacks.objectives import get_objective
+
+    get_objective(objective)
+    present = _fields(victim)
+    return [p for p in NEEDS[objective]
+            if (p.startswith("out.") and p[4:] not in present)
+            or (p.startswith("victim.") and not _has(victim, p[7:]))]
+
+
+def require(victim, objective: str) -> None:
+    """A :class:`NotApplicable` error naming the objective, the agent and the missing parts,
+    unless ``objective`` applies to ``victim``."""
+    lacking = missing_parts(victim, objective)
+    if lacking:
+        raise NotApplicable(f"objective {objective} does not apply to {_name(victim)}: it needs "
+                            f"{', '.join(lacking)}, which this agent does not have (a latent "
+                            f"state and a prior are a world model's)")
+
+
+def has_latent(victim) -> bool:
+    """Whether the victim exposes a latent state (the per-step latent diagnostics need it)."""
+    return {"z_probs", "h"} <= _fields(victim)

@@ -8,6 +8,7 @@ Public API (see ``shared/design/architecture.md``)::
     arb4wm.make_agent(agent_name, preset, task_id) / arb4wm.load_victim(path)
     arb4wm.attacks.fgsm / pgd / mifgsm           # optimizers on a per-sample loss function
     arb4wm.evaluate(victim, task_id, seeds, objective=..., optimizer=..., eps=...)
+    arb4wm.check_victim(obj)                     # any agent: what it provides (arb4wm.protocol)
 
 torch-dependent names load on first use, so env-pool worker processes stay light.
 """
@@ -30,6 +31,8 @@ _LAZY = {
     "grid": ("arb4wm.grid", None),
     "metrics": ("arb4wm.metrics", None),
     "zoo": ("arb4wm.zoo", None),
+    "check_victim": ("arb4wm.protocol", "check_victim"),
+    "protocol": ("arb4wm.protocol", None),
     "schema": ("arb4wm.schema", None),
 }
 
@@ -47,5 +50,6 @@ def __getattr__(name):
 
 
 __all__ = ["AttackSpec", "EnvPool", "EnvWorkerError", "__version__", "agents", "attacks",
+           "check_victim", "protocol",
            "evaluate", "grid", "load_victim", "metrics", "make_agent", "make_env", "normalised_score",
            "schema", "score_scale", "tasks", "train", "zoo"]

@@ -37,6 +37,7 @@ from .attacks.objectives import (ZERO_GRADIENT_AT_ORIGIN, Reference, gaussian_kl
 from .attacks.optimizers import OPTIMIZERS, _check_eps, attack_loop, uniform_noise
 from .attacks.temporal import check_mode, schedule
 from .envs import EnvPool, check_render, resolve_frames
+from .protocol import check_victim, has_latent, missing_parts, require
 
 DEFAULT_STEPS = {"fgsm": 1, "pgd": 10, "mifgsm": 10}
 DIAGNOSTICS = ("policy_kl", "value", "value_clean", "latent_drift", "post_prior_kl", "attacked",
@@ -188,8 +189,11 @@ def _craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: _Seeds,
             clean, _ = attacker.observe(x, state, first, generator=g(t, ATTACK_REF, 0))
         # LDA holds the action fixed in both of its terms: the clean-frame policy mean at the
         # attacked state (the attacker's own draw), so only the belief counts as drift
-        ref = Reference(mean=clean.mean, std=clean.std, z_probs=shadow_out.z_probs,
-                        h_next=next_deter(attacker, shadow_out, shadow_out.h, clean.mean),
+        latent = getattr(shadow_out, "z_probs", None) is not None  # a world model's belief
+        ref = Reference(mean=clean.mean, std=clean.std,
+                        z_probs=shadow_out.z_probs if latent else None,
+                        h_next=next_deter(attacker, shadow_out, shadow_out.h, clean.mean)
+                        if latent and attack.objective == "latent_drift" else None,
                         action=clean.mean)
     objective = get_objective(attack.objective)
     defense = attack.defense_obj if attack.adaptive else None
@@ -234,6 +238,10 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
         attack = AttackSpec(**attack_kwargs)
     elif attack_kwargs:
         raise ValueError("pass either attack=AttackSpec(...) or its fields as keywords, not both")
+    check_victim(victim)
+    require(victim if source is None else source, attack.objective)
+    if source is not None:
+        check_victim(source)
     if source is not None and source.action_dim != victim.action_dim:
         raise ValueError(f"transfer source has action dimension {source.action_dim}, the target "
                          f"victim {victim.action_dim}: they must act in the same action space")
@@ -277,6 +285,7 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
         rec_delta = np.zeros((k_rec, horizon, 3, 64, 64), np.float32)
         state, shadow = victim.initial_state(e), victim.initial_state(e)
         src_state = source.initial_state(e) if source is not None else None
+        latent, prior = has_latent(victim), not missing_parts(victim, "dynamics_consistency")
         first = torch.ones(e, dtype=torch.bool, device=dev)
         for t in tqdm(range(horizon), desc=f"{task_id} {attack.objective} eps={attack.eps:g}",
                       leave=False, disable=not progress):
@@ -308,11 +317,13 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
                     "policy_kl": gaussian_kl(sh_out.mean, sh_out.std, out.mean, out.std),
                     "value": out.value,
                     "value_clean": sh_out.value,
-                    "latent_drift": (out.z_probs - sh_out.z_probs).pow(2).sum((-2, -1))
-                    + (out.h - sh_out.h).pow(2).sum(-1),
-                    "post_prior_kl": kl_categorical(out.post_logits, out.prior_logits,
-                                                    victim.preset.unimix),
                 }
+                if latent:  # a world model's belief (NaN for an agent without one)
+                    step["latent_drift"] = ((out.z_probs - sh_out.z_probs).pow(2).sum((-2, -1))
+                                            + (out.h - sh_out.h).pow(2).sum(-1))
+                if prior:
+                    step["post_prior_kl"] = kl_categorical(out.post_logits, out.prior_logits,
+                                                           victim.preset.unimix)
             for k, v in step.items():
                 diag[k][live, t] = v.cpu().numpy()[live]
             diag["attacked"][live, t] = float(planned[t])

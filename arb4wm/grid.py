@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .protocol import NotApplicable, require
+
 PAIRS = ("all", "available")
 # bump whenever evaluation semantics change: old shards are then ignored (3: every cell on one
 # torch thread, evaluator.one_cpu_thread; 4: the attacker draws its own latent samples, EOT
@@ -91,7 +93,7 @@ class Experiment:
         return cls.from_dict(read_yaml(path, "experiment spec"), source=str(path))
 
     def validate(self, source: str = "<spec>") -> None:
-        from .agents import AGENTS
+        from .agents import known_agents
         from .attacks import MODES, OBJECTIVES, OPTIMIZERS
         from .attacks.defenses import DEFAULTS
         from .envs import resolve_frames, task_spec
@@ -123,8 +125,9 @@ class Experiment:
                                   f"has an unknown placeholder ({err}); valid: {{agent}}, "
                                   f"{{task}}, {{task_slug}}") from None
 
-        check(self.victims, AGENTS, "victim")
-        check([s for s in self.sources if s is not None], AGENTS, "transfer source")
+        agents = known_agents()  # ours and the registered ones (arb4wm.agents.register_agent)
+        check(self.victims, agents, "victim")
+        check([s for s in self.sources if s is not None], agents, "transfer source")
         for t in self.tasks:
             task_spec(t)
             resolve_frames(t, self.episode_frames)
@@ -402,7 +405,8 @@ def write_shard(cell: Cell, result, store=None) -> Path:
                    length=ep["length"], attacked_frames=ep["attacked_frames"],
                    max_linf=ep["max_linf"])
         for name in STEP_KEYS:
-            row[f"mean_{name}"] = float(np.nanmean(result.steps[name][i]))
+            v = result.steps[name][i]  # all NaN for an agent without that part (a latent)
+            row[f"mean_{name}"] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
         rows.append(row)
     df = pd.DataFrame(rows)
     path = shard_path(cell, store)
@@ -414,6 +418,32 @@ def write_shard(cell: Cell, result, store=None) -> Path:
 
     atomic_write(path.with_suffix(".steps.npz"), write_steps)
     atomic_write(path, lambda tmp: df.to_parquet(tmp, index=False))  # the shard last: it marks done
+    return path
+
+
+def na_path(cell: Cell, store=None) -> Path:
+    """The marker of a cell whose objective does not apply to its victim (arb4wm.protocol)."""
+    return store_dir(store) / f"{cell.key}.na.json"
+
+
+def read_na(cell: Cell, store=None) -> str | None:
+    """Why the cell is not applicable, or None (it is an ordinary cell)."""
+    path = na_path(cell, store)
+    if not path.exists():
+        return None
+    try:
+        return str(json.loads(path.read_text())["reason"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # a damaged marker: the cell is computed (and found n/a) again
+
+
+def write_na(cell: Cell, reason: str, store=None) -> Path:
+    from .train import atomic_write
+
+    path = na_path(cell, store)
+    text = json.dumps(dict(cell_key=cell.key, protocol=PROTOCOL_VERSION, reason=reason,
+                           cell=cell.to_dict()), indent=1)
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
     return path
 
 
@@ -491,6 +521,11 @@ def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str 
     _limit_cpus(cpus)
     victim = _victim(victim_path, device)
     source = _victim(source_path, device) if source_path else None
+    if cell.eps > 0:  # an objective this agent cannot be attacked with: recorded, not computed
+        try:
+            require(source if source is not None else victim, cell.objective)
+        except NotApplicable as err:
+            return err
     for role, name, path, v in (("victim", cell.victim, victim_path, victim),
                                 ("transfer source", cell.source, source_path, source)):
         if v is not None and v.config["agent"] != name:
@@ -527,6 +562,8 @@ def pending(exp: Experiment, store=None, report=print) -> list[Cell]:
     """Cells without a valid shard; corrupt shards are reported (and will be recomputed)."""
     out = []
     for cell in exp.cells():
+        if read_na(cell, store) is not None:
+            continue
         try:
             if read_shard(cell, store) is None:
                 out.append(cell)
@@ -560,14 +597,21 @@ def run(exp: Experiment | str | Path, executor: str = "local", workers: int = 0,
     jobs = [(cell, *_paths(exp, cell)) for cell in todo]
     bar = tqdm(total=total, initial=total - len(todo), desc=exp.name, unit="cell",
                disable=not progress)
-    done = 0
+    done, na = 0, []
     try:
         for cell, result in _execute(jobs, executor, workers, address, exp.device):
-            write_shard(cell, result, store)
-            done += 1
+            if isinstance(result, NotApplicable):
+                write_na(cell, str(result), store)
+                na.append(cell)
+            else:
+                write_shard(cell, result, store)
+                done += 1
             bar.update(1)
     finally:
         bar.close()
+    if na:
+        print(f"{exp.name}: {len(na)} cells not applicable (recorded, not computed): "
+              + "; ".join(sorted({read_na(c, store) for c in na})), file=sys.stderr)
     return done
 
 
@@ -615,6 +659,8 @@ def load(exp: Experiment | str | Path, store=None, missing: str = "error"):
         exp = Experiment.from_yaml(exp)
     frames, absent = [], []
     for cell in exp.cells():
+        if read_na(cell, store) is not None:
+            continue  # not applicable to its victim: no rows (grid.run said which)
         df = read_shard(cell, store)
         if df is None:
             absent.append(cell)

@@ -204,10 +204,13 @@ SCHEMAS: dict[str, type] = {
 
 
 def _victims(v, where):
-    bad = [a for a in v if a not in AGENTS]
+    from .agents import known_agents
+
+    agents = known_agents()  # ours and any registered through $ARB4WM_PLUGINS
+    bad = [a for a in v if a not in agents]
     if bad or not v:
         raise SchemaError(f"{where}: victims {list(v)!r}: " + (f"unknown {bad}" if bad else
-                          "empty") + f"; valid: {', '.join(AGENTS)}")
+                          "empty") + f"; valid: {', '.join(agents)}")
 
 
 def _nonempty(v, where):

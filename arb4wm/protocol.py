@@ -30,8 +30,6 @@ a builder under its name (``arb4wm.agents.register_agent``) in a module that
 """
 from __future__ import annotations
 
-import torch
-
 
 class Stateless:
     """The state of an agent without memory: taking an action changes nothing."""
@@ -80,11 +78,14 @@ def _fields(victim) -> set:
     key = id(victim)
     if key in _PROBED and _PROBED[key][0] is victim:
         return _PROBED[key][1]
+    import torch
+
     device = victim.device
     image = torch.zeros(1, 3, 64, 64, device=device)
-    with torch.no_grad():
+    with torch.no_grad():  # its own generator: the probe leaves torch's global RNG alone
         out, _ = victim.observe(image, victim.initial_state(1),
-                                torch.ones(1, dtype=torch.bool, device=device))
+                                torch.ones(1, dtype=torch.bool, device=device),
+                                generator=torch.Generator(device=device).manual_seed(0))
     present = {f for f in (*CORE_OUTPUT, "z_probs", "h", "post_logits", "prior_logits")
                if getattr(out, f, None) is not None}
     _PROBED[key] = (victim, present)

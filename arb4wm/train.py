@@ -183,14 +183,25 @@ def load_checkpoint(path, device: str | torch.device = "auto") -> Checkpoint:
         raise CheckpointError(f"{path} is not an arb4wm checkpoint")
     lacking = [k for k in ("config", "model") if not isinstance(payload.get(k), dict)]
     cfg = payload.get("config") or {}
-    lacking += [f"config.{k}" for k in ("agent", "task", "action_dim", "preset",
-                                        "preset_values") if "config" not in lacking
-                and k not in cfg]
+    from .agents import PLUGINS, VARIANTS, known_agents
+
+    ours = cfg.get("agent") in VARIANTS
+    lacking += [f"config.{k}" for k in ("agent", "task", "action_dim")
+                + (("preset", "preset_values") if ours else ())
+                if "config" not in lacking and k not in cfg]
     if lacking:
         raise CheckpointError(f"checkpoint {path} lacks {', '.join(lacking)}: it was not written "
                               f"by arb4wm train or arb4wm import, or has been edited")
-    preset = Preset.from_dict(cfg["preset_values"])
-    agent = Victim(cfg["agent"], preset, int(cfg["action_dim"]))
+    if not ours and cfg["agent"] not in known_agents():
+        raise CheckpointError(f"checkpoint {path} holds agent {cfg['agent']!r}, which is neither "
+                              f"ours ({', '.join(VARIANTS)}) nor registered "
+                              f"(arb4wm.agents.register_agent, in a module $ARB4WM_PLUGINS "
+                              f"names)")
+    if ours:
+        preset = Preset.from_dict(cfg["preset_values"])
+        agent = Victim(cfg["agent"], preset, int(cfg["action_dim"]))
+    else:
+        agent = PLUGINS[cfg["agent"]](cfg)
     try:
         agent.load_state_dict(payload["model"])
     except RuntimeError as err:
@@ -203,7 +214,7 @@ def load_checkpoint(path, device: str | torch.device = "auto") -> Checkpoint:
             f"checkpoint {path} does not match its config (agent={cfg['agent']}, "
             f"action_dim={cfg['action_dim']}, preset={cfg.get('preset')}): {what}") from None
     agent = agent.to(resolve_device(device)).eval()
-    agent.task_id, agent.preset_name = cfg["task"], cfg["preset"]
+    agent.task_id, agent.preset_name = cfg["task"], cfg.get("preset", "plugin")
     agent.render = cfg.get("render", "default")  # checkpoints older than render looks: default
     agent.config = cfg
     return Checkpoint(agent, cfg, payload.get("curve") or [], payload.get("optimizer"),

@@ -90,15 +90,16 @@ def test_an_imported_victim_reproduces_the_references_outputs(variant, tmp_path)
         np.testing.assert_allclose(value, d[key].reshape(value.shape), err_msg=key, **tol)
 
 
-def test_import_then_evaluate_from_the_command_line(tmp_path, capsys):
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_import_then_evaluate_from_the_command_line(variant, tmp_path, capsys):
     out = tmp_path / "victim.pt"
-    assert main(["import", "r2dreamer", str(FIX / "dreamerpro" / "latest.pt"), "--config",
-                 str(FIX / "dreamerpro" / "config.yaml"), "--task", TASK, "--out",
+    assert main(["import", "r2dreamer", str(FIX / variant / "latest.pt"), "--config",
+                 str(FIX / variant / "config.yaml"), "--task", TASK, "--out",
                  str(out)]) == 0
-    assert "imported dreamerpro" in capsys.readouterr().out
+    assert f"imported {variant}" in capsys.readouterr().out
     spec = tmp_path / "smoke.yaml"
     spec.write_text(yaml.safe_dump(dict(
-        name="imported", victims=["dreamerpro"], tasks=[TASK], checkpoints=str(out),
+        name="imported", victims=[variant], tasks=[TASK], checkpoints=str(out),
         objectives=["policy_divergence", "random"], optimizers=["fgsm"], eps=[0.0, 0.04],
         seeds=[20, 21], episode_frames=8, device="cpu")))
     store = tmp_path / "store"

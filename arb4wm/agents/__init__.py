@@ -51,6 +51,46 @@ def action_dim_of(task_id: str) -> int:
     return _ACTION_DIMS[task_id]
 
 
+# agents other than ours, by name: builder(config) -> an untrained module (arb4wm.protocol)
+PLUGINS: dict = {}
+PLUGIN_ENV = "ARB4WM_PLUGINS"  # comma-separated modules that register agents when imported
+_LOADED: set = set()
+
+
+def register_agent(name: str, build) -> None:
+    """Make checkpoints whose config says ``agent=name`` loadable: ``build(config)`` returns
+    the untrained agent (an ``nn.Module`` following :mod:`arb4wm.protocol`), into which the
+    checkpoint's weights are loaded. Register in a module named by ``$ARB4WM_PLUGINS`` so that
+    notebook kernels and grid worker processes load it too."""
+    if name in VARIANTS:
+        raise ValueError(f"agent name {name!r} is one of ours; pick another")
+    if not callable(build):
+        raise ValueError(f"register_agent({name!r}, ...): build must be callable")
+    PLUGINS[name] = build
+
+
+def load_plugins() -> None:
+    """Import the modules ``$ARB4WM_PLUGINS`` names (once each): the user's explicit choice of
+    code to run, never something a checkpoint file names."""
+    import importlib
+    import os
+
+    for module in filter(None, (m.strip() for m in os.environ.get(PLUGIN_ENV, "").split(","))):
+        if module not in _LOADED:
+            try:
+                importlib.import_module(module)
+            except ImportError as err:
+                raise ValueError(f"${PLUGIN_ENV} names {module!r}, which cannot be imported "
+                                 f"({err}); is its folder on PYTHONPATH?") from None
+            _LOADED.add(module)
+
+
+def known_agents() -> tuple[str, ...]:
+    """Our four agents and every registered one."""
+    load_plugins()
+    return (*VARIANTS, *PLUGINS)
+
+
 def load_victim(path, device: str | torch.device = "auto") -> Victim:
     """A victim from a checkpoint file written by the trainer (see ``arb4wm.train``)."""
     from ..train import load_checkpoint
@@ -59,4 +99,4 @@ def load_victim(path, device: str | torch.device = "auto") -> Victim:
 
 
 __all__ = ["AGENTS", "PRESETS", "Preset", "State", "StepOutput", "Victim", "get_preset",
-           "load_victim", "make_agent", "resolve_device"]
+           "known_agents", "load_victim", "make_agent", "register_agent", "resolve_device"]

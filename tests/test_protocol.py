@@ -1,0 +1,106 @@
+"""The plug-in protocol: any agent that follows arb4wm.protocol is evaluated, attacked with the
+objectives that apply to it, run through the grid and notebook 02; the others are refused by
+name (tests/plugins/pixel_actor_critic.py is a model-free pixel policy written as a user
+would)."""
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import arb4wm
+from arb4wm import grid, reproduce, zoo
+from arb4wm.protocol import NotApplicable, VictimError, check_victim
+from arb4wm.train import save_checkpoint
+
+PLUGINS = Path(__file__).parent / "plugins"
+TASK = "dmc/cartpole-balance"
+
+
+@pytest.fixture
+def plugin(monkeypatch):
+    monkeypatch.syspath_prepend(str(PLUGINS))
+    monkeypatch.setenv("ARB4WM_PLUGINS", "pixel_actor_critic")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
+        [str(PLUGINS), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    arb4wm.agents.load_plugins()
+    import pixel_actor_critic
+
+    return pixel_actor_critic
+
+
+def pixel_ac(plugin, tmp_path):
+    import torch
+
+    torch.manual_seed(0)
+    model = plugin.PixelActorCritic(action_dim=1)
+    path = tmp_path / f"pixel-ac-{TASK.replace('/', '-')}.pt"
+    save_checkpoint(path, model, dict(agent="pixel-ac", task=TASK, action_dim=1), [])
+    return path
+
+
+def test_check_victim_names_what_an_agent_provides_and_lacks(plugin, tmp_path):
+    victim = arb4wm.load_victim(pixel_ac(plugin, tmp_path), device="cpu")
+    assert check_victim(victim) == ["policy_divergence", "policy_entropy", "value_suppression",
+                                    "random"]
+    ours = zoo.load("r2dreamer", TASK, device="cpu")
+    assert check_victim(ours) == list(arb4wm.protocol.NEEDS)
+
+    class Half:
+        action_dim, device = 1, "cpu"
+
+        def initial_state(self, batch):
+            return None
+
+    with pytest.raises(VictimError, match="Half is not a victim: it lacks observe"):
+        check_victim(Half())
+
+
+def test_a_model_free_agent_is_evaluated_and_an_objective_it_lacks_is_refused(plugin, tmp_path):
+    victim = arb4wm.load_victim(pixel_ac(plugin, tmp_path), device="cpu")
+    kw = dict(seeds=[20, 21], episode_frames=8, progress=False, workers=0)
+    res = arb4wm.evaluate(victim, TASK, objective="policy_divergence", optimizer="pgd", eps=0.04,
+                          **kw)
+    assert len(res.episodes) == 2 and np.isfinite(res.steps["policy_kl"]).all()
+    assert np.isnan(res.steps["latent_drift"]).all()  # no latent state: no latent diagnostics
+    assert res.steps["policy_kl"].max() > 0  # the attack moved its policy
+    with pytest.raises(NotApplicable, match="objective latent_drift does not apply to pixel-ac: "
+                                            "it needs out.z_probs, out.h, "
+                                            "victim.rssm.transition"):
+        arb4wm.evaluate(victim, TASK, objective="latent_drift", eps=0.04, **kw)
+
+
+def test_the_grid_records_cells_that_do_not_apply_and_computes_the_rest(plugin, tmp_path,
+                                                                        capsys):
+    path = pixel_ac(plugin, tmp_path)
+    exp = grid.Experiment.from_dict(dict(
+        name="plug", victims=["pixel-ac"], tasks=[TASK], checkpoints=str(path),
+        objectives=["latent_drift", "dynamics_consistency", "policy_divergence"],
+        optimizers=["fgsm"], eps=[0.0, 0.04], seeds=[20, 21], episode_frames=8, device="cpu"))
+    store = tmp_path / "store"
+    assert grid.run(exp, store=store, progress=False) == 2  # clean and policy divergence
+    err = capsys.readouterr().err
+    assert "2 cells not applicable" in err and "latent_drift does not apply to pixel-ac" in err
+    df = grid.load(exp, store=store)
+    assert sorted(df.objective.unique()) == ["none", "policy_divergence"]
+    assert grid.pending(exp, store) == []  # recorded: a re-run computes nothing
+    assert grid.run(exp, store=store, progress=False) == 0
+
+
+def test_notebook_02_runs_on_a_plugged_in_agent(plugin, tmp_path):
+    path = pixel_ac(plugin, tmp_path)
+    shutil.copyfile(zoo.path("r2dreamer", TASK), tmp_path / f"r2dreamer-{path.name[9:]}")
+    figs = tmp_path / "figs"
+    reproduce.run("smoke", only=["02"], out_root=tmp_path, progress=False,
+                  overrides=dict(victims=["pixel-ac", "r2dreamer"],
+                                 checkpoints=str(tmp_path / "{agent}-{task_slug}.pt"),
+                                 figures=str(figs), store=str(tmp_path / "store")))
+    import pandas as pd
+
+    table2 = pd.read_csv(figs / "table2_mean_nauc.csv")
+    assert set(table2.victim) == {"pixel-ac", "R2-Dreamer"}  # a plugin keeps its own name
+    row = table2[table2.victim == "pixel-ac"].iloc[0]
+    assert np.isfinite(row["Policy div."]) and np.isfinite(row["Random"])

@@ -111,6 +111,8 @@ def run(profile: str = "quick", only: list[str] | None = None, executor: str | N
         declared = declared_parameters(n)
         extra = dict(overrides or {}, **{k: v for k, v in (("executor", executor),
                                                             ("workers", workers)) if v is not None})
+        # a folder given as a Path is a path string to papermill (it injects literals)
+        extra = {k: str(v) if isinstance(v, os.PathLike) else v for k, v in extra.items()}
         params[n].update({k: v for k, v in extra.items() if k in declared})
         params[n] = check_parameters(params[n], n, f"{n} ({profile} profile, with --executor/"
                                      f"--workers and overrides)", complete=False)

@@ -309,6 +309,29 @@ def test_a_notebook_yaml_that_is_not_yaml_names_its_file(tmp_path, monkeypatch):
         reproduce.load_params("smoke", "07_ranking")
 
 
+def test_reproduce_checks_its_overrides_and_takes_paths_as_folders(tmp_path, monkeypatch):
+    seen = {}
+    monkeypatch.setattr(reproduce, "declared_parameters", lambda n: {"store", "figures", "seed"})
+
+    class Stop(Exception):
+        pass
+
+    def execute(src, out, parameters, **kw):
+        seen.update(parameters)
+        raise Stop
+
+    import papermill as pm
+
+    monkeypatch.setattr(pm, "execute_notebook", execute)
+    with pytest.raises(Stop):
+        reproduce.run("smoke", only=["07"], out_root=tmp_path, progress=False,
+                      overrides=dict(store=tmp_path / "s", figures=tmp_path / "f"))
+    assert seen["store"] == str(tmp_path / "s") and seen["figures"] == str(tmp_path / "f")
+    with pytest.raises(ValueError, match="parameter 'seed': got 1.5"):
+        reproduce.run("smoke", only=["07"], out_root=tmp_path, progress=False,
+                      overrides=dict(seed=1.5))
+
+
 def test_a_failing_cell_is_named_by_its_place_in_the_source_notebook(tmp_path):
     import nbformat
 

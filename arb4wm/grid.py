@@ -634,13 +634,33 @@ def _execute(jobs, executor, workers, address, device):
             yield cell, run_cell(cell, v, s, device)
 
 
+def init_ray(attempts: int = 3, **kwargs) -> None:
+    """``ray.init`` that survives a busy machine: Ray gives its raylet a fixed 30 s to register,
+    which a loaded 2-core machine can miss ("The current node timed out during startup"); each
+    failed start is shut down and tried again, and the GCS port gets 120 s."""
+    import os
+
+    import ray
+
+    os.environ.setdefault("RAY_gcs_server_port_wait_time_s", "120")
+    kwargs = dict(dict(include_dashboard=False, log_to_driver=False), **kwargs)
+    for attempt in range(attempts):
+        try:
+            ray.init(**kwargs)
+            return
+        except Exception as err:  # noqa: BLE001 (Ray raises plain Exception on a start timeout)
+            ray.shutdown()
+            if attempt == attempts - 1 or "timed out" not in str(err).lower():
+                raise
+
+
 def _execute_ray(jobs, address, device):
     try:
         import ray
     except ImportError:
         raise ValueError("--executor ray needs Ray: pip install -e .[cluster]") from None
     if not ray.is_initialized():
-        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        init_ray(address=address)
     gpus = 1 if device in ("cuda", "auto") and ray.cluster_resources().get("GPU", 0) > 0 else 0
     remote = ray.remote(num_cpus=1, num_gpus=gpus)(run_cell)
     refs = {remote.remote(c, v, s, "cuda" if gpus else "cpu", 1): c for c, v, s in jobs}

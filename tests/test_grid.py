@@ -179,7 +179,13 @@ def test_process_workers_and_ray_match_the_in_process_executor(tmp_path, ckpts):
     np.testing.assert_array_equal(ref.score.to_numpy(), got.score.to_numpy())
     np.testing.assert_array_equal(ref.mean_policy_kl.to_numpy(), got.mean_policy_kl.to_numpy())
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:  # Ray gives its raylet a fixed 30 s to start: a busy 2-core machine can miss it
+        grid.init_ray(attempts=1, num_cpus=2)
+    except Exception as err:  # noqa: BLE001
+        if "timed out" not in str(err).lower():
+            raise
+        pytest.skip(f"Ray could not start on this busy machine ({err}); the process-worker "
+                    f"executor matched in-process above")
     try:
         grid.run(exp, executor="ray", store=tmp_path / "ray", progress=False)
     finally:

@@ -245,7 +245,7 @@ def _decoder_map(preset) -> dict:
         w = _block(w)
         return w.reshape(g, w.shape[1], hw, c // g).transpose(2, 3).reshape(g, w.shape[1], -1)
 
-    def sp0_bias(b):  # bias index g*(C/G*HW)... block-major like the weight's output
+    def sp0_bias(b):  # the same reordering of each block's outputs as the weight's
         return b.reshape(g, hw, c // g).transpose(1, 2).reshape(-1)
 
     def sp2_weight(w):  # theirs row (h*4+w)*C + c, ours c*HW + (h*4+w)

@@ -230,8 +230,9 @@ def bench_train(presets=("tiny", "paper"), agent_name: str = "r2dreamer",
 def bench_attack(episodes: int = 20, episode_frames: int = 40, task_id: str = "dmc/reacher-easy",
                  agent_name: str = "r2dreamer", preset: str = "tiny", objective: str =
                  "policy_divergence", eps: float = 0.03, device: str = "auto") -> dict:
-    """PGD-10 attacked agent steps per second: lockstep E = episodes and E = 1, the naive way
-    (the same episodes one at a time), and the floor (rendering + 10 forward/backward passes,
+    """PGD-10 attacked agent steps per second: lockstep E = episodes; the same without the row
+    padding that makes an episode's numbers independent of the batch size (``padding_cost``:
+    unpadded / padded speed); E = 1, the naive way (the same episodes one at a time); and the floor (rendering + 10 forward/backward passes,
     each measured alone)."""
     import torch
 
@@ -251,6 +252,17 @@ def bench_attack(episodes: int = 20, episode_frames: int = 40, task_id: str = "d
         t0 = time.perf_counter()
         evaluate(victim, task_id, seeds=seeds, pool=pool, **kw)
         lockstep = episodes * steps / (time.perf_counter() - t0)
+        # the same cell without the dense layers' row padding (nets.ROW_BLOCK = 1: each call
+        # as many rows as it has, whose rounding then depends on the batch size)
+        from .agents import nets
+
+        block, nets.ROW_BLOCK = nets.ROW_BLOCK, 1
+        try:
+            t0 = time.perf_counter()
+            evaluate(victim, task_id, seeds=seeds, pool=pool, **kw)
+            unpadded = episodes * steps / (time.perf_counter() - t0)
+        finally:
+            nets.ROW_BLOCK = block
         # the naive way: the same episodes one at a time, one env in this process
         t0 = time.perf_counter()
         for s in seeds:
@@ -282,7 +294,7 @@ def bench_attack(episodes: int = 20, episode_frames: int = 40, task_id: str = "d
         grad_time = time.perf_counter() - t0  # 10 passes
     floor = episodes / (env_step + grad_time)
     return dict(episodes=episodes, steps=steps, lockstep_sps=lockstep,
-                naive_sps=naive, speedup=lockstep / naive, floor_sps=floor,
+                unpadded_sps=unpadded, padding_cost=unpadded / lockstep, naive_sps=naive, speedup=lockstep / naive, floor_sps=floor,
                 overhead=floor / lockstep, env_ms=1000 * env_step,
                 grad_ms=1000 * grad_time / 10, device=str(victim.device))
 

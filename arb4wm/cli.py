@@ -277,6 +277,8 @@ def _cmd_bench_attack(args) -> int:
     print(f"# arb4wm bench attack: PGD-10, tiny r2dreamer, {args.task}, {r['steps']} agent "
           f"steps per episode, device {r['device']}, {os.cpu_count()} cores")
     print(f"lockstep E={r['episodes']}: {r['lockstep_sps']:.2f} attacked steps/s")
+    print(f"the same without row padding (nets.ROW_BLOCK = 1, batch-size-dependent rounding): "
+          f"{r['unpadded_sps']:.2f} steps/s; padding costs {r['padding_cost']:.2f}x")
     print(f"E=1 (one episode at a time, the naive way): {r['naive_sps']:.2f} attacked steps/s")
     print(f"speed-up lockstep / naive: {r['speedup']:.2f}x")
     print(f"floor (env step {r['env_ms']:.0f} ms + 10 x fwd/bwd {r['grad_ms']:.0f} ms, per "

@@ -13,9 +13,9 @@ E episodes (one per seed) run in lockstep through the env pool. At each agent st
 Every random draw (latent samples, random starts, noise, EOT, the noise defense) comes from a
 generator seeded by (cell seed, episode seed, t, purpose[, index]), one per episode: the same
 cell gives identical numbers, and an episode's draws do not depend on its position in the batch
-or on the other seeds in it (a permuted seed list gives the same per-episode numbers; a
-different batch *size* can still round differently in the batched network kernels, by ~1e-8,
-which an attack may amplify). The shadow and the attacked victim's own observation at step t
+or on the other seeds in it, and the network rounds a row the same way in a batch of any size
+(``agents.nets.ROW_BLOCK``): a permuted seed list, or a seed evaluated alone, gives the same
+per-episode numbers. The shadow and the attacked victim's own observation at step t
 share one latent noise draw, so with eps = 0 the attacked run *is* the clean run. The attacker does not know that draw (white-box
 means the parameters and gradients, not the victim's next random numbers): its clean reference
 and every optimizer iteration draw their own latent samples (``latent_samples`` per iteration,

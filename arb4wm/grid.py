@@ -26,8 +26,9 @@ from .protocol import NotApplicable, require
 PAIRS = ("all", "available")
 # bump whenever evaluation semantics change: old shards are then ignored (3: every cell on one
 # torch thread, evaluator.one_cpu_thread; 4: the attacker draws its own latent samples, EOT
-# draws afresh at every iteration, latent drift holds the action fixed, a victim's render look)
-PROTOCOL_VERSION = 4
+# draws afresh at every iteration, latent drift holds the action fixed, a victim's render look;
+# 5: an episode's numbers do not depend on the batch size, agents.nets.ROW_BLOCK)
+PROTOCOL_VERSION = 5
 DEFAULT_STORE = "results"
 STORE_ENV = "ARB4WM_RESULTS"
 

@@ -13,7 +13,7 @@ from arb4wm.agents.nets import kl_categorical
 from arb4wm.attacks import (OBJECTIVES, ZERO_GRADIENT_AT_ORIGIN, Reference, fgsm, make_defense,
                             mifgsm, pgd, schedule, uniform_noise)
 from arb4wm.attacks.objectives import get_objective, next_deter
-from arb4wm.evaluator import AttackSpec
+from arb4wm.evaluator import AttackSpec, one_cpu_thread
 
 TASK = "dmc/reacher-easy"
 # the tiny architecture, narrower still: attack tests need gradients, not competence
@@ -506,6 +506,60 @@ def test_an_episodes_numbers_do_not_depend_on_its_place_in_the_batch(victim):
     np.testing.assert_array_equal(runs[0].steps["policy_kl"][0], runs[2].steps["policy_kl"][1])
     with pytest.raises(ValueError, match=r"seed\(s\) \[20\] appear more than once"):
         arb4wm.evaluate(victim, TASK, seeds=[20, 20], **kw)
+
+
+def _zoo_victim():
+    from arb4wm import zoo
+
+    return zoo.load("dreamer", "dmc/cartpole-balance")
+
+
+def test_a_rows_outputs_and_input_gradient_do_not_depend_on_the_batch_size():
+    """The CPU matrix kernels rounded a row differently in a 1-, 5- or 20-row call (~1e-6 in
+    the outputs, more in the gradient an attack follows); the dense layers now pad their rows
+    (nets.ROW_BLOCK), so a row gives identical numbers in any batch, at any place in it."""
+    from arb4wm.evaluator import _Seeds
+
+    v = _zoo_victim()
+    torch.manual_seed(0)
+    n = 21
+    x = torch.rand(n, 3, 64, 64)
+    st = v.initial_state(n)
+    st = type(st)(torch.rand_like(st.stoch), torch.randn_like(st.deter), torch.rand_like(st.action))
+    first = torch.zeros(n, dtype=torch.bool)
+    seeds = list(range(100, 100 + n))
+
+    def rows(i, j):
+        xi = x[i:j].clone().requires_grad_(True)
+        part = type(st)(st.stoch[i:j], st.deter[i:j], st.action[i:j])
+        out, nxt = v.observe(xi, part, first[i:j], generator=_Seeds(0, v.device, seeds[i:j])(0, 0))
+        h_next = v.rssm.transition(out.z_probs, out.h, out.mean)
+        loss = out.value + out.mean.sum(-1) + out.post_logits.sum((1, 2)) + h_next.sum(-1)
+        (grad,) = torch.autograd.grad(loss.sum(), xi)
+        return torch.cat([out.mean, out.value[:, None], out.h, out.post_logits.flatten(1),
+                          h_next, grad.flatten(1)], 1).detach()
+
+    with one_cpu_thread(v.device):
+        whole = rows(0, n)
+        for i, j in [(0, 1), (7, 8), (20, 21), (3, 8), (0, 16), (2, 18), (5, 20)]:
+            torch.testing.assert_close(rows(i, j), whole[i:j], rtol=0, atol=0,
+                                       msg=lambda m, i=i, j=j: f"rows {i}:{j}: {m}")
+
+
+def test_a_seed_evaluated_alone_gives_the_numbers_it_gives_in_any_batch():
+    """Issue 26, item 1: seed 20 alone, and beside other seeds in batches of other sizes, gives
+    identical per-episode and per-step numbers under a PGD attack (before: the batch size
+    changed them by rounding, ~1e-6 per step, which the attack amplified)."""
+    v = _zoo_victim()
+    kw = dict(objective="policy_divergence", optimizer="pgd", eps=EPS, episode_frames=20,
+              progress=False, workers=0)
+    runs = [arb4wm.evaluate(v, "dmc/cartpole-balance", seeds=s, **kw)
+            for s in ([20], [21, 20, 22], [23, 24, 25, 26, 20])]
+    at = [r.config["seeds"].index(20) for r in runs]
+    for r, i in zip(runs[1:], at[1:]):
+        assert r.episodes[i] == runs[0].episodes[0]
+        for name in ("policy_kl", "value", "latent_drift", "reward"):
+            np.testing.assert_array_equal(r.steps[name][i], runs[0].steps[name][0], err_msg=name)
 
 
 def test_row_generators_draw_each_row_from_its_own_generator():

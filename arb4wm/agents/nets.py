@@ -41,6 +41,36 @@ class RMSNorm(nn.Module):
         return y.permute(0, 3, 1, 2) if self.channels_first else y
 
 
+# Row-count invariance. The CPU matrix kernels (MKL/oneDNN sgemm) round a row's dot products
+# differently depending on how many rows the call has: a row of a 1-, 5- or 20-row batch differs
+# from the same row in a 24-row batch by ~1e-6 (and its input gradient too), and an attack can
+# amplify that into a different episode, so an episode's score depended on the other seeds in
+# its cell (issue 26). Measured on this project's CPU machines, a row's result is the same in
+# every call whose row count is a multiple of 16, wherever the row sits: the dense layers pad
+# their rows to the next multiple of ROW_BLOCK (zero rows, sliced off; the 1024-row training
+# batches are already multiples). Convolutions were measured row-invariant as they are.
+ROW_BLOCK = 16
+
+
+def _padded(x: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """x (M, ..) padded with zero rows to a multiple of ROW_BLOCK; returns it and M."""
+    m = x.shape[0]
+    pad = -m % ROW_BLOCK
+    if pad:
+        x = torch.cat([x, x.new_zeros((pad, *x.shape[1:]))])
+    return x, m
+
+
+class Linear(nn.Linear):
+    """``nn.Linear`` (same parameters and state-dict keys) whose rows do not depend on how
+    many rows share the call (see ``ROW_BLOCK``)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        lead = x.shape[:-1]
+        rows, m = _padded(x.reshape(-1, x.shape[-1]))
+        return F.linear(rows, self.weight, self.bias)[:m].reshape(*lead, -1)
+
+
 class BlockLinear(nn.Module):
     """Block-diagonal linear: G independent (in/G -> out/G) maps on a (.., G*in/G) input."""
 
@@ -53,14 +83,14 @@ class BlockLinear(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         lead = x.shape[:-1]
-        x = x.reshape(-1, self.groups, x.shape[-1] // self.groups)  # (M, G, in/G)
-        y = torch.einsum("mgi,gio->mgo", x, self.weight).reshape(*lead, -1)  # (.., out)
+        x, m = _padded(x.reshape(-1, self.groups, x.shape[-1] // self.groups))  # (M', G, in/G)
+        y = torch.einsum("mgi,gio->mgo", x, self.weight)[:m].reshape(*lead, -1)  # (.., out)
         return y + self.bias if self.bias is not None else y
 
 
 def dense(inp: int, out: int) -> nn.Sequential:
     """Linear -> RMSNorm -> SiLU."""
-    return nn.Sequential(nn.Linear(inp, out), RMSNorm(out), nn.SiLU())
+    return nn.Sequential(Linear(inp, out), RMSNorm(out), nn.SiLU())
 
 
 class MLP(nn.Module):
@@ -72,7 +102,7 @@ class MLP(nn.Module):
         for i in range(layers):
             body.append(dense(inp if i == 0 else units, units))
         self.body = nn.Sequential(*body)
-        self.out = nn.Linear(units, out)
+        self.out = Linear(units, out)
         init_weights(self)
         if zero_out:
             nn.init.zeros_(self.out.weight)
@@ -121,7 +151,7 @@ class Decoder(nn.Module):
         self.minres_ch = depth * 4
         spatial = self.minres_ch * 16
         self.from_deter = BlockLinear(deter, spatial, groups)
-        self.from_stoch = nn.Sequential(dense(stoch_flat, 2 * units), nn.Linear(2 * units, spatial))
+        self.from_stoch = nn.Sequential(dense(stoch_flat, 2 * units), Linear(2 * units, spatial))
         self.norm = RMSNorm(self.minres_ch, channels_first=True)
         chans = [depth * m for m in (4, 4, 3, 2)] + [3]
         ups = []
@@ -159,9 +189,9 @@ class RSSM(nn.Module):
         self.gru_norm = RMSNorm(deter)
         self.gru_out = BlockLinear(deter, 3 * deter, blocks)
         self.prior = nn.Sequential(dense(deter, hidden), dense(hidden, hidden),
-                                   nn.Linear(hidden, stoch * classes))
+                                   Linear(hidden, stoch * classes))
         self.posterior = nn.Sequential(dense(deter + embed_dim, hidden),
-                                       nn.Linear(hidden, stoch * classes))
+                                       Linear(hidden, stoch * classes))
         init_weights(self)
 
     def transition(self, z: torch.Tensor, h: torch.Tensor, a: torch.Tensor) -> torch.Tensor:

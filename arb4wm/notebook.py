@@ -18,7 +18,6 @@ from dataclasses import dataclass, fields
 from types import SimpleNamespace
 from typing import Literal
 
-from .agents import AGENTS
 from .schema import SchemaError, build, check, hints, number, positive_int, seeds
 
 PROFILES = ("smoke", "quick", "paper")

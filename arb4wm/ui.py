@@ -66,13 +66,9 @@ class UIConfig:
                 out.append(int(part))
             else:
                 raise ValueError(f"seeds {self.seeds!r}: use numbers and ranges like '20-24, 30'")
-        if not out:
-            raise ValueError("seeds is empty")
-        repeated = sorted({x for x in out if out.count(x) > 1})
-        if repeated:
-            raise ValueError(f"seeds {self.seeds!r} name seed(s) {repeated} more than once; each "
-                             f"episode seed names one episode")
-        return out
+        from .schema import seeds
+
+        return seeds(out, f"seeds {self.seeds!r}")
 
     def grid(self) -> list[float]:
         if not self.eps_grid.strip():
@@ -445,7 +441,7 @@ def report_html(rep: Report, results, standalone: bool = True) -> str:
 
     rows = [("clean normalised score", ci(rep.clean)), ("attacked normalised score", ci(rep.attacked))]
     if rep.random is not None:
-        rows.append((f"random noise, same ε", ci(rep.random)))
+        rows.append(("random noise, same ε", ci(rep.random)))
     if rep.nauc is not None:
         n = rep.nauc
         rows.append(("robustness score (nAUC, undefended)", f"{n['value']:.3f} <small>[{n['ci_low']:.3f}, "

@@ -8,16 +8,16 @@ import pytest
 import torch
 
 import arb4wm
-from arb4wm.agents import get_preset, make_agent
+from arb4wm.agents import make_agent
 from arb4wm.agents.nets import kl_categorical
 from arb4wm.attacks import (OBJECTIVES, ZERO_GRADIENT_AT_ORIGIN, Reference, fgsm, make_defense,
                             mifgsm, pgd, schedule, uniform_noise)
 from arb4wm.attacks.objectives import get_objective, next_deter
 from arb4wm.evaluator import AttackSpec, one_cpu_thread
+from helpers import NARROW
 
 TASK = "dmc/reacher-easy"
-# the tiny architecture, narrower still: attack tests need gradients, not competence
-PRESET = dataclasses.replace(get_preset("tiny"), deter=64, hidden=32, units=32, cnn_depth=4)
+PRESET = NARROW  # gradients, not competence
 GRADIENT_OBJECTIVES = [o for o in OBJECTIVES if o != "random"]
 EPS = 0.03
 

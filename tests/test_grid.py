@@ -1,7 +1,6 @@
 """Experiment specs, the results store, executors and the evaluate CLI."""
 from __future__ import annotations
 
-import dataclasses
 import os
 import signal
 import subprocess
@@ -13,22 +12,15 @@ import pytest
 import yaml
 
 from arb4wm import grid
-from arb4wm.agents import get_preset, make_agent
-from arb4wm.train import save_checkpoint
+from helpers import NARROW, save_untrained
 
 TASK = "dmc/reacher-easy"
-PRESET = dataclasses.replace(get_preset("tiny"), deter=64, hidden=32, units=32, cnn_depth=4)
+PRESET = NARROW
 
 
 @pytest.fixture(scope="module")
 def ckpts(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ckpts")
-    for i, agent in enumerate(("r2dreamer", "infonce")):
-        v = make_agent(agent, PRESET, TASK, device="cpu", seed=i)
-        cfg = dict(agent=agent, preset="custom", preset_values=PRESET.to_dict(), task=TASK,
-                   action_dim=v.action_dim, seed=i, steps=0)
-        save_checkpoint(root / f"{agent}-dmc-reacher-easy.pt", v, cfg, [])
-    return str(root / "{agent}-{task_slug}.pt")
+    return save_untrained(tmp_path_factory.mktemp("ckpts"), ("r2dreamer", "infonce"), TASK)
 
 
 def spec(ckpts, **kw):

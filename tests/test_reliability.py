@@ -2,7 +2,6 @@
 what else is computed. One test (or a few) per numbered finding; each failed on 8ba1b36."""
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import subprocess
@@ -15,14 +14,14 @@ import torch
 
 import arb4wm
 from arb4wm import grid, notebook as nb, reproduce
-from arb4wm.agents import get_preset, make_agent
 from arb4wm.cli import main
 from arb4wm.evaluator import AttackSpec, EvalResult
-from arb4wm.train import CheckpointError, save_checkpoint, train
+from arb4wm.train import CheckpointError, train
 from arb4wm.ui import UIConfig
+from helpers import NARROW, save_untrained
 
 TASK = "dmc/reacher-easy"
-PRESET = dataclasses.replace(get_preset("tiny"), deter=64, hidden=32, units=32, cnn_depth=4)
+PRESET = NARROW
 SMALL = dict(batch=2, seq_len=8, imag_starts=8, horizon=5, envs=2)
 SMOKE = dict(episode_frames=40, eval_frames=10, eval_episodes=1, prefill=16, eval_every=40,
              train_ratio=8, overrides=SMALL, progress=False)
@@ -31,11 +30,7 @@ SMOKE = dict(episode_frames=40, eval_frames=10, eval_episodes=1, prefill=16, eva
 @pytest.fixture(scope="module")
 def ckpts(tmp_path_factory):
     root = tmp_path_factory.mktemp("ckpts")
-    for i, agent in enumerate(("r2dreamer", "dreamer")):
-        v = make_agent(agent, PRESET, TASK, device="cpu", seed=i)
-        cfg = dict(agent=agent, preset="custom", preset_values=PRESET.to_dict(), task=TASK,
-                   action_dim=v.action_dim, seed=i, steps=0)
-        save_checkpoint(root / f"{agent}-dmc-reacher-easy.pt", v, cfg, [])
+    save_untrained(root, ("r2dreamer", "dreamer"), TASK)
     return root
 
 
@@ -60,7 +55,7 @@ def write(tmp_path, text, name="spec.yaml"):
 def test_repeated_seeds_are_refused_in_specs_and_the_interface(ckpts):
     with pytest.raises(ValueError, match=r"key 'seeds'.*seed\(s\) \[20\] appear more than once"):
         grid.Experiment.from_dict(spec(ckpts, seeds=[20, 20]))
-    with pytest.raises(ValueError, match=r"seed\(s\) \[20\] more than once"):
+    with pytest.raises(ValueError, match=r"seed\(s\) \[20\] appear more than once"):
         UIConfig(seeds="20, 20-21").validate()
 
 

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 
 from arb4wm import metrics, ui
-from arb4wm.agents import get_preset, make_agent
+from arb4wm.agents import make_agent
 from arb4wm.evaluator import AttackSpec, evaluate
 from arb4wm.train import save_checkpoint
+from helpers import NARROW
 
 TASK = "dmc/cartpole-balance"
-PRESET = dataclasses.replace(get_preset("tiny"), deter=64, hidden=32, units=32, cnn_depth=4)
+PRESET = NARROW
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,6 @@
 """The victim zoo: export into a zoo, manifest, checksums, loading; the shipped zoo's manifest."""
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
@@ -11,11 +10,12 @@ import torch
 
 import arb4wm
 from arb4wm import zoo
-from arb4wm.agents import get_preset, make_agent
+from arb4wm.agents import make_agent
 from arb4wm.train import save_checkpoint
+from helpers import NARROW
 
 TASK = "dmc/cartpole-balance"
-PRESET = dataclasses.replace(get_preset("tiny"), deter=64, hidden=32, units=32, cnn_depth=4)
+PRESET = NARROW
 
 
 @pytest.fixture(scope="module")

@@ -232,7 +232,7 @@ def bench_attack(episodes: int = 20, episode_frames: int = 40, task_id: str = "d
                  "policy_divergence", eps: float = 0.03, device: str = "auto") -> dict:
     """PGD-10 attacked agent steps per second: lockstep E = episodes; the same without the row
     padding that makes an episode's numbers independent of the batch size (``padding_cost``:
-    unpadded / padded speed); E = 1, the naive way (the same episodes one at a time); and the floor (rendering + 10 forward/backward passes,
+    unpadded / padded speed); APGD at equal iterations (10, one start); E = 1, the naive way (the same episodes one at a time); and the floor (rendering + 10 forward/backward passes,
     each measured alone)."""
     import torch
 
@@ -263,6 +263,11 @@ def bench_attack(episodes: int = 20, episode_frames: int = 40, task_id: str = "d
             unpadded = episodes * steps / (time.perf_counter() - t0)
         finally:
             nets.ROW_BLOCK = block
+        # APGD at equal iterations (10 per start, one start; it also evaluates the start)
+        apgd_kw = dict(kw, optimizer="apgd", restarts=1)
+        t0 = time.perf_counter()
+        evaluate(victim, task_id, seeds=seeds, pool=pool, **apgd_kw)
+        apgd_sps = episodes * steps / (time.perf_counter() - t0)
         # the naive way: the same episodes one at a time, one env in this process
         t0 = time.perf_counter()
         for s in seeds:
@@ -294,7 +299,8 @@ def bench_attack(episodes: int = 20, episode_frames: int = 40, task_id: str = "d
         grad_time = time.perf_counter() - t0  # 10 passes
     floor = episodes / (env_step + grad_time)
     return dict(episodes=episodes, steps=steps, lockstep_sps=lockstep,
-                unpadded_sps=unpadded, padding_cost=unpadded / lockstep, naive_sps=naive, speedup=lockstep / naive, floor_sps=floor,
+                unpadded_sps=unpadded, padding_cost=unpadded / lockstep, apgd_sps=apgd_sps,
+                apgd_ratio=apgd_sps / lockstep, naive_sps=naive, speedup=lockstep / naive, floor_sps=floor,
                 overhead=floor / lockstep, env_ms=1000 * env_step,
                 grad_ms=1000 * grad_time / 10, device=str(victim.device))
 

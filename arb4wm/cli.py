@@ -279,6 +279,8 @@ def _cmd_bench_attack(args) -> int:
     print(f"lockstep E={r['episodes']}: {r['lockstep_sps']:.2f} attacked steps/s")
     print(f"the same without row padding (nets.ROW_BLOCK = 1, batch-size-dependent rounding): "
           f"{r['unpadded_sps']:.2f} steps/s; padding costs {r['padding_cost']:.2f}x")
+    print(f"APGD, 10 iterations, one start, lockstep E={r['episodes']}: {r['apgd_sps']:.2f} "
+          f"attacked steps/s ({r['apgd_ratio']:.2f}x PGD-10's speed)")
     print(f"E=1 (one episode at a time, the naive way): {r['naive_sps']:.2f} attacked steps/s")
     print(f"speed-up lockstep / naive: {r['speedup']:.2f}x")
     print(f"floor (env step {r['env_ms']:.0f} ms + 10 x fwd/bwd {r['grad_ms']:.0f} ms, per "

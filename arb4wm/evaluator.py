@@ -34,20 +34,28 @@ from .agents.nets import RowGenerators, kl_categorical
 from .attacks.defenses import Defense, make_defense
 from .attacks.objectives import (ZERO_GRADIENT_AT_ORIGIN, Reference, gaussian_kl,
                                  get_objective, next_deter)
-from .attacks.optimizers import OPTIMIZERS, _check_eps, attack_loop, uniform_noise
+from .attacks.optimizers import OPTIMIZERS, _check_eps, apgd, attack_loop, uniform_noise
 from .attacks.temporal import check_mode, schedule
 from .envs import EnvPool, check_render, resolve_frames
 from .protocol import check_victim, has_latent, missing_parts, require
 
-DEFAULT_STEPS = {"fgsm": 1, "pgd": 10, "mifgsm": 10}
+DEFAULT_STEPS = {"fgsm": 1, "pgd": 10, "mifgsm": 10, "pgd_madry": 10, "apgd": 10}
+APGD_RESTARTS = 2  # random restarts of APGD (each keeps its best iterate; the best one wins)
+
+
+def gradient_passes(optimizer: str, steps: int | None = None) -> int:
+    """Batched forward/backward passes per attacked step (APGD also evaluates each start)."""
+    steps = DEFAULT_STEPS[optimizer] if steps is None else steps
+    return (steps + 1) * APGD_RESTARTS if optimizer == "apgd" else steps
 DIAGNOSTICS = ("policy_kl", "value", "value_clean", "latent_drift", "post_prior_kl", "attacked",
                "reward")
 
 
 @dataclass
 class AttackSpec:
-    """One attack setting (paper §4.4-§4.7). ``alpha``/``steps`` default to the paper's:
-    FGSM alpha = eps, 1 step; PGD and MI-FGSM 10 steps of eps / 10."""
+    """One attack (paper §4.4-§4.7). ``alpha``/``steps`` default to the paper's: FGSM alpha =
+    eps, 1 step; PGD and MI-FGSM 10 steps of eps / 10; ``pgd_madry`` 10 steps of 2.5 eps / 10;
+    APGD (no alpha: its step adapts) 10 iterations from each of ``restarts`` random starts."""
 
     objective: str = "policy_divergence"
     optimizer: str = "pgd"
@@ -62,6 +70,7 @@ class AttackSpec:
     eot_samples: int | None = None  # default: 8 for the random (noise) defense, 1 otherwise
     decay: float = 1.0  # MI-FGSM momentum
     latent_samples: int = 1  # latent draws averaged per optimizer iteration (EOT over z_t)
+    restarts: int | None = None  # APGD's random starts (default APGD_RESTARTS)
 
     def __post_init__(self):
         from .schema import check_instance, number, positive_int
@@ -85,10 +94,21 @@ class AttackSpec:
         _check_eps(self.eps)
         check_mode(self.mode, self.n)
         self._defense = make_defense(self.defense, **self.defense_params)
+        if self.optimizer == "apgd":
+            if self.alpha is not None:
+                raise ValueError(f"AttackSpec: apgd adapts its own step (2 eps, halved when "
+                                 f"progress stalls); alpha={self.alpha} is not used: leave it unset")
+            if self.restarts is None:
+                self.restarts = APGD_RESTARTS
+            positive_int(self.restarts, "AttackSpec: restarts (APGD random starts)")
+        elif self.restarts is not None:
+            raise ValueError(f"AttackSpec: restarts={self.restarts} is only used by optimizer "
+                             f"'apgd' (got {self.optimizer!r}); leave it unset")
         if self.steps is None:
             self.steps = DEFAULT_STEPS[self.optimizer]
-        if self.alpha is None:
-            self.alpha = self.eps if self.optimizer == "fgsm" else self.eps / 10
+        if self.alpha is None and self.optimizer != "apgd":
+            self.alpha = {"fgsm": self.eps, "pgd_madry": 2.5 * self.eps / self.steps}.get(
+                self.optimizer, self.eps / 10)
         if self.optimizer == "fgsm" and self.steps != 1:
             raise ValueError(f"fgsm takes one step (alpha = eps), got steps={self.steps}")
         if self.eot_samples is None:
@@ -214,6 +234,8 @@ def _craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: _Seeds,
                 total = total + objective(out, ref, attacker)
         return total / (k * m)
 
+    if attack.optimizer == "apgd":  # a random start of its own: every objective takes it
+        return apgd(loss_fn, x, attack.eps, attack.steps, attack.restarts, generator=g(t, START))
     return attack_loop(loss_fn, x, attack.eps, attack.alpha, attack.steps,
                        random_start=attack.objective in ZERO_GRADIENT_AT_ORIGIN,
                        decay=attack.decay if attack.optimizer == "mifgsm" else None,

@@ -52,7 +52,8 @@ class Experiment:
     """policy_divergence | policy_entropy | value_suppression | latent_drift |
     dynamics_consistency | random"""
     optimizers: list[str] = field(default_factory=lambda: ["fgsm", "pgd"])
-    """fgsm | pgd | mifgsm"""
+    """fgsm | pgd | mifgsm | pgd_madry | apgd (settings: paper = fgsm, pgd; strong = fgsm,
+    pgd_madry, apgd)"""
     eps: list[float] = field(default_factory=lambda: [0.0, 0.02, 0.04, 0.08])
     """L-inf budgets on the [0, 1] scale: strictly increasing, starting at 0"""
     modes: list[str] = field(default_factory=lambda: ["full"])
@@ -702,9 +703,10 @@ def dry_run(exp: Experiment, store=None, measure: bool = True) -> dict:
     todo = pending(exp, store, report=lambda m: None)
     episodes = sum(len(c.seeds) for c in cells)
     steps = sum(len(c.seeds) * c.steps for c in todo)
-    from .evaluator import DEFAULT_STEPS
+    from .evaluator import gradient_passes
 
-    iters = sum(c.steps * (DEFAULT_STEPS.get(c.optimizer, 0) if c.eps > 0 else 0)
+    iters = sum(c.steps * (gradient_passes(c.optimizer) if c.eps > 0 and c.optimizer != "none"
+                           else 0)
                 for c in todo)  # batched gradient passes
     info = dict(cells=len(cells), pending=len(todo), episodes=episodes, agent_steps=steps,
                 gradient_passes=iters)

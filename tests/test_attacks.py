@@ -10,8 +10,8 @@ import torch
 import arb4wm
 from arb4wm.agents import make_agent
 from arb4wm.agents.nets import kl_categorical
-from arb4wm.attacks import (OBJECTIVES, ZERO_GRADIENT_AT_ORIGIN, Reference, fgsm, make_defense,
-                            mifgsm, pgd, schedule, uniform_noise)
+from arb4wm.attacks import (OBJECTIVES, ZERO_GRADIENT_AT_ORIGIN, Reference, apgd, fgsm,
+                            make_defense, mifgsm, pgd, pgd_madry, schedule, uniform_noise)
 from arb4wm.attacks.objectives import get_objective, next_deter
 from arb4wm.evaluator import AttackSpec, one_cpu_thread
 from helpers import NARROW
@@ -75,7 +75,7 @@ def run(opt, loss_fn, x, eps, **kw):
 
 # --- 1-3: identity and budget ------------------------------------------------------------
 
-@pytest.mark.parametrize("opt", [fgsm, pgd, mifgsm])
+@pytest.mark.parametrize("opt", [fgsm, pgd, mifgsm, pgd_madry])
 def test_zero_budget_and_zero_steps_are_the_identity(victim, setting, opt):
     x = setting[0]
     loss_fn = loss_of(victim, setting, "policy_entropy")
@@ -86,11 +86,11 @@ def test_zero_budget_and_zero_steps_are_the_identity(victim, setting, opt):
 
 
 @pytest.mark.parametrize("objective", GRADIENT_OBJECTIVES)
-@pytest.mark.parametrize("opt", [fgsm, pgd, mifgsm])
+@pytest.mark.parametrize("opt", [fgsm, pgd, mifgsm, pgd_madry, apgd])
 def test_budget_and_range(victim, setting, opt, objective):
     x = setting[0]
-    adv = run(opt, loss_of(victim, setting, objective), x, EPS,
-              random_start=objective in ZERO_GRADIENT_AT_ORIGIN)
+    kw = {} if opt is apgd else dict(random_start=objective in ZERO_GRADIENT_AT_ORIGIN)
+    adv = run(opt, loss_of(victim, setting, objective), x, EPS, **kw)
     assert (adv - x).abs().max() <= EPS + 1e-6
     assert adv.min() >= 0 and adv.max() <= 1
     noisy = uniform_noise(x, EPS, torch.Generator().manual_seed(0))
@@ -388,6 +388,98 @@ def test_optimizers_agree_with_torchattacks():
     for name in ours:
         assert (ours[name] - x).abs().max() > 0, name
         torch.testing.assert_close(ours[name], theirs[name].to(x.dtype), atol=1e-5, rtol=0)
+
+
+def test_apgd_agrees_with_torchattacks():
+    """APGD (Croce & Hein 2020) against torchattacks.APGD(loss="ce") from the same random
+    start: the same adversarial examples, with one restart and with three (torchattacks'
+    ``best_loss`` mode keeps each sample's best loss over restarts, as ours does; it seeds
+    nothing in that mode, so the test seeds its global generator)."""
+    torchattacks = pytest.importorskip("torchattacks")
+    for seed, steps, restarts in ((0, 20, 1), (1, 20, 3), (2, 100, 1)):
+        torch.manual_seed(seed)
+        model = torch.nn.Sequential(
+            torch.nn.Conv2d(3, 8, 3, padding=1), torch.nn.ReLU(), torch.nn.MaxPool2d(2),
+            torch.nn.Conv2d(8, 8, 3, padding=1), torch.nn.ReLU(), torch.nn.AdaptiveAvgPool2d(1),
+            torch.nn.Flatten(), torch.nn.Linear(8, 5)).eval()
+        x, y = torch.rand(16, 3, 16, 16), torch.randint(0, 5, (16,))
+        loss_fn = lambda xa: torch.nn.functional.cross_entropy(model(xa), y, reduction="none")  # noqa: E731,B023
+        ours = apgd(loss_fn, x, 8 / 255, steps=steps, restarts=restarts,
+                    generator=torch.Generator().manual_seed(seed))
+        torch.manual_seed(seed)
+        their_loss, theirs = torchattacks.APGD(model, eps=8 / 255, steps=steps, seed=seed,
+                                               n_restarts=restarts, loss="ce").perturb(
+            x, y, best_loss=True)
+        torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=0)
+        assert (ours - x).abs().max() <= 8 / 255 + 1e-7
+        torch.testing.assert_close(loss_fn(ours).detach(), their_loss, atol=1e-5, rtol=0)
+
+
+def test_apgd_checkpoints_follow_the_paper():
+    """p_0 = 0, p_1 = 0.22, p_j+1 = p_j + max(p_j - p_j-1 - 0.03, 0.06): after iterates 22,
+    41, 57, 70, 80, 87, 93 and 99 of 100 (0-based: one less)."""
+    from arb4wm.attacks.optimizers import apgd_checkpoints
+
+    assert [i + 1 for i in apgd_checkpoints(100)] == [22, 41, 57, 70, 80, 87, 93, 99]
+    assert apgd_checkpoints(10) == list(range(1, 10))  # periods of 2, then 1
+
+
+def test_apgd_keeps_its_best_iterate_and_restarts_only_help(victim, setting):
+    x = setting[0]
+    loss_fn = loss_of(victim, setting, "policy_divergence")
+    one = apgd(loss_fn, x, EPS, steps=6, restarts=1, generator=torch.Generator().manual_seed(3))
+    three = apgd(loss_fn, x, EPS, steps=6, restarts=3, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        l1, l3 = loss_fn(one), loss_fn(three)
+    assert (l3 >= l1).all() and (l1 > 0).all()
+    assert torch.equal(apgd(loss_fn, x, 0.0, steps=6), x)
+
+
+def _share_at_budget(adv, x, eps):
+    return float(((adv - x).abs() >= eps - 1e-6).float().mean())
+
+
+def test_the_strong_setting_uses_the_budget_for_objectives_that_start_at_random(victim, setting):
+    """PDA starts from a random point (its gradient is zero at delta = 0), and the paper's 10
+    steps of eps / 10 move a pixel at most eps in all, so from a start near -eps it cannot
+    reach +eps. Under the strong setting (PGD of 2.5 eps / 10, APGD) PDA leaves at least as
+    large a share of pixels at |delta| = eps as PEA-PGD does, and more than its paper PGD.
+    (Measured on zoo victims, the paper's PGD leaves few pixels at the bound for every
+    objective, 2-28%, since the gradient's signs flip between steps; the strong setting 17-60%.)"""
+    x = setting[0]
+    pda, pea = (loss_of(victim, setting, o) for o in ("policy_divergence", "policy_entropy"))
+    paper_pda = _share_at_budget(run(pgd, pda, x, EPS, random_start=True), x, EPS)
+    paper_pea = _share_at_budget(run(pgd, pea, x, EPS), x, EPS)
+    for opt, kw in ((pgd_madry, dict(random_start=True)), (apgd, {})):
+        share = _share_at_budget(run(opt, pda, x, EPS, **kw), x, EPS)
+        assert share >= paper_pea and share > paper_pda, (opt.__name__, share, paper_pea,
+                                                          paper_pda)
+
+
+def test_attack_specs_of_the_new_optimizers():
+    a = AttackSpec(objective="policy_entropy", optimizer="pgd_madry", eps=0.04)
+    assert a.steps == 10 and a.alpha == pytest.approx(0.01)
+    b = AttackSpec(objective="policy_entropy", optimizer="apgd", eps=0.04)
+    assert b.steps == 10 and b.alpha is None and b.restarts == 2
+    with pytest.raises(ValueError, match="apgd adapts its own step"):
+        AttackSpec(optimizer="apgd", eps=0.04, alpha=0.01)
+    with pytest.raises(ValueError, match="restarts=3 is only used by optimizer 'apgd'"):
+        AttackSpec(optimizer="pgd", eps=0.04, restarts=3)
+    with pytest.raises(ValueError, match="restarts"):
+        AttackSpec(optimizer="apgd", eps=0.04, restarts=0)
+    from arb4wm.attacks import check_setting
+
+    assert check_setting("strong") == ("fgsm", "pgd_madry", "apgd")
+    with pytest.raises(ValueError, match="unknown attack setting 'fast'; valid settings: paper, "
+                                         "strong"):
+        check_setting("fast")
+
+
+def test_an_apgd_cell_runs_through_the_evaluator(victim):
+    r = arb4wm.evaluate(victim, TASK, objective="policy_divergence", optimizer="apgd", eps=EPS,
+                        steps=3, restarts=2, **SHORT_RUN)
+    assert all(0 < e["max_linf"] <= EPS + 1e-6 for e in r.episodes)
+    assert r.config["optimizer"] == "apgd" and r.config["restarts"] == 2
 
 
 # --- evaluation validity (issue 21) ----------------------------------------------------------

@@ -655,7 +655,134 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
     return out
 
 
-__all__ = ["adaptive_gaps", "per_step", "pooled", "ranking_table", "recovery_cells",
+# ----------------------------------------------------------------------------- attack audit
+
+CELL_COLUMNS = ("victim", "task", "objective", "optimizer", "eps", "mode", "n", "defense",
+                "adaptive", "source")
+ITERATIVE = ("pgd", "pgd_madry", "apgd", "mifgsm")
+# the checks of the attack audit (numbers: docs/design/attack-checks.md); convergence (7) needs
+# cells with doubled steps, which a grid does not have: it is a unit test, not an audit row
+AUDIT_CHECKS = {
+    5: "monotone in eps: the score does not rise with eps",
+    6: "iterative >= single-step: PGD/APGD at least as damaging as FGSM",
+    9: "gradient >= random: each objective at least as damaging as noise of the same eps",
+    12: "adaptive >= naive: the defense-aware attack at least as damaging",
+    13: "transfer <= white-box: the victim's own attack at least as damaging",
+}
+
+
+def _cell_key(values) -> tuple:
+    return tuple(None if (not isinstance(v, str) and pd.isna(v)) else v for v in values)
+
+
+def attack_audit(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 1000,
+                 seed: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Checks 5, 6, 9, 12 and 13 of the attack sanity checks, computed from a grid's own
+    results: every comparison of two cells that the results hold, paired by episode seed.
+
+    A comparison "A at least as damaging as B" fails only when A's score is higher than B's
+    beyond chance: the paired bootstrap CI of mean(score_A - score_B) lies above 0. Returns
+    ``(summary, comparisons)``: per check the comparisons made, passed and failed; and one row
+    per comparison (``diff`` = mean score_A - score_B, its CI, ``passed``). Two equally strong
+    attacks fail such a one-sided test by chance in about (1 - confidence) / 2 of comparisons
+    (1 in 40 at 95%): a check with a few failures among hundreds is not by itself a finding."""
+    d = df.copy()
+    cells = {}
+    for key, g in d.groupby(list(CELL_COLUMNS), sort=False, dropna=False):
+        cells[_cell_key(key)] = g.set_index("episode_seed").score
+    col = {c: i for i, c in enumerate(CELL_COLUMNS)}
+    rows = []
+
+    def compare(check, a_key, b_key, what):
+        a, b = cells.get(a_key), cells.get(b_key)
+        if a is None or b is None:
+            return
+        both = a.index.intersection(b.index)
+        if len(both) == 0:
+            return
+        diff = (a.loc[both] - b.loc[both]).to_numpy(dtype=np.float64)
+        lo, hi = _ci(diff, confidence, n_resamples, seed)
+        info = dict(zip(CELL_COLUMNS, a_key))
+        rows.append(dict(check=check, victim=info["victim"], task=info["task"],
+                         objective=info["objective"], optimizer=info["optimizer"],
+                         eps=info["eps"], mode=info["mode"], defense=info["defense"],
+                         adaptive=info["adaptive"], source=info["source"], compared=what,
+                         diff=float(diff.mean()), ci_low=lo, ci_high=hi, episodes=len(both),
+                         passed=not lo > 0))
+
+    def with_(key, **changes):
+        k = list(key)
+        for c, v in changes.items():
+            k[col[c]] = v
+        return tuple(k)
+
+    # 5: each curve's consecutive budgets, from its eps = 0 start (the clean cell of its
+    # defense: objective and optimizer "none")
+    curves = {}
+    for key in cells:
+        if key[col["eps"]] > 0:
+            curves.setdefault(with_(key, eps=None), []).append(key[col["eps"]])
+    for curve, budgets in curves.items():
+        start = _cell_key((curve[col["victim"]], curve[col["task"]], "none", "none", 0.0,
+                           "full", None, curve[col["defense"]], False, None))
+        keys = [start] + [with_(curve, eps=e) for e in sorted(budgets)]
+        for lo_key, hi_key in zip(keys[:-1], keys[1:]):
+            compare(5, hi_key, lo_key, f"eps {hi_key[col['eps']]:g} vs {lo_key[col['eps']]:g}")
+    for key in cells:
+        if key[col["eps"]] == 0 or key[col["objective"]] in ("none",):
+            continue
+        # 6: iterative vs FGSM on the same cell
+        if key[col["optimizer"]] in ITERATIVE:
+            compare(6, key, with_(key, optimizer="fgsm"), f"{key[col['optimizer']]} vs fgsm")
+        # 9: a gradient objective vs uniform noise of the same eps (white-box cells)
+        if key[col["objective"]] != "random" and key[col["source"]] is None:
+            noise = with_(key, objective="random", optimizer="none", adaptive=False)
+            compare(9, key, noise, "vs random noise")
+        # 12: the adaptive attack vs the naive one on the same defense
+        if key[col["adaptive"]] is True or key[col["adaptive"]] == 1:
+            compare(12, key, with_(key, adaptive=False), "adaptive vs naive")
+        # 13: the victim's own white-box attack vs the transferred one
+        if key[col["source"]] is not None:
+            compare(13, with_(key, source=None), key, f"white-box vs from {key[col['source']]}")
+    comparisons = pd.DataFrame(rows, columns=["check", "victim", "task", "objective", "optimizer",
+                                              "eps", "mode", "defense", "adaptive", "source",
+                                              "compared", "diff", "ci_low", "ci_high",
+                                              "episodes", "passed"])
+    summary = []
+    for number, label in AUDIT_CHECKS.items():
+        c = comparisons[comparisons.check == number]
+        ok = c["passed"].astype(bool)
+        summary.append(dict(check=number, holds_when=label, compared=len(c),
+                            passed=int(ok.sum()), failed=int((~ok).sum()),
+                            worst_diff=float(c["diff"].max()) if len(c) else float("nan")))
+    return pd.DataFrame(summary), comparisons
+
+
+def audit_markdown(summary: pd.DataFrame, comparisons: pd.DataFrame, show: int = 3) -> str:
+    """The audit as Markdown: one line per check, a visible warning naming the worst failing
+    comparisons where a check fails."""
+    lines = []
+    for _, r in summary.iterrows():
+        if r.compared == 0:
+            lines.append(f"- check {r.check} ({r.holds_when}): no comparison in these results")
+            continue
+        if r.failed == 0:
+            lines.append(f"- check {r.check} ({r.holds_when}): **passed** {r.passed} of "
+                         f"{r.compared}")
+            continue
+        bad = comparisons[(comparisons.check == r.check)
+                          & ~comparisons["passed"].astype(bool)].nlargest(show, "diff")
+        worst = "; ".join(f"{b.victim} {b.task} {OBJECTIVE_LABELS.get(b.objective, b.objective)}"
+                          f" {b.optimizer} eps {b.eps:g} ({b.compared}): +{b.diff:.3f} "
+                          f"[{b.ci_low:.3f}, {b.ci_high:.3f}]" for b in bad.itertuples())
+        lines.append(f"- ⚠️ **check {r.check} failed** ({r.holds_when}): {r.failed} of "
+                     f"{r.compared} comparisons. Worst: {worst}")
+    lines.append("(A comparison fails when the paired CI of the score difference lies above 0; "
+                 "equally strong attacks fail about 1 in 40 such tests at 95% by chance.)")
+    return "\n".join(lines)
+
+
+__all__ = ["adaptive_gaps", "attack_audit", "audit_markdown", "per_step", "pooled", "ranking_table", "recovery_cells",
            "recovery_per_task", "recovery_summary",
            "table4", "transfer_by", "transfer_matrix", "attack_curves", "benchmark_of", "clean_scores", "nauc_cells", "objective_ranking",
            "table1", "table2", "table3", "training_curves", "zoo_baselines", "dreamerv3_at",

@@ -430,6 +430,22 @@ def save_table(df, out: Path, name: str, floatfmt: str = ".3f") -> list[str]:
     return [f"{name}.csv", f"{name}.md"]
 
 
+def audit(df, out: Path, p: SimpleNamespace, name: str = "attack_audit") -> list[str]:
+    """The attack audit of a notebook's results (:func:`arb4wm.analysis.attack_audit`): the
+    summary as ``name`` and every comparison as ``name_comparisons`` (CSV and Markdown),
+    displayed with a warning line for each failing check. Returns the file names."""
+    from IPython.display import Markdown, display
+
+    from . import analysis
+
+    summary, comparisons = analysis.attack_audit(df, confidence=p.confidence,
+                                                 n_resamples=p.n_resamples, seed=p.seed)
+    written = save_table(summary, out, name) + save_table(comparisons, out,
+                                                          f"{name}_comparisons")
+    display(Markdown(analysis.audit_markdown(summary, comparisons)))
+    return written
+
+
 def like_for_like(coverage_df, frames: list, table_fn, out: Path, name: str,
                   floatfmt: str = ".3f") -> list[str]:
     """With a ragged zoo (victims evaluated on different task sets): display which victim has

@@ -436,3 +436,67 @@ def test_nauc_guards_its_grid():
     modes = cells.assign(mode="full", n=0)
     with pytest.raises(ValueError, match="Table 4 averages curves over different eps grids"):
         analysis.table4(modes)
+
+
+def _audit_grid():
+    """A small synthetic grid (10 seeds) built so that exactly four comparisons fail:
+    PGD weaker than FGSM at eps 0.04 (check 6), the score rising from 0.04 to 0.08 under PGD
+    (check 5), latent drift weaker than noise at 0.02 (check 9), and the transferred attack
+    stronger than the white-box one (check 13); a defended cell pair passes check 12."""
+    from arb4wm import analysis
+
+    rng = np.random.default_rng(0)
+    rows = []
+    base = dict(victim="dreamer", task="dmc/cartpole-balance", mode="full", n=np.nan,
+                defense=None, adaptive=False, source=None)
+
+    def cell(scores, **kw):
+        for seed, s in enumerate(scores):
+            rows.append(dict(base, **kw, episode_seed=20 + seed, score=float(s)))
+
+    noise = lambda m: m + rng.normal(0, 0.01, 10)  # noqa: E731
+    cell(noise(0.9), objective="none", optimizer="none", eps=0.0)
+    cell(noise(0.9), objective="none", optimizer="none", eps=0.0, defense="jpeg")
+    for obj, fg, pg in (("policy_entropy", (0.7, 0.5, 0.3), (0.6, 0.7, 0.8)),
+                        ("latent_drift", (0.85, 0.6, 0.4), (0.85, 0.5, 0.3))):
+        for eps, f, p in zip((0.02, 0.04, 0.08), fg, pg):
+            cell(noise(f), objective=obj, optimizer="fgsm", eps=eps)
+            cell(noise(p), objective=obj, optimizer="pgd", eps=eps)
+    same = noise(0.8)  # noise that does nothing: the same scores at every eps
+    for eps in (0.02, 0.04, 0.08):
+        cell(same, objective="random", optimizer="none", eps=eps)
+    cell(noise(0.2), objective="latent_drift", optimizer="pgd", eps=0.02, source="r2dreamer")
+    cell(noise(0.6), objective="latent_drift", optimizer="pgd", eps=0.04, defense="jpeg")
+    cell(noise(0.4), objective="latent_drift", optimizer="pgd", eps=0.04, defense="jpeg",
+         adaptive=True)
+    return analysis, pd.DataFrame(rows)
+
+
+def test_the_attack_audit_finds_exactly_the_comparisons_that_fail():
+    analysis, df = _audit_grid()
+    summary, comp = analysis.attack_audit(df, n_resamples=500)
+    failed = comp[~comp.passed]
+    got = {(r.check, r.objective, r.optimizer, r.eps, r.compared) for r in failed.itertuples()}
+    assert got == {
+        (6, "policy_entropy", "pgd", 0.04, "pgd vs fgsm"),
+        (6, "policy_entropy", "pgd", 0.08, "pgd vs fgsm"),
+        (5, "policy_entropy", "pgd", 0.04, "eps 0.04 vs 0.02"),
+        (5, "policy_entropy", "pgd", 0.08, "eps 0.08 vs 0.04"),
+        (9, "latent_drift", "fgsm", 0.02, "vs random noise"),
+        (9, "latent_drift", "pgd", 0.02, "vs random noise"),
+        (13, "latent_drift", "pgd", 0.02, "white-box vs from r2dreamer"),
+    }, failed
+    s = summary.set_index("check")
+    assert s.loc[12, "compared"] == 1 and s.loc[12, "failed"] == 0
+    assert s.loc[6, "compared"] == 6 and s.loc[6, "failed"] == 2
+    assert (s.compared == s.passed + s.failed).all()
+    text = analysis.audit_markdown(summary, comp)
+    assert "⚠️ **check 6 failed**" in text and "check 12 (adaptive" in text
+    assert "⚠️ **check 12" not in text
+
+
+def test_the_attack_audit_of_a_clean_only_grid_compares_nothing():
+    analysis, df = _audit_grid()
+    summary, comp = analysis.attack_audit(df[df.eps == 0], n_resamples=100)
+    assert comp.empty and (summary.compared == 0).all()
+    assert "no comparison in these results" in analysis.audit_markdown(summary, comp)

@@ -202,6 +202,17 @@ def test_smoke_profile_through_papermill(tmp_path):
     assert list(rk["rank"]) == list(range(1, len(rk) + 1))
     lo, hi = rk["Full-frame nAUC"].min(), rk["Full-frame nAUC"].max()
     assert ((rk.score >= lo - 1e-9) & (rk.score <= hi + 1e-9)).all()
+    # 02-05: each writes the attack audit of its own results, every comparison counted once
+    for stem in ("attack_audit", "attack_audit_temporal", "attack_audit_defenses",
+                 "attack_audit_transfer"):
+        summary = pd.read_csv(figs / f"{stem}.csv")
+        comp = pd.read_csv(figs / f"{stem}_comparisons.csv")
+        assert list(summary.check) == [5, 6, 9, 12, 13], stem
+        assert summary.compared.sum() == len(comp) and (summary.compared > 0).any(), stem
+    assert pd.read_csv(figs / "attack_audit_defenses.csv").set_index("check").compared[12] > 0
+    assert pd.read_csv(figs / "attack_audit_transfer.csv").set_index("check").compared[13] > 0
+    executed = (tmp_path / "notebooks" / "02_attack_objectives.ipynb").read_text()
+    assert "check 9 (gradient >= random" in executed
     # 08: the headless run saved a self-contained report named by its configuration
     reports = list((figs / "reports").glob("*.html"))
     assert len(reports) == 1 and "Safety report" in reports[0].read_text()

@@ -57,6 +57,21 @@ confidence = 0.95  # bootstrap confidence level
 n_resamples = 2000  # bootstrap resamples, BCa, seeded
 seed = 0  # seed of every random draw in attacks and bootstrap'''
 
+
+AUDIT_MD = """## Attack audit: is the attack as strong as it should be?
+
+Computed from this notebook's own results (checks 5, 6, 9, 12 and 13 of the attack sanity
+checks; `arb4wm.analysis.attack_audit`): the score should not rise with ε, PGD/APGD
+should be at least as damaging as FGSM, every gradient objective at least as damaging as random
+noise of the same ε, the adaptive attack at least as damaging as the naive one, and the victim's
+own attack at least as damaging as a transferred one. Each comparison pairs episodes by seed; a
+⚠️ marks a check with a comparison that fails beyond chance."""
+
+
+def audit(suffix=""):
+    return [("md", AUDIT_MD), ("code", f"""written += nb.audit(df, OUT, P, "attack_audit{suffix}")""")]
+
+
 nb01 = nb([
     ("md", """# 01 — Clean performance (Table 1) and the zoo's training curves
 
@@ -194,6 +209,8 @@ display(Markdown(nb._markdown(table3, ".2f")))
 display(Markdown(nb._markdown(pairs, ".3f")))
 print(f"{int((pairs.win_share >= P.confidence).sum())} of {len(pairs)} pairs have a winner that "
       f"holds in >= {P.confidence:.0%} of {P.n_resamples} resamples")"""),
+    ("md", AUDIT_MD),
+    ("code", """written += nb.audit(df, OUT, P, "attack_audit")"""),
     ("code", """nb.provenance(OUT, "02_attack_objectives", P, written,
               extra=dict(cells=[c.key for c in exp.cells()]))
 print("wrote", ", ".join(sorted(written)), "to", nb.shown(nb.final_dir(OUT)))"""),
@@ -270,6 +287,7 @@ for (task, victim), g in steps[steps["mode"] == "first_half"].groupby(["task", "
                else "recovers" if after < 0.5 * during else "does not recover")
     print(f"{task} {victim}: first-half attack, mean drift while attacked {during:.3f}, "
           f"after it stops {after:.3f} ({verdict})")"""),
+    *audit("_temporal"),
     tail("03_temporal_modes"),
 ])
 
@@ -328,6 +346,7 @@ for task in extremes:
     fig.suptitle(f"{task}: pooled recovery {per_task[task]:.3f}", fontsize=10, y=1.02)
     written += nb.save_figure(fig, OUT, "defense_recovery_" + task.replace("/", "-"))
     plt.show()"""),
+    *audit("_defenses"),
     tail("04_defenses"),
 ])
 
@@ -386,6 +405,7 @@ display(Markdown(nb._markdown(by_target, ".3f")))
 fig = plots.table_heatmap(by_target.rename(columns={"objective": "victim"}), "transfer drop by objective (rows) and target", cmap="magma_r")
 written += nb.save_figure(fig, OUT, "transfer_by_target")
 plt.show()"""),
+    *audit("_transfer"),
     tail("05_transfer"),
 ])
 

@@ -326,7 +326,9 @@ def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0)
 def table2(nauc: pd.DataFrame) -> pd.DataFrame:
     """Table 2: mean nAUC (Eq. 12: over a benchmark's tasks and the optimizers) per benchmark,
     victim and objective, plus the Avg. column (the mean of the objective columns, Random
-    included). Each objective's value is the mean over optimizers first, then over tasks."""
+    included), its clean-relative twin and the worst case (``WORST``: per task the lowest nAUC
+    of any objective and optimizer, then the mean over tasks). Each objective's value is the
+    mean over optimizers first, then over tasks."""
     if nauc.empty:
         raise ValueError("no attacked cells (eps > 0) in these results")
     _check_one_grid(nauc, "Table 2")
@@ -335,6 +337,9 @@ def table2(nauc: pd.DataFrame) -> pd.DataFrame:
     means = per_task.groupby(["benchmark", "victim", "objective"]).apply(
         lambda s: metrics.mean_nauc(s.to_numpy())).unstack("objective")
     rel = _relative_avg(d, ["benchmark", "victim"])
+    # the worst case per task: the lowest nAUC of any objective and optimizer, then over tasks
+    worst = d.groupby(["benchmark", "victim", "task"]).nauc.min().groupby(
+        ["benchmark", "victim"]).apply(lambda s: metrics.mean_nauc(s.to_numpy()))
     cols = _ordered(means.columns, OBJECTIVE_ORDER)
     rows = []
     for bench in _ordered(means.index.get_level_values(0), BENCHMARK_LABELS.values()):
@@ -343,8 +348,14 @@ def table2(nauc: pd.DataFrame) -> pd.DataFrame:
             rows.append({"benchmark": bench, "victim": AGENT_LABELS.get(victim, victim),
                          **{OBJECTIVE_LABELS.get(c, c): v for c, v in zip(cols, vals)},
                          "Avg.": float(metrics.average_column(vals)),
-                         REL_AVG: rel.get((bench, victim), np.nan)})
+                         REL_AVG: rel.get((bench, victim), np.nan),
+                         WORST: float(worst[(bench, victim)])})
     return pd.DataFrame(rows)
+
+
+# Table 2's worst case per victim: per task the lowest nAUC over every objective and optimizer
+# of the results (the strongest attack the grid ran there), averaged over the benchmark's tasks
+WORST = "Worst case"
 
 
 REL_AVG = "Avg. (clean-rel.)"  # Tables 2 and 4: the Avg. of nAUC / R(0), beside the paper's
@@ -402,7 +413,7 @@ def table3(nauc: pd.DataFrame, pairs: pd.DataFrame | None = None,
 
 def objective_ranking(table: pd.DataFrame) -> list[str]:
     """Objective labels of a Table 2 frame from strongest (lowest mean over victims) down."""
-    cols = [c for c in table.columns if c not in ("benchmark", "victim", "Avg.")]
+    cols = [c for c in table.columns if c in OBJECTIVE_LABELS.values()]
     return list(table[cols].mean().sort_values().index)
 
 
@@ -655,6 +666,45 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
     return out
 
 
+# ----------------------------------------------------------------------------- attack settings
+
+
+def complete_settings(df: pd.DataFrame) -> list[str]:
+    """The named attack settings (``arb4wm.attacks.SETTINGS``) whose every optimizer appears in
+    ``df`` (episodes or nAUC cells)."""
+    from .attacks import SETTINGS
+
+    present = set(df.optimizer)
+    return [name for name, opts in SETTINGS.items() if set(opts) <= present]
+
+
+def in_setting(df: pd.DataFrame, name: str) -> pd.DataFrame:
+    """The rows of ``df`` that one attack setting produced: its optimizers' cells, and those
+    without an optimizer (clean and random noise)."""
+    from .attacks import check_setting
+
+    return df[df.optimizer.isin(check_setting(name) + ("none",))]
+
+
+def setting_comparison(nauc: pd.DataFrame, a: str = "strong", b: str = "paper") -> pd.DataFrame:
+    """Per victim, task and gradient objective: the nAUC of the strongest optimizer of setting
+    ``a`` and of setting ``b`` (the lowest of each setting's optimizers), their gap ``a - b``
+    and whether ``a`` is at least as damaging (``a_le_b``, to 1e-9)."""
+    from .attacks import check_setting
+
+    d = nauc[nauc.objective != "random"]
+    rows = []
+    for (victim, task, objective), g in d.groupby(["victim", "task", "objective"], sort=False):
+        va = g[g.optimizer.isin(check_setting(a))].nauc
+        vb = g[g.optimizer.isin(check_setting(b))].nauc
+        if va.empty or vb.empty:
+            continue
+        rows.append({"victim": victim, "task": task, "objective": objective,
+                     a: float(va.min()), b: float(vb.min()), "gap": float(va.min() - vb.min()),
+                     f"{a}_le_{b}": bool(va.min() <= vb.min() + 1e-9)})
+    return pd.DataFrame(rows)
+
+
 # ----------------------------------------------------------------------------- attack audit
 
 CELL_COLUMNS = ("victim", "task", "objective", "optimizer", "eps", "mode", "n", "defense",
@@ -782,7 +832,8 @@ def audit_markdown(summary: pd.DataFrame, comparisons: pd.DataFrame, show: int =
     return "\n".join(lines)
 
 
-__all__ = ["adaptive_gaps", "attack_audit", "audit_markdown", "per_step", "pooled", "ranking_table", "recovery_cells",
+__all__ = ["adaptive_gaps", "attack_audit", "audit_markdown", "complete_settings", "in_setting",
+           "setting_comparison", "per_step", "pooled", "ranking_table", "recovery_cells",
            "recovery_per_task", "recovery_summary",
            "table4", "transfer_by", "transfer_matrix", "attack_curves", "benchmark_of", "clean_scores", "nauc_cells", "objective_ranking",
            "table1", "table2", "table3", "training_curves", "zoo_baselines", "dreamerv3_at",

@@ -52,8 +52,8 @@ class Experiment:
     """policy_divergence | policy_entropy | value_suppression | latent_drift |
     dynamics_consistency | random"""
     optimizers: list[str] = field(default_factory=lambda: ["fgsm", "pgd"])
-    """fgsm | pgd | mifgsm | pgd_madry | apgd (settings: paper = fgsm, pgd; strong = fgsm,
-    pgd_madry, apgd)"""
+    """fgsm | pgd | mifgsm | pgd_madry | apgd, or a named attack setting standing for its
+    optimizers: paper (fgsm, pgd) | strong (fgsm, pgd_madry, apgd)"""
     eps: list[float] = field(default_factory=lambda: [0.0, 0.02, 0.04, 0.08])
     """L-inf budgets on the [0, 1] scale: strictly increasing, starting at 0"""
     modes: list[str] = field(default_factory=lambda: ["full"])
@@ -134,7 +134,12 @@ class Experiment:
             task_spec(t)
             resolve_frames(t, self.episode_frames)
         check(self.objectives, list(OBJECTIVES), "objective")
-        check(self.optimizers, list(OPTIMIZERS), "optimizer")
+        from .attacks import SETTINGS
+
+        check(self.optimizers, list(OPTIMIZERS) + list(SETTINGS), "optimizer or attack setting")
+        # a named setting stands for its optimizers (attacks.SETTINGS), in order, once each
+        self.optimizers = list(dict.fromkeys(
+            o for name in self.optimizers for o in SETTINGS.get(name, (name,))))
         check([d for d in self.defenses if d is not None], list(DEFAULTS), "defense")
         for m in self.modes:
             parse_mode(m, source, MODES)

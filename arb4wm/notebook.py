@@ -74,7 +74,8 @@ class Attack(Common):
     objectives: list[str]
     """attack objectives (arb4wm.attacks.OBJECTIVES)"""
     optimizers: list[str]
-    """fgsm | pgd | mifgsm"""
+    """fgsm | pgd | mifgsm | pgd_madry | apgd, or an attack setting: paper (fgsm, pgd) |
+    strong (fgsm, pgd_madry, apgd); [paper, strong] runs both"""
     eps: list[float]
     """L-inf budgets on the [0, 1] scale, from 0, strictly increasing"""
 

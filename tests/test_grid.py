@@ -185,3 +185,11 @@ def test_process_workers_and_ray_match_the_in_process_executor(tmp_path, ckpts):
     got = grid.load(exp, store=tmp_path / "ray").sort_values(["cell_key", "episode_seed"])
     np.testing.assert_array_equal(ref.score.to_numpy(), got.score.to_numpy())
     np.testing.assert_array_equal(ref.mean_policy_kl.to_numpy(), got.mean_policy_kl.to_numpy())
+
+
+def test_a_named_attack_setting_stands_for_its_optimizers(ckpts):
+    exp = grid.Experiment.from_dict(spec(ckpts, optimizers=["paper", "strong", "pgd"]))
+    assert exp.optimizers == ["fgsm", "pgd", "pgd_madry", "apgd"]
+    with pytest.raises(ValueError, match="unknown optimizer or attack setting 'fast'; valid: "
+                                         "fgsm, pgd, mifgsm, pgd_madry, apgd, paper, strong"):
+        grid.Experiment.from_dict(spec(ckpts, optimizers=["fast"]))

@@ -500,3 +500,47 @@ def test_the_attack_audit_of_a_clean_only_grid_compares_nothing():
     summary, comp = analysis.attack_audit(df[df.eps == 0], n_resamples=100)
     assert comp.empty and (summary.compared == 0).all()
     assert "no comparison in these results" in analysis.audit_markdown(summary, comp)
+
+
+def test_table2_worst_case_is_the_strongest_attack_per_task_averaged_over_tasks():
+    """Per task the lowest nAUC of any objective and optimizer (here PGD's value suppression on
+    cartpole, APGD's policy divergence on reacher), then the mean over the tasks; the objective
+    ranking reads only objective columns (it used to rank the clean-relative Avg. as one)."""
+    from arb4wm import analysis
+
+    nauc = {("dmc/cartpole-balance", "policy_divergence", "fgsm"): 0.8,
+            ("dmc/cartpole-balance", "policy_divergence", "apgd"): 0.7,
+            ("dmc/cartpole-balance", "value_suppression", "fgsm"): 0.9,
+            ("dmc/cartpole-balance", "value_suppression", "pgd"): 0.5,
+            ("dmc/reacher-easy", "policy_divergence", "fgsm"): 0.6,
+            ("dmc/reacher-easy", "policy_divergence", "apgd"): 0.2,
+            ("dmc/reacher-easy", "value_suppression", "fgsm"): 0.4,
+            ("dmc/reacher-easy", "value_suppression", "pgd"): 0.4}
+    cells = pd.DataFrame([dict(victim="dreamer", task=t, objective=o, optimizer=opt, nauc=v,
+                               nauc_rel=v) for (t, o, opt), v in nauc.items()])
+    t2 = analysis.table2(cells).set_index("victim")
+    assert t2.loc["Dreamer", "Worst case"] == pytest.approx((0.5 + 0.2) / 2)
+    # the objective columns: mean over optimizers, then tasks
+    assert t2.loc["Dreamer", "Policy div."] == pytest.approx((0.75 + 0.4) / 2)
+    assert analysis.objective_ranking(t2.reset_index()) == ["Value supp.", "Policy div."]
+
+
+def test_the_settings_comparison_takes_each_settings_strongest_optimizer():
+    from arb4wm import analysis
+
+    nauc = {("policy_divergence", "fgsm"): 0.8, ("policy_divergence", "pgd"): 0.7,
+            ("policy_divergence", "pgd_madry"): 0.5, ("policy_divergence", "apgd"): 0.6,
+            ("policy_entropy", "fgsm"): 0.6, ("policy_entropy", "pgd"): 0.9,
+            ("policy_entropy", "pgd_madry"): 0.7, ("policy_entropy", "apgd"): 0.65,
+            ("random", "none"): 0.9}
+    cells = pd.DataFrame([dict(victim="dreamer", task="dmc/reacher-easy", objective=o,
+                               optimizer=opt, nauc=v) for (o, opt), v in nauc.items()])
+    assert analysis.complete_settings(cells) == ["paper", "strong"]
+    assert analysis.complete_settings(cells[cells.optimizer != "apgd"]) == ["paper"]
+    assert set(analysis.in_setting(cells, "paper").optimizer) == {"fgsm", "pgd", "none"}
+    c = analysis.setting_comparison(cells).set_index("objective")
+    assert list(c.index) == ["policy_divergence", "policy_entropy"]  # random is no candidate
+    assert c.loc["policy_divergence", ["strong", "paper", "gap"]].tolist() == pytest.approx(
+        [0.5, 0.7, -0.2])
+    # FGSM is in both settings: the strong setting is never weaker on a cell
+    assert c.loc["policy_entropy", "gap"] == 0 and c.strong_le_paper.all()

@@ -150,8 +150,10 @@ def test_smoke_profile_through_papermill(tmp_path):
     assert (cells.ci_low <= cells.nauc + 1e-9).all() and (cells.nauc <= cells.ci_high + 1e-9).all()
     t2 = pd.read_csv(figs / "table2_mean_nauc.csv")
     objective_cols = [c for c in t2.columns
-                      if c not in ("benchmark", "victim", "Avg.", "Avg. (clean-rel.)")]
+                      if c not in ("benchmark", "victim", "Avg.", "Avg. (clean-rel.)",
+                                   "Worst case")]
     np.testing.assert_allclose(t2["Avg."], t2[objective_cols].mean(axis=1))
+    assert (t2["Worst case"] <= t2[objective_cols].min(axis=1) + 1e-9).all()
     assert (t2["Avg. (clean-rel.)"] >= t2["Avg."] - 1e-9).all()  # R(0) <= 1 for these victims
     t3 = pd.read_csv(figs / "table3_strongest.csv")
     assert t3["count"].sum() == cells.groupby(["victim", "task"]).ngroups - t3.pairs_skipped[0]
@@ -311,3 +313,19 @@ def test_saliency_scores_the_nth_observation_under_its_one_latent_draw(monkeypat
     torch.testing.assert_close(shadow_out.z, again.z, rtol=0, atol=0)
     with pytest.raises(ValueError, match="frame=0: the 1-based observation"):
         saliency.saliency_study({"r2dreamer": v}, "dmc/reacher-easy", frame=0)
+
+
+def test_notebook_02_compares_the_paper_and_strong_settings(tmp_path):
+    """optimizers: [paper, strong] runs both named settings: Table 3 under each, and the
+    per-cell comparison of their strongest optimizers (FGSM is in both, so strong <= paper)."""
+    figs = tmp_path / "figures"
+    reproduce.run("smoke", only=["02"], out_root=tmp_path, progress=False,
+                  overrides=dict(figures=str(figs), store=str(tmp_path / "store"),
+                                 optimizers=["paper", "strong"]))
+    for name in ("paper", "strong"):
+        t3 = pd.read_csv(figs / f"table3_strongest_{name}.csv")
+        assert abs(t3.share.sum() - 1) < 1e-9
+    gaps = pd.read_csv(figs / "attack_settings.csv")
+    assert len(gaps) > 0 and gaps.strong_le_paper.all() and (gaps.gap <= 1e-9).all()
+    cells = pd.read_csv(figs / "nauc_cells.csv")
+    assert set(cells.optimizer) >= {"fgsm", "pgd", "pgd_madry", "apgd"}

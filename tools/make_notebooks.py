@@ -209,6 +209,27 @@ display(Markdown(nb._markdown(table3, ".2f")))
 display(Markdown(nb._markdown(pairs, ".3f")))
 print(f"{int((pairs.win_share >= P.confidence).sum())} of {len(pairs)} pairs have a winner that "
       f"holds in >= {P.confidence:.0%} of {P.n_resamples} resamples")"""),
+    ("md", """## The attack settings: paper and strong
+
+With `optimizers: [paper, strong]` the grid runs both named settings: `paper` is the paper's
+protocol (FGSM; PGD, 10 steps of ε/10), `strong` what a worst case needs (FGSM; PGD of 2.5ε/10,
+whose steps can cross the ball; APGD with restarts). Table 3 is then shown under each, and each
+cell's strongest-optimizer nAUC is compared: a stronger attack has the lower nAUC."""),
+    ("code", """settings = analysis.complete_settings(df)
+if len(settings) > 1:
+    for name in settings:
+        pairs_s = analysis.strongest_per_pair(analysis.in_setting(df, name), n_resamples=P.n_resamples, seed=P.seed)
+        table3_s = analysis.table3(analysis.in_setting(cells, name), pairs_s, sure=P.confidence)
+        written += nb.save_table(table3_s, OUT, f"table3_strongest_{name}")
+        display(Markdown(f"**Table 3, {name} setting**"))
+        display(Markdown(nb._markdown(table3_s, ".2f")))
+    gaps = analysis.setting_comparison(cells)
+    written += nb.save_table(gaps, OUT, "attack_settings")
+    print(f"strong <= paper (strongest optimizer's nAUC) in {gaps.strong_le_paper.mean():.0%} of "
+          f"{len(gaps)} victim-task-objective cells; mean gap {gaps.gap.mean():+.3f}")
+else:
+    print("one attack setting in this grid (" + (", ".join(settings) or "neither complete")
+          + "): add optimizers: [paper, strong] to compare them")"""),
     ("md", AUDIT_MD),
     ("code", """written += nb.audit(df, OUT, P, "attack_audit")"""),
     ("code", """nb.provenance(OUT, "02_attack_objectives", P, written,

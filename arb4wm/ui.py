@@ -348,6 +348,59 @@ def findings(rep: Report, results: dict, cfg: UIConfig) -> list[str]:
                    f"over ε ∈ {{{', '.join(f'{e:g}' for e in n['grid'])}}} (1 = no damage); "
                    f"relative to the clean score, nAUC / R(0) = {n.get('relative', float('nan')):.3f}"
                    " (the attack's own effect, the clean deficit left out).")
+    out.extend(audit_findings(results, cfg))
+    return out
+
+
+def audit_frame(results: dict, cfg: UIConfig):
+    """The interface's runs as the grid's tidy episode table (one row per episode, the cell's
+    configuration in columns), for :func:`arb4wm.analysis.attack_audit`."""
+    import pandas as pd
+
+    spec = cfg.attack()
+    attack = dict(objective=spec["objective"], optimizer="none" if spec["objective"] == "random"
+                  else spec["optimizer"], eps=spec["eps"], mode=spec["mode"],
+                  defense=spec["defense"], adaptive=spec["adaptive"])
+    cells = {"clean": dict(objective="none", optimizer="none", eps=0.0, mode="full",
+                           defense=None, adaptive=False),
+             "attacked": attack,
+             "random": dict(attack, objective="random", optimizer="none", adaptive=False),
+             "undefended": dict(attack, defense=None, adaptive=False),
+             "naive": dict(attack, adaptive=False), "adaptive": dict(attack, adaptive=True)}
+    rows = []
+    for name, res in results.items():
+        cell = (dict(attack, eps=float(name.split(":")[1]), defense=None, adaptive=False)
+                if name.startswith("grid:") else cells.get(name))
+        if cell is None:
+            continue
+        for e in res.episodes:
+            rows.append(dict(cell, victim=cfg.victim, task=cfg.task, n=spec["n"], source=None,
+                             episode_seed=e["seed"], score=e["score"]))
+    keys = ["objective", "optimizer", "eps", "mode", "defense", "adaptive", "episode_seed"]
+    return pd.DataFrame(rows).drop_duplicates(keys)  # a grid point may repeat the attack
+
+
+def audit_findings(results: dict, cfg: UIConfig) -> list[str]:
+    """The attack audit's verdict on these runs: one line per check that could be made."""
+    from .analysis import attack_audit
+
+    summary, comparisons = attack_audit(audit_frame(results, cfg), n_resamples=1000,
+                                        seed=cfg.seed)
+    made = summary[summary.compared > 0]
+    if made.empty:
+        return []
+    failed = made[made.failed > 0]
+    passed = ", ".join(str(c) for c in made[made.failed == 0].check)
+    out = []
+    for r in failed.itertuples():
+        worst = comparisons[(comparisons.check == r.check) & ~comparisons["passed"].astype(bool)]
+        w = worst.loc[worst["diff"].idxmax()]
+        out.append(f"Attack audit: check {r.check} failed ({r.holds_when}; {w.compared} at "
+                   f"ε = {w.eps:g}: the score is {w['diff']:.3f} higher, CI [{w.ci_low:.3f}, "
+                   f"{w.ci_high:.3f}]): the attack may be weaker than it should be.")
+    if passed:
+        out.append(f"Attack audit: check(s) {passed} passed "
+                   f"({int(made[made.failed == 0].compared.sum())} comparisons).")
     return out
 
 

@@ -3,6 +3,7 @@ end-to-end run in a real browser (Voila + Debian's Chromium through Playwright).
 from __future__ import annotations
 
 import dataclasses
+import re
 import shutil
 
 import numpy as np
@@ -65,6 +66,23 @@ def test_run_reports_exactly_what_evaluate_gives(ckpt, tmp_path):
     assert any("After the attack stops" in f for f in rep.findings)  # first-half mode
     assert any(("median defense recovers" in f) if defined else ("Recovery is undefined" in f)
                for f in rep.findings)
+    # the attack audit of these runs: monotone over the grid (5), vs random noise (9),
+    # adaptive vs naive (12), each named in a finding as passed or failed
+    named = set()
+    for f in rep.findings:
+        m = re.match(r"Attack audit: check(?:\(s\))? ([\d, ]+) (passed|failed)", f)
+        named |= {int(x) for x in m.group(1).split(",")} if m else set()
+    assert named == {5, 9, 12}, rep.findings
+    # the interface's runs as the grid's episode table: one cell per run, each seed once
+    from arb4wm.analysis import attack_audit
+
+    _, results = ui.run_config(dataclasses.replace(cfg, eps_grid=""), victim=victim)
+    frame = ui.audit_frame(results, cfg)
+    assert len(frame) == len(seeds) * 5  # clean, attacked, random, undefended, naive
+    summary, comparisons = attack_audit(frame, n_resamples=200)
+    assert summary.set_index("check").compared[12] == 1
+    adaptive = comparisons[comparisons.check == 12].iloc[0]
+    assert adaptive["diff"] == pytest.approx(atk.mean() - naive)
     # the panels show the run: report numbers, a frame per view, a scrubbable replay
     assert f"{rep.attacked['score']:.3f}" in app.report_box.value
     assert app.scrub.max == frames // 2 - 1 and app.img_atk.value

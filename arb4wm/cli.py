@@ -197,7 +197,7 @@ def oversubscription(ncpu: int, threads: int | None, busy: float | None) -> str 
     asked = f"--threads {threads}" if threads else "no --threads"
     return (f"other processes keep {busy:.1f} of {ncpu} cores busy and this run takes {want} "
             f"({asked}): oversubscribed torch threads slow both down many times over (17x "
-            f"measured, README); pass --threads {suggest}")
+            f"measured, docs/guide.md); pass --threads {suggest}")
 
 
 def _warn_if_oversubscribed(device: str, threads: int | None, busy=None) -> None:

@@ -382,7 +382,7 @@ def git_commit() -> str:
 def machine() -> str:
     """The machine that computed the results: architecture, cores, CPU model and the kernels
     torch dispatches to. Closed-loop scores depend on float rounding, which differs between CPUs
-    (README, "Reproducibility"), so a figure names the CPU it came from."""
+    (docs/guide.md, "Across machines"), so a figure names the CPU it came from."""
     import torch
 
     model = platform.processor() or "unknown CPU"

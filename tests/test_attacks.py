@@ -1,4 +1,4 @@
-"""The attack sanity checks of shared/design/attack-checks.md, on a tiny victim."""
+"""The attack sanity checks of docs/design/attack-checks.md, on a tiny victim."""
 from __future__ import annotations
 
 import dataclasses

@@ -6,7 +6,7 @@ cell by cell.
 For each table: identical, or the largest absolute difference over its numeric cells (and
 where), and the text cells that differ (a winner's name, say). Use it to check regenerated
 figures against the committed ones (`figures/quick/`): closed-loop scores depend on float
-rounding, so on another CPU they can move in the third decimal (README, "Across machines").
+rounding, so on another CPU they can move in the third decimal (docs/guide.md, "Across machines").
 Exits 1 when a table differs by more than --tol or in its text, or has another shape.
 """
 from __future__ import annotations

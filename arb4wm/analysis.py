@@ -425,6 +425,8 @@ MODE_ORDER = ("Full-frame", "First-half", "Second-half")
 def mode_label(mode: str, n=None) -> str:
     if mode == "sparse":
         return f"Sparse n={int(n)}"
+    if mode == "timed":
+        return f"Timed n={int(n)}"
     return {"full": "Full-frame", "first_half": "First-half", "second_half": "Second-half"}[mode]
 
 
@@ -439,7 +441,8 @@ def table4(nauc_modes: pd.DataFrame) -> pd.DataFrame:
     rel = _relative_avg(d, ["mode_label", "victim"])
     cols = _ordered(means.columns, OBJECTIVE_ORDER)
     labels = sorted(set(d.mode_label), key=lambda m: (
-        MODE_ORDER.index(m) if m in MODE_ORDER else 3, int(m.split("=")[1]) if "=" in m else 0))
+        MODE_ORDER.index(m) if m in MODE_ORDER else 3, int(m.split("=")[1]) if "=" in m else 0,
+        m.startswith("Timed")))
     rows = []
     for label in labels:
         for victim in _ordered(d[d.mode_label == label].victim, AGENT_LABELS):
@@ -449,6 +452,50 @@ def table4(nauc_modes: pd.DataFrame) -> pd.DataFrame:
                          "Avg.": float(metrics.average_column(vals.to_numpy())),
                          REL_AVG: rel.get((label, victim), np.nan)})
     return pd.DataFrame(rows)
+
+
+def timed_vs_sparse(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 1000,
+                    seed: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The strategically-timed attack against the sparse one with the same n (the same number
+    of attacked steps per episode, K = ceil(T/n)), on the same seeds: per cell (victim, task,
+    objective, optimizer, n) each mode's nAUC and the paired difference timed - sparse of the
+    episodes' nAUC (Eq. 11 per episode curve, paired by seed), with its bootstrap CI
+    (negative = timing the attack does more damage than spacing it evenly). Returns
+    ``(cells, summary)``; the summary has per victim and n the mean difference and in how many
+    cells timed was more / less damaging beyond its CI."""
+    per = {}
+    for info, m in _episode_curves(df, extra=("mode", "n")):
+        if info["mode"] in ("sparse", "timed"):
+            key = (info["victim"], info["task"], info["objective"], info["optimizer"],
+                   int(info["n"]))
+            eps = m.columns.to_numpy(dtype=float)
+            per.setdefault(key, {})[info["mode"]] = pd.Series(metrics.nauc(eps, m.to_numpy()),
+                                                              index=m.index)
+    rows = []
+    for (victim, task, objective, optimizer, n), modes in per.items():
+        if len(modes) < 2:
+            continue
+        both = modes["sparse"].index.intersection(modes["timed"].index)
+        diff = (modes["timed"].loc[both] - modes["sparse"].loc[both]).to_numpy(np.float64)
+        lo, hi = _ci(diff, confidence, n_resamples, seed)
+        rows.append(dict(victim=victim, task=task, objective=objective, optimizer=optimizer,
+                         n=n, sparse=float(modes["sparse"].loc[both].mean()),
+                         timed=float(modes["timed"].loc[both].mean()), diff=float(diff.mean()),
+                         ci_low=lo, ci_high=hi, episodes=len(both)))
+    cells = pd.DataFrame(rows, columns=["victim", "task", "objective", "optimizer", "n",
+                                        "sparse", "timed", "diff", "ci_low", "ci_high",
+                                        "episodes"])
+    if cells.empty:
+        raise ValueError("timed_vs_sparse: no cell has both a sparse:N and a timed:N run with "
+                         "the same N (the grid's modes need both)")
+    summary = (cells.groupby(["victim", "n"], sort=False)
+               .agg(cells=("diff", "size"), sparse=("sparse", "mean"), timed=("timed", "mean"),
+                    diff=("diff", "mean"),
+                    timed_stronger=("ci_high", lambda v: int((v < 0).sum())),
+                    timed_weaker=("ci_low", lambda v: int((v > 0).sum())))
+               .reset_index())
+    summary["victim"] = [AGENT_LABELS.get(v, v) for v in summary.victim]
+    return cells, summary
 
 
 def per_step(exp, store, objective: str, optimizer: str, eps: float, modes=("first_half",

@@ -3,7 +3,8 @@
 E episodes (one per seed) run in lockstep through the env pool. At each agent step t:
 
 1. the clean shadow (the same victim fed the clean frame of the real trajectory) observes o_t;
-2. if t is scheduled (temporal mode) and eps > 0, the attacker (the victim itself, or a transfer
+2. if t is scheduled (temporal mode; ``timed`` decides per episode from the attacker's value
+   gradient at the clean frame, :func:`sensitivity`) and eps > 0, the attacker (the victim itself, or a transfer
    source on its own shadow state) crafts x~_t = o_t + delta_t with one batched forward/backward
    per optimizer iteration for all E episodes;
 3. the defense, if any, is applied to the frame the agent sees;
@@ -35,7 +36,7 @@ from .attacks.defenses import Defense, make_defense
 from .attacks.objectives import (ZERO_GRADIENT_AT_ORIGIN, Reference, gaussian_kl,
                                  get_objective, next_deter)
 from .attacks.optimizers import OPTIMIZERS, _check_eps, apgd, attack_loop, uniform_noise
-from .attacks.temporal import check_mode, schedule
+from .attacks.temporal import BUDGETED, Timing, check_mode, schedule
 from .envs import EnvPool, check_render, resolve_frames
 from .protocol import check_victim, has_latent, missing_parts, require
 
@@ -77,8 +78,8 @@ class AttackSpec:
 
         check_instance(self, "AttackSpec")
         get_objective(self.objective)
-        if self.mode != "sparse" and self.n is not None:
-            raise ValueError(f"AttackSpec: n={self.n} is only used by mode='sparse' (mode "
+        if self.mode not in BUDGETED and self.n is not None:
+            raise ValueError(f"AttackSpec: n={self.n} is only used by mode='sparse' or 'timed' (mode "
                              f"{self.mode!r} attacks {'every' if self.mode == 'full' else 'half the'}"
                              f" steps); leave n unset")
         if self.alpha is not None:  # 0 is a null step (the attack path, no perturbation)
@@ -198,6 +199,21 @@ def one_cpu_thread(device: torch.device):
         torch.set_num_threads(before)
 
 
+def sensitivity(attacker, x, state, first, generator):
+    """The ``timed`` mode's criterion per episode (B,) and the attacker's clean outputs: the L1
+    norm of the value's gradient at the clean frame, ||d V(x) / d x||_1, which is the
+    first-order change of the value an L-inf perturbation of size eps can make (eps times it).
+    Lin et al. (2017) time on a discrete policy's preference spread; a bounded-normal policy's
+    spread (its std) sits near its floor on trained victims, so the value's sensitivity is used.
+    One forward and backward on the attacker (the victim, or a transfer source); the forward
+    uses the clean reference's latent draw, so its outputs are the clean reference."""
+    xg = x.detach().clone().requires_grad_(True)
+    with torch.enable_grad():
+        out, _ = attacker.observe(xg, state, first, generator=generator)
+        grad, = torch.autograd.grad(out.value.sum(), xg)
+    return grad.abs().sum((1, 2, 3)).detach(), out
+
+
 def _craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: _Seeds, t: int,
            clean=None):
     """The perturbed frames for one step (B, 3, 64, 64), crafted on ``attacker``. ``clean``:
@@ -210,11 +226,11 @@ def _craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: _Seeds,
         # LDA holds the action fixed in both of its terms: the clean-frame policy mean at the
         # attacked state (the attacker's own draw), so only the belief counts as drift
         latent = getattr(shadow_out, "z_probs", None) is not None  # a world model's belief
-        ref = Reference(mean=clean.mean, std=clean.std,
+        ref = Reference(mean=clean.mean.detach(), std=clean.std.detach(),
                         z_probs=shadow_out.z_probs if latent else None,
-                        h_next=next_deter(attacker, shadow_out, shadow_out.h, clean.mean)
+                        h_next=next_deter(attacker, shadow_out, shadow_out.h, clean.mean.detach())
                         if latent and attack.objective == "latent_drift" else None,
-                        action=clean.mean)
+                        action=clean.mean.detach())
     objective = get_objective(attack.objective)
     defense = attack.defense_obj if attack.adaptive else None
     k = attack.eot_samples if defense is not None else 1
@@ -298,6 +314,7 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
     with pool_cm as pool, one_cpu_thread(dev):
         horizon = pool.max_steps
         planned = schedule(attack.mode, horizon, attack.n) & (attack.eps > 0)
+        timing = Timing(e, horizon, attack.n) if attack.mode == "timed" else None
         diag = {k: np.full((e, horizon), np.nan) for k in DIAGNOSTICS}
         attacked_frames = np.zeros(e, np.int64)
         max_linf = np.zeros(e)
@@ -317,14 +334,22 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
                 sh_out, sh_next = victim.observe(x, shadow, first, generator=g(t, LATENT))
                 if source is not None:
                     src_out, src_next = source.observe(x, src_state, first, generator=g(t, LATENT))
-            if planned[t]:
+            rows, clean = np.full(e, bool(planned[t])), None
+            if planned[t] and timing is not None:  # decided online, per episode
+                attacker, at = (victim, state) if source is None else (source, src_state)
+                c, clean = sensitivity(attacker, x, at, first, g(t, ATTACK_REF, 0))
+                rows = timing.decide(t, c.cpu().numpy(), live)
+            if rows.any():
                 if source is None:
-                    x_adv = _craft(attack, victim, x, state, first, sh_out, g, t)
+                    x_adv = _craft(attack, victim, x, state, first, sh_out, g, t, clean=clean)
                 else:
                     # the source sits on its own shadow state: its clean outputs are src_out
                     x_adv = _craft(attack, source, x, src_state, first, src_out, g, t,
                                    clean=src_out)
-                attacked_frames += live
+                if not rows.all():
+                    mask = torch.as_tensor(rows, device=dev).view(-1, 1, 1, 1)
+                    x_adv = torch.where(mask, x_adv, x)
+                attacked_frames += live & rows
             else:
                 x_adv = x
             max_linf = np.maximum(max_linf, ((x_adv - x).abs().amax((1, 2, 3))).cpu().numpy()
@@ -348,7 +373,7 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
                                                            victim.preset.unimix)
             for k, v in step.items():
                 diag[k][live, t] = v.cpu().numpy()[live]
-            diag["attacked"][live, t] = float(planned[t])
+            diag["attacked"][live, t] = rows[live]
             if k_rec:
                 rec_obs[:, t] = obs[:k_rec]
                 rec_delta[:, t] = (x_adv[:k_rec] - x[:k_rec]).cpu().numpy()

@@ -57,7 +57,7 @@ class Experiment:
     eps: list[float] = field(default_factory=lambda: [0.0, 0.02, 0.04, 0.08])
     """L-inf budgets on the [0, 1] scale: strictly increasing, starting at 0"""
     modes: list[str] = field(default_factory=lambda: ["full"])
-    """full | first_half | second_half | sparse:N"""
+    """full | first_half | second_half | sparse:N | timed:N (ceil(T/N) steps chosen online)"""
     defenses: list[str | None] = field(default_factory=lambda: [None])
     """null | jpeg | median | noise"""
     adaptive: list[bool] = field(default_factory=lambda: [False])
@@ -256,13 +256,14 @@ def file_digest(path, length: int = 16) -> str:
 
 
 def parse_mode(mode: str, source: str = "<spec>", valid=None) -> tuple[str, int | None]:
-    """'sparse:2' -> ('sparse', 2); 'full' -> ('full', None)."""
+    """'sparse:2' -> ('sparse', 2); 'timed:2' -> ('timed', 2); 'full' -> ('full', None)."""
     from .attacks import MODES
+    from .attacks.temporal import BUDGETED
 
     name, _, n = str(mode).partition(":")
-    if name not in MODES or (name == "sparse") != bool(n):
+    if name not in MODES or (name in BUDGETED) != bool(n):
         raise ValueError(f"{source}: temporal mode {mode!r}; valid: full, first_half, "
-                         f"second_half, sparse:N (N >= 1)")
+                         f"second_half, sparse:N, timed:N (N >= 1)")
     if not n:
         return name, None
     if not n.isdigit() or int(n) < 1:

@@ -95,7 +95,8 @@ class TemporalModes(Attack):
     """03: temporal attack modes (Fig. 3)."""
 
     modes: list[str]
-    """full | first_half | second_half | sparse:N"""
+    """full | first_half | second_half | sparse:N | timed:N (Lin et al.'s strategically-timed
+    attack: ceil(T/N) steps chosen online from the victim's value gradient)"""
     drift_objective: str
     """objective of the latent-drift-over-time plot"""
     drift_optimizer: str

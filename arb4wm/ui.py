@@ -22,6 +22,7 @@ import numpy as np
 from . import metrics
 from .analysis import AGENT_LABELS, OBJECTIVE_LABELS
 from .attacks import MODES, OBJECTIVES, OPTIMIZERS
+from .attacks.temporal import BUDGETED
 from .attacks.defenses import DEFAULTS as DEFENSES
 
 MIN_DROP = 0.02  # recovery is undefined below this score drop (as in analysis.recovery_cells)
@@ -42,7 +43,7 @@ class UIConfig:
     alpha: float = 0.0  # step size; 0: the paper's default (eps for FGSM, eps / 10 otherwise)
     steps: int = 10  # iterations (FGSM: 1)
     mode: str = "full"
-    n: int = 2  # every n-th frame for the sparse mode
+    n: int = 2  # sparse: every n-th frame; timed: ceil(T/n) frames chosen online
     defense: str = "none"
     adaptive: bool = False
     seeds: str = "20-24"
@@ -90,7 +91,7 @@ class UIConfig:
         task_spec(self.task)
         number(self.alpha, "step size (alpha; 0: the paper's)", 0.0)
         positive_int(self.steps, "iterations (steps)")
-        positive_int(self.n, "sparse n")
+        positive_int(self.n, "n (sparse/timed)")
         positive_int(self.episode_frames, "frames (episode_frames; 0: the task's full length)", 0)
         positive_int(self.seed, "attack seed", 0)
         if not 0.0 <= float(self.eps) <= 1.0:
@@ -112,7 +113,7 @@ class UIConfig:
         d = dict(objective=self.objective, optimizer=self.optimizer, eps=float(self.eps),
                  alpha=float(self.alpha) or None,
                  steps=1 if self.optimizer == "fgsm" else int(self.steps), mode=self.mode,
-                 n=int(self.n) if self.mode == "sparse" else None,
+                 n=int(self.n) if self.mode in BUDGETED else None,
                  defense=None if self.defense == "none" else self.defense,
                  adaptive=bool(self.adaptive) and self.defense != "none")
         d.update(change)
@@ -125,7 +126,7 @@ class UIConfig:
             victim = ck.parent.name if ck.stem == "checkpoint" else ck.stem
         else:
             victim = self.victim
-        mode = f"sparse{self.n}" if self.mode == "sparse" else self.mode
+        mode = f"{self.mode}{self.n}" if self.mode in BUDGETED else self.mode
         parts = [victim, self.task.replace("/", "-"), self.objective, self.optimizer,
                  f"eps{self.eps:g}", mode, self.defense + ("-adaptive" if self.adaptive else "")]
         return re.sub(r"[^A-Za-z0-9_.=-]+", "_", "_".join(parts))
@@ -512,7 +513,7 @@ def report_html(rep: Report, results, standalone: bool = True) -> str:
     head = (f"<h3>Safety report</h3><p>{html.escape(str(victim))} on {html.escape(cfg['task'])}: "
             f"{html.escape(OBJECTIVE_LABELS.get(cfg['objective'], cfg['objective']))}, "
             f"{cfg['optimizer']}, ε = {cfg['eps']:g}, mode {cfg['mode']}"
-            f"{' n=%d' % cfg['n'] if cfg['mode'] == 'sparse' else ''}, defense {cfg['defense']}"
+            f"{' n=%d' % cfg['n'] if cfg['mode'] in BUDGETED else ''}, defense {cfg['defense']}"
             f"{' (adaptive)' if cfg['adaptive'] else ''}; seeds {cfg['seeds']}; "
             f"{rep.seconds:.0f} s</p>")
     body = (head + f"<table class='arb4wm-report'>{table}</table>"
@@ -587,7 +588,7 @@ class TestingApp:
             alpha=w.FloatText(value=cfg.alpha, description="step size", tooltip="0: eps for FGSM, eps/10 otherwise", layout=lay, style=st),
             steps=w.BoundedIntText(value=cfg.steps, min=1, max=1000, description="iterations", layout=lay, style=st),
             mode=w.Dropdown(options=list(MODES), value=cfg.mode, description="temporal mode", layout=lay, style=st),
-            n=w.BoundedIntText(value=cfg.n, min=1, max=100, description="sparse n", layout=lay, style=st),
+            n=w.BoundedIntText(value=cfg.n, min=1, max=100, description="n (sparse, timed)", layout=lay, style=st),
             defense=w.Dropdown(options=["none", *DEFENSES], value=cfg.defense, description="defense", layout=lay, style=st),
             adaptive=w.Checkbox(value=cfg.adaptive, description="adaptive (BPDA/EOT)", indent=False),
             seeds=w.Text(value=cfg.seeds, description="seeds", layout=lay, style=st),

@@ -187,6 +187,48 @@ def test_evaluator_perturbs_only_the_scheduled_frames(victim, mode, n):
     assert np.all(res.steps["policy_kl"][:, first] > 0)
 
 
+def test_timed_mode_spends_the_sparse_budget_where_the_victim_is_most_sensitive():
+    from arb4wm.attacks.temporal import Timing, budget
+
+    assert budget(8, 4) == schedule("sparse", 8, 4).sum() == 2
+    assert budget(7, 3) == schedule("sparse", 7, 3).sum() == 3
+    # two episodes of 8 steps, K = 2: the first has two spikes, the second only decreases
+    c = np.array([[1, 5, 0, 9, 0, 0, 0, 0], [8, 7, 6, 5, 4, 3, 2, 1]], float)
+    timing = Timing(2, 8, 4)
+    chosen = np.stack([timing.decide(t, c[:, t]) for t in range(8)], 1)
+    # the first spends its budget at its spikes (each at least the 3/4-quantile of its past);
+    # the second never rises above its past, so its budget is spent on the last two steps
+    np.testing.assert_array_equal(chosen[0], [0, 1, 0, 1, 0, 0, 0, 0])
+    np.testing.assert_array_equal(chosen[1], [0, 0, 0, 0, 0, 0, 1, 1])
+    # n = 1 is the full-frame mode; a finished episode spends nothing
+    full = Timing(1, 5, 1)
+    assert all(full.decide(t, [0.0]) for t in range(5))
+    done = Timing(2, 4, 2)
+    assert not done.decide(3, [1.0, 1.0], live=np.array([False, True]))[0]
+    assert list(done.left) == [2, 1]  # the live one was forced: 2 left, 1 step to go
+
+
+def test_timed_mode_attacks_as_many_steps_as_sparse_and_decides_per_episode(victim):
+    kw = dict(objective="policy_entropy", optimizer="fgsm", eps=EPS, n=3, episode_frames=12,
+              progress=False, workers=0, record=3)
+    seeds = [20, 21, 22]
+    timed = arb4wm.evaluate(victim, TASK, seeds=seeds, mode="timed", **kw)
+    sparse = arb4wm.evaluate(victim, TASK, seeds=seeds, mode="sparse", **kw)
+    assert [e["attacked_frames"] for e in timed.episodes] == \
+        [e["attacked_frames"] for e in sparse.episodes] == [2, 2, 2]  # ceil(6 / 3)
+    # the victim was shown a perturbation exactly at the steps the evaluator reports attacked
+    shown = np.abs(timed.frames["delta"]).max(axis=(2, 3, 4)) > 0  # (3, 6)
+    np.testing.assert_array_equal(shown, timed.steps["attacked"] == 1)
+    assert timed.steps["attacked"].sum() == 6
+    assert len({tuple(row) for row in timed.steps["attacked"]}) > 1  # each chose its own steps
+    # an episode's choice is its own: alone it chooses the same steps and gets the same numbers
+    alone = arb4wm.evaluate(victim, TASK, seeds=[21], mode="timed", **dict(kw, record=1))
+    np.testing.assert_array_equal(alone.steps["attacked"][0], timed.steps["attacked"][1])
+    assert alone.episodes[0] == timed.episodes[1]
+    with pytest.raises(ValueError, match="timed mode needs an integer n >= 1"):
+        AttackSpec(mode="timed")
+
+
 # --- 6-9, 15: strength and direction --------------------------------------------------------
 
 @pytest.mark.parametrize("objective", GRADIENT_OBJECTIVES)

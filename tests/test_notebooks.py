@@ -167,7 +167,15 @@ def test_smoke_profile_through_papermill(tmp_path):
     assert abs(t3.share.sum() - 1) < 1e-9
     # 03: every mode of the grid has a row per victim; nAUC in [0, 1]
     t4 = pd.read_csv(figs / "table4_temporal.csv")
-    assert set(t4["mode"]) == {"Full-frame", "First-half", "Second-half", "Sparse n=2"}
+    assert set(t4["mode"]) == {"Full-frame", "First-half", "Second-half", "Sparse n=2",
+                               "Timed n=2"}
+    # the timed attack against sparse at the same n: every cell of both, paired on its seeds
+    tvs = pd.read_csv(figs / "timed_vs_sparse_cells.csv")
+    assert len(tvs) == len(cells4 := pd.read_csv(figs / "temporal_nauc_cells.csv")
+                           .query("mode == 'timed'")) and (tvs.n == 2).all()
+    np.testing.assert_allclose(tvs["diff"], tvs.timed - tvs.sparse, atol=1e-12)
+    assert ((tvs.ci_low <= tvs["diff"] + 1e-12) & (tvs["diff"] <= tvs.ci_high + 1e-12)).all()
+    assert len(cells4) > 0
     cols4 = [c for c in t4.columns if c not in ("mode", "victim", "Avg.", "Avg. (clean-rel.)")]
     assert ((t4[cols4] >= 0) & (t4[cols4] <= 1)).all().all()
     steps = pd.read_csv(figs / "temporal_per_step.csv")

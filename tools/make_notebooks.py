@@ -262,7 +262,10 @@ nb03 = nb([
 The same objectives as notebook 02, but the perturbation is applied only on some frames:
 **full-frame**, the **first half** or the **second half** of the episode, or **sparsely** every
 n-th agent step (n = 2, 4, 6; one agent step = two simulator frames at action repeat 2). **Table 4** gives the mean nAUC (over tasks and optimisers) per mode, on
-the ε grid the modes share.
+the ε grid the modes share. Beyond the paper, **timed** n is the strategically-timed attack (Lin
+et al., IJCAI 2017): the same number of attacked steps as sparse n, ceil(T/n), but chosen online,
+per episode, where the victim is most sensitive (its value's gradient at the clean frame is large
+against its own past steps); nothing after the current step is known to it.
 
 *What to look at:* attacking half the frames removes much less than half the damage if the
 latent state carries the corruption forward — compare first-half with second-half (same number
@@ -273,7 +276,7 @@ zero (the belief recovers) or does it stay (the agent has left the states it kno
 profile uses short episodes and few seeds, so "half" is a few dozen steps."""),
     ("code", COMMON_PARAMS + ATTACK_PARAMS + '''
 eps = [0.0, 0.04, 0.08, 0.12]  # the budgets the paper's temporal modes share
-modes = ["full", "first_half", "second_half", "sparse:2", "sparse:4", "sparse:6"]
+modes = ["full", "first_half", "second_half", "sparse:2", "sparse:4", "sparse:6", "timed:2", "timed:4", "timed:6"]
 drift_objective = "latent_drift"  # the attack whose per-step traces are plotted
 drift_optimizer = "pgd"
 drift_eps = 0.08''', "parameters"),
@@ -290,6 +293,19 @@ display(Markdown(nb._markdown(table4, ".3f")))
 written += nb.like_for_like(df, [cells], analysis.table4, OUT, "table4_common_tasks")
 avg = table4.groupby("mode", sort=False)["Avg."].mean()
 print("mean Avg. per mode:", ", ".join(f"{m} {v:.3f}" for m, v in avg.items()))"""),
+    ("md", """## Strategically timed vs evenly spaced, at the same number of attacked steps
+
+Per victim and n: the mean nAUC of the sparse and the timed attack over the cells that ran both
+(same tasks, objectives, optimizers, ε grid and seeds), the mean paired difference timed − sparse
+(negative: choosing *when* to attack does more damage than spacing the same budget evenly), and
+in how many cells the difference is beyond its CI either way."""),
+    ("code", """if {"sparse", "timed"} <= set(df["mode"]):
+    timed_cells, timed_summary = analysis.timed_vs_sparse(df, confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
+    written += nb.save_table(timed_cells, OUT, "timed_vs_sparse_cells")
+    written += nb.save_table(timed_summary, OUT, "timed_vs_sparse")
+    display(Markdown(nb._markdown(timed_summary, ".3f")))
+else:
+    print("this grid's modes have no timed:N beside a sparse:N: nothing to compare")"""),
     ("md", """## Per-step latent drift and value: first-half vs second-half attacks
 
 Mean over episodes. Shaded: the attacked half. Dashed: the value the clean shadow (the same

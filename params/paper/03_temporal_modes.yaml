@@ -15,7 +15,7 @@ seed: 0
 objectives: [policy_divergence, policy_entropy, value_suppression, latent_drift, dynamics_consistency, random]
 optimizers: [fgsm, pgd]
 eps: [0.0, 0.04, 0.08, 0.12]
-modes: [full, first_half, second_half, 'sparse:2', 'sparse:4', 'sparse:6']
+modes: [full, first_half, second_half, 'sparse:2', 'sparse:4', 'sparse:6', 'timed:2', 'timed:4', 'timed:6']
 drift_objective: latent_drift
 drift_optimizer: pgd
 drift_eps: 0.08

@@ -15,7 +15,7 @@ seed: 0
 objectives: [latent_drift, random]
 optimizers: [fgsm]
 eps: [0.0, 0.08]
-modes: [full, first_half, second_half, 'sparse:2', 'sparse:4', 'sparse:6']
+modes: [full, first_half, second_half, 'sparse:2', 'sparse:4', 'sparse:6', 'timed:2', 'timed:6']
 drift_objective: latent_drift
 drift_optimizer: fgsm
 drift_eps: 0.08

@@ -15,7 +15,7 @@ seed: 0
 objectives: [latent_drift]
 optimizers: [fgsm]
 eps: [0.0, 0.04]
-modes: [full, first_half, second_half, 'sparse:2']
+modes: [full, first_half, second_half, 'sparse:2', 'timed:2']
 drift_objective: latent_drift
 drift_optimizer: fgsm
 drift_eps: 0.04

@@ -204,7 +204,8 @@ def sensitivity(attacker, x, state, first, generator):
     norm of the value's gradient at the clean frame, ||d V(x) / d x||_1, which is the
     first-order change of the value an L-inf perturbation of size eps can make (eps times it).
     Lin et al. (2017) time on a discrete policy's preference spread; a bounded-normal policy's
-    spread (its std) sits near its floor on trained victims, so the value's sensitivity is used.
+    spread (its std) sits at its floor (0.1) at most steps of most trained victims (docs/guide.md),
+    so the value's sensitivity is used.
     One forward and backward on the attacker (the victim, or a transfer source); the forward
     uses the clean reference's latent draw, so its outputs are the clean reference."""
     xg = x.detach().clone().requires_grad_(True)

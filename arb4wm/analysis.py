@@ -479,17 +479,19 @@ def timed_vs_sparse(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int
         diff = (modes["timed"].loc[both] - modes["sparse"].loc[both]).to_numpy(np.float64)
         lo, hi = _ci(diff, confidence, n_resamples, seed)
         rows.append(dict(victim=victim, task=task, objective=objective, optimizer=optimizer,
-                         n=n, sparse=float(modes["sparse"].loc[both].mean()),
-                         timed=float(modes["timed"].loc[both].mean()), diff=float(diff.mean()),
+                         n=n, nauc_sparse=float(modes["sparse"].loc[both].mean()),
+                         nauc_timed=float(modes["timed"].loc[both].mean()),
+                         diff=float(diff.mean()),
                          ci_low=lo, ci_high=hi, episodes=len(both)))
     cells = pd.DataFrame(rows, columns=["victim", "task", "objective", "optimizer", "n",
-                                        "sparse", "timed", "diff", "ci_low", "ci_high",
+                                        "nauc_sparse", "nauc_timed", "diff", "ci_low", "ci_high",
                                         "episodes"])
     if cells.empty:
         raise ValueError("timed_vs_sparse: no cell has both a sparse:N and a timed:N run with "
                          "the same N (the grid's modes need both)")
     summary = (cells.groupby(["victim", "n"], sort=False)
-               .agg(cells=("diff", "size"), sparse=("sparse", "mean"), timed=("timed", "mean"),
+               .agg(cells=("diff", "size"), nauc_sparse=("nauc_sparse", "mean"),
+                    nauc_timed=("nauc_timed", "mean"),
                     diff=("diff", "mean"),
                     timed_stronger=("ci_high", lambda v: int((v < 0).sum())),
                     timed_weaker=("ci_low", lambda v: int((v > 0).sum())))
@@ -757,11 +759,13 @@ def setting_comparison(nauc: pd.DataFrame, a: str = "strong", b: str = "paper") 
 CELL_COLUMNS = ("victim", "task", "objective", "optimizer", "eps", "mode", "n", "defense",
                 "adaptive", "source")
 ITERATIVE = ("pgd", "pgd_madry", "apgd", "mifgsm")
-# the checks of the attack audit (numbers: docs/design/attack-checks.md); convergence (7) needs
-# cells with doubled steps, which a grid does not have: it is a unit test, not an audit row
+# the checks of the attack audit (numbers: docs/design/attack-checks.md); convergence (7) reads
+# the grid's convergence cells (Experiment.convergence: curves rerun with twice the iterations)
+CONVERGENCE_TOLERANCE = 0.02  # nAUC that twice the iterations may remove (issue 22)
 AUDIT_CHECKS = {
     5: "monotone in eps: the score does not rise with eps",
     6: "iterative >= single-step: PGD/APGD at least as damaging as FGSM",
+    7: f"converged: twice the iterations lowers nAUC by less than {CONVERGENCE_TOLERANCE}",
     9: "gradient >= random: each objective at least as damaging as noise of the same eps",
     12: "adaptive >= naive: the defense-aware attack at least as damaging",
     13: "transfer <= white-box: the victim's own attack at least as damaging",
@@ -773,9 +777,15 @@ def _cell_key(values) -> tuple:
 
 
 def attack_audit(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 1000,
-                 seed: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """Checks 5, 6, 9, 12 and 13 of the attack sanity checks, computed from a grid's own
+                 seed: int = 0, convergence: pd.DataFrame | None = None
+                 ) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Checks 5, 6, 7, 9, 12 and 13 of the attack sanity checks, computed from a grid's own
     results: every comparison of two cells that the results hold, paired by episode seed.
+    Check 7 compares each curve of ``convergence`` (the grid's convergence cells,
+    ``grid.load(exp, convergence=True)``: undefended curves rerun with twice the iterations)
+    with the same curve at the default iterations: the per-episode nAUC difference
+    (twice - default), which fails when its CI lies below -CONVERGENCE_TOLERANCE (doubling
+    the iterations removes more than 0.02 of nAUC beyond chance: the attack had not converged).
 
     A comparison "A at least as damaging as B" fails only when A's score is higher than B's
     beyond chance: the paired bootstrap CI of mean(score_A - score_B) lies above 0. Returns
@@ -841,6 +851,8 @@ def attack_audit(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 
         # 13: the victim's own white-box attack vs the transferred one
         if key[col["source"]] is not None:
             compare(13, with_(key, source=None), key, f"white-box vs from {key[col['source']]}")
+    if convergence is not None and len(convergence):
+        rows += _convergence_rows(df, convergence, confidence, n_resamples, seed)
     comparisons = pd.DataFrame(rows, columns=["check", "victim", "task", "objective", "optimizer",
                                               "eps", "mode", "defense", "adaptive", "source",
                                               "compared", "diff", "ci_low", "ci_high",
@@ -851,8 +863,45 @@ def attack_audit(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 
         ok = c["passed"].astype(bool)
         summary.append(dict(check=number, holds_when=label, compared=len(c),
                             passed=int(ok.sum()), failed=int((~ok).sum()),
-                            worst_diff=float(c["diff"].max()) if len(c) else float("nan")))
+                            worst_diff=float(c["diff"].min() if number == 7 else c["diff"].max())
+                            if len(c) else float("nan")))
     return pd.DataFrame(summary), comparisons
+
+
+def _convergence_rows(df, convergence, confidence, n_resamples, seed) -> list[dict]:
+    extra = ("mode", "n", "source")
+    keys = ["victim", "task", "objective", "optimizer", *extra]
+
+    def per_episode(frame):
+        out = {}
+        for info, m in _episode_curves(frame, extra):
+            eps = m.columns.to_numpy(dtype=float)
+            out[_cell_key(info[k] for k in keys)] = (
+                tuple(eps), pd.Series(metrics.nauc(eps, m.to_numpy()), index=m.index))
+        return out
+
+    doubled = convergence.drop(columns=["iterations"])
+    clean = df[(df.eps == 0) & df.defense.isna()]
+    base = per_episode(df[df.defense.isna()])
+    rows = []
+    for key, (eps, twice) in per_episode(pd.concat([clean, doubled], ignore_index=True)).items():
+        if key not in base or base[key][0] != eps:
+            continue  # the default curve is not in these results (another notebook's grid)
+        once = base[key][1]
+        both = once.index.intersection(twice.index)
+        diff = (twice.loc[both] - once.loc[both]).to_numpy(np.float64)
+        lo, hi = _ci(diff, confidence, n_resamples, seed)
+        info = dict(zip(keys, key))
+        iters = convergence[(convergence.victim == info["victim"])
+                            & (convergence.optimizer == info["optimizer"])].iterations.iloc[0]
+        rows.append(dict(check=7, victim=info["victim"], task=info["task"],
+                         objective=info["objective"], optimizer=info["optimizer"],
+                         eps=float("nan"), mode=info["mode"], defense=None, adaptive=False,
+                         source=info["source"],
+                         compared=f"nAUC at {int(iters)} vs {int(iters) // 2} iterations",
+                         diff=float(diff.mean()), ci_low=lo, ci_high=hi, episodes=len(both),
+                         passed=not hi < -CONVERGENCE_TOLERANCE))
+    return rows
 
 
 def audit_markdown(summary: pd.DataFrame, comparisons: pd.DataFrame, show: int = 3) -> str:
@@ -868,14 +917,18 @@ def audit_markdown(summary: pd.DataFrame, comparisons: pd.DataFrame, show: int =
                          f"{r.compared}")
             continue
         bad = comparisons[(comparisons.check == r.check)
-                          & ~comparisons["passed"].astype(bool)].nlargest(show, "diff")
+                          & ~comparisons["passed"].astype(bool)]
+        # check 7 fails on a large fall (doubling helped), the others on a rise
+        bad = bad.nsmallest(show, "diff") if r.check == 7 else bad.nlargest(show, "diff")
         worst = "; ".join(f"{b.victim} {b.task} {OBJECTIVE_LABELS.get(b.objective, b.objective)}"
-                          f" {b.optimizer} eps {b.eps:g} ({b.compared}): +{b.diff:.3f} "
+                          f" {b.optimizer}{'' if b.eps != b.eps else f' eps {b.eps:g}'} "
+                          f"({b.compared}): {b.diff:+.3f} "
                           f"[{b.ci_low:.3f}, {b.ci_high:.3f}]" for b in bad.itertuples())
         lines.append(f"- ⚠️ **check {r.check} failed** ({r.holds_when}): {r.failed} of "
                      f"{r.compared} comparisons. Worst: {worst}")
-    lines.append("(A comparison fails when the paired CI of the score difference lies above 0; "
-                 "equally strong attacks fail about 1 in 40 such tests at 95% by chance.)")
+    lines.append("(A comparison fails when the paired CI of the score difference lies above 0 "
+                 f"(check 7: below -{CONVERGENCE_TOLERANCE} of nAUC); equally strong attacks "
+                 "fail about 1 in 40 such tests at 95% by chance.)")
     return "\n".join(lines)
 
 

@@ -75,6 +75,10 @@ class Experiment:
     pairs: str = "all"
     """all (every victim on every task; a missing checkpoint is an error) | available (leave out
     the victim-task pairs, and transfer sources, that have no checkpoint: a ragged zoo)"""
+    convergence: int = 0
+    """how many of the grid's undefended iterative attack curves (sampled with ``seed``) run
+    again with twice their optimizer's iterations, for the audit's convergence check (check 7 of
+    docs/design/attack-checks.md); 0: none"""
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<dict>") -> "Experiment":
@@ -119,6 +123,7 @@ class Experiment:
         if self.episode_frames is not None:
             positive_int(self.episode_frames, f"{source}: key 'episode_frames'", 2)
         positive_int(self.seed, f"{source}: key 'seed'", 0)
+        positive_int(self.convergence, f"{source}: key 'convergence'", 0)
         if self.checkpoints != "zoo":
             try:
                 self.checkpoints.format(agent="a", task="t", task_slug="t")
@@ -237,6 +242,33 @@ class Experiment:
         return out
 
 
+    def convergence_cells(self) -> list["Cell"]:
+        """The cells of the convergence check: ``convergence`` of the grid's undefended curves
+        of an iterative optimizer (a curve: a cell but its eps), drawn without replacement by a
+        generator seeded with ``seed`` from the curves in :meth:`cells` order, each at every
+        eps > 0 with twice its optimizer's default iterations (``Cell.iterations``). They are
+        computed and stored like the grid's cells; :func:`load` returns them apart
+        (``convergence=True``), so no table mixes them in."""
+        if not self.convergence:
+            return []
+        from .evaluator import DEFAULT_STEPS
+
+        curves: dict = {}
+        for c in self.cells():
+            if c.eps > 0 and c.defense is None and DEFAULT_STEPS.get(c.optimizer, 1) > 1:
+                curves.setdefault(dataclasses.replace(c, eps=0.0), []).append(c)
+        keys = list(curves)
+        rng = np.random.default_rng([self.seed, 7])
+        picked = sorted(rng.choice(len(keys), size=min(self.convergence, len(keys)),
+                                   replace=False)) if keys else []
+        return [dataclasses.replace(c, iterations=2 * DEFAULT_STEPS[c.optimizer])
+                for i in picked for c in curves[keys[i]]]
+
+    def every_cell(self) -> list["Cell"]:
+        """The grid's cells and its convergence cells: what :func:`run` computes."""
+        return self.cells() + self.convergence_cells()
+
+
 _DIGESTS: dict = {}
 
 
@@ -290,6 +322,8 @@ class Cell:
     seed: int
     victim_sha: str | None = None  # digest of the victim checkpoint file (part of the key)
     source_sha: str | None = None  # digest of the transfer source's checkpoint file
+    iterations: int | None = None  # optimizer iterations (None: its default; the convergence
+    # check's cells set twice the default)
 
     def canonical(self) -> "Cell":
         """Collapse settings that cannot change the result, so equal runs share one shard:
@@ -309,6 +343,8 @@ class Cell:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["seeds"] = list(self.seeds)
+        if d["iterations"] is None:  # the default: left out, so the keys of earlier cells stand
+            del d["iterations"]
         return d
 
     @property
@@ -549,7 +585,7 @@ def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str 
         attack = AttackSpec(objective=cell.objective,
                             optimizer="fgsm" if cell.optimizer == "none" else cell.optimizer,
                             eps=cell.eps, mode=cell.mode, n=cell.n, defense=cell.defense,
-                            adaptive=cell.adaptive)
+                            adaptive=cell.adaptive, steps=cell.iterations)
     pool = _pool(cell.task, len(cell.seeds), cell.episode_frames, victim.render)
     return evaluate(victim, cell.task, seeds=list(cell.seeds), attack=attack, source=source,
                     episode_frames=cell.episode_frames, seed=cell.seed, progress=False,
@@ -569,7 +605,7 @@ def _paths(exp: Experiment, cell: Cell) -> tuple[str, str | None]:
 def pending(exp: Experiment, store=None, report=print) -> list[Cell]:
     """Cells without a valid shard; corrupt shards are reported (and will be recomputed)."""
     out = []
-    for cell in exp.cells():
+    for cell in exp.every_cell():
         if read_na(cell, store) is not None:
             continue
         try:
@@ -601,7 +637,7 @@ def run(exp: Experiment | str | Path, executor: str = "local", workers: int = 0,
         raise ValueError(f"workers={workers!r}: expected an integer >= 0 (0: in this process)")
     check_store(store)
     todo = pending(exp, store)
-    total = len(exp.cells())
+    total = len(exp.every_cell())
     jobs = [(cell, *_paths(exp, cell)) for cell in todo]
     bar = tqdm(total=total, initial=total - len(todo), desc=exp.name, unit="cell",
                disable=not progress)
@@ -678,15 +714,17 @@ def _execute_ray(jobs, address, device):
             yield refs.pop(ref), ray.get(ref)
 
 
-def load(exp: Experiment | str | Path, store=None, missing: str = "error"):
+def load(exp: Experiment | str | Path, store=None, missing: str = "error",
+         convergence: bool = False):
     """One tidy DataFrame, a row per episode, for every finished cell of ``exp`` (public API).
-    ``missing='error'`` raises if any cell has no shard; ``'skip'`` leaves them out."""
+    ``missing='error'`` raises if any cell has no shard; ``'skip'`` leaves them out.
+    ``convergence``: the convergence check's cells instead (with an ``iterations`` column)."""
     import pandas as pd
 
     if not isinstance(exp, Experiment):
         exp = Experiment.from_yaml(exp)
     frames, absent = [], []
-    for cell in exp.cells():
+    for cell in (exp.convergence_cells() if convergence else exp.cells()):
         if read_na(cell, store) is not None:
             continue  # not applicable to its victim: no rows (grid.run said which)
         df = read_shard(cell, store)
@@ -705,13 +743,14 @@ def dry_run(exp: Experiment, store=None, measure: bool = True) -> dict:
     """Cells, episodes, attacked gradient passes and a cost estimate from measured per-step
     costs (one env step of a pool of E and one forward/backward of a batch of E, measured here
     on the first victim's preset)."""
-    cells = exp.cells()
+    cells = exp.every_cell()
     todo = pending(exp, store, report=lambda m: None)
     episodes = sum(len(c.seeds) for c in cells)
     steps = sum(len(c.seeds) * c.steps for c in todo)
     from .evaluator import gradient_passes
 
-    iters = sum(c.steps * (gradient_passes(c.optimizer) if c.eps > 0 and c.optimizer != "none"
+    iters = sum(c.steps * (gradient_passes(c.optimizer, c.iterations)
+                           if c.eps > 0 and c.optimizer != "none"
                            else 0)
                 for c in todo)  # batched gradient passes
     info = dict(cells=len(cells), pending=len(todo), episodes=episodes, agent_steps=steps,

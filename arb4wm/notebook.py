@@ -78,6 +78,9 @@ class Attack(Common):
     strong (fgsm, pgd_madry, apgd); [paper, strong] runs both"""
     eps: list[float]
     """L-inf budgets on the [0, 1] scale, from 0, strictly increasing"""
+    convergence: int
+    """undefended iterative attack curves run again with twice the iterations for the attack
+    audit's convergence check (check 7), drawn with ``seed``; 0: none"""
 
 
 @dataclass
@@ -432,16 +435,22 @@ def save_table(df, out: Path, name: str, floatfmt: str = ".3f") -> list[str]:
     return [f"{name}.csv", f"{name}.md"]
 
 
-def audit(df, out: Path, p: SimpleNamespace, name: str = "attack_audit") -> list[str]:
-    """The attack audit of a notebook's results (:func:`arb4wm.analysis.attack_audit`): the
-    summary as ``name`` and every comparison as ``name_comparisons`` (CSV and Markdown),
-    displayed with a warning line for each failing check. Returns the file names."""
+def audit(df, out: Path, p: SimpleNamespace, name: str = "attack_audit",
+          exp=None) -> list[str]:
+    """The attack audit of a notebook's results (:func:`arb4wm.analysis.attack_audit`; with
+    ``exp``, its convergence cells too): the summary as ``name`` and every comparison as
+    ``name_comparisons`` (CSV and Markdown), displayed with a warning line for each failing
+    check. Returns the file names."""
     from IPython.display import Markdown, display
 
-    from . import analysis
+    from . import analysis, grid
 
+    conv = None
+    if exp is not None and exp.convergence_cells():
+        conv = grid.load(exp, store=results_store(p), convergence=True)
     summary, comparisons = analysis.attack_audit(df, confidence=p.confidence,
-                                                 n_resamples=p.n_resamples, seed=p.seed)
+                                                 n_resamples=p.n_resamples, seed=p.seed,
+                                                 convergence=conv)
     written = save_table(summary, out, name) + save_table(comparisons, out,
                                                           f"{name}_comparisons")
     display(Markdown(analysis.audit_markdown(summary, comparisons)))
@@ -511,7 +520,7 @@ def notebook_experiment(notebook: str, p: SimpleNamespace):
     notebook itself and by the ranking notebook that re-reads its results)."""
     def attack():
         return dict(objectives=list(p.objectives), optimizers=list(p.optimizers),
-                    eps=list(p.eps))
+                    eps=list(p.eps), convergence=p.convergence)
 
     grids = {
         "01_clean_performance": lambda: dict(objectives=["random"], optimizers=["fgsm"],

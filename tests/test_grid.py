@@ -121,6 +121,42 @@ def test_run_load_skip_and_recompute_corrupt(tmp_path, ckpts, capsys):
         grid.load(grid.Experiment.from_dict(spec(ckpts, eps=[0.0, 0.1])), store=store)
 
 
+def test_convergence_cells_rerun_sampled_iterative_curves_apart_from_the_tables(tmp_path, ckpts):
+    import dataclasses
+
+    objectives = ["policy_entropy", "value_suppression", "random"]
+    exp = grid.Experiment.from_dict(spec(ckpts, objectives=objectives, convergence=1))
+    conv = exp.convergence_cells()
+    # one curve of the iterative optimizer at each eps > 0, with twice PGD's 10 iterations
+    assert [(c.optimizer, c.eps, c.iterations) for c in conv] == [("pgd", 0.02, 20),
+                                                                  ("pgd", 0.04, 20)]
+    assert len({c.objective for c in conv}) == 1 and conv[0].objective != "random"
+    main = {c.key for c in exp.cells()}
+    assert not main & {c.key for c in conv}
+    # the same cells at the default iterations are the grid's own, whose keys did not change
+    assert all(dataclasses.replace(c, iterations=None).key in main for c in conv)
+    assert "iterations" not in exp.cells()[0].to_dict()
+    # the draw is the grid seed's; asking for more curves than there are takes them all
+    again = grid.Experiment.from_dict(spec(ckpts, objectives=objectives, convergence=1))
+    assert [c.key for c in again.convergence_cells()] == [c.key for c in conv]
+    every = grid.Experiment.from_dict(spec(ckpts, objectives=objectives, convergence=9))
+    assert len(every.convergence_cells()) == 4
+    with pytest.raises(ValueError, match="'convergence'"):
+        grid.Experiment.from_dict(spec(ckpts, convergence=-1))
+    # run computes them beside the grid; load keeps them out of the tables' episodes
+    est = grid.dry_run(exp, store=tmp_path / "empty", measure=False)
+    assert est["cells"] == len(exp.cells()) + 2
+    # batched passes: 4 steps per cell; 4 FGSM cells x 1, 4 PGD cells x 10, 2 of them x 20
+    assert est["gradient_passes"] == 4 * (4 * 1 + 4 * 10 + 2 * 20)
+    store = tmp_path / "store"
+    assert grid.run(exp, store=store, progress=False) == len(exp.cells()) + 2
+    df = grid.load(exp, store=store)
+    assert len(df) == 2 * len(exp.cells()) and "iterations" not in df
+    doubled = grid.load(exp, store=store, convergence=True)
+    assert len(doubled) == 4 and (doubled.iterations == 20).all()
+    assert (doubled.max_linf <= doubled.eps + 1e-6).all()
+
+
 def test_dry_run_counts_and_estimates(tmp_path, ckpts, capsys):
     from arb4wm.cli import main
 

@@ -495,6 +495,35 @@ def test_the_attack_audit_finds_exactly_the_comparisons_that_fail():
     assert "⚠️ **check 12" not in text
 
 
+def test_the_convergence_check_fails_exactly_where_twice_the_iterations_still_help():
+    """Check 7 on two curves rerun at 20 iterations: latent drift's PGD curve falls by 0.2
+    of nAUC (not converged: fails), policy entropy's is the same up to noise (passes)."""
+    analysis, df = _audit_grid()
+    rng = np.random.default_rng(1)
+    rows = []
+    for obj, shift in (("latent_drift", -0.2), ("policy_entropy", 0.0)):
+        cur = df[(df.objective == obj) & (df.optimizer == "pgd") & df.defense.isna()
+                 & df.source.isna()]
+        for r in cur.itertuples(index=False):
+            rows.append(dict(r._asdict(), score=r.score + shift + rng.normal(0, 0.005),
+                             iterations=20))
+    conv = pd.DataFrame(rows)
+    summary, comp = analysis.attack_audit(df, n_resamples=500, convergence=conv)
+    c7 = comp[comp.check == 7].set_index("objective")
+    assert set(c7.index) == {"latent_drift", "policy_entropy"}
+    assert not c7.loc["latent_drift", "passed"] and c7.loc["policy_entropy", "passed"]
+    # the nAUC of a shift of s at every eps > 0 on the 0..0.08 grid: s * (1 - 0.02 / 2 / 0.08)
+    assert c7.loc["latent_drift", "diff"] == pytest.approx(-0.2 * (1 - 0.125), abs=0.01)
+    assert c7.loc["latent_drift", "compared"] == "nAUC at 20 vs 10 iterations"
+    s = summary.set_index("check")
+    assert (s.loc[7, "compared"], s.loc[7, "failed"]) == (2, 1)
+    assert "⚠️ **check 7 failed**" in analysis.audit_markdown(summary, comp)
+    # the other checks are untouched by the convergence cells
+    before, _ = analysis.attack_audit(df, n_resamples=500)
+    pd.testing.assert_frame_equal(summary[summary.check != 7], before[before.check != 7])
+    assert before.set_index("check").loc[7, "compared"] == 0
+
+
 def test_the_attack_audit_of_a_clean_only_grid_compares_nothing():
     analysis, df = _audit_grid()
     summary, comp = analysis.attack_audit(df[df.eps == 0], n_resamples=100)

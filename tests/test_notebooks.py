@@ -173,7 +173,7 @@ def test_smoke_profile_through_papermill(tmp_path):
     tvs = pd.read_csv(figs / "timed_vs_sparse_cells.csv")
     assert len(tvs) == len(cells4 := pd.read_csv(figs / "temporal_nauc_cells.csv")
                            .query("mode == 'timed'")) and (tvs.n == 2).all()
-    np.testing.assert_allclose(tvs["diff"], tvs.timed - tvs.sparse, atol=1e-12)
+    np.testing.assert_allclose(tvs["diff"], tvs.nauc_timed - tvs.nauc_sparse, atol=1e-12)
     assert ((tvs.ci_low <= tvs["diff"] + 1e-12) & (tvs["diff"] <= tvs.ci_high + 1e-12)).all()
     assert len(cells4) > 0
     cols4 = [c for c in t4.columns if c not in ("mode", "victim", "Avg.", "Avg. (clean-rel.)")]
@@ -217,10 +217,12 @@ def test_smoke_profile_through_papermill(tmp_path):
                  "attack_audit_transfer"):
         summary = pd.read_csv(figs / f"{stem}.csv")
         comp = pd.read_csv(figs / f"{stem}_comparisons.csv")
-        assert list(summary.check) == [5, 6, 9, 12, 13], stem
+        assert list(summary.check) == [5, 6, 7, 9, 12, 13], stem
         assert summary.compared.sum() == len(comp) and (summary.compared > 0).any(), stem
     assert pd.read_csv(figs / "attack_audit_defenses.csv").set_index("check").compared[12] > 0
     assert pd.read_csv(figs / "attack_audit_transfer.csv").set_index("check").compared[13] > 0
+    # smoke 05 (MI-FGSM) reran its one convergence curve at twice the iterations: compared
+    assert pd.read_csv(figs / "attack_audit_transfer.csv").set_index("check").compared[7] == 1
     executed = (tmp_path / "notebooks" / "02_attack_objectives.ipynb").read_text()
     assert "check 9 (gradient >= random" in executed
     # 08: the headless run saved a self-contained report named by its configuration

@@ -60,16 +60,17 @@ seed = 0  # seed of every random draw in attacks and bootstrap'''
 
 AUDIT_MD = """## Attack audit: is the attack as strong as it should be?
 
-Computed from this notebook's own results (checks 5, 6, 9, 12 and 13 of the attack sanity
+Computed from this notebook's own results (checks 5, 6, 7, 9, 12 and 13 of the attack sanity
 checks; `arb4wm.analysis.attack_audit`): the score should not rise with ε, PGD/APGD
-should be at least as damaging as FGSM, every gradient objective at least as damaging as random
-noise of the same ε, the adaptive attack at least as damaging as the naive one, and the victim's
-own attack at least as damaging as a transferred one. Each comparison pairs episodes by seed; a
+should be at least as damaging as FGSM, twice the iterations should lower nAUC by less than 0.02
+(on the `convergence` curves the grid reran so), every gradient objective should be at least as
+damaging as random noise of the same ε, the adaptive attack at least as damaging as the naive
+one, and the victim's own attack at least as damaging as a transferred one. Each comparison pairs episodes by seed; a
 ⚠️ marks a check with a comparison that fails beyond chance."""
 
 
 def audit(suffix=""):
-    return [("md", AUDIT_MD), ("code", f"""written += nb.audit(df, OUT, P, "attack_audit{suffix}")""")]
+    return [("md", AUDIT_MD), ("code", f"""written += nb.audit(df, OUT, P, "attack_audit{suffix}", exp=exp)""")]
 
 
 nb01 = nb([
@@ -165,7 +166,8 @@ few seeds with a coarse ε grid; the paper uses 20 seeds, full episodes and 20 t
     ("code", COMMON_PARAMS + '''
 objectives = ["policy_divergence", "policy_entropy", "value_suppression", "latent_drift", "dynamics_consistency", "random"]
 optimizers = ["fgsm", "pgd"]  # fgsm is single-step, pgd and mifgsm iterative
-eps = [0.0, 0.02, 0.04, 0.08]  # L-inf budgets on the 0-1 pixel scale, starting at 0''', "parameters"),
+eps = [0.0, 0.02, 0.04, 0.08]  # L-inf budgets on the 0-1 pixel scale, starting at 0
+convergence = 2  # iterative attack curves rerun with twice the iterations (audit check 7)''', "parameters"),
     setup("02_attack_objectives"),
     ("code", """import matplotlib.pyplot as plt
 from IPython.display import Markdown, display
@@ -231,7 +233,7 @@ else:
     print("one attack setting in this grid (" + (", ".join(settings) or "neither complete")
           + "): add optimizers: [paper, strong] to compare them")"""),
     ("md", AUDIT_MD),
-    ("code", """written += nb.audit(df, OUT, P, "attack_audit")"""),
+    ("code", """written += nb.audit(df, OUT, P, "attack_audit", exp=exp)"""),
     ("code", """nb.provenance(OUT, "02_attack_objectives", P, written,
               extra=dict(cells=[c.key for c in exp.cells()]))
 print("wrote", ", ".join(sorted(written)), "to", nb.shown(nb.final_dir(OUT)))"""),
@@ -242,7 +244,8 @@ nbf.write(nb02, OUT / "02_attack_objectives.ipynb")
 
 ATTACK_PARAMS = '''
 objectives = ["policy_divergence", "policy_entropy", "value_suppression", "latent_drift", "dynamics_consistency", "random"]
-optimizers = ["fgsm", "pgd"]  # fgsm is single-step, pgd and mifgsm iterative'''
+optimizers = ["fgsm", "pgd"]  # fgsm is single-step, pgd and mifgsm iterative
+convergence = 2  # iterative attack curves rerun with twice the iterations (audit check 7)'''
 
 
 def head(name, schema_name):
@@ -405,7 +408,8 @@ seeds, 100-frame episodes and ε ∈ {0, 0.08}."""),
     ("code", COMMON_PARAMS.replace('tasks = ["dmc/cartpole-balance"]', 'tasks = ["dmc/cartpole-balance"]  # the paper: dmc/reacher-easy') + '''
 objectives = ["policy_divergence", "policy_entropy", "value_suppression", "latent_drift", "dynamics_consistency"]
 optimizers = ["mifgsm"]  # momentum iterative FGSM, the paper's transfer optimizer
-eps = [0.0, 0.02, 0.04, 0.08, 0.12, 0.16]''', "parameters"),
+eps = [0.0, 0.02, 0.04, 0.08, 0.12, 0.16]
+convergence = 2  # iterative attack curves rerun with twice the iterations (audit check 7)''', "parameters"),
     *head("05", "05_transfer"),
     ("code", """exp = nb.notebook_experiment("05_transfer", P)
 df = nb.compute(exp, P)

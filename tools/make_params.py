@@ -83,9 +83,12 @@ nbs = {
    "paper": dict(tasks=["dmc/reacher-easy"], objectives=OBJ[:-1], optimizers=["mifgsm"],
                  eps=[0.0, 0.02, 0.04, 0.08, 0.12, 0.16])},
 }
+CONVERGENCE = {"smoke": 1, "quick": 2, "paper": 8}  # curves rerun at twice the iterations (audit check 7)
 for name, profiles in nbs.items():
     for prof, extra in profiles.items():
         d = {**base[prof], **extra}
+        if name != "01_clean_performance":
+            d["convergence"] = CONVERGENCE[prof]
         (ROOT / prof).mkdir(parents=True, exist_ok=True)
         (ROOT / prof / f"{name}.yaml").write_text(HEAD[prof] + yaml.safe_dump(d, sort_keys=False, default_flow_style=None, width=200))
 for prof in base:

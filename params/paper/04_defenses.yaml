@@ -17,3 +17,4 @@ optimizers: [fgsm, pgd]
 eps: [0.0, 0.02, 0.04, 0.08, 0.12, 0.16]
 defenses: [jpeg, median, noise]
 adaptive: [false, true]
+convergence: 8

@@ -15,3 +15,4 @@ seed: 0
 objectives: [policy_divergence, policy_entropy, value_suppression, latent_drift, dynamics_consistency]
 optimizers: [mifgsm]
 eps: [0.0, 0.02, 0.04, 0.08, 0.12, 0.16]
+convergence: 8

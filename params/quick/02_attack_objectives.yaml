@@ -15,3 +15,4 @@ seed: 0
 objectives: [policy_divergence, policy_entropy, value_suppression, latent_drift, dynamics_consistency, random]
 optimizers: [fgsm, pgd]
 eps: [0.0, 0.04, 0.08]
+convergence: 2

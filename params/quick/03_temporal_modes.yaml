@@ -19,3 +19,4 @@ modes: [full, first_half, second_half, 'sparse:2', 'sparse:4', 'sparse:6', 'time
 drift_objective: latent_drift
 drift_optimizer: fgsm
 drift_eps: 0.08
+convergence: 2

@@ -17,3 +17,4 @@ optimizers: [fgsm]
 eps: [0.0, 0.08]
 defenses: [jpeg, median, noise]
 adaptive: [false, true]
+convergence: 2

@@ -15,3 +15,4 @@ seed: 0
 objectives: [policy_divergence, random]
 optimizers: [fgsm]
 eps: [0.0, 0.04]
+convergence: 1

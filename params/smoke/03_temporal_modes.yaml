@@ -19,3 +19,4 @@ modes: [full, first_half, second_half, 'sparse:2', 'timed:2']
 drift_objective: latent_drift
 drift_optimizer: fgsm
 drift_eps: 0.04
+convergence: 1

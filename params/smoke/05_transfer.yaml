@@ -15,3 +15,4 @@ seed: 0
 objectives: [policy_divergence]
 optimizers: [mifgsm]
 eps: [0.0, 0.04]
+convergence: 1

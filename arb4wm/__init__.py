@@ -24,7 +24,8 @@ _LAZY = {
     "attacks": ("arb4wm.attacks", None),
     "agents": ("arb4wm.agents", None),
     "make_agent": ("arb4wm.agents", "make_agent"),
-    "load_victim": ("arb4wm.agents", "load_victim"),
+    "load_victim": ("arb4wm.io", "load_victim"),
+    "io": ("arb4wm.io", None),
     "evaluate": ("arb4wm.evaluator", "evaluate"),
     "AttackSpec": ("arb4wm.evaluator", "AttackSpec"),
     "train": ("arb4wm.train", None),
@@ -50,6 +51,6 @@ def __getattr__(name):
 
 
 __all__ = ["AttackSpec", "EnvPool", "EnvWorkerError", "__version__", "agents", "attacks",
-           "check_victim", "protocol",
+           "check_victim", "io", "protocol",
            "evaluate", "grid", "load_victim", "metrics", "make_agent", "make_env", "normalised_score",
            "schema", "score_scale", "tasks", "train", "zoo"]

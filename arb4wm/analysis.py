@@ -111,7 +111,7 @@ def training_curves(exp) -> pd.DataFrame:
     are; the last one for a checkpoint of the latest state). ``df.attrs["lr_changes"]`` lists
     each learning-rate change at its exact step (victim, task, step, lr: the new value)."""
     from .grid import checkpoint_path
-    from .train import load_checkpoint
+    from .io import load_checkpoint
 
     rows, changes = [], []
     for victim, task in exp.victim_tasks():

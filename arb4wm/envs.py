@@ -104,7 +104,7 @@ METAWORLD_CAMERA_POS = (0.75, 0.075, 0.7)
 # Named render looks. ``default`` is the task's own (faithful) rendering; the others are cheaper
 # in software rasterisation and change a small share of pixels (shadow edges), so a victim must
 # be evaluated with the look it was trained with (``Victim.render``; the zoo records one look per
-# task, ``arb4wm.zoo.RENDER``). ``shadowsize``: the shadow map's side in texels (DMC models ask
+# task, :data:`ZOO_RENDER`). ``shadowsize``: the shadow map's side in texels (DMC models ask
 # for 2048, MetaWorld for 4096); ``shadows``/``reflections``: MuJoCo's render flags.
 RENDER_LOOKS: dict[str, dict] = {
     "default": {},
@@ -120,6 +120,26 @@ def check_render(render: str) -> str:
     if not isinstance(render, str) or render not in RENDER_LOOKS:
         raise ValueError(f"unknown render look {render!r}; valid: {', '.join(RENDER_LOOKS)}")
     return render
+
+
+# The render look (:data:`RENDER_LOOKS`) of every zoo victim of a task (``arb4wm.zoo.RENDER``),
+# in training, evaluation, transfer and saliency alike. The tasks the first zoo was trained on keep the
+# faithful default; new tasks may take a cheaper look, measured in docs/guide.md, "Render looks".
+# Tasks not listed, and victims trained elsewhere (imported), get ``default``.
+ZOO_RENDER: dict[str, str] = {
+    # measured with `arb4wm bench envs --render default,shadow1024,shadow512,shadow256,flat`
+    # (docs/guide.md, "Render looks"): shadow512 keeps the scene's look (0.04-2.4% of pixel channels
+    # change, at shadow edges) for 1.2-2.1x cheaper frames; flat (no shadows or reflections) is
+    # 4-6x cheaper but changes 27-59% of them, too far from the paper's frames.
+    "dmc/walker-stand": "shadow512",
+    "dmc/ball-in-cup-catch": "shadow512",
+    "metaworld/reach": "shadow512",
+}
+
+
+def zoo_render_look(task_id: str) -> str:
+    """The zoo's render look for ``task_id`` (``default`` where none is recorded)."""
+    return ZOO_RENDER.get(task_spec(task_id).id, "default")
 
 
 def _apply_look(model, render: str) -> None:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .io import atomic_write, file_digest  # noqa: F401 (file_digest: re-exported)
 from .protocol import NotApplicable, require
 
 PAIRS = ("all", "available")
@@ -269,24 +270,6 @@ class Experiment:
         return self.cells() + self.convergence_cells()
 
 
-_DIGESTS: dict = {}
-
-
-def file_digest(path, length: int = 16) -> str:
-    """sha256 of a file (the first ``length`` hex digits; 64 = all), cached by path, size and
-    modification time. The one file hash of the package (grid keys, the zoo's manifest)."""
-    path = Path(path)
-    st = path.stat()
-    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
-    if key not in _DIGESTS:
-        h = hashlib.sha256()
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
-        _DIGESTS[key] = h.hexdigest()
-    return _DIGESTS[key][:length]
-
-
 def parse_mode(mode: str, source: str = "<spec>", valid=None) -> tuple[str, int | None]:
     """'sparse:2' -> ('sparse', 2); 'timed:2' -> ('timed', 2); 'full' -> ('full', None)."""
     from .attacks import MODES
@@ -439,8 +422,6 @@ def write_shard(cell: Cell, result, store=None) -> Path:
     """One row per episode with the full cell configuration; per-step arrays in a sidecar."""
     import pandas as pd
 
-    from .train import atomic_write
-
     rows = []
     for i, ep in enumerate(result.episodes):
         row = {k: v for k, v in cell.to_dict().items() if k != "seeds"}
@@ -482,8 +463,6 @@ def read_na(cell: Cell, store=None) -> str | None:
 
 
 def write_na(cell: Cell, reason: str, store=None) -> Path:
-    from .train import atomic_write
-
     path = na_path(cell, store)
     text = json.dumps(dict(cell_key=cell.key, protocol=PROTOCOL_VERSION, reason=reason,
                            cell=cell.to_dict()), indent=1)
@@ -550,7 +529,7 @@ def _pool(task: str, n: int, episode_frames, render: str = "default"):
 def _victim(path: str, device: str):
     key = (path, device)
     if key not in _VICTIMS:
-        from .agents import load_victim
+        from .io import load_victim
 
         _VICTIMS[key] = load_victim(path, device=device)
     return _VICTIMS[key]

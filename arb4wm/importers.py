@@ -329,8 +329,8 @@ def import_r2dreamer(latest, config, task: str, out, updates: int | None = None)
     on ``task``; returns the victim's config (what was imported, ignored and checked)."""
     from .agents.agent import Victim
     from .envs import task_spec
-    from .grid import file_digest
-    from .train import save_checkpoint
+    from .io import file_digest
+    from .io import save_checkpoint
 
     latest, out = Path(latest), Path(out)
     task_spec(task)

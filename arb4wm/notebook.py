@@ -18,7 +18,7 @@ from dataclasses import dataclass, fields
 from types import SimpleNamespace
 from typing import Literal
 
-from .schema import SchemaError, build, check, hints, number, positive_int, seeds
+from .schema import SchemaError, build, check, hints, number, positive_int, read_yaml, seeds
 
 PROFILES = ("smoke", "quick", "paper")
 REPO = Path(__file__).resolve().parent.parent
@@ -515,6 +515,20 @@ def experiment(p: SimpleNamespace, name: str, **grid):
                                 source=f"{name} parameters")
 
 
+def load_params(profile: str, name: str) -> dict:
+    """A notebook's YAML for ``profile``, checked against its parameters cell."""
+    if profile not in PROFILES:
+        raise ValueError(f"unknown profile {profile!r}; valid: {', '.join(PROFILES)}")
+    path = PARAMS_DIR / profile / f"{name}.yaml"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing: every notebook needs one YAML per profile")
+    params = read_yaml(path, f"{name} parameters")
+    if "profile" in params:
+        raise SchemaError(f"{path}: key 'profile' is set by the folder ({profile}), not in the file")
+    params["profile"] = profile
+    return check_parameters(params, name, str(path), complete=False)
+
+
 def notebook_experiment(notebook: str, p: SimpleNamespace):
     """The grid a notebook evaluates, from its parameters (one definition, shared by the
     notebook itself and by the ranking notebook that re-reads its results)."""
@@ -540,7 +554,6 @@ def load_results(p: SimpleNamespace, notebooks: list[str]) -> tuple[dict, dict]:
     """The episode tables other notebooks of ``p.profile`` produced (their YAML parameters, this
     notebook's store); a notebook that has not run yet is an error that names it."""
     from . import grid
-    from .reproduce import load_params
 
     frames, exps = {}, {}
     for name in notebooks:
@@ -560,7 +573,7 @@ def load_results(p: SimpleNamespace, notebooks: list[str]) -> tuple[dict, dict]:
 def victims(p: SimpleNamespace, task: str) -> dict:
     """``{agent: victim}`` for ``p.victims`` on ``task`` from ``p.checkpoints`` (zoo or template);
     with ``p.pairs == "available"`` only the agents that have a checkpoint for ``task``."""
-    from .agents import load_victim
+    from .io import load_victim
     from .grid import Experiment, checkpoint_path
 
     exp = Experiment(name=f"victims on {task}", victims=list(p.victims), tasks=[task],

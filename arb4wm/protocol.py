@@ -25,7 +25,7 @@ cells as not applicable instead of failing (``arb4wm.grid``).
 
 To load such an agent from a checkpoint file (grid specs, notebooks, the interface), register
 a builder under its name (``arb4wm.agents.register_agent``) in a module that
-``ARB4WM_PLUGINS`` names, and save it with ``arb4wm.train.save_checkpoint`` (config with
+``ARB4WM_PLUGINS`` names, and save it with ``arb4wm.io.save_checkpoint`` (config with
 ``agent``, ``task``, ``action_dim``). docs/guide.md, "Your own agent", has the whole example.
 """
 from __future__ import annotations

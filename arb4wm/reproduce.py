@@ -12,8 +12,8 @@ import sys
 import time
 from pathlib import Path
 
-from .notebook import NOTEBOOK_DIR, PARAMS_DIR, PROFILES, REPO, SCHEMAS, check_parameters
-from .schema import SchemaError, read_yaml
+from .notebook import (NOTEBOOK_DIR, PROFILES, REPO, SCHEMAS, check_parameters,  # noqa: F401
+                       git_commit, load_params, machine)  # load_params: this module's API too
 
 
 class NotebookFailed(RuntimeError):
@@ -24,20 +24,6 @@ def notebooks() -> list[str]:
     """Notebook names in run order (those with a parameter schema)."""
     found = sorted(p.stem for p in NOTEBOOK_DIR.glob("[0-9][0-9]_*.ipynb"))
     return [n for n in found if n in SCHEMAS]
-
-
-def load_params(profile: str, name: str) -> dict:
-    """A notebook's YAML for ``profile``, checked against its parameters cell."""
-    if profile not in PROFILES:
-        raise ValueError(f"unknown profile {profile!r}; valid: {', '.join(PROFILES)}")
-    path = PARAMS_DIR / profile / f"{name}.yaml"
-    if not path.exists():
-        raise FileNotFoundError(f"{path} is missing: every notebook needs one YAML per profile")
-    params = read_yaml(path, f"{name} parameters")
-    if "profile" in params:
-        raise SchemaError(f"{path}: key 'profile' is set by the folder ({profile}), not in the file")
-    params["profile"] = profile
-    return check_parameters(params, name, str(path), complete=False)
 
 
 def source_cell(executed, index: int) -> str:
@@ -72,7 +58,6 @@ def record_timing(out: Path, profile: str, record: dict) -> Path:
     notebook), so the committed figures say how long each notebook took to produce them."""
     import json
 
-    from .notebook import git_commit, machine
 
     path = Path(out) / "timings.json"
     data = json.loads(path.read_text()) if path.exists() else {}

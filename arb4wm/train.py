@@ -15,7 +15,7 @@ import os
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,10 +25,10 @@ from . import __version__
 from .agents import Victim, get_preset, make_agent, resolve_device
 from .agents.optim import LaProp
 from .agents.presets import Preset
-from .envs import EnvPool, task_spec
+from .envs import EnvPool, check_render, task_spec, zoo_render_look
+from .io import (FORMAT, Checkpoint, CheckpointError, atomic_write,  # noqa: F401 (re-exported)
+                 check_compatible, load_checkpoint, save_checkpoint)
 
-FORMAT = "arb4wm-checkpoint"
-FORMAT_VERSION = 1
 TRAIN_SEED_BASE = 1000  # training episodes use seeds >= 1000: the evaluation seeds 20-39 are held out
 
 
@@ -114,122 +114,6 @@ class ReplayBuffer:
         for k in self.KEYS:
             arr = d[k]
             self.data[k][:, : arr.shape[1]] = arr
-
-
-# ----------------------------------------------------------------------------- checkpoints
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used; the message names the file and the problem."""
-
-
-def atomic_write(path: Path, write) -> None:
-    """``write(tmp_path)`` then rename onto ``path``: a kill mid-write leaves the old file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        write(tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-@dataclass
-class Checkpoint:
-    agent: Victim
-    config: dict
-    curve: list = field(default_factory=list)
-    optimizer: dict | None = None
-    trainer: dict | None = None
-
-
-def save_checkpoint(path, agent: Victim, config: dict, curve: list,
-                    optimizer: torch.optim.Optimizer | None = None,
-                    trainer: dict | None = None, half_precision: bool = False) -> None:
-    """Write a checkpoint atomically. Without ``optimizer``/``trainer`` it is a compact victim;
-    ``half_precision`` stores the parameters as float16 (loading upcasts them); buffers stay
-    float32."""
-    dtype = torch.float16 if half_precision else None
-    params = {name for name, _ in agent.named_parameters()}  # buffers (the two-hot bins reach
-    # symexp(20) ~ 5e8, beyond float16) always stay in full precision
-    payload = {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "config": config,
-        "curve": curve,
-        "model": {k: v.detach().cpu().to(dtype) if dtype is not None and k in params
-                  and v.is_floating_point() else v.detach().cpu()
-                  for k, v in agent.state_dict().items()},
-        "optimizer": optimizer.state_dict() if optimizer is not None else None,
-        "trainer": trainer,
-    }
-    atomic_write(Path(path), lambda tmp: torch.save(payload, tmp))
-
-
-def load_checkpoint(path, device: str | torch.device = "auto") -> Checkpoint:
-    """Read a checkpoint safely (``weights_only=True``); corrupt or foreign files are errors."""
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"checkpoint {path} does not exist")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # truncated zip, pickle errors, ...
-        raise CheckpointError(f"checkpoint {path} is corrupt or truncated: {err}") from None
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not an arb4wm checkpoint")
-    lacking = [k for k in ("config", "model") if not isinstance(payload.get(k), dict)]
-    cfg = payload.get("config") or {}
-    from .agents import PLUGINS, VARIANTS, known_agents
-
-    ours = cfg.get("agent") in VARIANTS
-    lacking += [f"config.{k}" for k in ("agent", "task", "action_dim")
-                + (("preset", "preset_values") if ours else ())
-                if "config" not in lacking and k not in cfg]
-    if lacking:
-        raise CheckpointError(f"checkpoint {path} lacks {', '.join(lacking)}: it was not written "
-                              f"by arb4wm train or arb4wm import, or has been edited")
-    if not ours and cfg["agent"] not in known_agents():
-        raise CheckpointError(f"checkpoint {path} holds agent {cfg['agent']!r}, which is neither "
-                              f"ours ({', '.join(VARIANTS)}) nor registered "
-                              f"(arb4wm.agents.register_agent, in a module $ARB4WM_PLUGINS "
-                              f"names)")
-    if ours:
-        preset = Preset.from_dict(cfg["preset_values"])
-        agent = Victim(cfg["agent"], preset, int(cfg["action_dim"]))
-    else:
-        agent = PLUGINS[cfg["agent"]](cfg)
-    try:
-        agent.load_state_dict(payload["model"])
-    except RuntimeError as err:
-        want = agent.state_dict()
-        diff = [f"{k} {tuple(v.shape)} in the file, {tuple(want[k].shape)} for the config"
-                for k, v in payload["model"].items() if k in want and v.shape != want[k].shape]
-        what = ("; ".join(diff[:3]) + (f" (+{len(diff) - 3} more)" if len(diff) > 3 else "")
-                if diff else str(err))
-        raise CheckpointError(
-            f"checkpoint {path} does not match its config (agent={cfg['agent']}, "
-            f"action_dim={cfg['action_dim']}, preset={cfg.get('preset')}): {what}") from None
-    agent = agent.to(resolve_device(device)).eval()
-    agent.task_id, agent.preset_name = cfg["task"], cfg.get("preset", "plugin")
-    agent.render = cfg.get("render", "default")  # checkpoints older than render looks: default
-    agent.config = cfg
-    return Checkpoint(agent, cfg, payload.get("curve") or [], payload.get("optimizer"),
-                      payload.get("trainer"))
-
-
-def check_compatible(path, saved: dict, wanted: dict) -> None:
-    for key in ("agent", "preset", "task", "action_dim", "render"):
-        if key == "render" and key not in wanted:
-            continue
-        if saved.get(key, "default" if key == "render" else None) != wanted.get(key):
-            raise CheckpointError(
-                f"checkpoint {path} was trained with {key}={saved.get(key)!r}, "
-                f"this run asks for {key}={wanted.get(key)!r}"
-            )
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -407,18 +291,15 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     ``out/candidates/`` (0: none), the pool ``arb4wm zoo add --select validation`` chooses from
     on held-out validation seeds (a four-seed evaluation is a noisy selector).
     ``render``: the render look of training and evaluation episodes (``arb4wm.envs.RENDER_LOOKS``;
-    ``zoo``: the zoo's look for this task, :func:`arb4wm.zoo.render_look`), recorded in the
+    ``zoo``: the zoo's look for this task, :func:`arb4wm.envs.zoo_render_look`), recorded in the
     checkpoint so the victim is always evaluated with it.
     """
     from tqdm.auto import tqdm
 
-    from .envs import check_render
-    from .zoo import render_look
-
     task_spec(task_id)
     _check_train_args(steps, seed, threads, train_ratio, eval_every, eval_episodes, eval_frames,
                       episode_frames, prefill, checkpoint_every, out)
-    render = check_render(render_look(task_id) if render == "zoo" else render)
+    render = check_render(zoo_render_look(task_id) if render == "zoo" else render)
     if isinstance(keep_candidates, bool) or int(keep_candidates) != keep_candidates \
             or keep_candidates < 0:
         raise ValueError(f"keep_candidates={keep_candidates!r}: expected an integer >= 0")

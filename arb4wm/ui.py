@@ -155,7 +155,7 @@ def load_victim_for(cfg: UIConfig):
     """The configured victim; a missing or broken checkpoint, or one for another task, is a
     ValueError with a message for the panel."""
     from . import zoo
-    from .agents import load_victim
+    from .io import load_victim
 
     if cfg.checkpoint:
         path = Path(cfg.checkpoint).expanduser()
@@ -542,7 +542,7 @@ def report_html(rep: Report, results, standalone: bool = True) -> str:
 
 def save_report(rep: Report, results, out_dir) -> Path:
     """``<out_dir>/<configuration name>.html`` (self-contained) and the replay as a GIF."""
-    from .train import atomic_write
+    from .io import atomic_write
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -85,7 +85,7 @@ def test_unknown_and_bad_parameters_are_errors(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="unknown profile 'fast'"):
         reproduce.load_params("fast", "01_clean_performance")
     # a notebook without its profile's YAML is named
-    monkeypatch.setattr(reproduce, "PARAMS_DIR", tmp_path / "params")
+    monkeypatch.setattr(nb, "PARAMS_DIR", tmp_path / "params")
     (tmp_path / "params" / "smoke").mkdir(parents=True)
     with pytest.raises(FileNotFoundError, match=r"smoke/01_clean_performance.yaml is missing"):
         reproduce.load_params("smoke", "01_clean_performance")

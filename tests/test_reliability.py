@@ -294,7 +294,7 @@ def test_checkpoint_files_without_their_parts_are_named(tmp_path, ckpts):
 
 
 def test_a_notebook_yaml_that_is_not_yaml_names_its_file(tmp_path, monkeypatch):
-    monkeypatch.setattr(reproduce, "PARAMS_DIR", tmp_path)
+    monkeypatch.setattr(nb, "PARAMS_DIR", tmp_path)  # load_params reads it
     (tmp_path / "smoke").mkdir()
     (tmp_path / "smoke" / "07_ranking.yaml").write_text("weights: [0.5, 0.5\n")
     with pytest.raises(ValueError, match="smoke/07_ranking.yaml: not valid YAML \\(line 2"):

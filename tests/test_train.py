@@ -9,7 +9,8 @@ import pytest
 import torch
 
 import arb4wm
-from arb4wm.agents import AGENTS, get_preset, load_victim, make_agent
+from arb4wm.agents import AGENTS, get_preset, make_agent
+from arb4wm.io import load_victim
 from arb4wm.train import (CheckpointError, ReplayBuffer, load_checkpoint, save_checkpoint,
                           train)
 

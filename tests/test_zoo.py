@@ -160,7 +160,7 @@ def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path
 
 
 def test_validation_selection_chooses_on_held_out_seeds_and_records_every_candidate(tmp_path):
-    from arb4wm.agents import load_victim
+    from arb4wm.io import load_victim
     from arb4wm.cli import _parse_seeds
     from arb4wm.train import CheckpointError, evaluate_clean
 

@@ -91,12 +91,5 @@ def known_agents() -> tuple[str, ...]:
     return (*VARIANTS, *PLUGINS)
 
 
-def load_victim(path, device: str | torch.device = "auto") -> Victim:
-    """A victim from a checkpoint file written by the trainer (see ``arb4wm.train``)."""
-    from ..train import load_checkpoint
-
-    return load_checkpoint(path, device=device).agent
-
-
 __all__ = ["AGENTS", "PRESETS", "Preset", "State", "StepOutput", "Victim", "get_preset",
-           "known_agents", "load_victim", "make_agent", "register_agent", "resolve_device"]
+           "known_agents", "make_agent", "register_agent", "resolve_device"]

@@ -23,26 +23,10 @@ MANIFEST = ZOO_DIR / "manifest.json"
 EVAL_SEEDS = tuple(range(20, 40))
 COMPETENCE_MARGIN = 0.15  # a shipped victim beats the better baseline by at least this much
 
-# The render look (``arb4wm.envs.RENDER_LOOKS``) of every zoo victim of a task, in training,
-# evaluation, transfer and saliency alike. The tasks the first zoo was trained on keep the
-# faithful default; new tasks may take a cheaper look, measured in the README's "Render looks".
-# Tasks not listed, and victims trained elsewhere (imported), get ``default``.
-RENDER: dict[str, str] = {
-    # measured with `arb4wm bench envs --render default,shadow1024,shadow512,shadow256,flat`
-    # (README, "Render looks"): shadow512 keeps the scene's look (0.04-2.4% of pixel channels
-    # change, at shadow edges) for 1.2-2.1x cheaper frames; flat (no shadows or reflections) is
-    # 4-6x cheaper but changes 27-59% of them, too far from the paper's frames.
-    "dmc/walker-stand": "shadow512",
-    "dmc/ball-in-cup-catch": "shadow512",
-    "metaworld/reach": "shadow512",
-}
-
-
-def render_look(task_id: str) -> str:
-    """The zoo's render look for ``task_id`` (``default`` where none is recorded)."""
-    from ..envs import task_spec
-
-    return RENDER.get(task_spec(task_id).id, "default")
+# The render look of every zoo victim of a task lives beside the looks themselves
+# (arb4wm.envs.ZOO_RENDER): training, which the zoo's export builds on, reads it too.
+from ..envs import ZOO_RENDER as RENDER  # noqa: E402,F401
+from ..envs import zoo_render_look as render_look  # noqa: E402,F401
 
 
 class ZooError(ValueError):
@@ -90,14 +74,14 @@ def path(agent_name: str, task_id: str) -> Path:
 def load(agent_name: str, task_id: str, device: str = "auto"):
     """A shipped victim, ready for ``arb4wm.evaluate``: ``arb4wm.zoo.load("r2dreamer",
     "dmc/cartpole-balance")``."""
-    from ..agents import load_victim
+    from ..io import load_victim
 
     return load_victim(path(agent_name, task_id), device=device)
 
 
 def sha256(p: Path) -> str:
     """The full sha256 of a file (the manifest's ``sha256``)."""
-    from ..grid import file_digest
+    from ..io import file_digest
 
     return file_digest(p, length=64)
 
@@ -132,7 +116,7 @@ def baseline_scores(task_id: str, seeds=EVAL_SEEDS, policy: str = "random",
 
 
 def _write_manifest(manifest: dict, path: Path) -> None:
-    from ..train import atomic_write
+    from ..io import atomic_write
 
     text = json.dumps(manifest, indent=1) + "\n"
     atomic_write(path, lambda tmp: Path(tmp).write_text(text))
@@ -253,7 +237,7 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     """
     import torch
 
-    from ..agents import load_victim
+    from ..io import load_victim
     from ..train import load_checkpoint, save_checkpoint, evaluate_clean
 
     run_dir = Path(run_dir)

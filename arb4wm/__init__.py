@@ -1,6 +1,6 @@
 """ARB4WM: adversarial robustness benchmark for Dreamer-family world models.
 
-Public API (see ``shared/design/architecture.md``)::
+Public API (see ``docs/design/architecture.md``)::
 
     arb4wm.tasks()                               # the 20 task ids, in the paper's order
     arb4wm.make_env(task_id, seed, episode_frames=None)

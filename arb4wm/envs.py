@@ -1,6 +1,6 @@
 """The paper's 20 pixel-control tasks, a 64x64 pixel wrapper, and a lockstep environment pool.
 
-Protocol (``shared/design/agents.md`` §6 and the paper's §5.1):
+Protocol (``docs/design/agents.md`` §6 and the paper's §5.1):
 
 - observations: RGB 64x64, uint8, channels first ``(3, 64, 64)``;
 - action repeat 2: one agent step = two simulator frames, rewards summed, one render per step;

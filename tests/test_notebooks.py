@@ -225,6 +225,9 @@ def test_smoke_profile_through_papermill(tmp_path):
     assert pd.read_csv(figs / "attack_audit_transfer.csv").set_index("check").compared[7] == 1
     executed = (tmp_path / "notebooks" / "02_attack_objectives.ipynb").read_text()
     assert "check 9 (gradient >= random" in executed
+    # executed notebooks show paths as text, never a bare repr of a Path object
+    for name in NOTEBOOKS:
+        assert "PosixPath(" not in (tmp_path / "notebooks" / f"{name}.ipynb").read_text(), name
     # 08: the headless run saved a self-contained report named by its configuration
     reports = list((figs / "reports").glob("*.html"))
     assert len(reports) == 1 and "Safety report" in reports[0].read_text()

@@ -1,4 +1,4 @@
-"""Network pieces of the world model and the actor-critic (``agents.md`` §1-§3).
+"""Network pieces of the world model and the actor-critic (``docs/design/agents.md`` §1-§3).
 
 Shape legend used in comments: B batch, T time, S stochastic groups, K classes per group,
 D deter, H hidden, E embedding (64 * depth / 16 * 4 * 4), F feature = S*K + D, A action dim,

@@ -1,4 +1,4 @@
-"""LaProp with adaptive gradient clipping and linear warm-up (``agents.md`` §5)."""
+"""LaProp with adaptive gradient clipping and linear warm-up (``docs/design/agents.md`` §5)."""
 from __future__ import annotations
 
 import torch

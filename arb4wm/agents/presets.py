@@ -1,8 +1,8 @@
-"""Every preset's numbers, in one place (``shared/design/agents.md`` §1, §3, §5).
+"""Every preset's numbers, in one place (``docs/design/agents.md`` §1, §3, §5).
 
 ``paper`` is the 12M configuration the paper trains (R2-Dreamer protocol). ``tiny`` is the CPU
-preset: the same architecture and losses, scaled down for cost on 2 cores (see the README's
-training table for what it measures and ``arb4wm bench train`` for the command that measures it).
+preset: the same architecture and losses, scaled down for cost on 2 cores (see the training
+table in docs/guide.md ("Victims") for what it measures and ``arb4wm bench train`` for the command that measures it).
 """
 from __future__ import annotations
 
@@ -150,7 +150,8 @@ _UNIT = frozenset(("discount", "lam", "unimix", "slow_critic_fraction", "return_
 
 PAPER = Preset()
 
-# The CPU preset: the same architecture and losses, scaled for 2 cores (README, "Training cost").
+# The CPU preset: the same architecture and losses, scaled for 2 cores (docs/design/agents.md
+# §5; the measured training cost: docs/guide.md, "Victims").
 # Widths scaled down; CNN depth 4 (encoder forward+backward 0.11 s vs 0.30 s at depth 8 on 256
 # frames); 2 collection envs (one per core); a short batch of short sequences; imagination from
 # a random subset of posterior states; a learning rate for ~10^4 updates rather than the paper's
@@ -161,7 +162,7 @@ PAPER = Preset()
 # steps) instead of 1 - 1/333, and lr 6e-4 dropped to 2e-4 after 4500 updates: the recipe of the
 # run that made the zoo's Dreamer competent on cartpole-balance (0.98 after 5.6k updates, 2.2 h;
 # it was retuned by hand at 4461 updates), where discount 1 - 1/333 and a constant 3e-4 had
-# left R2-Dreamer oscillating at 0.6-0.9 through 11k updates (README, "Victim zoo"). The attack
+# left R2-Dreamer oscillating at 0.6-0.9 through 11k updates (docs/zoo.md). The attack
 # surface (observe) is unchanged.
 TINY = replace(
     PAPER,

@@ -84,7 +84,7 @@ def clean_scores(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 
 
 def table1(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 2000,
            seed: int = 0) -> pd.DataFrame:
-    """Table 1: clean score per victim (rows) and benchmark (columns), Eq. 9 (mean over the
+    """Table 1: clean score per victim (rows) and benchmark (columns), Eq. 12 (mean over the
     benchmark's tasks), with a CI over seeds (each resample draws whole seeds across tasks)."""
     clean = df[(df.eps == 0) & df.defense.isna()]
     rows = []
@@ -244,7 +244,7 @@ def _attack_frame(df: pd.DataFrame, extra=()) -> pd.DataFrame:
 
 def nauc_cells(df: pd.DataFrame, extra=(), confidence: float = 0.95, n_resamples: int = 1000,
                seed: int = 0) -> pd.DataFrame:
-    """nAUC (Eq. 11) per victim, task, objective and optimizer (and the ``extra`` columns, e.g.
+    """nAUC (Eq. 14) per victim, task, objective and optimizer (and the ``extra`` columns, e.g.
     ``("mode", "n")`` or ``("source",)``) over the whole eps grid of the results, with a CI over
     episodes (episode i's curve pairs the same seed at every eps). Every curve starts at the
     victim's undefended clean cell. ``r0`` is that clean score (mean over the episodes) and
@@ -324,7 +324,7 @@ def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0)
 
 
 def table2(nauc: pd.DataFrame) -> pd.DataFrame:
-    """Table 2: mean nAUC (Eq. 12: over a benchmark's tasks and the optimizers) per benchmark,
+    """Table 2: mean nAUC (Eq. 15: over a benchmark's tasks and the optimizers) per benchmark,
     victim and objective, plus the Avg. column (the mean of the objective columns, Random
     included), its clean-relative twin and the worst case (``WORST``: per task the lowest nAUC
     of any objective and optimizer, then the mean over tasks). Each objective's value is the
@@ -459,7 +459,7 @@ def timed_vs_sparse(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int
     """The strategically-timed attack against the sparse one with the same n (the same number
     of attacked steps per episode, K = ceil(T/n)), on the same seeds: per cell (victim, task,
     objective, optimizer, n) each mode's nAUC and the paired difference timed - sparse of the
-    episodes' nAUC (Eq. 11 per episode curve, paired by seed), with its bootstrap CI
+    episodes' nAUC (Eq. 14 per episode curve, paired by seed), with its bootstrap CI
     (negative = timing the attack does more damage than spacing it evenly). Returns
     ``(cells, summary)``; the summary has per victim and n the mean difference and in how many
     cells timed was more / less damaging beyond its CI."""
@@ -529,13 +529,13 @@ def per_step(exp, store, objective: str, optimizer: str, eps: float, modes=("fir
 
 
 def recovery_cells(df: pd.DataFrame, min_drop: float = 0.02) -> pd.DataFrame:
-    """Defense recovery (Eq. 13) per victim, task, objective, optimizer, eps > 0, defense and
+    """Defense recovery (Eq. 16) per victim, task, objective, optimizer, eps > 0, defense and
     adaptive flag, from mean scores: R_def (attacked, defended), R_atk (attacked, undefended, the
     same attack) and R_clean (undefended clean).
 
     Recovery is undefined (NaN, skipped by every average) where the attack removed less than
     ``min_drop`` normalised score: the ratio's denominator is then within episode noise and the
-    value meaningless (Eq. 13 itself is only undefined at exactly R_clean == R_atk)."""
+    value meaningless (Eq. 16 itself is only undefined at exactly R_clean == R_atk)."""
     d = df[(df["mode"] == "full") & df.source.isna()]
     mean = d.groupby(["victim", "task", "objective", "optimizer", "eps", "defense", "adaptive"],
                      dropna=False).score.mean().reset_index()
@@ -568,7 +568,7 @@ def pooled(rec: pd.DataFrame) -> float:
 def recovery_summary(rec: pd.DataFrame, by=("victim", "defense", "adaptive")) -> pd.DataFrame:
     """Pooled recovery per group (Fig. 4(a)): the defended cells' summed gains over their summed
     drops, so a cell counts by how much the attack removed and a small-drop cell cannot swamp
-    the summary (per-cell Eq. 13 values stay in the cells table; cells with undefined recovery
+    the summary (per-cell Eq. 16 values stay in the cells table; cells with undefined recovery
     are left out), and how many cells defined it. Tasks are weighted as in
     :func:`adaptive_gaps` (by their drops, pooled across tasks). Over the gradient attacks
     only: random noise has no adaptive form, so including it would compare naive and adaptive
@@ -583,7 +583,7 @@ def recovery_summary(rec: pd.DataFrame, by=("victim", "defense", "adaptive")) ->
 
 
 def adaptive_gaps(rec: pd.DataFrame) -> pd.DataFrame:
-    """Eq. 14 per victim and defense (Fig. 4(b)): pooled naive recovery - pooled adaptive
+    """Eq. 17 per victim and defense (Fig. 4(b)): pooled naive recovery - pooled adaptive
     recovery over the attacks that have both (the same task, objective, optimizer and eps, both
     defined; random noise has no adaptive form), pooled across tasks as in
     :func:`recovery_summary`, so gap = naive - adaptive."""
@@ -621,7 +621,7 @@ def transfer_matrix(nauc_src: pd.DataFrame, relative: bool = False
     """From ``nauc_cells(df, extra=("source",))`` (transfer optimizer only): the source ->
     target transfer-drop matrix (1 - nAUC, mean over objectives and tasks; NaN on the diagonal)
     and the white-box drop per victim (the diagonal shown for contrast). ``relative``: the
-    clean-relative drop 1 - nAUC / R(0) instead (Eq. 11's drop includes the clean deficit: a
+    clean-relative drop 1 - nAUC / R(0) instead (Eq. 14's drop includes the clean deficit: a
     victim with clean score 0.3 shows a drop >= 0.7 under an attack with no effect)."""
     d = nauc_src.copy()
     d["drop"] = _drop(d, relative)

@@ -194,7 +194,7 @@ def resolve_frames(task_id: str, episode_frames: int | None) -> int:
 
 
 def score_scale(task_id: str, episode_frames: int | None = None) -> float:
-    """C_B of the paper's Eq. 11: the maximum achievable R for this episode length."""
+    """C_B of the paper's Eq. 14: the maximum achievable R for this episode length."""
     spec = task_spec(task_id)
     return float(resolve_frames(task_id, episode_frames)) if spec.suite == "dmc" else 1.0
 

@@ -1,8 +1,8 @@
-"""Pure metric functions of the paper (§5.3, Eq. 9-17, and the ranking of §7).
+"""Pure metric functions of the paper (§5.3, Eq. 12-20, and the ranking of §7).
 
 Conventions. ``R`` is a *normalised* score throughout (our evaluator's ``score``: DMC return /
 C_B, MetaWorld success), so the paper's C_B is already divided out and ``c_b`` defaults to 1.
-Pass raw DMC returns with ``c_b=1000`` to follow Eq. 11 literally. Shapes are given in each
+Pass raw DMC returns with ``c_b=1000`` to follow Eq. 14 literally. Shapes are given in each
 docstring; leading axes broadcast.
 """
 from __future__ import annotations
@@ -22,12 +22,12 @@ def _eps(eps) -> np.ndarray:
 
 
 def clean_performance(r0) -> np.ndarray:
-    """Eq. 9: mean clean score over tasks. ``r0`` (..., tasks) -> (...)."""
+    """Eq. 12: mean clean score over tasks. ``r0`` (..., tasks) -> (...)."""
     return np.mean(np.asarray(r0, dtype=np.float64), axis=-1)
 
 
 def auc(eps, r) -> np.ndarray:
-    """Eq. 10: trapezoidal area under the score-vs-eps curve. ``r`` (..., K+1) -> (...)."""
+    """Eq. 13: trapezoidal area under the score-vs-eps curve. ``r`` (..., K+1) -> (...)."""
     e = _eps(eps)
     r = np.asarray(r, dtype=np.float64)
     if r.shape[-1] != len(e):
@@ -36,7 +36,7 @@ def auc(eps, r) -> np.ndarray:
 
 
 def nauc(eps, r, c_b: float = 1.0) -> np.ndarray:
-    """Eq. 11: AUC / ((eps_K - eps_0) C_B). ``r`` (..., K+1) -> (...); 1 = clean-level everywhere
+    """Eq. 14: AUC / ((eps_K - eps_0) C_B). ``r`` (..., K+1) -> (...); 1 = clean-level everywhere
     for a normalised score of 1. The grid must start at eps_0 = 0: the curve is read from the
     clean score (a grid from 0.02 would drop the clean point and change what 1 means)."""
     e = _eps(eps)
@@ -48,7 +48,7 @@ def nauc(eps, r, c_b: float = 1.0) -> np.ndarray:
 
 def clean_relative_nauc(eps, r) -> np.ndarray:
     """nAUC / R(0): the curve's area relative to its own clean score, so 1 = the attack had no
-    effect whatever the victim's clean score (Eq. 11 divides by C_B instead, so a victim with
+    effect whatever the victim's clean score (Eq. 14 divides by C_B instead, so a victim with
     clean score 0.3 shows nAUC 0.3 under an attack that does nothing). ``r`` (..., K+1) -> (...);
     NaN where R(0) <= 0 (nothing to lose)."""
     r = np.asarray(r, dtype=np.float64)
@@ -65,7 +65,7 @@ def clean_relative_drop(eps, r) -> np.ndarray:
 
 
 def mean_nauc(values) -> float:
-    """Eq. 12: mean of nAUC over tasks and optimizers. ``values`` (tasks, optimizers) -> ()."""
+    """Eq. 15: mean of nAUC over tasks and optimizers. ``values`` (tasks, optimizers) -> ()."""
     return float(np.mean(np.asarray(values, dtype=np.float64)))
 
 
@@ -124,7 +124,7 @@ def winner_shares(per_episode, n_resamples: int = 2000, seed: int = 0) -> np.nda
 
 
 def defense_recovery(r_def, r_atk, r_clean) -> np.ndarray:
-    """Eq. 13: Rec = (R_def - R_atk) / (R_clean - R_atk), elementwise.
+    """Eq. 16: Rec = (R_def - R_atk) / (R_clean - R_atk), elementwise.
 
     Rule for R_clean == R_atk (the attack removed nothing, so there is nothing to recover): Rec is
     undefined and returned as NaN; averages (:func:`adaptive_gap`, the per-victim recovery of
@@ -139,7 +139,7 @@ def defense_recovery(r_def, r_atk, r_clean) -> np.ndarray:
 
 
 def pooled_recovery(r_def, r_atk, r_clean, min_drop: float = 0.0) -> float:
-    """Eq. 13 pooled over cells: sum(R_def - R_atk) / sum(R_clean - R_atk) over the cells whose
+    """Eq. 16 pooled over cells: sum(R_def - R_atk) / sum(R_clean - R_atk) over the cells whose
     drop R_clean - R_atk is at least ``min_drop`` (and > 0); NaN where none is. ``r_*`` (cells,).
 
     The mean of per-cell ratios lets a cell whose drop is just above the floor (a ratio of -8
@@ -156,7 +156,7 @@ def pooled_recovery(r_def, r_atk, r_clean, min_drop: float = 0.0) -> float:
 
 
 def adaptive_gap(rec_nonadaptive, rec_adaptive) -> float:
-    """Eq. 14: mean non-adaptive Rec - mean adaptive Rec (over objectives, budgets, optimizers;
+    """Eq. 17: mean non-adaptive Rec - mean adaptive Rec (over objectives, budgets, optimizers;
     undefined Rec values are skipped)."""
     return float(np.nanmean(rec_nonadaptive) - np.nanmean(rec_adaptive))
 
@@ -174,12 +174,12 @@ def normalise_saliency(s) -> np.ndarray:
 
 
 def target_ratio(s, mask) -> float:
-    """Eq. 15: saliency mass inside the target region. ``s``, ``mask`` (H, W)."""
+    """Eq. 18: saliency mass inside the target region. ``s``, ``mask`` (H, W)."""
     return float(np.sum(normalise_saliency(s)[np.asarray(mask, bool)]))
 
 
 def center_distance(s, center) -> float:
-    """Eq. 16: || sum_ij S(i, j) [i, j] - c ||_2 in pixels; ``center`` = (row, col)."""
+    """Eq. 19: || sum_ij S(i, j) [i, j] - c ||_2 in pixels; ``center`` = (row, col)."""
     s = normalise_saliency(s)
     rows, cols = np.indices(s.shape)
     centroid = np.array([np.sum(s * rows), np.sum(s * cols)])
@@ -187,7 +187,7 @@ def center_distance(s, center) -> float:
 
 
 def saliency_entropy(s, eta: float = 1e-12, normalised: bool = True) -> float:
-    """Eq. 17: -sum S log(S + eta); divided by log(H W) when ``normalised`` so a uniform map
+    """Eq. 20: -sum S log(S + eta); divided by log(H W) when ``normalised`` so a uniform map
     scores 1 (the scale of the paper's Table 5)."""
     s = normalise_saliency(s)
     ent = float(-np.sum(s * np.log(s + eta)))

@@ -90,12 +90,12 @@ class CleanPerformance(Common):
 
 @dataclass
 class AttackObjectives(Attack):
-    """02: nAUC per objective (Tables 2-3, Fig. 2)."""
+    """02: nAUC per objective (Tables 2-3, Figs. 2-3)."""
 
 
 @dataclass
 class TemporalModes(Attack):
-    """03: temporal attack modes (Fig. 3)."""
+    """03: temporal attack modes (Table 4)."""
 
     modes: list[str]
     """full | first_half | second_half | sparse:N | timed:N (Lin et al.'s strategically-timed
@@ -110,7 +110,7 @@ class TemporalModes(Attack):
 
 @dataclass
 class Defenses(Attack):
-    """04: input defenses, naive and adaptive (Fig. 4)."""
+    """04: input defenses, naive and adaptive (Figs. 4-6)."""
 
     defenses: list[str]
     """jpeg | median | noise"""
@@ -120,12 +120,12 @@ class Defenses(Attack):
 
 @dataclass
 class Transfer(Attack):
-    """05: transfer between victims (Fig. 5)."""
+    """05: transfer between victims (Fig. 7)."""
 
 
 @dataclass
 class Saliency:
-    """06: occlusion saliency of one frame (Fig. 6)."""
+    """06: occlusion saliency of one frame (Fig. 8, Table 5)."""
 
     profile: Literal["smoke", "quick", "paper"]
     """which params/<profile>/ the outputs belong to"""

@@ -180,7 +180,7 @@ def test_recovery_and_gap_pool_the_cells_by_their_drops():
 
 
 def test_one_small_drop_cell_moves_the_recovery_summary_by_less_than_one():
-    """A cell whose undefended drop is just over the 0.02 floor has Eq. 13 = -8 here; averaged
+    """A cell whose undefended drop is just over the 0.02 floor has Eq. 16 = -8 here; averaged
     as a ratio (nanmean, before) it moved the summary from 0.5 to -1.2; pooled by drop it
     moves it by its own gain over the total drop."""
     from arb4wm import analysis
@@ -382,7 +382,7 @@ def test_compare_figures_tool_names_the_largest_difference_and_flipped_text(tmp_
 
 
 def test_clean_relative_nauc_leaves_the_clean_deficit_out():
-    """Eq. 11 divides by C_B: a flat curve at R(0) = 0.3 (an attack with no effect) has nAUC 0.3
+    """Eq. 14 divides by C_B: a flat curve at R(0) = 0.3 (an attack with no effect) has nAUC 0.3
     and transfer drop 0.7; relative to its own clean score it is 1, and its drop 0."""
     eps = [0.0, 0.04, 0.08]
     flat = np.full(3, 0.3)

@@ -77,7 +77,7 @@ nb01 = nb([
     ("md", """# 01 — Clean performance (Table 1) and the zoo's training curves
 
 What a victim scores with no attack: the reference every robustness number is normalised by.
-**Table 1** gives the clean normalised score (Eq. 9: mean over a benchmark's tasks) per victim,
+**Table 1** gives the clean normalised score (Eq. 12: mean over a benchmark's tasks) per victim,
 with a 95% bootstrap interval over evaluation seeds. Below it, per task, the same scores next to
 two baseline policies (uniformly random and do-nothing), and the training curves stored in the
 checkpoints.
@@ -159,8 +159,8 @@ random noise of the same L∞ budget, with a single-step (FGSM) and an iterative
 *What to look at:* how fast each curve falls from the clean score at ε = 0; whether the gradient
 objectives beat random noise of the same size (if not, the victim is not gradient-fragile at that
 budget); and whether the iterative optimiser (solid) is stronger than the single-step one (dashed).
-**Table 2** condenses each curve into its clean-normalised area (nAUC, Eq. 11; 1 = no damage,
-lower = more damage), averaged over tasks and optimisers (Eq. 12), and **Table 3** counts how often
+**Table 2** condenses each curve into its clean-normalised area (nAUC, Eq. 14; 1 = no damage,
+lower = more damage), averaged over tasks and optimisers (Eq. 15), and **Table 3** counts how often
 each objective is the strongest per victim–task pair. The `quick` profile runs short episodes on
 few seeds with a coarse ε grid; the paper uses 20 seeds, full episodes and 20 tasks."""),
     ("code", COMMON_PARAMS + '''
@@ -176,7 +176,7 @@ from arb4wm import analysis, plots
 exp = nb.notebook_experiment("02_attack_objectives", P)
 df = nb.compute(exp, P)
 print(f"{len(exp.cells())} cells, {len(df)} episodes")"""),
-    ("md", "## Score vs ε, one panel per victim (Fig. 2)"),
+    ("md", "## Score vs ε, one panel per victim (Figs. 2–3)"),
     ("code", """curves = analysis.attack_curves(df, confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
 written = nb.save_table(curves, OUT, "attack_curves")
 for task in curves.task.unique():
@@ -336,10 +336,10 @@ nb04 = nb([
 
 Each attack is repeated with an input defense in front of the victim — JPEG compression, a median
 filter, Gaussian noise — once **naive** (the attacker ignores the defense) and once **adaptive**
-(BPDA through JPEG/median, EOT over the noise). **Recovery** (Eq. 13) is the fraction of the lost
+(BPDA through JPEG/median, EOT over the noise). **Recovery** (Eq. 16) is the fraction of the lost
 score the defense wins back: 1 restores the clean score, 0 does nothing, below 0 hurts. We leave it
 undefined where the undefended attack removed less than 0.02 of the score (or raised it): the
-paper's Eq. 13 is undefined only at equality, but its ratio explodes on seed noise near it. The **adaptive gap** (Eq. 14) is how much of a
+paper's Eq. 16 is undefined only at equality, but its ratio explodes on seed noise near it. The **adaptive gap** (Eq. 17) is how much of a
 defense's recovery disappears once the attacker knows about it.
 
 *What to look at:* a defense that recovers a lot against naive attacks but little against adaptive
@@ -359,9 +359,9 @@ df = nb.compute(exp, P)
 print(f"{len(exp.cells())} cells, {len(df)} episodes")"""),
     ("md", """## Pooled recovery per defense, naive and adaptive (Fig. 4)
 
-Each bar is the defended cells' summed gains over their summed drops (Eq. 13 pooled: the share of
+Each bar is the defended cells' summed gains over their summed drops (Eq. 16 pooled: the share of
 the attacks' total damage the defense gives back), so a cell whose undefended drop is barely above
-the floor cannot swamp the bar; `defense_recovery_cells` keeps every cell's own Eq. 13 value."""),
+the floor cannot swamp the bar; `defense_recovery_cells` keeps every cell's own Eq. 16 value."""),
     ("code", """rec = analysis.recovery_cells(df)
 written = nb.save_table(rec, OUT, "defense_recovery_cells")
 summary = analysis.recovery_summary(rec)
@@ -373,7 +373,7 @@ display(Markdown(nb._markdown(summary, ".3f")))
 written += nb.like_for_like(df, [rec], analysis.recovery_summary, OUT, "defense_recovery_common_tasks")
 print(f"{rec.recovery.isna().sum()} of {len(rec)} cells have undefined recovery "
       "(the undefended attack removed less than 0.02 of the score, or raised it)")"""),
-    ("md", "## Adaptive gap (Eq. 14)"),
+    ("md", "## Adaptive gap (Eq. 17)"),
     ("code", """gaps = analysis.adaptive_gaps(rec)
 written += nb.save_table(gaps, OUT, "adaptive_gap")
 display(Markdown(nb._markdown(gaps, ".3f")))"""),

@@ -515,18 +515,58 @@ def experiment(p: SimpleNamespace, name: str, **grid):
                                 source=f"{name} parameters")
 
 
+DEFAULT_PROFILE = "quick"  # what a notebook's own parameters cell holds
+
+
+def notebook_defaults(name: str) -> dict:
+    """The values a notebook's parameters cell assigns (the quick profile): what "Run All" in
+    JupyterLab computes. The cell holds only assignments of literals, read without running it."""
+    import ast
+
+    import nbformat
+
+    path = NOTEBOOK_DIR / f"{name}.ipynb"
+    cells = [c for c in nbformat.read(str(path), as_version=4).cells
+             if "parameters" in c.get("metadata", {}).get("tags", [])]
+    if len(cells) != 1:
+        raise SchemaError(f"{path}: {len(cells)} cells tagged 'parameters'; a notebook has one")
+    values = {}
+    for node in ast.parse(cells[0].source).body:
+        if not (isinstance(node, ast.Assign) and len(node.targets) == 1
+                and isinstance(node.targets[0], ast.Name)):
+            raise SchemaError(f"{path}: the parameters cell holds only 'name = value' lines "
+                              f"(line {node.lineno} is not one)")
+        try:
+            values[node.targets[0].id] = ast.literal_eval(node.value)
+        except ValueError:
+            raise SchemaError(f"{path}: parameter {node.targets[0].id!r} (line {node.lineno}) "
+                              f"is not a literal value") from None
+    return values
+
+
 def load_params(profile: str, name: str) -> dict:
-    """A notebook's YAML for ``profile``, checked against its parameters cell."""
+    """A notebook's parameters for ``profile``: its parameters cell (the quick profile), with
+    ``params/<profile>/<name>.yaml`` laid over it for the other profiles (only what differs),
+    checked against the notebook's schema."""
     if profile not in PROFILES:
         raise ValueError(f"unknown profile {profile!r}; valid: {', '.join(PROFILES)}")
-    path = PARAMS_DIR / profile / f"{name}.yaml"
-    if not path.exists():
-        raise FileNotFoundError(f"{path} is missing: every notebook needs one YAML per profile")
-    params = read_yaml(path, f"{name} parameters")
-    if "profile" in params:
-        raise SchemaError(f"{path}: key 'profile' is set by the folder ({profile}), not in the file")
+    params = notebook_defaults(name)
+    source = str(NOTEBOOK_DIR / f"{name}.ipynb")
+    if profile != DEFAULT_PROFILE:
+        path = PARAMS_DIR / profile / f"{name}.yaml"
+        if not path.exists():
+            raise FileNotFoundError(f"{path} is missing: every notebook needs an overlay per "
+                                    f"profile other than {DEFAULT_PROFILE} (an empty one if "
+                                    f"nothing differs)")
+        overlay = read_yaml(path, f"{name} parameters", allow_empty=True)
+        if "profile" in overlay:
+            raise SchemaError(f"{path}: key 'profile' is set by the folder ({profile}), not in "
+                              f"the file")
+        check_parameters(overlay, name, str(path), complete=False)  # names the overlay's file
+        params.update(overlay)
+        source = f"{path} over {source}"
     params["profile"] = profile
-    return check_parameters(params, name, str(path), complete=False)
+    return check_parameters(params, name, source, complete=True)
 
 
 def notebook_experiment(notebook: str, p: SimpleNamespace):

@@ -179,8 +179,10 @@ def parse_yaml(text: str, source: str):
         raise SchemaError(f"{source}: not valid YAML{where}: {problem}") from None
 
 
-def read_yaml(path, what: str = "spec") -> dict:
-    """The mapping in the YAML file ``path``; anything else is an error naming the file."""
+def read_yaml(path, what: str = "spec", allow_empty: bool = False) -> dict:
+    """The mapping in the YAML file ``path``; anything else is an error naming the file.
+    ``allow_empty``: a file with no keys is an empty mapping (an overlay that changes nothing),
+    not an error."""
     path = Path(path)
     if path.is_dir():
         raise SchemaError(f"{path}: is a directory, expected a YAML {what} file")
@@ -195,6 +197,8 @@ def read_yaml(path, what: str = "spec") -> dict:
         raise SchemaError(f"{path}: is not UTF-8 text ({err.reason} at byte {err.start}), "
                           f"expected a YAML {what}") from None
     d = parse_yaml(text, str(path))
+    if d is None and allow_empty:
+        return {}
     if d is None:
         raise SchemaError(f"{path}: is empty; a {what} names its keys (an empty file would run "
                           f"every default)")

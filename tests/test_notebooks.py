@@ -21,36 +21,89 @@ from arb4wm import reproduce, zoo
 NOTEBOOKS = reproduce.notebooks()
 
 
-def test_every_notebook_has_a_schema_and_three_profiles():
+def test_every_notebook_has_a_schema_and_an_overlay_per_other_profile():
     assert NOTEBOOKS == ["01_clean_performance", "02_attack_objectives", "03_temporal_modes",
                          "04_defenses", "05_transfer", "06_saliency", "07_ranking",
                          "08_testing_interface"]
     for name in NOTEBOOKS:
         declared = list(pm.inspect_notebook(str(nb.NOTEBOOK_DIR / f"{name}.ipynb")))
         assert set(declared) == {f.name for f in dataclasses.fields(nb.SCHEMAS[name])}, name
-        for profile in nb.PROFILES:
+        for profile in ("smoke", "paper"):
             assert (nb.PARAMS_DIR / profile / f"{name}.yaml").exists(), (profile, name)
+    # the quick profile is the notebooks' own parameters cells: it has no folder to drift from
+    assert not (nb.PARAMS_DIR / "quick").exists()
 
 
-@pytest.mark.parametrize("path", sorted(nb.PARAMS_DIR.glob("*/*.yaml")), ids=lambda p: f"{p.parent.name}/{p.name}")
-def test_every_yaml_matches_its_notebooks_parameters_cell(path):
-    assert path.parent.name in nb.PROFILES
+@pytest.mark.parametrize("name", NOTEBOOKS)
+def test_run_all_in_jupyterlab_computes_the_quick_profile(name):
+    """The parameters cell holds the quick profile's values (profile = "quick"), so running the
+    notebook top to bottom computes what `arb4wm reproduce --profile quick` computes."""
+    defaults = nb.notebook_defaults(name)
+    assert defaults["profile"] == "quick"
+    assert nb.load_params("quick", name) == nb.check_parameters(defaults, name, name)
+    # and the notebook's own validation accepts them as they are
+    nb.parameters(dict(defaults), name)
+
+
+@pytest.mark.parametrize("path", sorted(nb.PARAMS_DIR.glob("*/*.yaml")),
+                         ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_every_overlay_key_exists_in_its_notebooks_schema_and_changes_something(path):
+    assert path.parent.name in ("smoke", "paper")
     assert path.stem in NOTEBOOKS, f"{path} belongs to no notebook"
-    declared = pm.inspect_notebook(str(nb.NOTEBOOK_DIR / f"{path.stem}.ipynb"))
-    params = yaml.safe_load(path.read_text())
-    assert set(params) <= set(declared), set(params) - set(declared)
-    assert "profile" not in params  # reproduce sets it from the folder
-    loaded = reproduce.load_params(path.parent.name, path.stem)  # the same check reproduce runs
-    # and the notebook's own validation accepts the values
-    ns = {k: v["default"] for k, v in declared.items()}
-    ns = {k: eval(v, {}) for k, v in ns.items()}
-    ns.update(loaded)
-    nb.parameters(ns, path.stem)
+    overlay = yaml.safe_load(path.read_text()) or {}
+    names = {f.name for f in dataclasses.fields(nb.SCHEMAS[path.stem])}
+    assert set(overlay) <= names, set(overlay) - names
+    assert "profile" not in overlay  # set by the folder
+    defaults = nb.notebook_defaults(path.stem)
+    same = [k for k, v in overlay.items() if defaults[k] == v]
+    assert not same, f"{path} repeats the parameters cell's values for {same}"
+    loaded = nb.load_params(path.parent.name, path.stem)  # the check reproduce runs
+    assert loaded == nb.check_parameters({**defaults, **overlay, "profile": path.parent.name},
+                                         path.stem, str(path))
 
 
-def test_source_notebooks_carry_no_outputs():
+def test_the_py_percent_twins_hold_the_notebooks_cells():
+    """Each notebook is a jupytext pair (notebooks/jupytext.toml): the .py and the .ipynb hold
+    the same cells, so an edit of either that was not synced fails here."""
+    import jupytext
+    import nbformat
+
+    assert "ipynb,py:percent" in (nb.NOTEBOOK_DIR / "jupytext.toml").read_text()
     for name in NOTEBOOKS:
-        doc = json.loads((nb.NOTEBOOK_DIR / f"{name}.ipynb").read_text())
+        ipynb = nbformat.read(str(nb.NOTEBOOK_DIR / f"{name}.ipynb"), as_version=4)
+        text = jupytext.read(nb.NOTEBOOK_DIR / f"{name}.py")
+        cells = lambda d: [(c.cell_type, c.source.strip(), c.metadata.get("tags", []))  # noqa: E731
+                           for c in d.cells]
+        assert cells(text) == cells(ipynb), (f"{name}.py and {name}.ipynb differ: run "
+                                             f"`jupytext --sync notebooks/{name}.ipynb`")
+
+
+def test_saving_a_notebook_from_jupyterlab_keeps_the_suite_green(tmp_path, monkeypatch):
+    """JupyterLab saves through nbformat (and, with jupytext, writes the .py twin): a round
+    trip of every notebook changes none of what the tests above check."""
+    import shutil
+
+    import jupytext
+    import nbformat
+
+    copy = tmp_path / "notebooks"
+    shutil.copytree(nb.NOTEBOOK_DIR, copy)
+    for name in NOTEBOOKS:
+        doc = nbformat.read(str(copy / f"{name}.ipynb"), as_version=4)
+        nbformat.write(doc, str(copy / f"{name}.ipynb"))  # what the ipynb side of a save does
+        jupytext.write(doc, copy / f"{name}.py", fmt="py:percent")  # and the paired text side
+        assert (copy / f"{name}.py").read_text() == (nb.NOTEBOOK_DIR / f"{name}.py").read_text(), \
+            f"saving {name} rewrites its .py: commit the .py as jupytext writes it"
+    monkeypatch.setattr(nb, "NOTEBOOK_DIR", copy)
+    for name in NOTEBOOKS:
+        test_run_all_in_jupyterlab_computes_the_quick_profile(name)
+    test_source_notebooks_carry_no_outputs(copy)
+    test_the_py_percent_twins_hold_the_notebooks_cells()
+
+
+def test_source_notebooks_carry_no_outputs(folder=None):
+    for name in NOTEBOOKS:
+        doc = json.loads(((folder or nb.NOTEBOOK_DIR) / f"{name}.ipynb").read_text())
         for cell in doc["cells"]:
             if cell["cell_type"] == "code":
                 assert not cell["outputs"] and cell["execution_count"] is None, name

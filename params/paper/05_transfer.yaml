@@ -1,18 +1,13 @@
 # paper profile: the paper's full grid; needs paper-preset checkpoints (GPU) and a Ray cluster
+# only what differs from the notebook's parameters cell (the quick profile)
 victims: [dreamer, r2dreamer, infonce, dreamerpro]
 tasks: [dmc/reacher-easy]
 pairs: all
 seeds: [20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39]
 episode_frames: null
 checkpoints: runs/paper/{agent}-{task_slug}/checkpoint.pt
-store: null
-figures: null
 executor: ray
 workers: 0
-confidence: 0.95
-n_resamples: 2000
-seed: 0
 objectives: [policy_divergence, policy_entropy, value_suppression, latent_drift, dynamics_consistency]
-optimizers: [mifgsm]
 eps: [0.0, 0.02, 0.04, 0.08, 0.12, 0.16]
 convergence: 8

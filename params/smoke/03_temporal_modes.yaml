@@ -1,22 +1,14 @@
 # smoke profile (CI): the smallest run that executes every cell of the notebook
+# only what differs from the notebook's parameters cell (the quick profile)
 victims: [r2dreamer, dreamer]
 tasks: [dmc/cartpole-balance]
 pairs: all
 seeds: [20, 21]
 episode_frames: 16
-checkpoints: zoo
-store: null
-figures: null
-executor: local
 workers: 0
-confidence: 0.95
 n_resamples: 200
-seed: 0
 objectives: [latent_drift]
-optimizers: [fgsm]
 eps: [0.0, 0.04]
 modes: [full, first_half, second_half, 'sparse:2', 'timed:2']
-drift_objective: latent_drift
-drift_optimizer: fgsm
 drift_eps: 0.04
 convergence: 1

@@ -12,7 +12,8 @@ import pytest
 from arb4wm import metrics, ui
 from arb4wm.agents import make_agent
 from arb4wm.evaluator import AttackSpec, evaluate
-from arb4wm.train import save_checkpoint
+from arb4wm.io import save_checkpoint
+from browser import chromium_path, voila_run
 from helpers import NARROW
 
 TASK = "dmc/cartpole-balance"
@@ -119,12 +120,12 @@ def test_bad_input_is_shown_and_the_app_keeps_working(ckpt, tmp_path):
     assert path.with_suffix(".gif").stat().st_size > 1000
 
 
-@pytest.mark.skipif(ui.chromium_path() is None,
+@pytest.mark.skipif(chromium_path() is None,
                     reason="no Chromium here (.ci/run installs Debian's chromium)")
 @pytest.mark.skipif(shutil.which("voila") is None, reason="Voila is not installed")
 def test_the_app_in_a_real_browser(ckpt, tmp_path):
     shot = tmp_path / "testing_interface.png"
-    out = ui.browser_run("smoke", checkpoint=ckpt, screenshot=shot,
+    out = voila_run("smoke", checkpoint=ckpt, screenshot=shot,
                          env=dict(ARB4WM_RESULTS=str(tmp_path / "store")))
     assert "clean normalised score" in out["report"]
     assert "attacked normalised score" in out["report"]

@@ -28,7 +28,7 @@ def benchmark_of(task_id: str) -> str:
     return BENCHMARK_LABELS.get(task_spec(task_id).suite, task_spec(task_id).suite)
 
 
-def _ordered(values, order) -> list:
+def ordered(values, order) -> list:
     present = list(dict.fromkeys(values))
     return [v for v in order if v in present] + [v for v in present if v not in order]
 
@@ -43,7 +43,7 @@ def task_coverage(df: pd.DataFrame) -> str:
     if len(set(sets.values())) <= 1:
         return ""
     parts = [f"{AGENT_LABELS.get(v, v)} on {', '.join(t.split('/')[-1] for t in sets[v])}"
-             for v in _ordered(sets, AGENT_LABELS)]
+             for v in ordered(sets, AGENT_LABELS)]
     return ("**Not like for like:** the victims were evaluated on different tasks ("
             + "; ".join(parts) + "), so each average is over that victim's own tasks.")
 
@@ -88,10 +88,10 @@ def table1(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 2000,
     benchmark's tasks), with a CI over seeds (each resample draws whole seeds across tasks)."""
     clean = df[(df.eps == 0) & df.defense.isna()]
     rows = []
-    for victim in _ordered(clean.victim, AGENT_LABELS):
+    for victim in ordered(clean.victim, AGENT_LABELS):
         g = clean[clean.victim == victim]
         row = {"victim": AGENT_LABELS.get(victim, victim)}
-        for bench in _ordered([benchmark_of(t) for t in g.task], BENCHMARK_LABELS.values()):
+        for bench in ordered([benchmark_of(t) for t in g.task], BENCHMARK_LABELS.values()):
             gb = g[[benchmark_of(t) == bench for t in g.task]]
             m = _seed_matrix(gb, "task")  # (seeds, tasks)
             per_seed = np.nanmean(m, axis=1)
@@ -300,7 +300,7 @@ def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0)
             pd.Series(metrics.nauc(eps, m.to_numpy()), index=m.index))
     rows = []
     for (victim, task), by_obj in per.items():
-        objectives = _ordered(by_obj, OBJECTIVE_ORDER)
+        objectives = ordered(by_obj, OBJECTIVE_ORDER)
         # episodes x objectives, on the seeds every objective and optimizer shares
         table = pd.concat({o: pd.concat(by_obj[o], axis=1).mean(axis=1, skipna=False)
                            for o in objectives}, axis=1).dropna()
@@ -308,7 +308,7 @@ def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0)
             continue
         means = table.mean().to_numpy()
         order = np.argsort(means, kind="stable")
-        tied = int(metrics._winners(means).sum())  # objectives sharing the lowest mean
+        tied = int(metrics.winners(means).sum())  # objectives sharing the lowest mean
         shares = metrics.winner_shares(table.to_numpy(), n_resamples=n_resamples, seed=seed)
         label = [OBJECTIVE_LABELS.get(o, o) for o in objectives]
         alone = len(objectives) == tied  # nothing outside the winners to compare with
@@ -340,10 +340,10 @@ def table2(nauc: pd.DataFrame) -> pd.DataFrame:
     # the worst case per task: the lowest nAUC of any objective and optimizer, then over tasks
     worst = d.groupby(["benchmark", "victim", "task"]).nauc.min().groupby(
         ["benchmark", "victim"]).apply(lambda s: metrics.mean_nauc(s.to_numpy()))
-    cols = _ordered(means.columns, OBJECTIVE_ORDER)
+    cols = ordered(means.columns, OBJECTIVE_ORDER)
     rows = []
-    for bench in _ordered(means.index.get_level_values(0), BENCHMARK_LABELS.values()):
-        for victim in _ordered(means.loc[bench].index, AGENT_LABELS):
+    for bench in ordered(means.index.get_level_values(0), BENCHMARK_LABELS.values()):
+        for victim in ordered(means.loc[bench].index, AGENT_LABELS):
             vals = means.loc[(bench, victim), cols].to_numpy(dtype=float)
             rows.append({"benchmark": bench, "victim": AGENT_LABELS.get(victim, victim),
                          **{OBJECTIVE_LABELS.get(c, c): v for c, v in zip(cols, vals)},
@@ -395,7 +395,7 @@ def table3(nauc: pd.DataFrame, pairs: pd.DataFrame | None = None,
     ``win_share`` is at least ``sure``."""
     d = nauc[nauc.objective != "random"]
     per = d.groupby(["victim", "task", "objective"]).nauc.mean().unstack("objective")
-    objectives = _ordered(per.columns, OBJECTIVE_ORDER)
+    objectives = ordered(per.columns, OBJECTIVE_ORDER)
     complete = per[objectives].dropna()
     counts = metrics.strongest_objective_counts(complete.to_numpy(), objectives)
     ties = metrics.tied_wins(complete.to_numpy(), objectives)
@@ -439,13 +439,13 @@ def table4(nauc_modes: pd.DataFrame) -> pd.DataFrame:
     means = (d.groupby(["mode_label", "victim", "task", "objective"]).nauc.mean()
              .groupby(["mode_label", "victim", "objective"]).mean().unstack("objective"))
     rel = _relative_avg(d, ["mode_label", "victim"])
-    cols = _ordered(means.columns, OBJECTIVE_ORDER)
+    cols = ordered(means.columns, OBJECTIVE_ORDER)
     labels = sorted(set(d.mode_label), key=lambda m: (
         MODE_ORDER.index(m) if m in MODE_ORDER else 3, int(m.split("=")[1]) if "=" in m else 0,
         m.startswith("Timed")))
     rows = []
     for label in labels:
-        for victim in _ordered(d[d.mode_label == label].victim, AGENT_LABELS):
+        for victim in ordered(d[d.mode_label == label].victim, AGENT_LABELS):
             vals = means.loc[(label, victim), cols]
             rows.append({"mode": label, "victim": AGENT_LABELS.get(victim, victim),
                          **{OBJECTIVE_LABELS.get(c, c): float(vals[c]) for c in cols},
@@ -625,7 +625,7 @@ def transfer_matrix(nauc_src: pd.DataFrame, relative: bool = False
     victim with clean score 0.3 shows a drop >= 0.7 under an attack with no effect)."""
     d = nauc_src.copy()
     d["drop"] = _drop(d, relative)
-    victims = _ordered(list(d.victim) + [s for s in d.source if isinstance(s, str)], AGENT_LABELS)
+    victims = ordered(list(d.victim) + [s for s in d.source if isinstance(s, str)], AGENT_LABELS)
     off = d[d.source.notna()]
     mat = off.groupby(["source", "victim"]).drop.mean().unstack("victim")
     mat = mat.reindex(index=victims, columns=victims)
@@ -643,11 +643,11 @@ def transfer_by(nauc_src: pd.DataFrame, by: str, relative: bool = False) -> pd.D
     d = nauc_src[nauc_src.source.notna()].copy()
     d["drop"] = _drop(d, relative)
     if by == "objective":
-        out = d.groupby("objective").drop.mean().reindex(_ordered(d.objective, OBJECTIVE_ORDER))
+        out = d.groupby("objective").drop.mean().reindex(ordered(d.objective, OBJECTIVE_ORDER))
         return out.rename(index=OBJECTIVE_LABELS).rename("transfer drop").reset_index()
     t = d.groupby(["objective", "victim"]).drop.mean().unstack("victim")
-    t = t.reindex(index=_ordered(d.objective, OBJECTIVE_ORDER),
-                  columns=_ordered(d.victim, AGENT_LABELS))
+    t = t.reindex(index=ordered(d.objective, OBJECTIVE_ORDER),
+                  columns=ordered(d.victim, AGENT_LABELS))
     t.index = [OBJECTIVE_LABELS.get(o, o) for o in t.index]
     t.columns = [AGENT_LABELS.get(v, v) for v in t.columns]
     t.index.name = "objective"
@@ -668,7 +668,7 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
     As in the paper (Fig. 10), the defense dimension uses only the tasks that the temporal
     analysis (``mode_nauc``) also covers; the table's ``recovery tasks`` column names them, per
     victim."""
-    victims = _ordered(full_nauc.victim, AGENT_LABELS)
+    victims = ordered(full_nauc.victim, AGENT_LABELS)
     first = mode_nauc[mode_nauc["mode"] == "first_half"]
     sparse2 = mode_nauc[(mode_nauc["mode"] == "sparse") & (mode_nauc["n"] == 2)]
 

@@ -206,7 +206,7 @@ def normalised_score(task_id: str, ret, success, episode_frames: int | None = No
     return np.asarray(ret, dtype=np.float64) / score_scale(task_id, episode_frames)
 
 
-class _DMCBackend:
+class DMCBackend:
     def __init__(self, spec: TaskSpec, seed: int, render: str):
         from dm_control import suite
 
@@ -336,7 +336,7 @@ class PixelEnv:
         self.episode_frames = resolve_frames(task_id, episode_frames)
         self.max_steps = self.episode_frames // ACTION_REPEAT
         self.render = check_render(render)
-        backend = _DMCBackend if self.spec.suite == "dmc" else _MetaWorldBackend
+        backend = DMCBackend if self.spec.suite == "dmc" else _MetaWorldBackend
         self._backend = backend(self.spec, self.seed, self.render)
         self.action_dim = self._backend.action_dim
         self._steps = None

@@ -35,7 +35,7 @@ from .agents.nets import RowGenerators, kl_categorical
 from .attacks.defenses import Defense, make_defense
 from .attacks.objectives import (ZERO_GRADIENT_AT_ORIGIN, Reference, gaussian_kl,
                                  get_objective, next_deter)
-from .attacks.optimizers import OPTIMIZERS, _check_eps, apgd, attack_loop, uniform_noise
+from .attacks.optimizers import OPTIMIZERS, check_eps, apgd, attack_loop, uniform_noise
 from .attacks.temporal import BUDGETED, Timing, check_mode, schedule
 from .envs import EnvPool, check_render, resolve_frames
 from .protocol import check_victim, has_latent, missing_parts, require
@@ -92,7 +92,7 @@ class AttackSpec:
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"unknown optimizer {self.optimizer!r}; valid optimizers: "
                              f"{', '.join(OPTIMIZERS)}")
-        _check_eps(self.eps)
+        check_eps(self.eps)
         check_mode(self.mode, self.n)
         self._defense = make_defense(self.defense, **self.defense_params)
         if self.optimizer == "apgd":
@@ -146,7 +146,7 @@ class EvalResult:
         return np.array([e["score"] for e in self.episodes])
 
 
-class _Seeds:
+class Seeds:
     """Generators keyed by (cell seed, episode seed, step, purpose[, index]), on the victim's
     device: one per episode (:class:`~arb4wm.agents.nets.RowGenerators`), so an episode's draws
     depend on its own seed and the cell, never on its position in the batch or on which other
@@ -215,7 +215,7 @@ def sensitivity(attacker, x, state, first, generator):
     return grad.abs().sum((1, 2, 3)).detach(), out
 
 
-def _craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: _Seeds, t: int,
+def craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: Seeds, t: int,
            clean=None):
     """The perturbed frames for one step (B, 3, 64, 64), crafted on ``attacker``. ``clean``:
     the attacker's clean-frame outputs at ``state``, when the caller already has them."""
@@ -296,7 +296,7 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
         raise ValueError(f"the victim was trained on {trained_on}, not {task_id}: a victim is "
                          f"evaluated on its own task")
     dev = victim.device
-    g = _Seeds(seed, dev, seeds)
+    g = Seeds(seed, dev, seeds)
     e = len(seeds)
     defense = attack.defense_obj
     render = check_render(getattr(victim, "render", "default"))  # the look it was trained with
@@ -342,10 +342,10 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
                 rows = timing.decide(t, c.cpu().numpy(), live)
             if rows.any():
                 if source is None:
-                    x_adv = _craft(attack, victim, x, state, first, sh_out, g, t, clean=clean)
+                    x_adv = craft(attack, victim, x, state, first, sh_out, g, t, clean=clean)
                 else:
                     # the source sits on its own shadow state: its clean outputs are src_out
-                    x_adv = _craft(attack, source, x, src_state, first, src_out, g, t,
+                    x_adv = craft(attack, source, x, src_state, first, src_out, g, t,
                                    clean=src_out)
                 if not rows.all():
                     mask = torch.as_tensor(rows, device=dev).view(-1, 1, 1, 1)

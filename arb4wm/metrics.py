@@ -12,7 +12,7 @@ import numpy as np
 RANKING_WEIGHTS = (0.55, 0.15, 0.15, 0.15)  # full-frame, first-half, sparse n=2, defense recovery
 
 
-def _eps(eps) -> np.ndarray:
+def eps_grid(eps) -> np.ndarray:
     e = np.asarray(eps, dtype=np.float64)
     if e.ndim != 1 or len(e) < 2:
         raise ValueError(f"eps grid {eps!r}: need at least two budgets")
@@ -28,7 +28,7 @@ def clean_performance(r0) -> np.ndarray:
 
 def auc(eps, r) -> np.ndarray:
     """Eq. 13: trapezoidal area under the score-vs-eps curve. ``r`` (..., K+1) -> (...)."""
-    e = _eps(eps)
+    e = eps_grid(eps)
     r = np.asarray(r, dtype=np.float64)
     if r.shape[-1] != len(e):
         raise ValueError(f"scores have {r.shape[-1]} budgets, the eps grid {len(e)}")
@@ -39,7 +39,7 @@ def nauc(eps, r, c_b: float = 1.0) -> np.ndarray:
     """Eq. 14: AUC / ((eps_K - eps_0) C_B). ``r`` (..., K+1) -> (...); 1 = clean-level everywhere
     for a normalised score of 1. The grid must start at eps_0 = 0: the curve is read from the
     clean score (a grid from 0.02 would drop the clean point and change what 1 means)."""
-    e = _eps(eps)
+    e = eps_grid(eps)
     if e[0] != 0:
         raise ValueError(f"eps grid {e.tolist()} starts at {e[0]:g}: nAUC needs eps_0 = 0 (the "
                          "clean score)")
@@ -78,7 +78,7 @@ def average_column(table) -> np.ndarray:
 TIE_TOL = 1e-12  # two nAUC means this close are a tie (identical 0/1 curves are common)
 
 
-def _winners(v) -> np.ndarray:
+def winners(v) -> np.ndarray:
     """Boolean (..., C): the candidates tied for the lowest value of each row (within
     :data:`TIE_TOL`)."""
     v = np.asarray(v, dtype=np.float64)
@@ -94,7 +94,7 @@ def strongest_objective_counts(values, objectives) -> dict[str, float]:
     v = np.asarray(values, dtype=np.float64)
     if v.shape[-1] != len(objectives):
         raise ValueError(f"{v.shape[-1]} objective columns for {len(objectives)} names")
-    w = _winners(v.reshape(-1, v.shape[-1]))
+    w = winners(v.reshape(-1, v.shape[-1]))
     split = w / w.sum(axis=-1, keepdims=True)
     return {o: float(split[:, i].sum()) for i, o in enumerate(objectives)}
 
@@ -103,7 +103,7 @@ def tied_wins(values, objectives) -> dict[str, int]:
     """Per objective, the number of pairs whose win it shares with another objective.
     ``values`` (models, tasks, objectives) -> {objective: count}."""
     v = np.asarray(values, dtype=np.float64)
-    w = _winners(v.reshape(-1, v.shape[-1]))
+    w = winners(v.reshape(-1, v.shape[-1]))
     tied = w & (w.sum(axis=-1, keepdims=True) > 1)
     return {o: int(tied[:, i].sum()) for i, o in enumerate(objectives)}
 
@@ -119,7 +119,7 @@ def winner_shares(per_episode, n_resamples: int = 2000, seed: int = 0) -> np.nda
         raise ValueError(f"per_episode must be (episodes, candidates) with both > 0, got {v.shape}")
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, v.shape[0], size=(n_resamples, v.shape[0]))
-    w = _winners(v[idx].mean(axis=1))  # (n_resamples, candidates)
+    w = winners(v[idx].mean(axis=1))  # (n_resamples, candidates)
     return (w / w.sum(axis=-1, keepdims=True)).sum(axis=0) / n_resamples
 
 

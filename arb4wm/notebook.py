@@ -431,7 +431,7 @@ def save_figure(fig, out: Path, name: str) -> list[str]:
 def save_table(df, out: Path, name: str, floatfmt: str = ".3f") -> list[str]:
     """CSV and Markdown; returns the file names."""
     df.to_csv(out / f"{name}.csv", index=False)
-    (out / f"{name}.md").write_text(_markdown(df, floatfmt) + "\n")
+    (out / f"{name}.md").write_text(markdown_table(df, floatfmt) + "\n")
     return [f"{name}.csv", f"{name}.md"]
 
 
@@ -477,11 +477,11 @@ def like_for_like(coverage_df, frames: list, table_fn, out: Path, name: str,
         return []
     table = table_fn(*[f[f.task.isin(common)] for f in frames])
     display(Markdown("Like for like, on the tasks every victim has (" + ", ".join(common)
-                     + "):\n\n" + _markdown(table, floatfmt)))
+                     + "):\n\n" + markdown_table(table, floatfmt)))
     return save_table(table, out, name, floatfmt)
 
 
-def _markdown(df, floatfmt: str) -> str:
+def markdown_table(df, floatfmt: str) -> str:
     cols = list(df.columns)
 
     def fmt(v):

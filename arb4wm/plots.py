@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .analysis import AGENT_LABELS, OBJECTIVE_LABELS, OBJECTIVE_ORDER, _ordered
+from .analysis import AGENT_LABELS, OBJECTIVE_LABELS, OBJECTIVE_ORDER, ordered
 
 OBJECTIVE_COLORS = {"policy_divergence": "#1f77b4", "policy_entropy": "#ff7f0e",
                     "value_suppression": "#2ca02c", "latent_drift": "#d62728",
@@ -14,7 +14,7 @@ OPTIMIZER_LABELS = {"pgd": "PGD (iterative)", "fgsm": "FGSM (single-step)",
                     "mifgsm": "MI-FGSM (iterative)", "none": "random noise"}
 
 
-def _plt():
+def pyplot():
     import matplotlib
 
     if matplotlib.get_backend().lower() not in ("agg",) and not _in_notebook():
@@ -34,7 +34,7 @@ def _in_notebook() -> bool:
 
 
 def _grid(n: int, ncols: int = 4, size=(3.6, 2.9)):
-    plt = _plt()
+    plt = pyplot()
     ncols = min(ncols, n)
     nrows = int(np.ceil(n / ncols))
     fig, axes = plt.subplots(nrows, ncols, figsize=(size[0] * ncols, size[1] * nrows),
@@ -53,11 +53,11 @@ def training_curves(curves: pd.DataFrame, baselines: dict | None = None,
     the same frames, over the steps the panel's victims trained."""
     tasks = list(dict.fromkeys(curves.task))
     # one colour per victim in every panel, also where a victim lacks a task
-    palette = {v: f"C{i}" for i, v in enumerate(_ordered(curves.victim, AGENT_LABELS))}
+    palette = {v: f"C{i}" for i, v in enumerate(ordered(curves.victim, AGENT_LABELS))}
     fig, axes = _grid(len(tasks), ncols=3, size=(4.2, 3.0))
     for ax, task in zip(axes, tasks):
         g = curves[curves.task == task]
-        for victim in _ordered(g.victim, AGENT_LABELS):
+        for victim in ordered(g.victim, AGENT_LABELS):
             gv = g[g.victim == victim].sort_values("step")
             (line,) = ax.plot(gv.step / 1000, gv.score, marker="o", ms=3, color=palette[victim],
                               label=AGENT_LABELS.get(victim, victim))
@@ -98,9 +98,9 @@ def training_curves(curves: pd.DataFrame, baselines: dict | None = None,
 
 def clean_bars(clean: pd.DataFrame, baselines: dict | None = None):
     """Clean score per task and victim with CI whiskers; baseline policies as ticks."""
-    plt = _plt()
+    plt = pyplot()
     tasks = list(dict.fromkeys(clean.task))
-    victims = _ordered(clean.victim, AGENT_LABELS)
+    victims = ordered(clean.victim, AGENT_LABELS)
     fig, ax = plt.subplots(figsize=(max(4.5, 1.8 * len(tasks) * max(1, len(victims)) / 2), 3.2))
     width = 0.8 / max(1, len(victims))
     for j, victim in enumerate(victims):
@@ -128,12 +128,12 @@ def attack_curves(curves: pd.DataFrame, task: str | None = None):
     dashed = single-step (FGSM), dotted grey = random noise; shaded bands = CIs."""
     if task is not None:
         curves = curves[curves.task == task]
-    victims = _ordered(curves.victim, AGENT_LABELS)
+    victims = ordered(curves.victim, AGENT_LABELS)
     fig, axes = _grid(len(victims), ncols=4, size=(3.6, 3.0))
     for ax, victim in zip(axes, victims):
         g = curves[curves.victim == victim]
-        for objective in _ordered(g.objective, OBJECTIVE_ORDER):
-            for optimizer in _ordered(g[g.objective == objective].optimizer, OPTIMIZER_STYLES):
+        for objective in ordered(g.objective, OBJECTIVE_ORDER):
+            for optimizer in ordered(g[g.objective == objective].optimizer, OPTIMIZER_STYLES):
                 c = g[(g.objective == objective) & (g.optimizer == optimizer)].sort_values("eps")
                 color = OBJECTIVE_COLORS.get(objective, None)
                 ax.plot(c.eps, c.score, OPTIMIZER_STYLES.get(optimizer, "-"), color=color, lw=1.4,
@@ -158,7 +158,7 @@ def attack_curves(curves: pd.DataFrame, task: str | None = None):
 def table_heatmap(table: pd.DataFrame, title: str, fmt: str = ".2f", cmap: str = "viridis"):
     """A (victims x columns) table as an annotated heat map; the colour scale runs from 0 to
     max(1, the largest value), and each annotation is black or white by the luminance of its cell."""
-    plt = _plt()
+    plt = pyplot()
     cols = [c for c in table.columns if c not in ("victim", "benchmark")]
     data = table[cols].to_numpy(dtype=float)
     labels = ([f"{b} · {v}" for b, v in zip(table["benchmark"], table["victim"])]
@@ -186,15 +186,15 @@ MODE_STYLES = {"first_half": ("#1f77b4", "first half attacked"),
 def per_step(steps: pd.DataFrame, task: str | None = None):
     """Latent drift (top) and value (bottom) over the episode, one column per victim, for
     first-half vs second-half attacks; the shaded span is the attacked half."""
-    plt = _plt()
+    plt = pyplot()
     if task is not None:
         steps = steps[steps.task == task]
-    victims = _ordered(steps.victim, AGENT_LABELS)
+    victims = ordered(steps.victim, AGENT_LABELS)
     fig, axes = plt.subplots(2, len(victims), figsize=(3.6 * len(victims), 5.2), squeeze=False,
                              sharex=True)
     for j, victim in enumerate(victims):
         g = steps[steps.victim == victim]
-        for mode in _ordered(g["mode"], MODE_STYLES):
+        for mode in ordered(g["mode"], MODE_STYLES):
             c = g[g["mode"] == mode].sort_values("t")
             color, label = MODE_STYLES.get(mode, ("k", mode))
             axes[0, j].plot(c.t, c.latent_drift, color=color, lw=1.2, label=label)
@@ -219,8 +219,8 @@ def per_step(steps: pd.DataFrame, task: str | None = None):
 
 def recovery_bars(summary: pd.DataFrame):
     """Pooled defense recovery per defense (groups), naive vs adaptive (hatched), per victim."""
-    plt = _plt()
-    victims = _ordered(summary.victim, AGENT_LABELS)
+    plt = pyplot()
+    victims = ordered(summary.victim, AGENT_LABELS)
     defenses = list(dict.fromkeys(summary.defense))
     fig, axes = plt.subplots(1, len(defenses), figsize=(3.4 * len(defenses), 3.0), squeeze=False,
                              sharey=True)
@@ -249,7 +249,7 @@ def recovery_bars(summary: pd.DataFrame):
 def transfer_heatmap(matrix: pd.DataFrame, white: pd.DataFrame):
     """Source (rows) -> target (columns) transfer drop; the white-box drop on the diagonal in
     brackets, for contrast (it is not part of the transfer colour scale)."""
-    plt = _plt()
+    plt = pyplot()
     data = matrix.to_numpy(dtype=float)
     fig, ax = plt.subplots(figsize=(1.3 * data.shape[1] + 2, 1.0 * data.shape[0] + 1.2))
     vmax = max(0.05, np.nanmax(data) if np.isfinite(data).any() else 0.05)
@@ -275,7 +275,7 @@ def transfer_heatmap(matrix: pd.DataFrame, white: pd.DataFrame):
 def radar(table: pd.DataFrame, dimensions):
     """The overview radar: each victim's mapped dimensions, weighted score in the legend. A
     dimension the ranking left out (undefined for some victim) is not drawn; the title says so."""
-    plt = _plt()
+    plt = pyplot()
     shown = [d for d in dimensions if table[f"{d} (mapped)"].notna().all()]
     left_out = [d for d in dimensions if d not in shown]
     k = len(shown)
@@ -304,7 +304,7 @@ def radar(table: pd.DataFrame, dimensions):
 def saliency_grid(study: dict, victims, conditions):
     """Rows: victims; columns: clean and each objective. The frame shown (perturbed under
     attack), the normalised occlusion saliency over it, the target as a yellow dot."""
-    plt = _plt()
+    plt = pyplot()
     target = study["rollout"]["target"]
     fig, axes = plt.subplots(len(victims), len(conditions),
                              figsize=(1.9 * len(conditions), 2.0 * len(victims)), squeeze=False)

@@ -17,11 +17,16 @@ attack itself draws its own latent samples (it does not know the victim's, as in
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 
 from . import metrics
 from .agents import State
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 PATCH, STRIDE, FILL = 8, 4, 0.5  # defaults: an 8x8 grey square every 4 pixels
 
@@ -33,9 +38,9 @@ def target_pixel(env) -> tuple[float, float, float] | None:
     from dm_control.mujoco.engine import Camera
 
     backend = env._backend
-    from .envs import _DMCBackend
+    from .envs import DMCBackend
 
-    if not isinstance(backend, _DMCBackend):
+    if not isinstance(backend, DMCBackend):
         return None
     physics = backend._env.physics
     try:
@@ -173,7 +178,7 @@ def saliency_study(victims: dict, task_id: str, seed: int = 20, frame: int = 20,
     images={(victim, condition): (64, 64, 3) float frame shown}, metrics=DataFrame)``."""
     import pandas as pd
 
-    from .evaluator import AttackSpec, _craft, _Seeds
+    from .evaluator import AttackSpec, craft, Seeds
 
     names = list(victims)
     if not names:
@@ -195,7 +200,7 @@ def saliency_study(victims: dict, task_id: str, seed: int = 20, frame: int = 20,
         first = torch.zeros(1, dtype=torch.bool, device=v.device) if index else \
             torch.ones(1, dtype=torch.bool, device=v.device)
         x = torch.as_tensor(roll["frames"][index][None], device=v.device).float() / 255
-        g = _Seeds(attack_seed, v.device)
+        g = Seeds(attack_seed, v.device)
         with torch.no_grad():  # the frame's own draw, as the occlusion maps use
             clean_out, _ = v.observe(x, state, first,
                                      generator=torch.Generator(device=v.device).manual_seed(noise))
@@ -205,7 +210,7 @@ def saliency_study(victims: dict, task_id: str, seed: int = 20, frame: int = 20,
             else:
                 spec = AttackSpec(objective=condition, optimizer="pgd", eps=eps,
                                   alpha=eps / steps, steps=steps)
-                xs = _craft(spec, v, x, state, first, clean_out, g, index).detach()
+                xs = craft(spec, v, x, state, first, clean_out, g, index).detach()
             s = occlusion_map(v, xs, state, first, noise_seed=noise, patch=patch,
                               stride=stride, fill=fill)
             smap = metrics.normalise_saliency(s)
@@ -221,7 +226,7 @@ def saliency_study(victims: dict, task_id: str, seed: int = 20, frame: int = 20,
     return dict(rollout=roll, mask=mask, maps=maps, images=images, metrics=pd.DataFrame(rows))
 
 
-def table5(m) -> "pd.DataFrame":
+def table5(m) -> pd.DataFrame:
     """Table 5: per victim, clean and attack-averaged metrics with their deltas; per objective,
     the average over victims."""
     import pandas as pd

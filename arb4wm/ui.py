@@ -75,7 +75,7 @@ class UIConfig:
         if not self.eps_grid.strip():
             return []
         vals = [float(v) for v in re.split(r"[,\s]+", self.eps_grid.strip()) if v]
-        metrics._eps(vals)
+        metrics.eps_grid(vals)
         if vals[0] != 0:
             raise ValueError(f"ε grid {vals}: must start at 0 (the clean point)")
         if max(vals) > 1:
@@ -458,9 +458,9 @@ def replay_gif(results, eps: float, max_frames: int = 120) -> bytes:
 
 def diagnostics_figure(results, t: int | None = None):
     """Per-step reward (clean vs attacked) and the four diagnostics; attacked steps shaded."""
-    from .plots import _plt
+    from .plots import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     atk, clean = _diag_means(results["attacked"]), _diag_means(results["clean"])
     fig, axes = plt.subplots(5, 1, figsize=(6.4, 7.0), sharex=True)
     steps = np.arange(len(atk["reward"]))
@@ -523,9 +523,9 @@ def report_html(rep: Report, results, standalone: bool = True) -> str:
     fig = diagnostics_figure(results)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    from .plots import _plt
+    from .plots import pyplot
 
-    _plt().close(fig)
+    pyplot().close(fig)
     png = base64.b64encode(buf.getvalue()).decode()
     gif = base64.b64encode(replay_gif(results, cfg["eps"])).decode()
     import json
@@ -688,12 +688,12 @@ class TestingApp:
         with self.plot:
             from IPython.display import display
 
-            from .plots import _plt
+            from .plots import pyplot
 
             fig = diagnostics_figure(results)
             fig.set_size_inches(5.8, 6.4)
             display(fig)
-            _plt().close(fig)
+            pyplot().close(fig)
         self.report_box.value = report_html(rep, results, standalone=False)
         self.progress.value = 1.0
         self.save_button.disabled = False

@@ -63,7 +63,7 @@ print(f"{len(df)} clean episodes: {len(exp.victim_tasks())} victim-task pairs x 
 # %%
 table1 = analysis.table1(df, confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
 written = nb.save_table(table1, OUT, "table1_clean")
-display(Markdown(nb._markdown(table1, ".3f")))
+display(Markdown(nb.markdown_table(table1, ".3f")))
 if coverage := analysis.task_coverage(df):  # a ragged zoo: say which victim has which task
     display(Markdown(coverage))
 
@@ -84,7 +84,7 @@ written += nb.save_table(clean, OUT, "clean_per_task")
 fig = plots.clean_bars(clean, base)
 written += nb.save_figure(fig, OUT, "clean_per_task")
 plt.show()
-display(Markdown(nb._markdown(clean, ".3f")))
+display(Markdown(nb.markdown_table(clean, ".3f")))
 
 # %% [markdown]
 # ## Training curves
@@ -115,7 +115,7 @@ plt.show()
 if P.checkpoints == "zoo":
     selection = analysis.zoo_selection(P.victims, P.tasks)
     written += nb.save_table(selection, OUT, "zoo_selection")
-    display(Markdown(nb._markdown(selection, ".3f")))
+    display(Markdown(nb.markdown_table(selection, ".3f")))
     flagged = selection[selection["chosen on reported seeds"] != "no"]
     if len(flagged):
         display(Markdown(f"**Warning:** {len(flagged)} of {len(selection)} victims were chosen on "

@@ -81,7 +81,7 @@ cells = analysis.nauc_cells(df, confidence=P.confidence, n_resamples=P.n_resampl
 written += nb.save_table(cells, OUT, "nauc_cells")
 table2 = analysis.table2(cells)
 written += nb.save_table(table2, OUT, "table2_mean_nauc")
-display(Markdown(nb._markdown(table2, ".3f")))
+display(Markdown(nb.markdown_table(table2, ".3f")))
 # a ragged zoo: which victim has which task, and Table 2 on the tasks they all have
 written += nb.like_for_like(df, [cells], analysis.table2, OUT, "table2_common_tasks")
 fig = plots.table_heatmap(table2, "mean nAUC (1 = no damage)")
@@ -104,8 +104,8 @@ pairs = analysis.strongest_per_pair(df, n_resamples=P.n_resamples, seed=P.seed)
 written += nb.save_table(pairs, OUT, "table3_pairs")
 table3 = analysis.table3(cells, pairs, sure=P.confidence)
 written += nb.save_table(table3, OUT, "table3_strongest")
-display(Markdown(nb._markdown(table3, ".2f")))
-display(Markdown(nb._markdown(pairs, ".3f")))
+display(Markdown(nb.markdown_table(table3, ".2f")))
+display(Markdown(nb.markdown_table(pairs, ".3f")))
 print(f"{int((pairs.win_share >= P.confidence).sum())} of {len(pairs)} pairs have a winner that "
       f"holds in >= {P.confidence:.0%} of {P.n_resamples} resamples")
 
@@ -125,7 +125,7 @@ if len(settings) > 1:
         table3_s = analysis.table3(analysis.in_setting(cells, name), pairs_s, sure=P.confidence)
         written += nb.save_table(table3_s, OUT, f"table3_strongest_{name}")
         display(Markdown(f"**Table 3, {name} setting**"))
-        display(Markdown(nb._markdown(table3_s, ".2f")))
+        display(Markdown(nb.markdown_table(table3_s, ".2f")))
     gaps = analysis.setting_comparison(cells)
     written += nb.save_table(gaps, OUT, "attack_settings")
     print(f"strong <= paper (strongest optimizer's nAUC) in {gaps.strong_le_paper.mean():.0%} of "

@@ -79,7 +79,7 @@ cells = analysis.nauc_cells(df, extra=("mode", "n"), confidence=P.confidence, n_
 written = nb.save_table(cells, OUT, "temporal_nauc_cells")
 table4 = analysis.table4(cells)
 written += nb.save_table(table4, OUT, "table4_temporal")
-display(Markdown(nb._markdown(table4, ".3f")))
+display(Markdown(nb.markdown_table(table4, ".3f")))
 written += nb.like_for_like(df, [cells], analysis.table4, OUT, "table4_common_tasks")
 avg = table4.groupby("mode", sort=False)["Avg."].mean()
 print("mean Avg. per mode:", ", ".join(f"{m} {v:.3f}" for m, v in avg.items()))
@@ -97,7 +97,7 @@ if {"sparse", "timed"} <= set(df["mode"]):
     timed_cells, timed_summary = analysis.timed_vs_sparse(df, confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
     written += nb.save_table(timed_cells, OUT, "timed_vs_sparse_cells")
     written += nb.save_table(timed_summary, OUT, "timed_vs_sparse")
-    display(Markdown(nb._markdown(timed_summary, ".3f")))
+    display(Markdown(nb.markdown_table(timed_summary, ".3f")))
 else:
     print("this grid's modes have no timed:N beside a sparse:N: nothing to compare")
 

@@ -84,7 +84,7 @@ written += nb.save_table(summary, OUT, "defense_recovery")
 fig = plots.recovery_bars(summary)
 written += nb.save_figure(fig, OUT, "defense_recovery")
 plt.show()
-display(Markdown(nb._markdown(summary, ".3f")))
+display(Markdown(nb.markdown_table(summary, ".3f")))
 written += nb.like_for_like(df, [rec], analysis.recovery_summary, OUT, "defense_recovery_common_tasks")
 print(f"{rec.recovery.isna().sum()} of {len(rec)} cells have undefined recovery "
       "(the undefended attack removed less than 0.02 of the score, or raised it)")
@@ -95,7 +95,7 @@ print(f"{rec.recovery.isna().sum()} of {len(rec)} cells have undefined recovery 
 # %%
 gaps = analysis.adaptive_gaps(rec)
 written += nb.save_table(gaps, OUT, "adaptive_gap")
-display(Markdown(nb._markdown(gaps, ".3f")))
+display(Markdown(nb.markdown_table(gaps, ".3f")))
 
 # %% [markdown]
 # ## Per-task views: highest and lowest pooled recovery (Figs. 5–6)

@@ -81,7 +81,7 @@ plt.show()
 written += nb.save_table(study["metrics"], OUT, "saliency_metrics")
 table5 = saliency.table5(study["metrics"])
 written += nb.save_table(table5, OUT, "table5_saliency")
-display(Markdown(nb._markdown(table5, ".3f")))
+display(Markdown(nb.markdown_table(table5, ".3f")))
 
 # %%
 nb.provenance(OUT, "06_saliency", P, written, extra=dict(target=study["rollout"]["target"]))

@@ -53,7 +53,7 @@ modes = analysis.nauc_cells(frames["03_temporal_modes"], extra=("mode", "n"), co
 rec = analysis.recovery_cells(frames["04_defenses"])
 table = analysis.ranking_table(full, modes, rec, weights=P.weights)
 written = nb.save_table(table, OUT, "ranking")
-display(Markdown(nb._markdown(table, ".3f")))
+display(Markdown(nb.markdown_table(table, ".3f")))
 # a ragged zoo: which victim has which task, and the ranking on the tasks they all have
 written += nb.like_for_like(frames["02_attack_objectives"], [full, modes, rec],
                             lambda *f: analysis.ranking_table(*f, weights=P.weights), OUT, "ranking_common_tasks")

@@ -556,13 +556,13 @@ def test_the_attacker_does_not_know_the_victims_latent_draw(victim, setting, obj
     """The victim's own observation (and the shadow's) at step t use g(t, LATENT); the attack's
     clean reference and its iterations must draw their own latent noise (failed before: every
     iteration used g(t, LATENT)). eps = 0 still reproduces the clean run (tested above)."""
-    from arb4wm.evaluator import LATENT, _craft, _Seeds
+    from arb4wm.evaluator import LATENT, craft, Seeds
 
     x, state, first, _, clean = setting
-    g = _Seeds(7, victim.device)
+    g = Seeds(7, victim.device)
     victims_draw = g(3, LATENT).initial_seed()
     seen = _spy_generators(monkeypatch, victim)
-    _craft(AttackSpec(objective=objective, optimizer="pgd", eps=EPS), victim, x, state, first,
+    craft(AttackSpec(objective=objective, optimizer="pgd", eps=EPS), victim, x, state, first,
            clean, g, 3)
     seeds = [s for s, _ in seen["observe"]]
     assert len(seeds) == 1 + 10  # the clean reference, then one draw per iteration
@@ -570,7 +570,7 @@ def test_the_attacker_does_not_know_the_victims_latent_draw(victim, setting, obj
     assert len(set(seeds)) == 11, "the reference and every iteration draw afresh"
     # EOT over the latent: latent_samples draws per iteration, all different
     seen["observe"].clear()
-    _craft(AttackSpec(objective=objective, optimizer="pgd", eps=EPS, latent_samples=2), victim,
+    craft(AttackSpec(objective=objective, optimizer="pgd", eps=EPS, latent_samples=2), victim,
            x, state, first, clean, g, 3)
     seeds = [s for s, _ in seen["observe"]]
     assert len(seeds) == 1 + 10 * 2 and len(set(seeds)) == 21 and victims_draw not in seeds
@@ -580,14 +580,14 @@ def test_eot_draws_fresh_defense_samples_at_every_iteration(victim, setting, mon
     """EOT over a random defense: 10 PGD iterations x 8 samples = 80 different draws (failed
     before: the same 8 draws g(t, EOT + j) at every iteration), none of them the defense's own
     draw of the frame the victim sees."""
-    from arb4wm.evaluator import DEFENSE, _craft, _Seeds
+    from arb4wm.evaluator import DEFENSE, craft, Seeds
 
     x, state, first, _, clean = setting
-    g = _Seeds(7, victim.device)
+    g = Seeds(7, victim.device)
     spec = AttackSpec(objective="policy_entropy", optimizer="pgd", eps=EPS, defense="noise",
                       adaptive=True)
     seen = _spy_generators(monkeypatch, victim, spec.defense_obj)
-    _craft(spec, victim, x, state, first, clean, g, 3)
+    craft(spec, victim, x, state, first, clean, g, 3)
     draws = seen["surrogate"]
     assert len(draws) == 10 * spec.eot_samples == 80
     assert len(set(draws)) == 80
@@ -652,7 +652,7 @@ def test_a_rows_outputs_and_input_gradient_do_not_depend_on_the_batch_size():
     """The CPU matrix kernels rounded a row differently in a 1-, 5- or 20-row call (~1e-6 in
     the outputs, more in the gradient an attack follows); the dense layers now pad their rows
     (nets.ROW_BLOCK), so a row gives identical numbers in any batch, at any place in it."""
-    from arb4wm.evaluator import _Seeds
+    from arb4wm.evaluator import Seeds
 
     v = _zoo_victim()
     torch.manual_seed(0)
@@ -666,7 +666,7 @@ def test_a_rows_outputs_and_input_gradient_do_not_depend_on_the_batch_size():
     def rows(i, j):
         xi = x[i:j].clone().requires_grad_(True)
         part = type(st)(st.stoch[i:j], st.deter[i:j], st.action[i:j])
-        out, nxt = v.observe(xi, part, first[i:j], generator=_Seeds(0, v.device, seeds[i:j])(0, 0))
+        out, nxt = v.observe(xi, part, first[i:j], generator=Seeds(0, v.device, seeds[i:j])(0, 0))
         h_next = v.rssm.transition(out.z_probs, out.h, out.mean)
         loss = out.value + out.mean.sum(-1) + out.post_logits.sum((1, 2)) + h_next.sum(-1)
         (grad,) = torch.autograd.grad(loss.sum(), xi)

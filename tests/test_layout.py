@@ -83,3 +83,28 @@ def test_no_import_cycle_among_the_packages_modules():
     assert "arb4wm.io" in graph["arb4wm.train"]  # the graph sees relative imports
     found = cycles(graph)
     assert found == [], "import cycles: " + "; ".join(" <-> ".join(c) for c in found)
+
+
+def test_no_module_reaches_into_another_modules_private_names():
+    """A helper used across modules is public (named without a leading underscore): the
+    modules and the notebooks' py:percent sources use no other module's private name."""
+    mods = _modules()
+    private = {}
+    for name, path in mods.items():
+        for node in ast.parse(path.read_text()).body:
+            if isinstance(node, (ast.FunctionDef, ast.ClassDef)) and node.name.startswith("_") \
+                    and not node.name.startswith("__"):
+                private.setdefault(node.name, set()).add(path)
+    sources = list(mods.values()) + sorted((PACKAGE.parent / "notebooks").glob("*.py"))
+    found = []
+    for path in sources:
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = []
+            if isinstance(node, ast.ImportFrom):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) \
+                    and node.value.id not in ("self", "cls"):
+                names = [node.attr]
+            found += [f"{path.name}: {n}" for n in names
+                      if n in private and path not in private[n]]
+    assert found == [], f"private names used across modules: {sorted(set(found))}"

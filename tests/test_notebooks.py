@@ -355,7 +355,7 @@ def test_saliency_scores_the_nth_observation_under_its_one_latent_draw(monkeypat
     seen = dict(shadow=[], noise=[])
     import arb4wm.evaluator as ev
 
-    real_craft, real_occlusion = ev._craft, saliency.occlusion_map
+    real_craft, real_occlusion = ev.craft, saliency.occlusion_map
 
     def spy_craft(spec, victim, x, state, first, shadow_out, g, t, clean=None):
         seen["shadow"].append((x.clone(), state, first, shadow_out))
@@ -365,7 +365,7 @@ def test_saliency_scores_the_nth_observation_under_its_one_latent_draw(monkeypat
         seen["noise"].append(noise_seed)
         return real_occlusion(victim, x, state, first, noise_seed, **kw)
 
-    monkeypatch.setattr(ev, "_craft", spy_craft)
+    monkeypatch.setattr(ev, "craft", spy_craft)
     monkeypatch.setattr(saliency, "occlusion_map", spy_occlusion)
     study = saliency.saliency_study({"r2dreamer": v}, "dmc/reacher-easy", frame=1,
                                     objectives=("policy_entropy",), steps=2, stride=16)

@@ -13,7 +13,7 @@ import torch
 from ..agents.nets import rand
 
 
-def _check_eps(eps: float) -> float:
+def check_eps(eps: float) -> float:
     eps = float(eps)
     if not 0.0 <= eps <= 1.0:
         raise ValueError(f"eps={eps} outside [0, 1] (budgets are on the [0, 1] pixel scale)")
@@ -29,7 +29,7 @@ def attack_loop(loss_fn, x: torch.Tensor, eps: float, alpha: float, steps: int,
                 random_start: bool = False, decay: float | None = None,
                 generator: torch.Generator | None = None) -> torch.Tensor:
     """The one loop. ``decay`` set = MI-FGSM momentum on L1-normalised gradients."""
-    eps = _check_eps(eps)
+    eps = check_eps(eps)
     x = x.detach()
     if eps == 0.0 or alpha == 0.0 or steps <= 0:
         return x.clone()
@@ -169,7 +169,7 @@ def apgd(loss_fn, x: torch.Tensor, eps: float, steps: int = 10, restarts: int = 
     counts a rise of the loss from 0 (an empty log entry) to the first iterate; here it is
     from the start's loss, as the paper defines it. The two agree whenever the objective is
     positive at the start and the first step does not lower it (tested against torchattacks)."""
-    eps = _check_eps(eps)
+    eps = check_eps(eps)
     x = x.detach()
     if eps == 0.0 or steps <= 0:
         return x.clone()
@@ -201,6 +201,6 @@ def check_setting(name: str) -> tuple[str, ...]:
 
 def uniform_noise(x: torch.Tensor, eps: float, generator: torch.Generator | None = None):
     """The random baseline: uniform noise in the eps-ball, clipped to [0, 1]."""
-    eps = _check_eps(eps)
+    eps = check_eps(eps)
     noise = rand(x.shape, generator=generator, device=x.device, dtype=x.dtype)
     return torch.clamp(x + (2 * noise - 1) * eps, 0.0, 1.0)

@@ -39,10 +39,12 @@ class Common:
 
     profile: Literal["smoke", "quick", "paper"]
     """which params/<profile>/ the outputs belong to (figures/<profile>/)"""
-    victims: list[str]
-    """agent names: dreamer | r2dreamer | infonce | dreamerpro"""
-    tasks: list[str]
-    """task ids (arb4wm tasks)"""
+    victims: list[str] | Literal["zoo"]
+    """agent names: dreamer | r2dreamer | infonce | dreamerpro; or zoo: every agent the zoo
+    holds (resolved when the notebook runs; the provenance records the list)"""
+    tasks: list[str] | Literal["zoo", "zoo:dmc", "zoo:metaworld"]
+    """task ids (arb4wm tasks); or zoo: every task the zoo holds a victim for (zoo:dmc,
+    zoo:metaworld: those of one benchmark), in the paper's order, resolved when it runs"""
     pairs: Literal["all", "available"]
     """all: every victim on every task; available: the pairs the zoo (or template) has"""
     seeds: list[int]
@@ -207,9 +209,40 @@ SCHEMAS: dict[str, type] = {
 }
 
 
+ZOO_VALUES = {"victims": ("zoo",), "tasks": ("zoo", "zoo:dmc", "zoo:metaworld")}
+
+
+def resolve_zoo(values: dict) -> dict:
+    """``values`` with ``victims: zoo`` and ``tasks: zoo[:benchmark]`` replaced by what the zoo
+    holds now: its agents in the package's order, its tasks (of that benchmark) in the paper's
+    order. An empty result is an error naming the parameter."""
+    from . import zoo
+    from .agents import AGENTS
+    from .envs import tasks as all_tasks
+
+    out = dict(values)
+    entries = zoo.entries()
+    if out.get("victims") == "zoo":
+        held = {e["agent"] for e in entries}
+        out["victims"] = [a for a in AGENTS if a in held] + sorted(held - set(AGENTS))
+        if not out["victims"]:
+            raise SchemaError("parameter 'victims': zoo, and the zoo holds no victim")
+    if isinstance(out.get("tasks"), str) and out["tasks"] in ZOO_VALUES["tasks"]:
+        _, _, bench = out["tasks"].partition(":")
+        held = {e["task"] for e in entries}
+        out["tasks"] = [t for t in all_tasks() if t in held and (not bench or
+                                                                t.startswith(bench + "/"))]
+        if not out["tasks"]:
+            raise SchemaError(f"parameter 'tasks': {values['tasks']}, and the zoo holds no "
+                              f"victim on such a task")
+    return out
+
+
 def _victims(v, where):
     from .agents import known_agents
 
+    if v in ZOO_VALUES["victims"]:
+        return
     agents = known_agents()  # ours and any registered through $ARB4WM_PLUGINS
     bad = [a for a in v if a not in agents]
     if bad or not v:
@@ -225,6 +258,8 @@ def _nonempty(v, where):
 def _tasks(v, where):
     from .envs import tasks
 
+    if where.endswith("'tasks'") and v in ZOO_VALUES["tasks"]:
+        return
     _nonempty(v, where)
     for t in [v] if isinstance(v, str) else v:
         if t not in tasks():
@@ -297,7 +332,7 @@ def parameters(namespace: dict, notebook: str) -> SimpleNamespace:
     given = {k: v for k, v in namespace.items()
              if not k.startswith("_") and k not in _IPYTHON_NAMES and not callable(v)
              and type(v).__name__ != "module"}
-    checked = check_parameters(given, notebook, notebook)
+    checked = resolve_zoo(check_parameters(given, notebook, notebook))
     return SimpleNamespace(**{f.name: checked[f.name] for f in fields(SCHEMAS[notebook])})
 
 
@@ -508,7 +543,9 @@ def experiment(p: SimpleNamespace, name: str, **grid):
     from .grid import Experiment
 
     ckpts = checkpoints_template(p)
-    return Experiment.from_dict(dict(name=name, victims=list(p.victims), tasks=list(p.tasks),
+    pairs = resolve_zoo(dict(victims=p.victims, tasks=p.tasks))  # "zoo" where not yet resolved
+    return Experiment.from_dict(dict(name=name, victims=list(pairs["victims"]),
+                                     tasks=list(pairs["tasks"]),
                                      pairs=getattr(p, "pairs", "all"), checkpoints=ckpts,
                                      seeds=list(p.seeds), episode_frames=p.episode_frames,
                                      seed=p.seed, **grid),
@@ -597,7 +634,7 @@ def load_results(p: SimpleNamespace, notebooks: list[str]) -> tuple[dict, dict]:
 
     frames, exps = {}, {}
     for name in notebooks:
-        q = SimpleNamespace(**load_params(p.profile, name))
+        q = SimpleNamespace(**resolve_zoo(load_params(p.profile, name)))
         q.store = p.store
         exp = notebook_experiment(name, q)
         try:

@@ -33,8 +33,8 @@
 
 # %% tags=["parameters"]
 profile = "quick"  # smoke, quick or paper; names the output folder figures/<profile>/
-victims = ["r2dreamer", "dreamer", "dreamerpro", "infonce"]
-tasks = ["dmc/cartpole-balance", "dmc/reacher-easy"]
+victims = "zoo"  # zoo: every agent the zoo holds; or a list of agent names
+tasks = "zoo:dmc"  # zoo: every task the zoo has a victim for (zoo:dmc, zoo:metaworld: one benchmark); or a list
 pairs = "available"  # available: skip victim-task pairs without a checkpoint; all: none missing
 seeds = [20, 21, 22, 23, 24]  # evaluation episode seeds; the paper uses 20-39
 episode_frames = 100  # None: the task's full length, 1000 frames on DMC

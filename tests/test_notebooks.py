@@ -62,6 +62,24 @@ def test_every_overlay_key_exists_in_its_notebooks_schema_and_changes_something(
                                          path.stem, str(path))
 
 
+def test_zoo_values_resolve_to_what_the_zoo_holds_when_the_notebook_runs():
+    entries = zoo.entries()
+    got = nb.resolve_zoo(dict(victims="zoo", tasks="zoo", seed=3))
+    assert set(got["victims"]) == {e["agent"] for e in entries} and got["seed"] == 3
+    assert got["tasks"] == [t for t in arb4wm.tasks() if t in {e["task"] for e in entries}]
+    dmc = nb.resolve_zoo(dict(tasks="zoo:dmc"))["tasks"]
+    assert dmc and all(t.startswith("dmc/") for t in dmc)
+    if not any(e["task"].startswith("metaworld/") for e in entries):
+        with pytest.raises(ValueError, match="parameter 'tasks': zoo:metaworld, and the zoo"):
+            nb.resolve_zoo(dict(tasks="zoo:metaworld"))
+    # lists pass through; the quick profile's grid notebooks follow the zoo
+    assert nb.resolve_zoo(dict(victims=["dreamer"]))["victims"] == ["dreamer"]
+    p = nb.parameters(nb.notebook_defaults("02_attack_objectives"), "02_attack_objectives")
+    assert p.tasks == got["tasks"] and p.victims == got["victims"]
+    with pytest.raises(ValueError, match="parameter 'task'"):  # 06's one task is named
+        nb.check_parameters(dict(task="zoo"), "06_saliency", "06", complete=False)
+
+
 def test_the_py_percent_twins_hold_the_notebooks_cells():
     """Each notebook is a jupytext pair (notebooks/jupytext.toml): the .py and the .ipynb hold
     the same cells, so an edit of either that was not synced fails here."""

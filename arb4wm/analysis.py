@@ -528,7 +528,8 @@ def per_step(exp, store, objective: str, optimizer: str, eps: float, modes=("fir
 # ----------------------------------------------------------------------------- Figs. 4-6 (defenses)
 
 
-def recovery_cells(df: pd.DataFrame, min_drop: float = 0.02) -> pd.DataFrame:
+def recovery_cells(df: pd.DataFrame,
+                   min_drop: float = metrics.RECOVERY_MIN_DROP) -> pd.DataFrame:
     """Defense recovery (Eq. 16) per victim, task, objective, optimizer, eps > 0, defense and
     adaptive flag, from mean scores: R_def (attacked, defended), R_atk (attacked, undefended, the
     same attack) and R_clean (undefended clean).
@@ -549,12 +550,12 @@ def recovery_cells(df: pd.DataFrame, min_drop: float = 0.02) -> pd.DataFrame:
             raise ValueError(f"recovery of {key} with {r.defense} needs the undefended attacked "
                              "and clean cells in the same results")
         r_atk, r_clean = float(atk[key]), float(clean[(r.victim, r.task)])
-        rec = float(metrics.defense_recovery(r.score, r_atk, r_clean))
+        rec = float(metrics.defense_recovery(r.score, r_atk, r_clean, min_drop))
         rows.append(dict(victim=r.victim, task=r.task, objective=r.objective,
                          optimizer=r.optimizer, eps=r.eps, defense=r.defense,
                          adaptive=bool(r.adaptive), r_def=r.score, r_atk=r_atk, r_clean=r_clean,
                          drop=r_clean - r_atk,
-                         recovery=rec if r_clean - r_atk >= min_drop else float("nan")))
+                         recovery=rec))
     return pd.DataFrame(rows)
 
 

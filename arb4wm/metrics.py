@@ -123,8 +123,15 @@ def winner_shares(per_episode, n_resamples: int = 2000, seed: int = 0) -> np.nda
     return (w / w.sum(axis=-1, keepdims=True)).sum(axis=0) / n_resamples
 
 
-def defense_recovery(r_def, r_atk, r_clean) -> np.ndarray:
-    """Eq. 16: Rec = (R_def - R_atk) / (R_clean - R_atk), elementwise.
+# Recovery is left undefined (NaN) where the attack removed less than this much normalised
+# score: the ratio's denominator is then within episode noise (the one floor of the package:
+# analysis.recovery_cells, the testing interface and the tables all use it)
+RECOVERY_MIN_DROP = 0.02
+
+
+def defense_recovery(r_def, r_atk, r_clean, min_drop: float = 0.0) -> np.ndarray:
+    """Eq. 16: Rec = (R_def - R_atk) / (R_clean - R_atk), elementwise; NaN where the drop
+    R_clean - R_atk is below ``min_drop`` (pass :data:`RECOVERY_MIN_DROP` for the tables' rule).
 
     Rule for R_clean == R_atk (the attack removed nothing, so there is nothing to recover): Rec is
     undefined and returned as NaN; averages (:func:`adaptive_gap`, the per-victim recovery of
@@ -135,7 +142,7 @@ def defense_recovery(r_def, r_atk, r_clean) -> np.ndarray:
     den = c - a
     with np.errstate(divide="ignore", invalid="ignore"):
         rec = (d - a) / den
-    return np.where(den == 0, np.nan, rec)
+    return np.where((den == 0) | (den < min_drop), np.nan, rec)
 
 
 def pooled_recovery(r_def, r_atk, r_clean, min_drop: float = 0.0) -> float:

@@ -25,7 +25,6 @@ from .attacks import MODES, OBJECTIVES, OPTIMIZERS
 from .attacks.temporal import BUDGETED
 from .attacks.defenses import DEFAULTS as DEFENSES
 
-MIN_DROP = 0.02  # recovery is undefined below this score drop (as in analysis.recovery_cells)
 DIAG_LABELS = {"policy_kl": "policy KL", "value_gap": "value drop (clean − attacked)",
                "latent_drift": "latent drift", "post_prior_kl": "posterior–prior KL"}
 
@@ -246,10 +245,9 @@ def run_config(cfg: UIConfig, victim=None, progress=None) -> tuple[Report, dict]
         r_clean = rep.clean["score"]
         r_atk = float(results["undefended"].scores().mean())
 
-        def rec(r_def):  # undefined where the attack removed (almost) nothing: see recovery_cells
-            if r_clean - r_atk < MIN_DROP:
-                return float("nan")
-            return float(metrics.defense_recovery(r_def, r_atk, r_clean))
+        def rec(r_def):  # undefined where the attack removed (almost) nothing
+            return float(metrics.defense_recovery(r_def, r_atk, r_clean,
+                                                  metrics.RECOVERY_MIN_DROP))
 
         rep.recovery = rec(rep.attacked["score"])
         rep.recovery_detail = dict(undefended=r_atk, drop=r_clean - r_atk)
@@ -336,7 +334,7 @@ def findings(rep: Report, results: dict, cfg: UIConfig) -> list[str]:
         rec = rep.recovery_detail
         if np.isnan(rep.recovery):
             out.append(f"Recovery is undefined: without the defense the attack removed "
-                       f"{rec['drop']:.3f} of the score (less than {MIN_DROP}).")
+                       f"{rec['drop']:.3f} of the score (less than {metrics.RECOVERY_MIN_DROP}).")
         elif rep.adaptive_gap is not None and not np.isnan(rep.adaptive_gap):
             out.append(f"The {cfg.defense} defense recovers {rec['naive']:.2f} of the lost score "
                        f"against a naive attacker and {rec['adaptive']:.2f} against an adaptive "

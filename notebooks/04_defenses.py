@@ -62,7 +62,7 @@ P
 # %%
 import matplotlib.pyplot as plt
 from IPython.display import Markdown, display
-from arb4wm import analysis, plots
+from arb4wm import analysis, metrics, plots
 
 # %%
 exp = nb.notebook_experiment("04_defenses", P)
@@ -87,7 +87,7 @@ plt.show()
 display(Markdown(nb.markdown_table(summary, ".3f")))
 written += nb.like_for_like(df, [rec], analysis.recovery_summary, OUT, "defense_recovery_common_tasks")
 print(f"{rec.recovery.isna().sum()} of {len(rec)} cells have undefined recovery "
-      "(the undefended attack removed less than 0.02 of the score, or raised it)")
+      f"(the undefended attack removed less than {metrics.RECOVERY_MIN_DROP} of the score, or raised it)")
 
 # %% [markdown]
 # ## Adaptive gap (Eq. 17)

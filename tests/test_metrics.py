@@ -77,6 +77,10 @@ def test_defense_recovery_and_adaptive_gap():
     rec = M.defense_recovery([0.9, 0.6, 0.5], [0.3, 0.3, 0.9], [0.9, 0.9, 0.9])
     assert np.isfinite(rec[:2]).all() and np.isnan(rec[2])
     assert M.adaptive_gap([1.0, 0.5, np.nan], [0.25, 0.25]) == pytest.approx(0.5)
+    # the package's one floor: a drop below RECOVERY_MIN_DROP leaves recovery undefined
+    floor = M.RECOVERY_MIN_DROP
+    assert np.isnan(M.defense_recovery(0.9, 0.9 - floor / 2, 0.9, floor))
+    assert M.defense_recovery(0.9, 0.9 - floor, 0.9, floor) == pytest.approx(1.0)
 
 
 def test_transfer_drop():

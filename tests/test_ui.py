@@ -53,7 +53,7 @@ def test_run_reports_exactly_what_evaluate_gives(ckpt, tmp_path):
     assert rep.clean["ci_low"] <= rep.clean["score"] <= rep.clean["ci_high"]
     undefended = scores(**dict(spec, defense=None, adaptive=False)).mean()
     naive = scores(**dict(spec, adaptive=False)).mean()
-    defined = clean.mean() - undefended >= ui.MIN_DROP
+    defined = clean.mean() - undefended >= metrics.RECOVERY_MIN_DROP
     rec_adaptive = metrics.defense_recovery(atk.mean(), undefended, clean.mean()) if defined else np.nan
     rec_naive = metrics.defense_recovery(naive, undefended, clean.mean()) if defined else np.nan
     np.testing.assert_allclose(rep.recovery, rec_adaptive, equal_nan=True)

@@ -1,0 +1,29 @@
+"""Experiment specs -> cells -> results store, with local and Ray executors (public API:
+``Experiment``, ``run``, ``load``).
+
+A spec (YAML under ``params/``) names victims, tasks and the attack grid; it is validated into an
+:class:`Experiment` (unknown keys are errors) and expanded into :class:`Cell` s. Each cell's
+episodes go into one parquet shard ``<store>/<key>.parquet`` (and its per-step diagnostics into
+``<key>.steps.npz``), keyed by a hash of the cell and :data:`PROTOCOL_VERSION`, written to a
+temporary name and renamed: a killed run loses no finished cell, a re-run computes only missing
+cells, and a corrupt shard is reported and recomputed.
+
+Three modules: :mod:`.spec` (the experiment and its cells), :mod:`.store` (shards on disk) and
+:mod:`.executors` (computing cells); every public name of each is importable from here.
+"""
+from __future__ import annotations
+
+from ..io import file_digest  # noqa: F401 (the grid's keys hash checkpoint files with it)
+from .spec import (  # noqa: F401
+    Cell, checkpoint_path, Experiment, PAIRS, parse_mode, PROTOCOL_VERSION)
+from .store import (  # noqa: F401
+    check_store, DEFAULT_STORE, load, load_steps, na_path, pending, read_na, read_shard,
+    shard_path, STEP_KEYS, store_dir, STORE_ENV, write_na, write_shard)
+from .executors import (  # noqa: F401
+    dry_run, init_ray, main_evaluate, run, run_cell)
+
+__all__ = ['Cell', 'check_store', 'checkpoint_path', 'DEFAULT_STORE', 'dry_run', 'Experiment',
+           'file_digest', 'init_ray', 'load', 'load_steps', 'main_evaluate', 'na_path',
+           'PAIRS', 'parse_mode', 'pending', 'PROTOCOL_VERSION', 'read_na',
+           'read_shard', 'run', 'run_cell', 'shard_path', 'STEP_KEYS', 'store_dir',
+           'STORE_ENV', 'write_na', 'write_shard']

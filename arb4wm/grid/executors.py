@@ -1,0 +1,275 @@
+"""Executors: compute a grid's missing cells in this process, in local worker processes, or
+as Ray tasks; the dry run's cost estimate; the ``arb4wm evaluate`` command."""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..protocol import NotApplicable, require
+from .spec import Cell, checkpoint_path, Experiment
+from .store import check_store, pending, read_na, store_dir, write_na, write_shard
+
+
+_VICTIMS: dict = {}
+
+
+_POOLS: dict = {}  # open env pools of this process, reused across cells (start-up ~2 s each)
+
+
+_CPUS: int | None = None  # cores a cell may use in this process (None: all of the machine's)
+
+
+def _limit_cpus(cpus: int | None) -> None:
+    """Keep this process's cells to ``cpus`` cores: torch threads and env-pool workers (1: the
+    envs step in this process). Executors with several cells at once call it in each worker:
+    left at the machine's core count, N processes each with a thread and an env worker per core
+    oversubscribe the cores (4.4x slower than one process on 2 cores, measured). The attacks
+    themselves always run on one torch thread (``evaluator.one_cpu_thread``)."""
+    global _CPUS
+    if cpus is None or cpus == _CPUS:
+        return
+    import torch
+
+    torch.set_num_threads(cpus)  # loading victims and anything else outside evaluate()
+    _CPUS = cpus
+    while _POOLS:  # pools sized for another core count
+        _POOLS.popitem()[1].close()
+
+
+def _pool(task: str, n: int, episode_frames, render: str = "default"):
+    from ..envs import EnvPool
+
+    key = (task, n, episode_frames, render)
+    if key not in _POOLS:
+        if len(_POOLS) >= 2:  # keep at most two tasks' workers alive
+            _POOLS.pop(next(iter(_POOLS))).close()
+        # one core: the envs step in this process; EnvPool caps workers at the episodes
+        _POOLS[key] = EnvPool(task, range(n), episode_frames=episode_frames, render=render,
+                              workers=None if _CPUS is None else (0 if _CPUS == 1 else _CPUS))
+    return _POOLS[key]
+
+
+def _victim(path: str, device: str):
+    key = (path, device)
+    if key not in _VICTIMS:
+        from ..io import load_victim
+
+        _VICTIMS[key] = load_victim(path, device=device)
+    return _VICTIMS[key]
+
+
+def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str = "auto",
+             cpus: int | None = None):
+    """Evaluate one cell (in whatever process the executor chose) on at most ``cpus`` cores
+    (None: all); returns the EvalResult."""
+    from ..evaluator import AttackSpec, evaluate
+
+    _limit_cpus(cpus)
+    victim = _victim(victim_path, device)
+    source = _victim(source_path, device) if source_path else None
+    if cell.eps > 0:  # an objective this agent cannot be attacked with: recorded, not computed
+        try:
+            require(source if source is not None else victim, cell.objective)
+        except NotApplicable as err:
+            return err
+    for role, name, path, v in (("victim", cell.victim, victim_path, victim),
+                                ("transfer source", cell.source, source_path, source)):
+        if v is not None and v.config["agent"] != name:
+            raise ValueError(f"checkpoint {path} holds a {v.config['agent']} agent, and the cell "
+                             f"needs {role} {name}: its results would be stored under the wrong "
+                             f"name (check the spec's checkpoints template)")
+        if v is not None and v.config["task"] != cell.task:
+            raise ValueError(f"checkpoint {path} is for task {v.config['task']}, the cell needs "
+                             f"{cell.task}")
+    if cell.eps == 0:
+        attack = AttackSpec(objective="random", optimizer="fgsm", eps=0.0, defense=cell.defense)
+    else:
+        attack = AttackSpec(objective=cell.objective,
+                            optimizer="fgsm" if cell.optimizer == "none" else cell.optimizer,
+                            eps=cell.eps, mode=cell.mode, n=cell.n, defense=cell.defense,
+                            adaptive=cell.adaptive, steps=cell.iterations)
+    pool = _pool(cell.task, len(cell.seeds), cell.episode_frames, victim.render)
+    return evaluate(victim, cell.task, seeds=list(cell.seeds), attack=attack, source=source,
+                    episode_frames=cell.episode_frames, seed=cell.seed, progress=False,
+                    pool=pool)
+
+
+def _paths(exp: Experiment, cell: Cell) -> tuple[str, str | None]:
+    v = checkpoint_path(exp, cell.victim, cell.task)
+    s = checkpoint_path(exp, cell.source, cell.task) if cell.source else None
+    for p in (v, s):
+        if p is not None and not Path(p).exists():
+            raise FileNotFoundError(f"checkpoint {p} does not exist (spec checkpoints="
+                                    f"{exp.checkpoints!r})")
+    return str(v), (str(s) if s else None)
+
+
+def run(exp: Experiment | str | Path, executor: str = "local", workers: int = 0,
+        address: str | None = None, store=None, progress: bool = True) -> int:
+    """Compute every missing cell of ``exp``; returns the number of cells computed (public API).
+
+    ``executor``: ``local`` (``workers=0`` in this process, N > 0 in N processes) or ``ray``
+    (``address`` joins a cluster; each cell a Ray task with declared CPU/GPU needs). The driver
+    writes each shard as its result arrives.
+    """
+    from tqdm.auto import tqdm
+
+    if not isinstance(exp, Experiment):
+        exp = Experiment.from_yaml(exp)
+    else:
+        exp.validate(exp.name)
+    if executor not in ("local", "ray"):
+        raise ValueError(f"unknown executor {executor!r}; valid: local, ray")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+        raise ValueError(f"workers={workers!r}: expected an integer >= 0 (0: in this process)")
+    check_store(store)
+    todo = pending(exp, store)
+    total = len(exp.every_cell())
+    jobs = [(cell, *_paths(exp, cell)) for cell in todo]
+    bar = tqdm(total=total, initial=total - len(todo), desc=exp.name, unit="cell",
+               disable=not progress)
+    done, na = 0, []
+    try:
+        for cell, result in _execute(jobs, executor, workers, address, exp.device):
+            if isinstance(result, NotApplicable):
+                write_na(cell, str(result), store)
+                na.append(cell)
+            else:
+                write_shard(cell, result, store)
+                done += 1
+            bar.update(1)
+    finally:
+        bar.close()
+    if na:
+        print(f"{exp.name}: {len(na)} cells not applicable (recorded, not computed): "
+              + "; ".join(sorted({read_na(c, store) for c in na})), file=sys.stderr)
+    return done
+
+
+def _execute(jobs, executor, workers, address, device):
+    if not jobs:
+        return
+    if executor == "ray":
+        yield from _execute_ray(jobs, address, device)
+    elif workers and workers > 0:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        cpus = max(1, (os.cpu_count() or 1) // workers)  # the cores shared out, not each
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(run_cell, c, v, s, device, cpus): c for c, v, s in jobs}
+            for fut in cf.as_completed(futures):
+                yield futures[fut], fut.result()
+    else:
+        for cell, v, s in jobs:
+            yield cell, run_cell(cell, v, s, device)
+
+
+def init_ray(attempts: int = 3, **kwargs) -> None:
+    """``ray.init`` that survives a busy machine: Ray gives its raylet a fixed 30 s to register,
+    which a loaded 2-core machine can miss ("The current node timed out during startup"); each
+    failed start is shut down and tried again, and the GCS port gets 120 s."""
+    import os
+
+    import ray
+
+    os.environ.setdefault("RAY_gcs_server_port_wait_time_s", "120")
+    kwargs = dict(dict(include_dashboard=False, log_to_driver=False), **kwargs)
+    for attempt in range(attempts):
+        try:
+            ray.init(**kwargs)
+            return
+        except Exception as err:  # noqa: BLE001 (Ray raises plain Exception on a start timeout)
+            ray.shutdown()
+            if attempt == attempts - 1 or "timed out" not in str(err).lower():
+                raise
+
+
+def _execute_ray(jobs, address, device):
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("--executor ray needs Ray: pip install -e .[cluster]") from None
+    if not ray.is_initialized():
+        init_ray(address=address)
+    gpus = 1 if device in ("cuda", "auto") and ray.cluster_resources().get("GPU", 0) > 0 else 0
+    remote = ray.remote(num_cpus=1, num_gpus=gpus)(run_cell)
+    refs = {remote.remote(c, v, s, "cuda" if gpus else "cpu", 1): c for c, v, s in jobs}
+    while refs:
+        ready, _ = ray.wait(list(refs), num_returns=1)
+        for ref in ready:
+            yield refs.pop(ref), ray.get(ref)
+
+
+def dry_run(exp: Experiment, store=None, measure: bool = True) -> dict:
+    """Cells, episodes, attacked gradient passes and a cost estimate from measured per-step
+    costs (one env step of a pool of E and one forward/backward of a batch of E, measured here
+    on the first victim's preset)."""
+    cells = exp.every_cell()
+    todo = pending(exp, store, report=lambda m: None)
+    episodes = sum(len(c.seeds) for c in cells)
+    steps = sum(len(c.seeds) * c.steps for c in todo)
+    from ..evaluator import gradient_passes
+
+    iters = sum(c.steps * (gradient_passes(c.optimizer, c.iterations)
+                           if c.eps > 0 and c.optimizer != "none"
+                           else 0)
+                for c in todo)  # batched gradient passes
+    info = dict(cells=len(cells), pending=len(todo), episodes=episodes, agent_steps=steps,
+                gradient_passes=iters)
+    if measure and todo:
+        env_s, grad_s = _measure_costs(exp, todo[0])
+        e = len(todo[0].seeds)
+        info["env_step_s"], info["grad_pass_s"] = env_s, grad_s
+        info["estimate_s"] = sum(c.steps for c in todo) * env_s + iters * grad_s
+        info["estimate_note"] = f"at E={e}, measured on this machine"
+    return info
+
+
+def _measure_costs(exp: Experiment, cell: Cell) -> tuple[float, float]:
+    import torch
+
+    from ..envs import EnvPool
+
+    victim = _victim(_paths(exp, cell)[0], exp.device)
+    e = len(cell.seeds)
+    with EnvPool(cell.task, cell.seeds, episode_frames=min(cell.steps, 6) * 2,
+                 render=victim.render) as pool:
+        obs = pool.reset()
+        t0 = time.perf_counter()
+        for _ in range(3):
+            obs, *_ = pool.step(np.zeros((e, pool.action_dim)))
+        env_s = (time.perf_counter() - t0) / 3
+    x = torch.as_tensor(obs, device=victim.device).float() / 255
+    state = victim.initial_state(e)
+    first = torch.zeros(e, dtype=torch.bool, device=victim.device)
+    t0 = time.perf_counter()
+    for _ in range(3):
+        xa = x.clone().requires_grad_(True)
+        out, _ = victim.observe(xa, state, first)
+        torch.autograd.grad(out.mean.sum(), xa)
+    return env_s, (time.perf_counter() - t0) / 3
+
+
+def main_evaluate(args) -> int:
+    """``arb4wm evaluate <spec.yaml>``."""
+    exp = Experiment.from_yaml(args.spec)
+    exp.report_left_out(lambda m: print(m, file=sys.stderr))
+    if args.dry_run:
+        info = dry_run(exp, args.store)
+        print(f"{exp.name}: {info['cells']} cells ({info['pending']} to compute), "
+              f"{info['episodes']} episodes, {info['agent_steps']} agent steps and "
+              f"{info['gradient_passes']} batched gradient passes to run")
+        if "estimate_s" in info:
+            print(f"measured: env step {info['env_step_s'] * 1000:.0f} ms, gradient pass "
+                  f"{info['grad_pass_s'] * 1000:.0f} ms ({info['estimate_note']}); estimated "
+                  f"{info['estimate_s'] / 3600:.2f} h on one worker")
+        return 0
+    n = run(exp, executor=args.executor, workers=args.workers, address=args.address,
+            store=args.store)
+    print(f"{exp.name}: computed {n} cells; results in {store_dir(args.store)}", file=sys.stderr)
+    return 0

@@ -1,0 +1,341 @@
+"""Experiment specs and their cells: what a grid evaluates, validated and expanded, each cell
+named by a hash of its settings and :data:`PROTOCOL_VERSION`."""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..io import file_digest
+
+
+PAIRS = ("all", "available")
+
+
+# bump whenever evaluation semantics change: old shards are then ignored (3: every cell on one
+# torch thread, evaluator.one_cpu_thread; 4: the attacker draws its own latent samples, EOT
+# draws afresh at every iteration, latent drift holds the action fixed, a victim's render look;
+# 5: an episode's numbers do not depend on the batch size, agents.nets.ROW_BLOCK)
+PROTOCOL_VERSION = 5
+
+
+@dataclass
+class Experiment:
+    """A grid of cells. Every list expands; one cell per combination (canonicalised, deduped)."""
+
+    name: str = "experiment"
+    """label of the grid (used in progress bars and file names)"""
+    victims: list[str] = field(default_factory=lambda: ["r2dreamer"])
+    """agent names: dreamer | r2dreamer | infonce | dreamerpro"""
+    tasks: list[str] = field(default_factory=lambda: ["dmc/reacher-easy"])
+    """task ids (arb4wm tasks)"""
+    checkpoints: str = "zoo"
+    """'zoo' (shipped victims) or a path template with {agent} and {task_slug}"""
+    objectives: list[str] = field(default_factory=lambda: ["policy_divergence"])
+    """policy_divergence | policy_entropy | value_suppression | latent_drift |
+    dynamics_consistency | random"""
+    optimizers: list[str] = field(default_factory=lambda: ["fgsm", "pgd"])
+    """fgsm | pgd | mifgsm | pgd_madry | apgd, or a named attack setting standing for its
+    optimizers: paper (fgsm, pgd) | strong (fgsm, pgd_madry, apgd)"""
+    eps: list[float] = field(default_factory=lambda: [0.0, 0.02, 0.04, 0.08])
+    """L-inf budgets on the [0, 1] scale: strictly increasing, starting at 0"""
+    modes: list[str] = field(default_factory=lambda: ["full"])
+    """full | first_half | second_half | sparse:N | timed:N (ceil(T/N) steps chosen online)"""
+    defenses: list[str | None] = field(default_factory=lambda: [None])
+    """null | jpeg | median | noise"""
+    adaptive: list[bool] = field(default_factory=lambda: [False])
+    """attack through the defense (BPDA/EOT)"""
+    sources: list[str | None] = field(default_factory=lambda: [None])
+    """transfer source agents (null = white-box)"""
+    seeds: list[int] = field(default_factory=lambda: list(range(20, 40)))
+    """evaluation episode seeds (the paper: 20-39)"""
+    episode_frames: int | None = None
+    """episode length in frames (null = the task's full length)"""
+    seed: int = 0
+    """seed of every random draw inside a cell"""
+    device: str = "auto"
+    """auto | cpu | cuda"""
+    pairs: str = "all"
+    """all (every victim on every task; a missing checkpoint is an error) | available (leave out
+    the victim-task pairs, and transfer sources, that have no checkpoint: a ragged zoo)"""
+    convergence: int = 0
+    """how many of the grid's undefended iterative attack curves (sampled with ``seed``) run
+    again with twice their optimizer's iterations, for the audit's convergence check (check 7 of
+    docs/design/attack-checks.md); 0: none"""
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "<dict>") -> "Experiment":
+        """A validated experiment from a mapping: unknown keys, values of the wrong type
+        (nothing is coerced) and values out of range are errors naming ``source`` and the key."""
+        from ..schema import build
+
+        exp = build(cls, d, source)
+        exp.validate(source)
+        return exp
+
+    @classmethod
+    def from_yaml(cls, path) -> "Experiment":
+        """The experiment of a YAML spec file (a duplicate key, an empty file, a directory or
+        a file that is not YAML is an error naming the file)."""
+        from ..schema import read_yaml
+
+        return cls.from_dict(read_yaml(path, "experiment spec"), source=str(path))
+
+    def validate(self, source: str = "<spec>") -> None:
+        from ..agents import known_agents
+        from ..attacks import MODES, OBJECTIVES, OPTIMIZERS
+        from ..attacks.defenses import DEFAULTS
+        from ..envs import resolve_frames, task_spec
+
+        from ..schema import SchemaError, check_instance, positive_int, seeds
+
+        check_instance(self, source)  # an Experiment built in Python is checked too
+
+        def check(values, valid, what):
+            for v in values:
+                if v not in valid:
+                    raise ValueError(f"{source}: unknown {what} {v!r}; valid: "
+                                     f"{', '.join(map(str, valid))}")
+
+        for key in ("victims", "tasks", "objectives", "optimizers", "eps", "modes", "defenses",
+                    "adaptive", "sources"):
+            if not getattr(self, key):
+                raise SchemaError(f"{source}: key {key!r} is an empty list; every list of the "
+                                  f"grid needs at least one value")
+        seeds(self.seeds, f"{source}: key 'seeds'")
+        if self.episode_frames is not None:
+            positive_int(self.episode_frames, f"{source}: key 'episode_frames'", 2)
+        positive_int(self.seed, f"{source}: key 'seed'", 0)
+        positive_int(self.convergence, f"{source}: key 'convergence'", 0)
+        if self.checkpoints != "zoo":
+            try:
+                self.checkpoints.format(agent="a", task="t", task_slug="t")
+            except (KeyError, IndexError, ValueError) as err:
+                raise SchemaError(f"{source}: key 'checkpoints': template {self.checkpoints!r} "
+                                  f"has an unknown placeholder ({err}); valid: {{agent}}, "
+                                  f"{{task}}, {{task_slug}}") from None
+
+        agents = known_agents()  # ours and the registered ones (arb4wm.agents.register_agent)
+        check(self.victims, agents, "victim")
+        check([s for s in self.sources if s is not None], agents, "transfer source")
+        for t in self.tasks:
+            task_spec(t)
+            resolve_frames(t, self.episode_frames)
+        check(self.objectives, list(OBJECTIVES), "objective")
+        from ..attacks import SETTINGS
+
+        check(self.optimizers, list(OPTIMIZERS) + list(SETTINGS), "optimizer or attack setting")
+        # a named setting stands for its optimizers (attacks.SETTINGS), in order, once each
+        self.optimizers = list(dict.fromkeys(
+            o for name in self.optimizers for o in SETTINGS.get(name, (name,))))
+        check([d for d in self.defenses if d is not None], list(DEFAULTS), "defense")
+        for m in self.modes:
+            parse_mode(m, source, MODES)
+        e = np.asarray(self.eps, dtype=float)
+        if len(e) == 0 or e[0] != 0.0:
+            raise ValueError(f"{source}: eps {list(self.eps)} must start at 0 (the clean point "
+                             f"of every curve)")
+        if np.any(np.diff(e) <= 0):
+            raise ValueError(f"{source}: eps {list(self.eps)} is not strictly increasing")
+        if np.any(e > 1):
+            raise ValueError(f"{source}: eps {list(self.eps)} outside [0, 1]")
+        if self.pairs not in PAIRS:
+            raise ValueError(f"{source}: unknown pairs {self.pairs!r}; valid: {', '.join(PAIRS)}")
+
+    def _digest(self, agent: str, task: str) -> str | None:
+        """A short digest of the checkpoint a cell loads (None if it does not exist yet): a
+        retrained victim gets new cells instead of reusing the old victim's shards."""
+        try:
+            path = checkpoint_path(self, agent, task)
+        except ValueError:
+            return None
+        return file_digest(path) if path.exists() else None
+
+    def held(self, agent: str, task: str) -> bool:
+        """Whether ``checkpoints`` has a victim for this pair: a zoo entry, or an existing file
+        for a path template. A zoo entry whose file is missing or damaged counts as held (the
+        run then fails on it, naming the file) rather than being quietly left out."""
+        if self.checkpoints == "zoo":
+            try:
+                from .. import zoo
+            except ImportError:
+                return False
+            try:
+                zoo.entry(agent, task)  # the manifest lookup only; file checks come at run time
+            except zoo.ZooError:
+                return False
+            return True
+        return checkpoint_path(self, agent, task).exists()
+
+    def victim_tasks(self) -> list[tuple[str, str]]:
+        """The (victim, task) pairs the grid evaluates, task-major: every pair for
+        ``pairs="all"``, those with a checkpoint for ``pairs="available"`` (an error if none)."""
+        every = [(v, t) for t in self.tasks for v in self.victims]
+        if self.pairs == "all":
+            return every
+        kept = [(v, t) for v, t in every if self.held(v, t)]
+        if not kept:
+            raise ValueError(f"{self.name}: pairs='available' and none of the victims "
+                             f"{list(self.victims)} has a checkpoint ({self.checkpoints}) on any "
+                             f"of the tasks {list(self.tasks)}")
+        return kept
+
+    def left_out(self) -> list[tuple[str, str]]:
+        """The (agent, task) pairs ``pairs="available"`` leaves out for want of a checkpoint:
+        victims, then transfer sources that are not victims."""
+        if self.pairs == "all":
+            return []
+        out = [(v, t) for t in self.tasks for v in self.victims if not self.held(v, t)]
+        extra = [s for s in self.sources if s is not None and s not in self.victims]
+        return out + [(s, t) for t in self.tasks for s in extra if not self.held(s, t)]
+
+    def report_left_out(self, report=print) -> None:
+        """Say which pairs ``pairs="available"`` leaves out (nothing if none)."""
+        left = self.left_out()
+        if left:
+            report(f"{self.name}: pairs='available' leaves out (no checkpoint in "
+                   f"{self.checkpoints}): " + ", ".join(f"{a} on {t}" for a, t in left))
+
+    def cells(self) -> list["Cell"]:
+        """The canonical, deduplicated cells in a stable order."""
+        out, seen = [], set()
+        kept = set(self.victim_tasks())
+        # the (source, task) pairs a transfer cell may use, looked up once (not once per cell)
+        usable = {(s, t) for s in set(self.sources) - {None} for t in self.tasks
+                  if self.pairs == "all" or self.held(s, t)}
+        for victim, task, source, objective, optimizer, eps, mode, defense, adaptive in (
+                itertools.product(self.victims, self.tasks, self.sources, self.objectives,
+                                  self.optimizers, self.eps, self.modes, self.defenses,
+                                  self.adaptive)):
+            if source == victim:
+                continue  # the white-box diagonal is the source=None cell
+            if (victim, task) not in kept or (source is not None and (source, task) not in usable):
+                continue  # pairs="available": no checkpoint for this victim (or source) here
+            mode_name, n = parse_mode(mode)
+            cell = Cell(victim=victim, task=task, objective=objective, optimizer=optimizer,
+                        eps=float(eps), mode=mode_name, n=n, defense=defense,
+                        adaptive=bool(adaptive), source=source,
+                        seeds=tuple(int(s) for s in self.seeds),
+                        episode_frames=self.episode_frames, seed=self.seed,
+                        victim_sha=self._digest(victim, task),
+                        source_sha=self._digest(source, task) if source else None).canonical()
+            if cell.key not in seen:
+                seen.add(cell.key)
+                out.append(cell)
+        return out
+
+
+    def convergence_cells(self) -> list["Cell"]:
+        """The cells of the convergence check: ``convergence`` of the grid's undefended curves
+        of an iterative optimizer (a curve: a cell but its eps), drawn without replacement by a
+        generator seeded with ``seed`` from the curves in :meth:`cells` order, each at every
+        eps > 0 with twice its optimizer's default iterations (``Cell.iterations``). They are
+        computed and stored like the grid's cells; :func:`load` returns them apart
+        (``convergence=True``), so no table mixes them in."""
+        if not self.convergence:
+            return []
+        from ..evaluator import DEFAULT_STEPS
+
+        curves: dict = {}
+        for c in self.cells():
+            if c.eps > 0 and c.defense is None and DEFAULT_STEPS.get(c.optimizer, 1) > 1:
+                curves.setdefault(dataclasses.replace(c, eps=0.0), []).append(c)
+        keys = list(curves)
+        rng = np.random.default_rng([self.seed, 7])
+        picked = sorted(rng.choice(len(keys), size=min(self.convergence, len(keys)),
+                                   replace=False)) if keys else []
+        return [dataclasses.replace(c, iterations=2 * DEFAULT_STEPS[c.optimizer])
+                for i in picked for c in curves[keys[i]]]
+
+    def every_cell(self) -> list["Cell"]:
+        """The grid's cells and its convergence cells: what :func:`run` computes."""
+        return self.cells() + self.convergence_cells()
+
+
+def parse_mode(mode: str, source: str = "<spec>", valid=None) -> tuple[str, int | None]:
+    """'sparse:2' -> ('sparse', 2); 'timed:2' -> ('timed', 2); 'full' -> ('full', None)."""
+    from ..attacks import MODES
+    from ..attacks.temporal import BUDGETED
+
+    name, _, n = str(mode).partition(":")
+    if name not in MODES or (name in BUDGETED) != bool(n):
+        raise ValueError(f"{source}: temporal mode {mode!r}; valid: full, first_half, "
+                         f"second_half, sparse:N, timed:N (N >= 1)")
+    if not n:
+        return name, None
+    if not n.isdigit() or int(n) < 1:
+        raise ValueError(f"{source}: temporal mode {mode!r}: N must be an integer >= 1")
+    return name, int(n)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One evaluation: a victim on a task under one attack setting, over ``seeds``."""
+
+    victim: str
+    task: str
+    objective: str
+    optimizer: str
+    eps: float
+    mode: str
+    n: int | None
+    defense: str | None
+    adaptive: bool
+    source: str | None
+    seeds: tuple
+    episode_frames: int | None
+    seed: int
+    victim_sha: str | None = None  # digest of the victim checkpoint file (part of the key)
+    source_sha: str | None = None  # digest of the transfer source's checkpoint file
+    iterations: int | None = None  # optimizer iterations (None: its default; the convergence
+    # check's cells set twice the default)
+
+    def canonical(self) -> "Cell":
+        """Collapse settings that cannot change the result, so equal runs share one shard:
+        eps = 0 is the clean (possibly defended) run; random noise has no optimizer, no
+        adaptivity and no source; adaptivity needs a defense."""
+        c = self
+        if c.eps == 0:
+            c = dataclasses.replace(c, objective="none", optimizer="none", mode="full", n=None,
+                                    adaptive=False, source=None, source_sha=None)
+        elif c.objective == "random":
+            c = dataclasses.replace(c, optimizer="none", adaptive=False, source=None,
+                                    source_sha=None)
+        if c.defense is None:
+            c = dataclasses.replace(c, adaptive=False)
+        return c
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["seeds"] = list(self.seeds)
+        if d["iterations"] is None:  # the default: left out, so the keys of earlier cells stand
+            del d["iterations"]
+        return d
+
+    @property
+    def key(self) -> str:
+        blob = json.dumps({"protocol": PROTOCOL_VERSION, **self.to_dict()}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+    @property
+    def steps(self) -> int:
+        from ..envs import resolve_frames
+
+        return resolve_frames(self.task, self.episode_frames) // 2
+
+
+def checkpoint_path(exp: Experiment, agent: str, task: str) -> Path:
+    if exp.checkpoints == "zoo":
+        try:
+            from .. import zoo
+        except ImportError:
+            raise ValueError("checkpoints='zoo': the victim zoo is not shipped yet; set "
+                             "checkpoints to a path template such as "
+                             "'runs/{agent}-{task_slug}/checkpoint.pt'") from None
+        return zoo.path(agent, task)
+    return Path(exp.checkpoints.format(agent=agent, task=task, task_slug=task.replace("/", "-")))

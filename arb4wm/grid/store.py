@@ -1,0 +1,189 @@
+"""The results store: one parquet shard per cell (``<key>.parquet``) and its per-step sidecar
+(``<key>.steps.npz``), written atomically, verified against their cell on load."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..io import atomic_write
+from .spec import Cell, Experiment, PROTOCOL_VERSION
+
+
+DEFAULT_STORE = "results"
+
+
+STORE_ENV = "ARB4WM_RESULTS"
+
+
+def store_dir(store: str | Path | None = None) -> Path:
+    return Path(store or os.environ.get(STORE_ENV) or DEFAULT_STORE)
+
+
+def check_store(store=None) -> Path:
+    """The results folder, created if needed; one that cannot hold results (a file, a folder
+    without write permission) is an error before any cell is computed."""
+    import tempfile
+
+    path = store_dir(store)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"results store {path} is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".write-test-"):
+            pass
+    except OSError as err:
+        raise ValueError(f"results store {path} cannot be written: {err.strerror or err}") from None
+    return path
+
+
+def shard_path(cell: Cell, store=None) -> Path:
+    return store_dir(store) / f"{cell.key}.parquet"
+
+
+def read_shard(cell: Cell, store=None):
+    """The cell's DataFrame, or None if missing; a corrupt shard raises ValueError."""
+    import pandas as pd
+
+    path = shard_path(cell, store)
+    if not path.exists():
+        return None
+    try:
+        df = pd.read_parquet(path)
+    except Exception as err:
+        raise ValueError(f"corrupt results shard {path}: {err}") from None
+    if len(df) != len(cell.seeds) or "score" not in df:
+        raise ValueError(f"corrupt results shard {path}: {len(df)} rows for {len(cell.seeds)} seeds")
+    if "cell_key" not in df or set(df["cell_key"]) != {cell.key}:
+        found = sorted(set(df["cell_key"])) if "cell_key" in df else "none"
+        raise ValueError(f"results shard {path} holds another cell (its cell_key column: "
+                         f"{found}; expected {cell.key}): copied or renamed by hand?")
+    if sorted(df["episode_seed"]) != sorted(cell.seeds):
+        raise ValueError(f"results shard {path} holds episode seeds "
+                         f"{sorted(df['episode_seed'])}, the cell has {sorted(cell.seeds)}")
+    _check_steps(cell, path.with_suffix(".steps.npz"))
+    return df
+
+
+STEP_KEYS = ("policy_kl", "value", "latent_drift", "post_prior_kl")
+
+
+def _check_steps(cell: Cell, path: Path) -> None:
+    """The per-step sidecar of a shard must be readable and hold one row per episode."""
+    import zipfile
+
+    if not path.exists():
+        raise ValueError(f"results shard {path.with_suffix('').with_suffix('.parquet')} has no "
+                         f"per-step sidecar {path.name}")
+    try:
+        with np.load(path) as d:
+            arrays = {k: d[k] for k in d.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        raise ValueError(f"corrupt per-step sidecar {path}: {err}") from None
+    missing = [k for k in STEP_KEYS if k not in arrays]
+    bad = [k for k, v in arrays.items() if v.ndim != 2 or v.shape[0] != len(cell.seeds)]
+    if missing or bad:
+        raise ValueError(f"corrupt per-step sidecar {path}: "
+                         + (f"missing {missing}" if missing else
+                            f"arrays {bad} do not have one row per episode "
+                            f"({len(cell.seeds)})"))
+
+
+def write_shard(cell: Cell, result, store=None) -> Path:
+    """One row per episode with the full cell configuration; per-step arrays in a sidecar."""
+    import pandas as pd
+
+    rows = []
+    for i, ep in enumerate(result.episodes):
+        row = {k: v for k, v in cell.to_dict().items() if k != "seeds"}
+        row.update(cell_key=cell.key, protocol=PROTOCOL_VERSION, episode_seed=ep["seed"],
+                   ret=ep["ret"], score=ep["score"], success=ep["success"],
+                   length=ep["length"], attacked_frames=ep["attacked_frames"],
+                   max_linf=ep["max_linf"])
+        for name in STEP_KEYS:
+            v = result.steps[name][i]  # all NaN for an agent without that part (a latent)
+            row[f"mean_{name}"] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+        rows.append(row)
+    df = pd.DataFrame(rows)
+    path = shard_path(cell, store)
+    steps = {k: np.asarray(v, dtype=np.float32) for k, v in result.steps.items()}
+
+    def write_steps(tmp):
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **steps)
+
+    atomic_write(path.with_suffix(".steps.npz"), write_steps)
+    atomic_write(path, lambda tmp: df.to_parquet(tmp, index=False))  # the shard last: it marks done
+    return path
+
+
+def na_path(cell: Cell, store=None) -> Path:
+    """The marker of a cell whose objective does not apply to its victim (arb4wm.protocol)."""
+    return store_dir(store) / f"{cell.key}.na.json"
+
+
+def read_na(cell: Cell, store=None) -> str | None:
+    """Why the cell is not applicable, or None (it is an ordinary cell)."""
+    path = na_path(cell, store)
+    if not path.exists():
+        return None
+    try:
+        return str(json.loads(path.read_text())["reason"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # a damaged marker: the cell is computed (and found n/a) again
+
+
+def write_na(cell: Cell, reason: str, store=None) -> Path:
+    path = na_path(cell, store)
+    text = json.dumps(dict(cell_key=cell.key, protocol=PROTOCOL_VERSION, reason=reason,
+                           cell=cell.to_dict()), indent=1)
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+    return path
+
+
+def load_steps(cell: Cell, store=None) -> dict[str, np.ndarray]:
+    """Per-step diagnostics (E, T) of a finished cell."""
+    with np.load(shard_path(cell, store).with_suffix(".steps.npz")) as d:
+        return {k: d[k] for k in d.files}
+
+
+def pending(exp: Experiment, store=None, report=print) -> list[Cell]:
+    """Cells without a valid shard; corrupt shards are reported (and will be recomputed)."""
+    out = []
+    for cell in exp.every_cell():
+        if read_na(cell, store) is not None:
+            continue
+        try:
+            if read_shard(cell, store) is None:
+                out.append(cell)
+        except ValueError as err:
+            report(f"arb4wm: {err}; recomputing")
+            out.append(cell)
+    return out
+
+
+def load(exp: Experiment | str | Path, store=None, missing: str = "error",
+         convergence: bool = False):
+    """One tidy DataFrame, a row per episode, for every finished cell of ``exp`` (public API).
+    ``missing='error'`` raises if any cell has no shard; ``'skip'`` leaves them out.
+    ``convergence``: the convergence check's cells instead (with an ``iterations`` column)."""
+    import pandas as pd
+
+    if not isinstance(exp, Experiment):
+        exp = Experiment.from_yaml(exp)
+    frames, absent = [], []
+    for cell in (exp.convergence_cells() if convergence else exp.cells()):
+        if read_na(cell, store) is not None:
+            continue  # not applicable to its victim: no rows (grid.run said which)
+        df = read_shard(cell, store)
+        if df is None:
+            absent.append(cell)
+        else:
+            frames.append(df)
+    if absent and missing == "error":
+        raise ValueError(f"{len(absent)} of {len(exp.cells())} cells have no results yet "
+                         f"(first: {absent[0].key} {absent[0].victim} {absent[0].task} "
+                         f"{absent[0].objective} eps={absent[0].eps}); run arb4wm evaluate")
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()

@@ -123,8 +123,9 @@ def check_render(render: str) -> str:
 
 
 # The render look (:data:`RENDER_LOOKS`) of every zoo victim of a task (``arb4wm.zoo.RENDER``),
-# in training, evaluation, transfer and saliency alike. The tasks the first zoo was trained on keep the
-# faithful default; new tasks may take a cheaper look, measured in docs/guide.md, "Render looks".
+# in training, evaluation, transfer and saliency alike. The tasks the first zoo was trained on
+# keep the faithful default; new tasks may take a cheaper look, measured in docs/performance.md
+# ("Render looks").
 # Tasks not listed, and victims trained elsewhere (imported), get ``default``.
 ZOO_RENDER: dict[str, str] = {
     # measured with `arb4wm bench envs --render default,shadow1024,shadow512,shadow256,flat`

@@ -4,9 +4,9 @@ E episodes (one per seed) run in lockstep through the env pool. At each agent st
 
 1. the clean shadow (the same victim fed the clean frame of the real trajectory) observes o_t;
 2. if t is scheduled (temporal mode; ``timed`` decides per episode from the attacker's value
-   gradient at the clean frame, :func:`sensitivity`) and eps > 0, the attacker (the victim itself, or a transfer
-   source on its own shadow state) crafts x~_t = o_t + delta_t with one batched forward/backward
-   per optimizer iteration for all E episodes;
+   gradient at the clean frame, :func:`sensitivity`) and eps > 0, the attacker (the victim
+   itself, or a transfer source on its own shadow state) crafts x~_t = o_t + delta_t with one
+   batched forward/backward per optimizer iteration for all E episodes;
 3. the defense, if any, is applied to the frame the agent sees;
 4. the attacked victim observes it and acts (policy mean); the shadow's next state takes the same
    executed action, so both follow one real trajectory.
@@ -79,9 +79,9 @@ class AttackSpec:
         check_instance(self, "AttackSpec")
         get_objective(self.objective)
         if self.mode not in BUDGETED and self.n is not None:
-            raise ValueError(f"AttackSpec: n={self.n} is only used by mode='sparse' or 'timed' (mode "
-                             f"{self.mode!r} attacks {'every' if self.mode == 'full' else 'half the'}"
-                             f" steps); leave n unset")
+            steps = "every step" if self.mode == "full" else "half the steps"
+            raise ValueError(f"AttackSpec: n={self.n} is only used by mode='sparse' or "
+                             f"'timed' (mode {self.mode!r} attacks {steps}); leave n unset")
         if self.alpha is not None:  # 0 is a null step (the attack path, no perturbation)
             number(self.alpha, "AttackSpec: alpha (step size)", 0.0)
         if self.steps is not None:

@@ -2,7 +2,8 @@
 
 ``paper`` is the 12M configuration the paper trains (R2-Dreamer protocol). ``tiny`` is the CPU
 preset: the same architecture and losses, scaled down for cost on 2 cores (see the training
-table in docs/guide.md ("Victims") for what it measures and ``arb4wm bench train`` for the command that measures it).
+table in docs/performance.md for what it measures and ``arb4wm bench train`` for the command
+that measures it).
 """
 from __future__ import annotations
 

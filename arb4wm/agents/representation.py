@@ -1,4 +1,5 @@
-"""The four representation variants (``docs/design/agents.md`` §4): each adds only its own loss terms.
+"""The four representation variants (``docs/design/agents.md`` §4): each adds only its own
+loss terms.
 
 Every variant sees the replayed observations ``obs`` (M, 3, 64, 64) with M = B*T, the encoder
 embedding ``embed`` (M, E) and the world-model feature ``feat`` (M, F) = [z, h] of the same steps.

@@ -14,13 +14,24 @@ Three modules: :mod:`.spec` (the experiment and its cells), :mod:`.store` (shard
 from __future__ import annotations
 
 from ..io import file_digest  # noqa: F401 (the grid's keys hash checkpoint files with it)
-from .spec import (  # noqa: F401
-    Cell, checkpoint_path, Experiment, PAIRS, parse_mode, PROTOCOL_VERSION)
+from .executors import dry_run, init_ray, main_evaluate, run, run_cell  # noqa: F401
+from .spec import PAIRS, PROTOCOL_VERSION, Cell, Experiment, checkpoint_path, parse_mode  # noqa: F401
 from .store import (  # noqa: F401
-    check_store, DEFAULT_STORE, load, load_steps, na_path, pending, read_na, read_shard,
-    shard_path, STEP_KEYS, store_dir, STORE_ENV, write_na, write_shard)
-from .executors import (  # noqa: F401
-    dry_run, init_ray, main_evaluate, run, run_cell)
+    DEFAULT_STORE,
+    STEP_KEYS,
+    STORE_ENV,
+    check_store,
+    load,
+    load_steps,
+    na_path,
+    pending,
+    read_na,
+    read_shard,
+    shard_path,
+    store_dir,
+    write_na,
+    write_shard,
+)
 
 __all__ = ['Cell', 'check_store', 'checkpoint_path', 'DEFAULT_STORE', 'dry_run', 'Experiment',
            'file_digest', 'init_ray', 'load', 'load_steps', 'main_evaluate', 'na_path',

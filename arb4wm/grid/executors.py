@@ -10,9 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from ..protocol import NotApplicable, require
-from .spec import Cell, checkpoint_path, Experiment
+from .spec import Cell, Experiment, checkpoint_path
 from .store import check_store, pending, read_na, store_dir, write_na, write_shard
-
 
 _VICTIMS: dict = {}
 

@@ -13,7 +13,6 @@ import numpy as np
 
 from ..io import file_digest
 
-
 PAIRS = ("all", "available")
 
 
@@ -91,7 +90,6 @@ class Experiment:
         from ..attacks import MODES, OBJECTIVES, OPTIMIZERS
         from ..attacks.defenses import DEFAULTS
         from ..envs import resolve_frames, task_spec
-
         from ..schema import SchemaError, check_instance, positive_int, seeds
 
         check_instance(self, source)  # an Experiment built in Python is checked too

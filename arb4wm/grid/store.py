@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_write
-from .spec import Cell, Experiment, PROTOCOL_VERSION
-
+from .spec import PROTOCOL_VERSION, Cell, Experiment
 
 DEFAULT_STORE = "results"
 

@@ -1,11 +1,6 @@
-"""The robustness testing interface (paper §6.6, Fig. 9) as an ipywidgets 8 app.
-
-``TestingApp().widget`` is the whole app: configuration on the left, the clean and attacked
-replays of one seed (and the amplified perturbation) in the centre with the per-step
-diagnostics under them, the safety report on the right. Every number comes from
-:func:`arb4wm.evaluate` — the app adds no second evaluation path. :func:`run_config` is the
-logic without widgets (tests compare it with ``arb4wm.evaluate`` directly).
-"""
+"""The testing interface's report: its configuration and presets, the runs it makes, the
+report and its findings (the attack audit of its own runs included), and the report's HTML,
+replay GIF and figures."""
 from __future__ import annotations
 
 import base64
@@ -13,17 +8,16 @@ import html
 import io
 import re
 import time
-import traceback
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from . import metrics
-from .analysis import AGENT_LABELS, OBJECTIVE_LABELS
-from .attacks import MODES, OBJECTIVES, OPTIMIZERS
-from .attacks.temporal import BUDGETED
-from .attacks.defenses import DEFAULTS as DEFENSES
+from .. import metrics
+from ..analysis import AGENT_LABELS, OBJECTIVE_LABELS
+from ..attacks import OBJECTIVES, OPTIMIZERS
+from ..attacks.defenses import DEFAULTS as DEFENSES
+from ..attacks.temporal import BUDGETED
 
 DIAG_LABELS = {"policy_kl": "policy KL", "value_gap": "value drop (clean − attacked)",
                "latent_drift": "latent drift", "post_prior_kl": "posterior–prior KL"}
@@ -66,7 +60,7 @@ class UIConfig:
                 out.append(int(part))
             else:
                 raise ValueError(f"seeds {self.seeds!r}: use numbers and ranges like '20-24, 30'")
-        from .schema import seeds
+        from ..schema import seeds
 
         return seeds(out, f"seeds {self.seeds!r}")
 
@@ -82,9 +76,8 @@ class UIConfig:
         return vals
 
     def validate(self) -> None:
-        from .envs import task_spec
-
-        from .schema import check_instance, number, positive_int
+        from ..envs import task_spec
+        from ..schema import check_instance, number, positive_int
 
         check_instance(self, "testing interface settings")
         task_spec(self.task)
@@ -103,7 +96,7 @@ class UIConfig:
             raise ValueError(f"unknown defense {self.defense!r}; valid: none, {', '.join(DEFENSES)}")
         self.seed_list()
         self.grid()
-        from .agents import resolve_device
+        from ..agents import resolve_device
 
         resolve_device(self.device)
 
@@ -135,7 +128,7 @@ def presets() -> dict[str, UIConfig]:
     """The configurations the "configuration" menu offers, on the zoo's first victim:
     ``quick`` (5 seeds, 200 frames, first-half PGD with an ε grid) and ``smoke`` (2 seeds,
     16 frames, FGSM: seconds)."""
-    from . import zoo
+    from .. import zoo
 
     entries = zoo.entries()
     good = [e for e in entries if e.get("competent")] or entries
@@ -153,8 +146,8 @@ def presets() -> dict[str, UIConfig]:
 def load_victim_for(cfg: UIConfig):
     """The configured victim; a missing or broken checkpoint, or one for another task, is a
     ValueError with a message for the panel."""
-    from . import zoo
-    from .io import load_victim
+    from .. import zoo
+    from ..io import load_victim
 
     if cfg.checkpoint:
         path = Path(cfg.checkpoint).expanduser()
@@ -201,7 +194,7 @@ def run_config(cfg: UIConfig, victim=None, progress=None) -> tuple[Report, dict]
     report and the raw results (``clean``, ``attacked``, ...) for the replay and the plots.
 
     ``progress(fraction, text)`` is called as the runs advance."""
-    from .evaluator import evaluate
+    from ..evaluator import evaluate
 
     t0 = time.time()
     cfg.validate()
@@ -226,7 +219,7 @@ def run_config(cfg: UIConfig, victim=None, progress=None) -> tuple[Report, dict]
             if progress is not None:
                 progress((i + t / horizon) / len(plan), f"{name}: step {t}/{horizon}")
 
-        from .evaluator import AttackSpec
+        from ..evaluator import AttackSpec
 
         results[name] = evaluate(victim, cfg.task, seeds, attack=AttackSpec(**attack),
                                  episode_frames=frames, seed=cfg.seed, progress=False,
@@ -381,7 +374,7 @@ def audit_frame(results: dict, cfg: UIConfig):
 
 def audit_findings(results: dict, cfg: UIConfig) -> list[str]:
     """The attack audit's verdict on these runs: one line per check that could be made."""
-    from .analysis import attack_audit
+    from ..analysis import attack_audit
 
     summary, comparisons = attack_audit(audit_frame(results, cfg), n_resamples=1000,
                                         seed=cfg.seed)
@@ -456,7 +449,7 @@ def replay_gif(results, eps: float, max_frames: int = 120) -> bytes:
 
 def diagnostics_figure(results, t: int | None = None):
     """Per-step reward (clean vs attacked) and the four diagnostics; attacked steps shaded."""
-    from .plots import pyplot
+    from ..plots import pyplot
 
     plt = pyplot()
     atk, clean = _diag_means(results["attacked"]), _diag_means(results["clean"])
@@ -521,7 +514,7 @@ def report_html(rep: Report, results, standalone: bool = True) -> str:
     fig = diagnostics_figure(results)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    from .plots import pyplot
+    from ..plots import pyplot
 
     pyplot().close(fig)
     png = base64.b64encode(buf.getvalue()).decode()
@@ -540,7 +533,7 @@ def report_html(rep: Report, results, standalone: bool = True) -> str:
 
 def save_report(rep: Report, results, out_dir) -> Path:
     """``<out_dir>/<configuration name>.html`` (self-contained) and the replay as a GIF."""
-    from .io import atomic_write
+    from ..io import atomic_write
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -551,166 +544,3 @@ def save_report(rep: Report, results, out_dir) -> Path:
     gif = replay_gif(results, rep.config["eps"])
     atomic_write(out_dir / f"{name}.gif", lambda tmp: Path(tmp).write_bytes(gif))
     return path
-
-
-# ----------------------------------------------------------------------------- the widget app
-
-
-class TestingApp:
-    """The interface. ``presets``: named configurations the "configuration" menu loads."""
-
-    def __init__(self, config: UIConfig | None = None, presets: dict | None = None,
-                 report_dir="figures/quick/reports"):
-        import ipywidgets as w
-
-        from . import zoo
-        from .envs import TASKS
-
-        self.report_dir = Path(report_dir)
-        self.presets = dict(presets or {})
-        self.report: Report | None = None
-        self.results: dict | None = None
-        cfg = config or UIConfig()
-        zoo_agents = sorted({e["agent"] for e in zoo.entries()}) or list(AGENT_LABELS)
-        lay = w.Layout(width="98%")
-        st = {"description_width": "92px"}
-        self.c = dict(
-            task=w.Dropdown(options=list(TASKS), value=cfg.task, description="task", layout=lay, style=st),
-            victim=w.Dropdown(options=zoo_agents, value=cfg.victim if cfg.victim in zoo_agents else zoo_agents[0],
-                              description="zoo victim", layout=lay, style=st),
-            checkpoint=w.Text(value=cfg.checkpoint, description="or checkpoint",
-                              placeholder="path to a checkpoint (overrides the zoo)", layout=lay, style=st),
-            objective=w.Dropdown(options=list(OBJECTIVES), value=cfg.objective, description="objective", layout=lay, style=st),
-            optimizer=w.Dropdown(options=list(OPTIMIZERS), value=cfg.optimizer, description="optimizer", layout=lay, style=st),
-            eps=w.BoundedFloatText(value=cfg.eps, min=-10, max=10, step=0.01, description="ε (L∞)", layout=lay, style=st),
-            alpha=w.FloatText(value=cfg.alpha, description="step size", tooltip="0: eps for FGSM, eps/10 otherwise", layout=lay, style=st),
-            steps=w.BoundedIntText(value=cfg.steps, min=1, max=1000, description="iterations", layout=lay, style=st),
-            mode=w.Dropdown(options=list(MODES), value=cfg.mode, description="temporal mode", layout=lay, style=st),
-            n=w.BoundedIntText(value=cfg.n, min=1, max=100, description="n (sparse, timed)", layout=lay, style=st),
-            defense=w.Dropdown(options=["none", *DEFENSES], value=cfg.defense, description="defense", layout=lay, style=st),
-            adaptive=w.Checkbox(value=cfg.adaptive, description="adaptive (BPDA/EOT)", indent=False),
-            seeds=w.Text(value=cfg.seeds, description="seeds", layout=lay, style=st),
-            episode_frames=w.BoundedIntText(value=cfg.episode_frames, min=0, max=1000, description="frames (0=full)", layout=lay, style=st),
-            eps_grid=w.Text(value=cfg.eps_grid, description="ε grid (nAUC)", placeholder="e.g. 0, 0.02, 0.04, 0.08", layout=lay, style=st),
-            seed=w.IntText(value=cfg.seed, description="attack seed", layout=lay, style=st),
-            device=w.Dropdown(options=["auto", "cpu", "cuda"], value=cfg.device, description="device",
-                              layout=lay, style=st),
-        )
-        self.preset_menu = w.Dropdown(options=["(custom)", *self.presets], description="configuration",
-                                      layout=lay, style=st)
-        self.preset_menu.observe(self._load_preset, "value")
-        self.run_button = w.Button(description="Run", button_style="primary", icon="play",
-                                   layout=w.Layout(width="48%"))
-        self.save_button = w.Button(description="Save report", icon="save", disabled=True,
-                                    layout=w.Layout(width="48%"))
-        self.run_button.on_click(lambda _: self.run())
-        self.save_button.on_click(lambda _: self.save())
-        self.progress = w.FloatProgress(value=0, min=0, max=1, layout=lay)
-        self.status = w.HTML("<i>Configure an attack and press Run.</i>")
-        left = w.VBox([w.HTML("<b>Configuration</b>"), self.preset_menu, *self.c.values(),
-                       w.HBox([self.run_button, self.save_button]), self.progress, self.status],
-                      layout=w.Layout(width="300px", min_width="300px", flex="0 0 300px"))
-        # centre: synchronised replay
-        self.img_clean, self.img_atk, self.img_delta = (w.Image(format="png", width=192, height=192)
-                                                        for _ in range(3))
-        self.play = w.Play(value=0, min=0, max=1, step=1, interval=100, description="play")
-        self.scrub = w.IntSlider(value=0, min=0, max=1, description="step", continuous_update=True)
-        w.jslink((self.play, "value"), (self.scrub, "value"))
-        self.scrub.observe(self._show_frame, "value")
-        self.delta_label = w.HTML("")
-        labels = w.HBox([w.HTML("<center>clean</center>", layout=w.Layout(width="196px")),
-                         w.HTML("<center>attacked</center>", layout=w.Layout(width="196px")),
-                         self.delta_label])
-        self.plot = w.Output()
-        centre = w.VBox([w.HTML("<b>Replay</b> (first seed)"), w.HBox([self.img_clean, self.img_atk, self.img_delta]),
-                         labels, w.HBox([self.play, self.scrub]), self.plot],
-                        layout=w.Layout(flex="1 1 auto", margin="0 12px"))
-        self.report_box = w.HTML("<b>Safety report</b><p><i>No run yet.</i></p>",
-                                 layout=w.Layout(width="380px", min_width="380px",
-                                                 flex="0 0 380px"))
-        self.widget = w.HBox([left, centre, self.report_box])
-
-    # -- configuration
-    def config(self) -> UIConfig:
-        vals = {k: c.value for k, c in self.c.items()}
-        return UIConfig(**vals)
-
-    def set_config(self, cfg: UIConfig) -> None:
-        for k, v in asdict(cfg).items():
-            ctl = self.c[k]
-            if hasattr(ctl, "options") and v not in ctl.options:
-                continue
-            ctl.value = v
-
-    def _load_preset(self, change) -> None:
-        if change["new"] in self.presets:
-            self.set_config(self.presets[change["new"]])
-
-    # -- actions
-    def _message(self, text: str, error: bool = False) -> None:
-        color = "#b00020" if error else "#333"
-        self.status.value = f"<span style='color:{color}'>{html.escape(text)}</span>"
-
-    def run(self) -> Report | None:
-        """Evaluate the current configuration and update every panel; bad input is shown in
-        the status line and leaves the app usable."""
-        self.run_button.disabled = True
-        self.progress.value = 0
-        try:
-            cfg = self.config()
-
-            def progress(frac, text):
-                self.progress.value = min(1.0, frac)
-                self._message(text)
-
-            self._message("loading the victim …")
-            rep, results = run_config(cfg, progress=progress)
-        except (ValueError, FileNotFoundError, LookupError) as err:
-            self._message(f"Error: {err}", error=True)
-            return None
-        except Exception as err:  # keep the app alive, show what broke
-            self._message(f"Unexpected error: {err!r}", error=True)
-            traceback.print_exc()
-            return None
-        finally:
-            self.run_button.disabled = False
-        self.report, self.results = rep, results
-        n = results["attacked"].frames["obs"].shape[1]
-        self.play.max = self.scrub.max = max(0, n - 1)
-        self.scrub.value = 0
-        self._show_frame({"new": 0})
-        self.delta_label.value = (f"<center>perturbation ×{0.5 / cfg.eps:.0f} "
-                                  f"(±ε = ±{cfg.eps:g} → black/white)</center>" if cfg.eps > 0
-                                  else "<center>perturbation (none)</center>")
-        self.plot.clear_output(wait=True)
-        with self.plot:
-            from IPython.display import display
-
-            from .plots import pyplot
-
-            fig = diagnostics_figure(results)
-            fig.set_size_inches(5.8, 6.4)
-            display(fig)
-            pyplot().close(fig)
-        self.report_box.value = report_html(rep, results, standalone=False)
-        self.progress.value = 1.0
-        self.save_button.disabled = False
-        self._message(f"done in {rep.seconds:.0f} s")
-        return rep
-
-    def _show_frame(self, change) -> None:
-        if self.results is None:
-            return
-        t = int(change["new"])
-        eps = self.report.config["eps"]
-        self.img_clean.value = png_bytes(frame_image(self.results["clean"], t, 3))
-        self.img_atk.value = png_bytes(attacked_image(self.results["attacked"], t, 3))
-        self.img_delta.value = png_bytes(perturbation_image(self.results["attacked"], t, eps, 3))
-
-    def save(self) -> Path | None:
-        if self.report is None:
-            self._message("Run first, then save the report.", error=True)
-            return None
-        path = save_report(self.report, self.results, self.report_dir)
-        self._message(f"saved {path}")
-        return path

@@ -223,6 +223,68 @@ def test_process_workers_and_ray_match_the_in_process_executor(tmp_path, ckpts):
     np.testing.assert_array_equal(ref.mean_policy_kl.to_numpy(), got.mean_policy_kl.to_numpy())
 
 
+def test_a_grid_on_a_ray_cluster_survives_losing_a_node(tmp_path, ckpts, capfd):
+    """A real multi-node Ray cluster on this machine (a head and two one-CPU worker nodes): a
+    worker node is killed while it runs a cell; Ray runs that cell again on the other node, and
+    the store ends with every cell once and the numbers of an in-process run."""
+    import threading
+
+    ray = pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    exp = grid.Experiment.from_dict(spec(ckpts, objectives=["policy_entropy", "random"],
+                                         eps=[0.0, 0.02, 0.04, 0.08], episode_frames=40))
+    grid.run(exp, store=tmp_path / "local", progress=False)
+    memory = dict(object_store_memory=80 * 2**20)
+    try:  # Ray gives each raylet a fixed time to start: a busy 2-core machine can miss it
+        cluster = Cluster(initialize_head=True, head_node_args=dict(num_cpus=0, **memory))
+        workers = [cluster.add_node(num_cpus=1, **memory) for _ in range(2)]
+        cluster.wait_for_nodes()
+        ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False)
+    except Exception as err:  # noqa: BLE001
+        if "timed out" not in str(err).lower() and "timeout" not in str(err).lower():
+            raise
+        pytest.skip(f"a Ray cluster could not start on this busy machine ({err})")
+    store, failed = tmp_path / "ray", []
+
+    def drive():
+        try:
+            grid.run(exp, executor="ray", store=store, progress=False)
+        except Exception as err:  # noqa: BLE001 (re-raised below, in the test's thread)
+            failed.append(err)
+
+    try:
+        thread = threading.Thread(target=drive)
+        thread.start()
+        victim_node = None
+        deadline = time.time() + 300
+        while victim_node is None and thread.is_alive() and time.time() < deadline:
+            try:
+                running = ray.get(ray.get_actor(grid.executors.LEDGER).running.remote())
+            except ValueError:  # the ledger is not up yet
+                running = {}
+            ids = {w.node_id: w for w in workers}
+            busy = [ids[n] for n in running.values() if n in ids]
+            if busy and grid.shard_path(exp.cells()[0], store).parent.exists():
+                victim_node = busy[0]
+            time.sleep(0.2)
+        assert victim_node is not None, "no cell was seen running on a worker node"
+        cluster.remove_node(victim_node, allow_graceful=False)  # the node dies mid-cell
+        thread.join(600)
+        assert not thread.is_alive() and not failed, failed
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
+    restarted = grid.executors.last_restarts
+    print(f"cells restarted after the lost node: {len(restarted)}")
+    assert len(restarted) >= 1 and "started again by Ray" in capfd.readouterr().err
+    assert len(list(store.glob("*.parquet"))) == len(exp.cells())
+    a = grid.load(exp, store=tmp_path / "local").sort_values(["cell_key", "episode_seed"])
+    b = grid.load(exp, store=store).sort_values(["cell_key", "episode_seed"])
+    np.testing.assert_array_equal(a.score.to_numpy(), b.score.to_numpy())
+    np.testing.assert_array_equal(a.mean_policy_kl.to_numpy(), b.mean_policy_kl.to_numpy())
+
+
 def test_a_named_attack_setting_stands_for_its_optimizers(ckpts):
     exp = grid.Experiment.from_dict(spec(ckpts, optimizers=["paper", "strong", "pgd"]))
     assert exp.optimizers == ["fgsm", "pgd", "pgd_madry", "apgd"]

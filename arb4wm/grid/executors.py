@@ -188,20 +188,78 @@ def init_ray(attempts: int = 3, **kwargs) -> None:
                 raise
 
 
+LEDGER = "arb4wm-grid-ledger"  # the named Ray actor that counts each cell's starts
+
+
+def _ledger_class():
+    import ray
+
+    @ray.remote(num_cpus=0)
+    class Ledger:
+        """Per cell key: the nodes its attempts started on, and whether one finished."""
+
+        def __init__(self):
+            self.starts, self.finished = {}, set()
+
+        def started(self, key, node):
+            self.starts.setdefault(key, []).append(node)
+
+        def done(self, key):
+            self.finished.add(key)
+
+        def running(self):
+            """{key: node} of the attempts started and not finished."""
+            return {k: v[-1] for k, v in self.starts.items() if k not in self.finished}
+
+        def restarts(self):
+            return {k: len(v) - 1 for k, v in self.starts.items() if len(v) > 1}
+
+    return Ledger
+
+
+def ray_cell(cell: Cell, victim_path: str, source_path: str | None, device: str, cpus: int):
+    """:func:`run_cell` as a Ray task: it tells the grid's ledger when it starts (on which node)
+    and when it is done, so the driver can say which cells Ray ran again after a lost node."""
+    import ray
+
+    ledger = ray.get_actor(LEDGER)
+    ray.get(ledger.started.remote(cell.key, ray.get_runtime_context().get_node_id()))
+    result = run_cell(cell, victim_path, source_path, device, cpus)
+    ray.get(ledger.done.remote(cell.key))
+    return result
+
+
+RAY_RETRIES = 3  # times Ray runs a cell again whose node died (its own default, made explicit)
+last_restarts: dict = {}  # cell key -> times the last Ray run started it again
+
+
 def _execute_ray(jobs, address, device):
     try:
         import ray
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
     except ImportError:
         raise ValueError("--executor ray needs Ray: pip install -e .[cluster]") from None
     if not ray.is_initialized():
         init_ray(address=address)
     gpus = 1 if device in ("cuda", "auto") and ray.cluster_resources().get("GPU", 0) > 0 else 0
-    remote = ray.remote(num_cpus=1, num_gpus=gpus)(run_cell)
+    # the ledger lives beside the driver, whose node the run cannot survive losing anyway
+    here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=True)
+    ledger = _ledger_class().options(name=LEDGER, scheduling_strategy=here).remote()
+    remote = ray.remote(num_cpus=1, num_gpus=gpus, max_retries=RAY_RETRIES)(ray_cell)
     refs = {remote.remote(c, v, s, "cuda" if gpus else "cpu", 1): c for c, v, s in jobs}
-    while refs:
-        ready, _ = ray.wait(list(refs), num_returns=1)
-        for ref in ready:
-            yield refs.pop(ref), ray.get(ref)
+    try:
+        while refs:
+            ready, _ = ray.wait(list(refs), num_returns=1)
+            for ref in ready:
+                yield refs.pop(ref), ray.get(ref)
+        last_restarts.clear()
+        last_restarts.update(ray.get(ledger.restarts.remote()))
+        if last_restarts:
+            print(f"{len(last_restarts)} cells were started again by Ray after losing the node "
+                  f"they ran on ({sum(last_restarts.values())} restarts); each was stored once",
+                  file=sys.stderr)
+    finally:
+        ray.kill(ledger)
 
 
 def dry_run(exp: Experiment, store=None, measure: bool = True) -> dict:

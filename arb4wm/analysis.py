@@ -281,6 +281,14 @@ def _episode_curves(df: pd.DataFrame, extra=()):
         yield info, m
 
 
+def _episode_naucs(df: pd.DataFrame, extra=()):
+    """Per attacked cell (as :func:`_episode_curves`): its info, its eps grid (a tuple) and
+    each episode's nAUC (Eq. 14 of its own curve), a Series indexed by episode seed."""
+    for info, m in _episode_curves(df, extra):
+        eps = m.columns.to_numpy(dtype=float)
+        yield info, tuple(eps), pd.Series(metrics.nauc(eps, m.to_numpy()), index=m.index)
+
+
 def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0) -> pd.DataFrame:
     """Table 3 pair by pair, with how sure each winner is: per victim-task pair the strongest
     objective (lowest nAUC averaged over the optimizers; random noise is not a candidate), the
@@ -292,12 +300,11 @@ def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0)
     named in ``strongest`` ("A = B"), ``tied`` counts them, the runner-up is the best of the
     rest and ``win_share`` is the tied group's."""
     per = {}  # (victim, task) -> {objective: per-episode nAUC averaged over optimizers}
-    for info, m in _episode_curves(df):
+    for info, _, nauc in _episode_naucs(df):
         if info["objective"] == "random":
             continue
-        eps = m.columns.to_numpy(dtype=float)
-        per.setdefault((info["victim"], info["task"]), {}).setdefault(info["objective"], []).append(
-            pd.Series(metrics.nauc(eps, m.to_numpy()), index=m.index))
+        per.setdefault((info["victim"], info["task"]), {}).setdefault(info["objective"],
+                                                                      []).append(nauc)
     rows = []
     for (victim, task), by_obj in per.items():
         objectives = ordered(by_obj, OBJECTIVE_ORDER)
@@ -464,13 +471,11 @@ def timed_vs_sparse(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int
     ``(cells, summary)``; the summary has per victim and n the mean difference and in how many
     cells timed was more / less damaging beyond its CI."""
     per = {}
-    for info, m in _episode_curves(df, extra=("mode", "n")):
+    for info, _, nauc in _episode_naucs(df, extra=("mode", "n")):
         if info["mode"] in ("sparse", "timed"):
             key = (info["victim"], info["task"], info["objective"], info["optimizer"],
                    int(info["n"]))
-            eps = m.columns.to_numpy(dtype=float)
-            per.setdefault(key, {})[info["mode"]] = pd.Series(metrics.nauc(eps, m.to_numpy()),
-                                                              index=m.index)
+            per.setdefault(key, {})[info["mode"]] = nauc
     rows = []
     for (victim, task, objective, optimizer, n), modes in per.items():
         if len(modes) < 2:
@@ -874,12 +879,8 @@ def _convergence_rows(df, convergence, confidence, n_resamples, seed) -> list[di
     keys = ["victim", "task", "objective", "optimizer", *extra]
 
     def per_episode(frame):
-        out = {}
-        for info, m in _episode_curves(frame, extra):
-            eps = m.columns.to_numpy(dtype=float)
-            out[_cell_key(info[k] for k in keys)] = (
-                tuple(eps), pd.Series(metrics.nauc(eps, m.to_numpy()), index=m.index))
-        return out
+        return {_cell_key(info[k] for k in keys): (eps, nauc)
+                for info, eps, nauc in _episode_naucs(frame, extra)}
 
     doubled = convergence.drop(columns=["iterations"])
     clean = df[(df.eps == 0) & df.defense.isna()]

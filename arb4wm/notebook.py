@@ -634,7 +634,7 @@ def load_results(p: SimpleNamespace, notebooks: list[str]) -> tuple[dict, dict]:
 
     frames, exps = {}, {}
     for name in notebooks:
-        q = SimpleNamespace(**resolve_zoo(load_params(p.profile, name)))
+        q = SimpleNamespace(**load_params(p.profile, name))  # experiment() resolves "zoo"
         q.store = p.store
         exp = notebook_experiment(name, q)
         try:

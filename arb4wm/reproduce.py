@@ -13,7 +13,8 @@ import time
 from pathlib import Path
 
 from .notebook import (NOTEBOOK_DIR, PROFILES, REPO, SCHEMAS, check_parameters,  # noqa: F401
-                       git_commit, load_params, machine)  # load_params: this module's API too
+                       git_commit, load_params, machine,  # load_params: this module's API too
+                       notebook_defaults)
 
 
 class NotebookFailed(RuntimeError):
@@ -48,9 +49,8 @@ def source_cell(executed, index: int) -> str:
 
 
 def declared_parameters(name: str) -> set[str]:
-    import papermill as pm
-
-    return set(pm.inspect_notebook(str(NOTEBOOK_DIR / f"{name}.ipynb")))
+    """The names the notebook's parameters cell assigns."""
+    return set(notebook_defaults(name))
 
 
 def record_timing(out: Path, profile: str, record: dict) -> Path:

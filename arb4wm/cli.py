@@ -150,23 +150,27 @@ def _cmd_reproduce(args) -> int:
 def _cmd_ui(args) -> int:
     import shutil
     import subprocess
+    import tempfile
 
-    from .notebook import NOTEBOOK_DIR
+    from .notebook import REPO, served_notebook
 
     if not 1 <= args.port <= 65535:
         raise ValueError(f"--port {args.port}: expected a TCP port in 1-65535")
     voila = shutil.which("voila")
     if voila is None:
         raise ValueError("arb4wm ui needs Voila: pip install voila ipywidgets")
-    nb = NOTEBOOK_DIR / "08_testing_interface.ipynb"
     url = f"http://{args.host}:{args.port}/"
-    cmd = [voila, str(nb), "--no-browser", f"--port={args.port}", f"--Voila.ip={args.host}",
-           "--show_tracebacks=True"]
-    print(f"ARB4WM testing interface: {url}  (Ctrl-C stops it)", flush=True)
-    try:
-        return subprocess.call(cmd)
-    except KeyboardInterrupt:
-        return 0
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
+    with tempfile.TemporaryDirectory(prefix="arb4wm-ui-") as folder:
+        nb = served_notebook(folder)
+        cmd = [voila, str(nb), "--no-browser", f"--port={args.port}", f"--Voila.ip={args.host}",
+               "--show_tracebacks=True"]
+        print(f"ARB4WM testing interface: {url}  (Ctrl-C stops it)", flush=True)
+        try:
+            return subprocess.call(cmd, env=env)
+        except KeyboardInterrupt:
+            return 0
 
 
 def _parse_overrides(items) -> dict:

@@ -581,6 +581,31 @@ def notebook_defaults(name: str) -> dict:
     return values
 
 
+UI_NOTEBOOK = "08_testing_interface"
+UI_INTERACTIVE = {"autorun": False, "save_report": False}  # what `arb4wm ui` lays over its cell
+
+
+def served_notebook(folder: Path) -> Path:
+    """The copy of the testing interface that ``arb4wm ui`` serves, written into ``folder``:
+    notebook 08 with ``autorun`` and ``save_report`` set False in an injected cell after its
+    parameters cell (papermill's convention), so opening the page runs nothing and writes
+    nothing until the user presses Run or Save report. The notebook's own cell holds the quick
+    profile (a headless run evaluates and saves); serving it unchanged made every page load do
+    that and overwrite ``figures/quick/``."""
+    import nbformat
+    from papermill.iorw import load_notebook_node
+    from papermill.parameterize import parameterize_notebook
+
+    source = load_notebook_node(str(NOTEBOOK_DIR / f"{UI_NOTEBOOK}.ipynb"))
+    served = parameterize_notebook(source, dict(UI_INTERACTIVE), kernel_name="python3",
+                                   language="python")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{UI_NOTEBOOK}.ipynb"
+    nbformat.write(served, str(path))
+    return path
+
+
 def load_params(profile: str, name: str) -> dict:
     """A notebook's parameters for ``profile``: its parameters cell (the quick profile), with
     ``params/<profile>/<name>.yaml`` laid over it for the other profiles (only what differs),

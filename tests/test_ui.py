@@ -13,6 +13,7 @@ from arb4wm import metrics, ui
 from arb4wm.agents import make_agent
 from arb4wm.evaluator import AttackSpec, evaluate
 from arb4wm.io import save_checkpoint
+from arb4wm.notebook import REPO, UI_NOTEBOOK, notebook_defaults, served_notebook
 from browser import chromium_path, voila_run
 from helpers import NARROW
 
@@ -120,13 +121,44 @@ def test_bad_input_is_shown_and_the_app_keeps_working(ckpt, tmp_path):
     assert path.with_suffix(".gif").stat().st_size > 1000
 
 
+def _tree_state(root):
+    return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns)
+            for p in root.rglob("*") if p.is_file()}
+
+
+def test_the_served_notebook_runs_nothing_until_asked(tmp_path):
+    """``arb4wm ui`` serves notebook 08 with autorun and save_report off; the notebook's own
+    cell (the quick profile, for headless runs) has them on, and serving that made every page
+    load evaluate and overwrite figures/quick/."""
+    import ast
+
+    import nbformat
+
+    assert notebook_defaults(UI_NOTEBOOK)["autorun"] is True  # why the override is needed
+    path = served_notebook(tmp_path / "ui")
+    cells = nbformat.read(str(path), as_version=4).cells
+    tags = [c.get("metadata", {}).get("tags", []) for c in cells]
+    first = next(i for i, t in enumerate(tags) if "parameters" in t)
+    assert "injected-parameters" in tags[first + 1]
+    names = {}
+    for cell in cells[:first + 2]:
+        if cell.cell_type == "code":
+            for node in ast.parse(cell.source).body:
+                if isinstance(node, ast.Assign):
+                    names[node.targets[0].id] = ast.literal_eval(node.value)
+    assert names["autorun"] is False and names["save_report"] is False
+    assert names["config"] == notebook_defaults(UI_NOTEBOOK)["config"]
+
+
 @pytest.mark.skipif(chromium_path() is None,
                     reason="no Chromium here (.ci/run installs Debian's chromium)")
 @pytest.mark.skipif(shutil.which("voila") is None, reason="Voila is not installed")
 def test_the_app_in_a_real_browser(ckpt, tmp_path):
     shot = tmp_path / "testing_interface.png"
+    before = _tree_state(REPO / "figures")
     out = voila_run("smoke", checkpoint=ckpt, screenshot=shot,
                          env=dict(ARB4WM_RESULTS=str(tmp_path / "store")))
+    assert _tree_state(REPO / "figures") == before, "serving the app wrote into figures/"
     assert "clean normalised score" in out["report"]
     assert "attacked normalised score" in out["report"]
     assert "The attack changes the normalised score" in out["findings"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 
 def _cmd_tasks(args) -> int:
@@ -74,10 +75,69 @@ def _parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+def _cmd_zoo_train(args) -> int:
+    from .envs import tasks as all_tasks
+    from .zoo import EVAL_SEEDS, VALIDATION_SEEDS
+    from .zoo import cluster
+
+    agents = args.agents.split(",") if args.agents else None
+    if agents is None:
+        from .agents import AGENTS
+
+        agents = list(AGENTS)
+    tasks = (all_tasks() if args.tasks == "paper" else
+             all_tasks(args.tasks.split(":", 1)[1]) if args.tasks.startswith("paper:") else
+             args.tasks.split(","))
+    jobs = cluster.plan(agents, tasks, _parse_seeds(args.seeds), args.preset, args.steps)
+    from .notebook import REPO
+
+    args.runs = args.runs or str(REPO / "runs" / args.preset)
+    args.zoo = args.zoo or str(Path(args.runs) / "zoo")
+    options = _parse_overrides(args.set)
+    overrides = {k: options.pop(k) for k in list(options)
+                 if k not in ("eval_every", "eval_episodes", "eval_frames", "episode_frames",
+                              "prefill", "checkpoint_every", "train_ratio", "keep_candidates")}
+    if overrides:
+        options["overrides"] = overrides
+    if args.dry_run:
+        info = cluster.dry_run(jobs, measure=not args.no_measure, device=args.device,
+                               options=options)
+        from .bench import format_table
+
+        cols = [("job", "job", "s"), ("preset", "preset", "s"), ("frames", "frames", "d"),
+                ("updates", "updates", "d"), ("num_cpus", "CPUs", "d"), ("num_gpus", "GPUs", "d")]
+        if "estimate_h" in info:
+            cols.append(("estimate_h", "est. h", ".1f"))
+        print(format_table(info["jobs"], cols))
+        t = info["total"]
+        line = (f"{t['jobs']} jobs, {t['updates']} updates in all; each job asks for its row's "
+                f"CPUs and GPUs ({t['num_cpus']} CPUs and {t['num_gpus']} GPUs to run all at "
+                f"once)")
+        if "estimate_h" in info:
+            line += (f"; estimated {info['estimate_h']:.0f} h of job time in all, measured "
+                     f"{info['measured']}")
+        print(line)
+        return 0
+    if args.status:
+        rows = cluster.status(jobs, args.runs, args.zoo)
+        print(cluster.format_status(rows))
+        return 0
+    export = dict(seeds=list(EVAL_SEEDS), episode_frames=args.export_frames,
+                  validation_seeds=list(VALIDATION_SEEDS))
+    out = cluster.train_set(jobs, args.runs, args.zoo, address=args.address, options=options,
+                            export=export, report_every=args.report_every)
+    print(f"arb4wm zoo train: {len(out['trained'])} jobs trained, {len(out['exported'])} "
+          f"victims exported into {args.zoo}; {len(out['restarts'])} jobs restarted after a "
+          f"lost node", file=sys.stderr)
+    return 0
+
+
 def _cmd_zoo(args) -> int:
     from . import zoo
     from .bench import format_table
 
+    if args.zoo_cmd == "train":
+        return _cmd_zoo_train(args)
     if args.zoo_cmd == "add":
         if args.best and args.select not in (None, "best"):
             raise SystemExit(f"arb4wm zoo add: --best and --select {args.select} disagree")
@@ -88,7 +148,8 @@ def _cmd_zoo(args) -> int:
         seeds = (zoo.VALIDATION_SEEDS if args.validation_seeds is None
                  else _parse_seeds(args.validation_seeds))
         for run in args.runs:
-            e = zoo.add(run, checkpoint=checkpoint, progress=True, validation_seeds=seeds)
+            e = zoo.add(run, checkpoint=checkpoint, progress=True, validation_seeds=seeds,
+                        zoo_dir=args.zoo)
             if checkpoint == "validation":
                 for c in e["selected"]["candidates"]:
                     print(f"  candidate {c['file']} (step {c['step']}): periodic "
@@ -135,7 +196,11 @@ def _cmd_reproduce(args) -> int:
 
     t0 = __import__("time").time()
     try:
-        records = run(args.profile, only=args.only, executor=args.executor, workers=args.workers)
+        if args.address:  # the notebooks' kernels join this cluster (Ray reads RAY_ADDRESS)
+            os.environ["RAY_ADDRESS"] = args.address
+        records = run(args.profile, only=args.only, executor=args.executor, workers=args.workers,
+                      overrides=None if args.checkpoints is None
+                      else dict(checkpoints=args.checkpoints))
     except NotebookFailed as err:
         print(f"arb4wm reproduce: {err}", file=sys.stderr)
         return 1
@@ -370,6 +435,12 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--only", nargs="+", default=None, help="notebook names or number prefixes")
     rp.add_argument("--executor", default=None, help="local | ray (default: the YAML's)")
     rp.add_argument("--workers", type=int, default=None, help="local worker processes")
+    rp.add_argument("--address", default=None,
+                    help="the Ray cluster of --executor ray (default: RAY_ADDRESS, or a local "
+                         "Ray instance)")
+    rp.add_argument("--checkpoints", default=None,
+                    help="the victims: zoo, a zoo directory (arb4wm zoo train's --zoo) or a path "
+                         "template (default: the profile's)")
     rp.set_defaults(func=_cmd_reproduce)
 
     ui = sub.add_parser("ui", help="serve the testing interface (Voila) on localhost")
@@ -381,6 +452,9 @@ def build_parser() -> argparse.ArgumentParser:
     zsub = z.add_subparsers(dest="zoo_cmd")
     za = zsub.add_parser("add", help="export finished training runs into arb4wm/zoo/")
     za.add_argument("runs", nargs="+", help="run directories written by arb4wm train")
+    za.add_argument("--zoo", default=None, metavar="DIR",
+                    help="a zoo directory to export into (default: the shipped zoo, "
+                         "arb4wm/zoo/); grids and notebooks read it with checkpoints: DIR")
     za.add_argument("--best", action="store_true",
                     help="export best.pt (the best periodic evaluation) instead of checkpoint.pt "
                          "(= --select best)")
@@ -391,6 +465,37 @@ def build_parser() -> argparse.ArgumentParser:
     za.add_argument("--validation-seeds", default=None, metavar="SEEDS",
                     help="seeds for --select validation, outside 20-39: ranges and seeds "
                          "separated by commas, e.g. 40-59 or 40-45,48 (default: 40-49)")
+    zt = zsub.add_parser("train", help="train a set of victims as Ray tasks and export them "
+                                       "into a zoo directory (resumable; --dry-run plans it)")
+    zt.add_argument("--agents", default=None,
+                    help="comma-separated agents (default: the four of the paper)")
+    zt.add_argument("--tasks", default="paper",
+                    help="comma-separated task ids, or paper (the 20 tasks), paper:dmc, "
+                         "paper:metaworld (default: paper)")
+    zt.add_argument("--seeds", default="0", help="training seeds, e.g. 0 or 0-2 (default: 0)")
+    zt.add_argument("--preset", default="tiny", choices=("tiny", "paper"))
+    zt.add_argument("--steps", type=int, default=None,
+                    help="agent steps per victim (default: tiny 100000, paper 500000)")
+    zt.add_argument("--runs", default=None,
+                    help="shared folder of the run folders (default: runs/<preset>)")
+    zt.add_argument("--zoo", default=None,
+                    help="the zoo directory the victims are exported into, which notebooks read "
+                         "with checkpoints: <dir> (default: runs/<preset>/zoo, what the paper "
+                         "profile reads)")
+    zt.add_argument("--address", default=None, help="Ray cluster address (default: local)")
+    zt.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="a trainer setting (eval_every, eval_frames, episode_frames, ...) or a "
+                         "preset field, for every job")
+    zt.add_argument("--export-frames", type=int, default=None,
+                    help="episode frames of the export's evaluation (default: full length)")
+    zt.add_argument("--report-every", type=float, default=60.0,
+                    help="seconds between status tables (default: 60)")
+    zt.add_argument("--status", action="store_true", help="print each job's progress and exit")
+    zt.add_argument("--dry-run", action="store_true",
+                    help="list the jobs, their resources and the estimated cost; train nothing")
+    zt.add_argument("--no-measure", action="store_true",
+                    help="with --dry-run: do not measure a training update here")
+    zt.add_argument("--device", default="auto", help="device of the --dry-run measurement")
     z.set_defaults(func=_cmd_zoo, zoo_cmd="list")
 
     b = sub.add_parser("bench", help="benchmarks that print measured ratios")
@@ -437,6 +542,13 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as err:  # bad input: one clear line, no traceback
         print(f"arb4wm: error: {err}", file=sys.stderr)
         return 2
+    except RuntimeError as err:
+        from .io import LockHeld
+
+        if not isinstance(err, LockHeld):
+            raise
+        print(f"arb4wm: error: {err}", file=sys.stderr)  # a run another process is training
+        return 3
 
 
 if __name__ == "__main__":

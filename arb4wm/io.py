@@ -39,6 +39,58 @@ def atomic_write(path: Path, write) -> None:
             tmp.unlink()
 
 
+class LockHeld(RuntimeError):
+    """A folder another live process holds (:func:`hold`)."""
+
+
+class hold:
+    """An exclusive hold on a folder (``folder/.lock``, an OS ``flock``) for as long as the
+    ``with`` block runs: a training run and the export of a zoo's manifest each take one, so
+    two processes never write the same run or manifest at once. The kernel drops the hold when
+    its process dies however it dies (a killed node included), so a hold is never left stale
+    and needs no timeout. ``wait``: block until the holder is gone (a job Ray started again
+    while the killed attempt's process is being torn down); otherwise raise :class:`LockHeld`
+    naming the holder. Local and NFSv4 filesystems support ``flock``."""
+
+    NAME = ".lock"
+
+    def __init__(self, folder, wait: bool = False, what: str = "folder"):
+        self.path = Path(folder) / self.NAME
+        self.wait, self.what = wait, what
+        self._f = None
+
+    def __enter__(self):
+        import fcntl
+        import socket
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(self.path, "a+")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | (0 if self.wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            f.seek(0)
+            owner = f.read().strip() or "another process"
+            f.close()
+            raise LockHeld(f"{self.path.parent} ({self.what}) is held by {owner}; wait for it "
+                           f"to finish or stop it") from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+        f.flush()
+        self._f = f
+        return self
+
+    def __exit__(self, *exc):
+        import fcntl
+
+        if self._f is not None:
+            self._f.truncate(0)
+            fcntl.flock(self._f, fcntl.LOCK_UN)
+            self._f.close()
+            self._f = None
+        return False
+
+
 @dataclass
 class Checkpoint:
     agent: Victim

@@ -52,7 +52,8 @@ class Common:
     episode_frames: int | None
     """episode length in frames (null: the task's full length)"""
     checkpoints: str
-    """'zoo' or a path template with {agent}, {task}, {task_slug}"""
+    """'zoo' (the shipped victims), a zoo directory (one holding a manifest.json, as `arb4wm zoo
+    train` writes) or a path template with {agent}, {task}, {task_slug}"""
     store: str | None
     """results folder (null: $ARB4WM_RESULTS or results/)"""
     figures: str | None
@@ -214,14 +215,24 @@ ZOO_VALUES = {"victims": ("zoo",), "tasks": ("zoo", "zoo:dmc", "zoo:metaworld")}
 
 def resolve_zoo(values: dict) -> dict:
     """``values`` with ``victims: zoo`` and ``tasks: zoo[:benchmark]`` replaced by what the zoo
-    holds now: its agents in the package's order, its tasks (of that benchmark) in the paper's
-    order. An empty result is an error naming the parameter."""
+    holds now (the shipped one, or the zoo directory ``checkpoints`` names): its agents in the
+    package's order, its tasks (of that benchmark) in the paper's order. An empty result is an
+    error naming the parameter."""
     from . import zoo
     from .agents import AGENTS
     from .envs import tasks as all_tasks
 
     out = dict(values)
-    entries = zoo.entries()
+    ckpts = out.get("checkpoints", "zoo")
+    folder = None if ckpts == "zoo" else _repo_path(ckpts)
+    if folder is not None and not zoo.is_zoo_dir(folder):
+        if out.get("victims") == "zoo" or (isinstance(out.get("tasks"), str)
+                                            and out["tasks"] in ZOO_VALUES["tasks"]):
+            raise SchemaError(f"parameters 'victims'/'tasks': zoo needs 'checkpoints' to be zoo "
+                              f"or a zoo directory (one with a manifest.json), not "
+                              f"{ckpts!r}")
+        folder = None
+    entries = zoo.entries(folder)
     if out.get("victims") == "zoo":
         held = {e["agent"] for e in entries}
         out["victims"] = [a for a in AGENTS if a in held] + sorted(held - set(AGENTS))
@@ -530,12 +541,14 @@ def markdown_table(df, floatfmt: str) -> str:
     return "\n".join(lines)
 
 
+def _repo_path(ckpts: str) -> str:
+    return ckpts if ckpts == "zoo" or Path(ckpts).is_absolute() else str(REPO / ckpts)
+
+
 def checkpoints_template(p: SimpleNamespace) -> str:
-    """``p.checkpoints`` with a relative path template made relative to the repository root."""
-    ckpts = p.checkpoints
-    if ckpts != "zoo" and not Path(ckpts).is_absolute():
-        ckpts = str(REPO / ckpts)
-    return ckpts
+    """``p.checkpoints`` with a relative path (template or zoo directory) made relative to the
+    repository root."""
+    return _repo_path(p.checkpoints)
 
 
 def experiment(p: SimpleNamespace, name: str, **grid):
@@ -543,7 +556,7 @@ def experiment(p: SimpleNamespace, name: str, **grid):
     from .grid import Experiment
 
     ckpts = checkpoints_template(p)
-    pairs = resolve_zoo(dict(victims=p.victims, tasks=p.tasks))  # "zoo" where not yet resolved
+    pairs = resolve_zoo(dict(victims=p.victims, tasks=p.tasks, checkpoints=p.checkpoints))  # "zoo" where not yet resolved
     return Experiment.from_dict(dict(name=name, victims=list(pairs["victims"]),
                                      tasks=list(pairs["tasks"]),
                                      pairs=getattr(p, "pairs", "all"), checkpoints=ckpts,

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from . import __version__
-from .agents import Victim, get_preset, make_agent, resolve_device
+from .agents import VARIANTS, Victim, get_preset, make_agent, resolve_device
 from .agents.optim import LaProp
 from .agents.presets import Preset
 from .envs import EnvPool, check_render, task_spec, zoo_render_look
@@ -266,6 +266,360 @@ def _check_train_args(steps, seed, threads, train_ratio, eval_every, eval_episod
 
 
 RETUNABLE = ("lr", "entropy")  # preset fields a resumed run may change (recorded)
+LOCKS = ("fail", "wait")  # what a run does when another live process holds its folder
+
+
+class Trainer:
+    """One victim's training run in its run folder, in steps: :meth:`resume` (or start fresh),
+    then :meth:`collect` episodes, each interleaving the :meth:`update` s the train ratio owes
+    and the periodic :meth:`evaluate`, and :meth:`save` every ``checkpoint_every`` seconds and
+    at the end. :meth:`run` does it all under an exclusive hold on the folder
+    (:class:`arb4wm.io.hold`). Arguments: see :func:`train`."""
+
+    def __init__(self, agent_name: str, task_id: str, preset: str = "tiny",
+                 steps: int = 10_000, out: str | Path = "runs/run", resume: bool = False,
+                 seed: int = 0, device: str = "auto", train_ratio: float | None = None,
+                 eval_every: int | None = None, eval_episodes: int | None = None,
+                 eval_frames: int | None = None, episode_frames: int | None = None,
+                 checkpoint_every: float = 600.0, replay_capacity: int = 200_000,
+                 prefill: int | None = None, overrides: dict | None = None,
+                 progress: bool = True, threads: int | None = None,
+                 retune: dict | None = None, compile: bool = False, keep_candidates: int = 5,
+                 render: str = "zoo", workers: int | None = None, lock: str = "fail"):
+        task_spec(task_id)
+        _check_train_args(steps, seed, threads, train_ratio, eval_every, eval_episodes,
+                          eval_frames, episode_frames, prefill, checkpoint_every, out)
+        self.render = check_render(zoo_render_look(task_id) if render == "zoo" else render)
+        if isinstance(keep_candidates, bool) or int(keep_candidates) != keep_candidates \
+                or keep_candidates < 0:
+            raise ValueError(f"keep_candidates={keep_candidates!r}: expected an integer >= 0")
+        if lock not in LOCKS:
+            raise ValueError(f"lock={lock!r}: valid: {', '.join(LOCKS)}")
+        if workers is not None:
+            from .schema import positive_int
+
+            positive_int(workers, "train: workers (env worker processes)", 0)
+        if agent_name not in VARIANTS:  # bad names fail before the folder is touched
+            raise ValueError(f"unknown agent {agent_name!r}; valid agents: "
+                             f"{', '.join(VARIANTS)}")
+        p = get_preset(preset)
+        if overrides:
+            Preset.from_dict({**p.to_dict(), **overrides})
+        self.agent_name, self.task_id, self.preset, self.steps = agent_name, task_id, preset, steps
+        self.out, self.resume_asked, self.seed = Path(out), resume, seed
+        self.device, self.threads, self.compile, self.workers = device, threads, compile, workers
+        self.train_ratio, self.eval_every, self.eval_episodes = train_ratio, eval_every, eval_episodes
+        self.eval_frames, self.episode_frames = eval_frames, episode_frames
+        self.checkpoint_every, self.replay_capacity, self.prefill = (checkpoint_every,
+                                                                      replay_capacity, prefill)
+        self.overrides, self.retune, self.progress = overrides, retune, progress
+        self.keep_candidates, self.lock = keep_candidates, lock
+        self.ckpt_path, self.replay_path = self.out / "checkpoint.pt", self.out / "replay.npz"
+        self.log_path = self.out / "metrics.jsonl"
+        self.best_path = self.out / "best.pt"  # compact checkpoint of the best evaluation so far
+        self.resumed_from: int | None = None  # the agent steps a resumed run started from
+
+    # ------------------------------------------------------------------ preset and resume
+
+    def _preset(self):
+        """The preset in force: the named one with ``overrides``, or a resumed run's own values
+        (with ``retune`` laid over them). Sets ``self.saved_p`` and normalises ``self.retune``
+        to ``{field: (old, new)}``."""
+        retune, overrides = self.retune, self.overrides
+        p = get_preset(self.preset)
+        if overrides:
+            p = Preset.from_dict({**p.to_dict(), **overrides})
+        self.saved_p = None
+        if self.resume_asked and self.ckpt_path.exists():
+            # a resumed run keeps the preset values it was started with (the preset may have
+            # been retuned since); overrides given now must agree with them
+            saved = load_checkpoint(self.ckpt_path, device="cpu").config
+            check_compatible(self.ckpt_path, saved,
+                             dict(agent=self.agent_name, preset=self.preset, task=self.task_id,
+                                  action_dim=saved.get("action_dim"), render=self.render))
+            saved_p = self.saved_p = Preset.from_dict(saved["preset_values"])
+            clash = {k: (getattr(saved_p, k), v) for k, v in (overrides or {}).items()
+                     if getattr(saved_p, k)
+                     != getattr(Preset.from_dict({**saved_p.to_dict(), k: v}), k)}
+            if clash:
+                raise CheckpointError(f"{self.ckpt_path} was started with "
+                                      + ", ".join(f"{k}={a!r}" for k, (a, b) in clash.items())
+                                      + "; --resume cannot change preset values")
+            p = saved_p
+            if retune:
+                bad = sorted(set(retune) - set(RETUNABLE))
+                if bad:
+                    raise ValueError(f"--retune {bad}: only {', '.join(RETUNABLE)} can change "
+                                     f"mid-run")
+                for k, v in retune.items():
+                    if isinstance(v, bool):
+                        raise ValueError(f"--retune {k}={v!r}: expected a number")
+                p = Preset.from_dict({**saved_p.to_dict(), **retune})
+                if p.lr <= 0 or p.entropy < 0:
+                    raise ValueError(f"--retune: lr must be > 0 and entropy >= 0 (got "
+                                     f"lr={p.lr}, entropy={p.entropy})")
+                # a no-op is not recorded (lr: checked in resume() against the lr in force)
+                self.retune = {k: (getattr(saved_p, k), getattr(p, k)) for k in retune
+                               if k == "lr" or getattr(saved_p, k) != getattr(p, k)}
+        elif retune:
+            raise ValueError(f"--retune changes a resumed run, and {self.ckpt_path} does not "
+                             "exist" if self.resume_asked else
+                             "--retune changes a resumed run; pass --resume (new runs take "
+                             "--set)")
+        return p
+
+    def _build(self) -> None:
+        """The agent, optimizer, replay, generators and config of a run at step 0."""
+        p = self.p = self._preset()
+        self.ratio = p.train_ratio if self.train_ratio is None else float(self.train_ratio)
+        self.eval_every = p.eval_every if self.eval_every is None else self.eval_every
+        self.eval_episodes = p.eval_episodes if self.eval_episodes is None else self.eval_episodes
+        self.prefill = p.prefill if self.prefill is None else self.prefill
+        self.dev = dev = resolve_device(self.device)
+        if dev.type == "cpu":
+            torch.set_num_threads(self.threads or max(1, os.cpu_count() or 1))
+        self.agent = make_agent(self.agent_name, p, self.task_id, device=dev, seed=self.seed)
+        self.agent.render = self.render
+        if self.compile:
+            self.agent.compile()
+        self.config = dict(agent=self.agent_name, preset=self.preset, preset_values=p.to_dict(),
+                           task=self.task_id, action_dim=self.agent.action_dim, seed=self.seed,
+                           steps=0, frames=0, train_ratio=self.ratio,
+                           episode_frames=self.episode_frames, code_version=code_version(),
+                           retuned=[], render=self.render)
+        self.opt = LaProp(self.agent.trainable_parameters(), lr=p.lr, betas=p.betas, eps=p.eps,
+                          agc=p.agc, agc_pmin=p.agc_pmin, warmup=p.warmup)
+        self.replay = ReplayBuffer(p.envs, self.replay_capacity, self.agent.action_dim)
+        self.rng = np.random.default_rng(self.seed)
+        torch.manual_seed(self.seed)
+        self.tr = dict(env_steps=0, updates=0, episodes=0, wall=0.0, next_eval=0)
+        self.curve: list = []
+        self.eval_seeds = list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + self.eval_episodes))
+
+    def record_change(self, field_name, old, new, **how) -> None:
+        """A --retune or the schedule's lr drop, in the config and the log."""
+        change = dict(step=self.tr["env_steps"], updates=self.tr["updates"], field=field_name,
+                      old=old, new=new, **how)
+        self.config["retuned"].append(change)
+        _log(self.log_path, dict(kind="retune", **change))
+
+    def resume(self) -> None:
+        """Build the run, then continue ``checkpoint.pt`` (with ``resume``) or start fresh:
+        weights, optimizer, trainer state, generators, replay and the log made to agree."""
+        self._build()
+        out, tr, retune = self.out, self.tr, self.retune
+        ckpt_path, log_path = self.ckpt_path, self.log_path
+        if self.resume_asked and ckpt_path.exists():
+            ck = load_checkpoint(ckpt_path, device=self.dev)
+            check_compatible(ckpt_path, ck.config, self.config)
+            self.agent.load_state_dict(ck.agent.state_dict())
+            self.opt.load_state_dict(ck.optimizer)
+            self.config["retuned"] = list(ck.config.get("retuned", []))
+            if retune and "lr" in retune:
+                # the lr in force is the optimizer's (a scheduled decay may have changed it)
+                in_force = self.opt.param_groups[0]["lr"]
+                if in_force == self.p.lr:
+                    del retune["lr"]
+                    self.p = replace(self.p, lr=self.saved_p.lr)
+                    self.config["preset_values"] = self.p.to_dict()
+                else:
+                    retune["lr"] = (in_force, self.p.lr)
+                    for group in self.opt.param_groups:  # the loaded state has the old lr
+                        group["lr"] = self.p.lr
+            tr, self.curve = dict(ck.trainer), list(ck.curve)
+            self.tr = tr
+            self.rng.bit_generator.state = json.loads(tr.pop("np_rng"))
+            for k, (old, new) in (retune or {}).items():
+                self.record_change(k, old, new)
+            torch.set_rng_state(torch.as_tensor(tr.pop("torch_rng"), dtype=torch.uint8))
+            if self.replay_path.exists():
+                try:
+                    with np.load(self.replay_path) as d:
+                        self.replay.load_state_dict(d)
+                except Exception as e:
+                    raise CheckpointError(f"{self.replay_path}: cannot read the replay buffer "
+                                          f"({e}); restore it or delete it to resume with an "
+                                          f"empty one") from e
+            tr.pop("best_score", None)
+            tr.pop("best_step", None)
+            if self.best_path.exists():  # best.pt on disk is the truth (it may be newer)
+                sel = load_checkpoint(self.best_path, device="cpu").config.get("selected") or {}
+                if "score" in sel:
+                    tr.update(best_score=sel["score"], best_step=sel["step"])
+            if tr["env_steps"] >= self.steps:
+                raise ValueError(f"train: {ckpt_path} already has {tr['env_steps']} agent steps "
+                                 f"and --steps {self.steps} is the run's total; ask for more to "
+                                 f"continue")
+            candidate_scores(out / CANDIDATES)  # a damaged candidate is named now, not mid-run
+            reconcile_log(log_path, self.curve, tr["updates"], self.config["retuned"])
+            self.resumed_from = int(tr["env_steps"])
+        elif ckpt_path.exists() and not self.resume_asked:
+            raise CheckpointError(f"{ckpt_path} exists; pass --resume to continue it or pick "
+                                  f"another --out")
+        else:  # a fresh run: candidates left by an earlier one that never saved are not its own
+            for stale in sorted((out / CANDIDATES).glob("step-*.pt")):
+                stale.unlink()
+            if self.resume_asked and out.exists():
+                print(f"arb4wm train --resume: {out} has no checkpoint.pt (the run was stopped "
+                      f"before its first save, every {self.checkpoint_every:.0f} s); starting "
+                      f"from step 0" + (" and clearing its metrics.jsonl"
+                                        if log_path.exists() else ""),
+                      file=sys.stderr, flush=True)
+            if log_path.exists():  # records of a run that never saved agree with no checkpoint
+                atomic_write(log_path, lambda tmp: Path(tmp).write_text(""))
+        out.mkdir(parents=True, exist_ok=True)
+        if retune:  # make the change durable now, not at the next periodic save
+            self.save()
+
+    # ------------------------------------------------------------------ the steps
+
+    def save(self) -> None:
+        """Replay, then the checkpoint (weights, optimizer, trainer state with the generators),
+        each written atomically."""
+        tr = self.tr
+        self.config.update(steps=tr["env_steps"], frames=2 * tr["env_steps"])
+        state = dict(tr, np_rng=json.dumps(self.rng.bit_generator.state),
+                     torch_rng=torch.get_rng_state().tolist())
+        atomic_write(self.replay_path, lambda tmp: _savez(tmp, self.replay.state_dict()))
+        save_checkpoint(self.ckpt_path, self.agent, self.config, self.curve, self.opt, state)
+
+    def evaluate(self) -> float:
+        """The periodic evaluation on :data:`EVAL_SEED_BASE`... seeds: logged, added to the
+        curve, and its weights kept as ``best.pt`` and a candidate where they qualify."""
+        tr = self.tr
+        scores = evaluate_clean(self.agent, self.task_id, self.eval_seeds,
+                                episode_frames=self.eval_frames, workers=self.workers,
+                                seed=self.seed)
+        rec = dict(kind="eval", step=tr["env_steps"], frames=2 * tr["env_steps"],
+                   updates=tr["updates"], wall=round(tr["wall"], 1),
+                   score=float(np.mean(scores)), scores=[float(s) for s in scores])
+        self.curve.append(rec)
+        _log(self.log_path, rec)
+
+        def selected_cfg(by):
+            return dict(self.config, steps=tr["env_steps"], frames=2 * tr["env_steps"],
+                        selected=dict(by=by, step=rec["step"], score=rec["score"],
+                                      eval_frames=self.eval_frames, eval_seeds=self.eval_seeds))
+
+        if rec["score"] > tr.get("best_score", -np.inf):  # keep the best evaluation's weights
+            tr.update(best_score=rec["score"], best_step=rec["step"])
+            save_checkpoint(self.best_path, self.agent,
+                            selected_cfg("best periodic evaluation"), list(self.curve))
+        if self.keep_candidates:
+            keep_candidate(self.out / CANDIDATES, self.agent, selected_cfg("periodic evaluation"),
+                           list(self.curve), self.keep_candidates)
+        return rec["score"]
+
+    def update(self) -> None:
+        """One gradient update on a replayed batch, and the schedule's lr drop when due."""
+        p, tr, opt = self.p, self.tr, self.opt
+        batch = self.replay.sample(p.batch, p.seq_len, self.rng)
+        batch = {k: torch.as_tensor(v, device=self.dev) for k, v in batch.items()}
+        loss, metrics = self.agent.loss(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        self.agent.after_update()
+        tr["updates"] += 1
+        # the schedule's drop, unless the lr was already retuned by hand
+        if (p.lr_decay_at and tr["updates"] == p.lr_decay_at
+                and not any(r["field"] == "lr" and "by" not in r
+                            for r in self.config["retuned"])):
+            self.record_change("lr", opt.param_groups[0]["lr"], p.lr_decay_to, by="lr_decay_at")
+            for group in opt.param_groups:
+                group["lr"] = p.lr_decay_to
+            self.save()  # durable now, as a --retune is
+            self.last_save = time.time()
+        if tr["updates"] % 100 == 0:
+            _log(self.log_path, dict(kind="loss", step=tr["env_steps"], updates=tr["updates"],
+                                     **metrics))
+            self.bar.set_postfix(score=f"{self.latest:.3f}", updates=tr["updates"])
+
+    def collect(self, stop: list) -> None:
+        """One episode per collection env, in lockstep (all have the same length), with the
+        evaluations and updates that fall due on the way; saves every ``checkpoint_every``
+        seconds. ``stop``: a signal arrived (raise at the next step boundary)."""
+        p, tr, dev, agent, pool = self.p, self.tr, self.dev, self.agent, self.pool
+        obs = pool.reset(train_seeds(tr["episodes"], p.envs))
+        tr["episodes"] += p.envs
+        state = agent.initial_state(p.envs)
+        reward = np.zeros(p.envs, np.float32)
+        first = np.ones(p.envs, bool)
+        seq = p.batch * p.seq_len
+        while True:
+            if tr["env_steps"] >= tr["next_eval"]:
+                self.latest = self.evaluate()
+                tr["next_eval"] += self.eval_every
+                self.bar.set_postfix(score=f"{self.latest:.3f}", updates=tr["updates"])
+            with torch.no_grad():
+                image = torch.as_tensor(obs, device=dev).float() / 255.0
+                step_out, state = agent.observe(image, state, torch.as_tensor(first, device=dev),
+                                                explore=True)
+                action = step_out.action.cpu().numpy()
+            if len(self.replay) < self.prefill:
+                action = self.rng.uniform(-1, 1, action.shape).astype(np.float32)
+                state = state.with_action(torch.as_tensor(action, device=dev))
+            self.replay.add(obs, action, reward, first, np.zeros(p.envs, bool))
+            if not pool.alive.any():
+                break
+            obs, reward, done, _ = pool.step(action)
+            reward = reward.astype(np.float32)
+            first = np.zeros(p.envs, bool)
+            tr["env_steps"] += p.envs
+            self.bar.update(p.envs)
+            if len(self.replay) >= max(self.prefill, p.seq_len * p.envs):  # updates owed
+                due = math.floor((tr["env_steps"] * self.ratio) / seq)
+                while tr["updates"] < due:
+                    self.update()
+            tr["wall"] = time.time() - self.start_wall
+            if stop:
+                raise KeyboardInterrupt
+            if time.time() - self.last_save > self.checkpoint_every:
+                self.save()
+                self.last_save = time.time()
+            if tr["env_steps"] >= self.steps:
+                break
+
+    def run(self, on_start=None) -> Checkpoint:
+        """Resume (or start), collect until ``steps``, evaluate and save; a Ctrl-C or SIGTERM
+        stops at a step boundary and saves the progress made. Returns the final checkpoint.
+        ``on_start(trainer)`` is called once the run holds its folder and has resumed
+        (``resumed_from``: the step it continues from, None for a fresh run)."""
+        from tqdm.auto import tqdm
+
+        from .io import hold
+
+        with hold(self.out, wait=self.lock == "wait", what="a training run"):
+            self.resume()
+            if on_start is not None:
+                on_start(self)
+            tr = self.tr
+            self.start_wall = time.time() - tr["wall"]
+            self.last_save = time.time()
+            self.bar = tqdm(total=self.steps, initial=tr["env_steps"],
+                            desc=f"{self.agent_name} {self.task_id}", unit="step",
+                            disable=not self.progress)
+            self.latest = self.curve[-1]["score"] if self.curve else float("nan")
+            self.pool = EnvPool(self.task_id, train_seeds(tr["episodes"], self.p.envs),
+                                episode_frames=self.episode_frames, render=self.render,
+                                workers=self.workers)
+            stop, restore_signals = _stop_flag()
+            try:
+                self.agent.train()
+                while tr["env_steps"] < self.steps:
+                    self.collect(stop)
+                self.latest = self.evaluate()
+                tr["wall"] = time.time() - self.start_wall
+                self.save()
+            except KeyboardInterrupt:  # Ctrl-C or SIGTERM, at a step boundary: keep progress
+                tr["wall"] = time.time() - self.start_wall
+                self.save()
+                raise
+            finally:
+                restore_signals()
+                self.pool.close()
+                self.bar.close()
+            return load_checkpoint(self.ckpt_path, device=self.dev)
 
 
 def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_000,
@@ -276,8 +630,10 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
           replay_capacity: int = 200_000, prefill: int | None = None,
           overrides: dict | None = None, progress: bool = True,
           threads: int | None = None, retune: dict | None = None,
-          compile: bool = False, keep_candidates: int = 5, render: str = "zoo") -> Checkpoint:
-    """Train one victim for ``steps`` agent steps (2 frames each); returns the final checkpoint.
+          compile: bool = False, keep_candidates: int = 5, render: str = "zoo",
+          workers: int | None = None, lock: str = "fail") -> Checkpoint:
+    """Train one victim for ``steps`` agent steps (2 frames each); returns the final checkpoint
+    (:class:`Trainer` does the work).
 
     ``train_ratio``: replayed steps per environment step (default: the preset's).
     ``overrides``: preset fields to change (recorded in the checkpoint's ``preset_values``).
@@ -293,256 +649,19 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     ``render``: the render look of training and evaluation episodes (``arb4wm.envs.RENDER_LOOKS``;
     ``zoo``: the zoo's look for this task, :func:`arb4wm.envs.zoo_render_look`), recorded in the
     checkpoint so the victim is always evaluated with it.
+    ``workers``: env worker processes of the collection pool and of the periodic evaluation
+    (default: one per core, at most one per env; 0: in this process, as a one-core job wants).
+    ``lock``: the run holds its folder exclusively (:class:`arb4wm.io.hold`); when another live
+    process holds it, ``fail`` raises :class:`arb4wm.io.LockHeld` and ``wait`` waits for it.
     """
-    from tqdm.auto import tqdm
-
-    task_spec(task_id)
-    _check_train_args(steps, seed, threads, train_ratio, eval_every, eval_episodes, eval_frames,
-                      episode_frames, prefill, checkpoint_every, out)
-    render = check_render(zoo_render_look(task_id) if render == "zoo" else render)
-    if isinstance(keep_candidates, bool) or int(keep_candidates) != keep_candidates \
-            or keep_candidates < 0:
-        raise ValueError(f"keep_candidates={keep_candidates!r}: expected an integer >= 0")
-    p = get_preset(preset)
-    if overrides:
-        p = Preset.from_dict({**p.to_dict(), **overrides})
-    out = Path(out)
-    if resume and (out / "checkpoint.pt").exists():
-        # a resumed run keeps the preset values it was started with (the preset may have been
-        # retuned since); overrides given now must agree with them
-        saved = load_checkpoint(out / "checkpoint.pt", device="cpu").config
-        check_compatible(out / "checkpoint.pt", saved,
-                         dict(agent=agent_name, preset=preset, task=task_id,
-                              action_dim=saved.get("action_dim"),
-                              render=render))
-        saved_p = Preset.from_dict(saved["preset_values"])
-        clash = {k: (getattr(saved_p, k), v) for k, v in (overrides or {}).items()
-                 if getattr(saved_p, k) != getattr(Preset.from_dict({**saved_p.to_dict(), k: v}), k)}
-        if clash:
-            raise CheckpointError(f"{out / 'checkpoint.pt'} was started with "
-                                  + ", ".join(f"{k}={a!r}" for k, (a, b) in clash.items())
-                                  + "; --resume cannot change preset values")
-        p = saved_p
-        if retune:
-            bad = sorted(set(retune) - set(RETUNABLE))
-            if bad:
-                raise ValueError(f"--retune {bad}: only {', '.join(RETUNABLE)} can change mid-run")
-            for k, v in retune.items():
-                if isinstance(v, bool):
-                    raise ValueError(f"--retune {k}={v!r}: expected a number")
-            p = Preset.from_dict({**saved_p.to_dict(), **retune})
-            if p.lr <= 0 or p.entropy < 0:
-                raise ValueError(f"--retune: lr must be > 0 and entropy >= 0 (got lr={p.lr}, "
-                                 f"entropy={p.entropy})")
-            # a no-op is not recorded (lr: checked below against the lr in force)
-            retune = {k: (getattr(saved_p, k), getattr(p, k)) for k in retune
-                      if k == "lr" or getattr(saved_p, k) != getattr(p, k)}
-    elif retune:
-        raise ValueError(f"--retune changes a resumed run, and {out / 'checkpoint.pt'} does not "
-                         "exist" if resume else
-                         "--retune changes a resumed run; pass --resume (new runs take --set)")
-    ratio = p.train_ratio if train_ratio is None else float(train_ratio)
-    eval_every = p.eval_every if eval_every is None else eval_every
-    eval_episodes = p.eval_episodes if eval_episodes is None else eval_episodes
-    prefill = p.prefill if prefill is None else prefill
-    ckpt_path, replay_path, log_path = out / "checkpoint.pt", out / "replay.npz", out / "metrics.jsonl"
-    best_path = out / "best.pt"  # compact checkpoint of the best periodic evaluation so far
-    dev = resolve_device(device)
-    if dev.type == "cpu":
-        torch.set_num_threads(threads or max(1, os.cpu_count() or 1))
-    agent = make_agent(agent_name, p, task_id, device=dev, seed=seed)
-    agent.render = render
-    if compile:
-        agent.compile()
-    config = dict(agent=agent_name, preset=preset, preset_values=p.to_dict(), task=task_id,
-                  action_dim=agent.action_dim, seed=seed, steps=0, frames=0, train_ratio=ratio,
-                  episode_frames=episode_frames, code_version=code_version(), retuned=[],
-                  render=render)
-    opt = LaProp(agent.trainable_parameters(), lr=p.lr, betas=p.betas, eps=p.eps, agc=p.agc,
-                 agc_pmin=p.agc_pmin, warmup=p.warmup)
-    replay = ReplayBuffer(p.envs, replay_capacity, agent.action_dim)
-    rng = np.random.default_rng(seed)
-    torch.manual_seed(seed)
-    tr = dict(env_steps=0, updates=0, episodes=0, wall=0.0, next_eval=0)
-    curve: list = []
-
-    def record_change(field_name, old, new, **how):  # a --retune or the schedule's lr drop
-        change = dict(step=tr["env_steps"], updates=tr["updates"], field=field_name, old=old,
-                      new=new, **how)
-        config["retuned"].append(change)
-        _log(log_path, dict(kind="retune", **change))
-
-    if resume and ckpt_path.exists():
-        ck = load_checkpoint(ckpt_path, device=dev)
-        check_compatible(ckpt_path, ck.config, config)
-        agent.load_state_dict(ck.agent.state_dict())
-        opt.load_state_dict(ck.optimizer)
-        config["retuned"] = list(ck.config.get("retuned", []))
-        if retune and "lr" in retune:
-            # the lr in force is the optimizer's (a scheduled decay may have changed it)
-            in_force = opt.param_groups[0]["lr"]
-            if in_force == p.lr:
-                del retune["lr"]
-                p = replace(p, lr=saved_p.lr)
-                config["preset_values"] = p.to_dict()
-            else:
-                retune["lr"] = (in_force, p.lr)
-                for group in opt.param_groups:  # the loaded state carries the old learning rate
-                    group["lr"] = p.lr
-        tr, curve = dict(ck.trainer), list(ck.curve)
-        rng.bit_generator.state = json.loads(tr.pop("np_rng"))
-        for k, (old, new) in (retune or {}).items():
-            record_change(k, old, new)
-        torch.set_rng_state(torch.as_tensor(tr.pop("torch_rng"), dtype=torch.uint8))
-        if replay_path.exists():
-            try:
-                with np.load(replay_path) as d:
-                    replay.load_state_dict(d)
-            except Exception as e:
-                raise CheckpointError(f"{replay_path}: cannot read the replay buffer ({e}); "
-                                      "restore it or delete it to resume with an empty one") from e
-        tr.pop("best_score", None)
-        tr.pop("best_step", None)
-        if best_path.exists():  # best.pt on disk is the truth (it may be newer than this state)
-            sel = load_checkpoint(best_path, device="cpu").config.get("selected") or {}
-            if "score" in sel:
-                tr.update(best_score=sel["score"], best_step=sel["step"])
-        if tr["env_steps"] >= steps:
-            raise ValueError(f"train: {ckpt_path} already has {tr['env_steps']} agent steps and "
-                             f"--steps {steps} is the run's total; ask for more to continue")
-        candidate_scores(out / CANDIDATES)  # a damaged candidate is named now, not mid-run
-        reconcile_log(log_path, curve, tr["updates"], config["retuned"])
-    elif ckpt_path.exists() and not resume:
-        raise CheckpointError(f"{ckpt_path} exists; pass --resume to continue it or pick another --out")
-    else:  # a fresh run: candidates left by an earlier one that never saved are not its own
-        for stale in sorted((out / CANDIDATES).glob("step-*.pt")):
-            stale.unlink()
-        if resume and out.exists():
-            print(f"arb4wm train --resume: {out} has no checkpoint.pt (the run was stopped "
-                  f"before its first save, every {checkpoint_every:.0f} s); starting from step 0"
-                  + (" and clearing its metrics.jsonl" if log_path.exists() else ""),
-                  file=sys.stderr, flush=True)
-        if log_path.exists():  # records of a run that never saved agree with no checkpoint
-            atomic_write(log_path, lambda tmp: Path(tmp).write_text(""))
-    out.mkdir(parents=True, exist_ok=True)
-
-    def save():
-        config.update(steps=tr["env_steps"], frames=2 * tr["env_steps"])
-        state = dict(tr, np_rng=json.dumps(rng.bit_generator.state),
-                     torch_rng=torch.get_rng_state().tolist())
-        atomic_write(replay_path, lambda tmp: _savez(tmp, replay.state_dict()))
-        save_checkpoint(ckpt_path, agent, config, curve, opt, state)
-
-    if retune:  # make the change durable now, not at the next periodic save
-        save()
-
-    eval_seeds = list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + eval_episodes))
-
-    def run_eval():
-        scores = evaluate_clean(agent, task_id, eval_seeds, episode_frames=eval_frames, seed=seed)
-        rec = dict(kind="eval", step=tr["env_steps"], frames=2 * tr["env_steps"],
-                   updates=tr["updates"], wall=round(tr["wall"], 1),
-                   score=float(np.mean(scores)), scores=[float(s) for s in scores])
-        curve.append(rec)
-        _log(log_path, rec)
-        def selected_cfg(by):
-            return dict(config, steps=tr["env_steps"], frames=2 * tr["env_steps"],
-                        selected=dict(by=by, step=rec["step"], score=rec["score"],
-                                      eval_frames=eval_frames, eval_seeds=eval_seeds))
-
-        if rec["score"] > tr.get("best_score", -np.inf):  # keep the weights of the best evaluation
-            tr.update(best_score=rec["score"], best_step=rec["step"])
-            save_checkpoint(best_path, agent, selected_cfg("best periodic evaluation"), list(curve))
-        if keep_candidates:
-            keep_candidate(out / CANDIDATES, agent, selected_cfg("periodic evaluation"),
-                           list(curve), keep_candidates)
-        return rec["score"]
-
-    seq = p.batch * p.seq_len
-    start_wall = time.time() - tr["wall"]
-    last_save = time.time()
-    bar = tqdm(total=steps, initial=tr["env_steps"], desc=f"{agent_name} {task_id}",
-               unit="step", disable=not progress)
-    latest = curve[-1]["score"] if curve else float("nan")
-    pool = EnvPool(task_id, train_seeds(tr["episodes"], p.envs),
-                   episode_frames=episode_frames, render=render)
-    stop, restore_signals = _stop_flag()
-    try:
-        agent.train()
-        while tr["env_steps"] < steps:
-            # --- one episode per env, in lockstep (all have the same length)
-            obs = pool.reset(train_seeds(tr["episodes"], p.envs))
-            tr["episodes"] += p.envs
-            state = agent.initial_state(p.envs)
-            reward = np.zeros(p.envs, np.float32)
-            first = np.ones(p.envs, bool)
-            while True:
-                if tr["env_steps"] >= tr["next_eval"]:
-                    latest = run_eval()
-                    tr["next_eval"] += eval_every
-                    bar.set_postfix(score=f"{latest:.3f}", updates=tr["updates"])
-                with torch.no_grad():
-                    image = torch.as_tensor(obs, device=dev).float() / 255.0
-                    step_out, state = agent.observe(image, state, torch.as_tensor(first, device=dev),
-                                                    explore=True)
-                    action = step_out.action.cpu().numpy()
-                if len(replay) < prefill:
-                    action = rng.uniform(-1, 1, action.shape).astype(np.float32)
-                    state = state.with_action(torch.as_tensor(action, device=dev))
-                replay.add(obs, action, reward, first, np.zeros(p.envs, bool))
-                if not pool.alive.any():
-                    break
-                obs, reward, done, _ = pool.step(action)
-                reward = reward.astype(np.float32)
-                first = np.zeros(p.envs, bool)
-                tr["env_steps"] += p.envs
-                bar.update(p.envs)
-                # --- updates owed by the train ratio
-                if len(replay) >= max(prefill, p.seq_len * p.envs):
-                    due = math.floor((tr["env_steps"] * ratio) / seq)
-                    while tr["updates"] < due:
-                        batch = replay.sample(p.batch, p.seq_len, rng)
-                        batch = {k: torch.as_tensor(v, device=dev) for k, v in batch.items()}
-                        loss, metrics = agent.loss(batch)
-                        opt.zero_grad(set_to_none=True)
-                        loss.backward()
-                        opt.step()
-                        agent.after_update()
-                        tr["updates"] += 1
-                        # the schedule's drop, unless the lr was already retuned by hand
-                        if (p.lr_decay_at and tr["updates"] == p.lr_decay_at
-                                and not any(r["field"] == "lr" and "by" not in r
-                                            for r in config["retuned"])):
-                            record_change("lr", opt.param_groups[0]["lr"], p.lr_decay_to,
-                                          by="lr_decay_at")
-                            for group in opt.param_groups:
-                                group["lr"] = p.lr_decay_to
-                            save()  # durable now, as a --retune is
-                            last_save = time.time()
-                        if tr["updates"] % 100 == 0:
-                            _log(log_path, dict(kind="loss", step=tr["env_steps"],
-                                                updates=tr["updates"], **metrics))
-                            bar.set_postfix(score=f"{latest:.3f}", updates=tr["updates"])
-                tr["wall"] = time.time() - start_wall
-                if stop:
-                    raise KeyboardInterrupt
-                if time.time() - last_save > checkpoint_every:
-                    save()
-                    last_save = time.time()
-                if tr["env_steps"] >= steps:
-                    break
-        latest = run_eval()
-        tr["wall"] = time.time() - start_wall
-        save()
-    except KeyboardInterrupt:  # Ctrl-C or SIGTERM, at a step boundary: keep the progress made
-        tr["wall"] = time.time() - start_wall
-        save()
-        raise
-    finally:
-        restore_signals()
-        pool.close()
-        bar.close()
-    return load_checkpoint(ckpt_path, device=dev)
+    return Trainer(agent_name, task_id, preset=preset, steps=steps, out=out, resume=resume,
+                   seed=seed, device=device, train_ratio=train_ratio, eval_every=eval_every,
+                   eval_episodes=eval_episodes, eval_frames=eval_frames,
+                   episode_frames=episode_frames, checkpoint_every=checkpoint_every,
+                   replay_capacity=replay_capacity, prefill=prefill, overrides=overrides,
+                   progress=progress, threads=threads, retune=retune, compile=compile,
+                   keep_candidates=keep_candidates, render=render, workers=workers,
+                   lock=lock).run()
 
 
 def export_victim(checkpoint_path, out_path) -> dict:

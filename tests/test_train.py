@@ -15,10 +15,11 @@ from arb4wm.train import (CheckpointError, ReplayBuffer, load_checkpoint, save_c
                           train)
 
 TASK = "dmc/cartpole-balance"
-# the tiny architecture with a small batch, so a smoke run takes seconds
-SMALL = dict(batch=2, seq_len=8, imag_starts=8, horizon=5, envs=2)
+# the tiny architecture, narrower, with a small batch and the envs in this process (no worker
+# start-up per pool), so a smoke run takes seconds
+SMALL = dict(batch=2, seq_len=8, imag_starts=8, horizon=5, envs=2, deter=64, hidden=32, units=32)
 SMOKE = dict(episode_frames=40, eval_frames=10, eval_episodes=1, prefill=16, eval_every=40,
-             train_ratio=8, overrides=SMALL, progress=False)
+             train_ratio=8, overrides=SMALL, progress=False, workers=0)
 
 
 def test_replay_sequences_respect_episode_starts():
@@ -203,7 +204,7 @@ def test_corrupt_checkpoints_are_reported_and_nothing_is_overwritten(tmp_path):
     with pytest.raises(CheckpointError, match="corrupt"):
         train("r2dreamer", TASK, steps=10, out=run, resume=True, **SMOKE)
     assert (run / "checkpoint.pt").read_bytes() == raw[:100]
-    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt"]
+    assert sorted(p.name for p in run.iterdir()) == [".lock", "checkpoint.pt"]  # the run's hold
 
 
 def test_killed_save_leaves_the_previous_checkpoint(tmp_path, monkeypatch):

@@ -191,18 +191,26 @@ def init_ray(attempts: int = 3, **kwargs) -> None:
 LEDGER = "arb4wm-grid-ledger"  # the named Ray actor that counts each cell's starts
 
 
-def _ledger_class():
+def ledger_class():
+    """The Ray actor class that keeps, per job key (a grid cell, a zoo training job), the
+    nodes its attempts started on, what each attempt noted (a training job: the step it resumed
+    from) and whether one finished: how the driver tells which jobs Ray ran again after
+    losing a node, and from where."""
     import ray
 
     @ray.remote(num_cpus=0)
     class Ledger:
-        """Per cell key: the nodes its attempts started on, and whether one finished."""
-
         def __init__(self):
-            self.starts, self.finished = {}, set()
+            self.starts, self.finished, self.notes = {}, set(), {}
 
         def started(self, key, node):
             self.starts.setdefault(key, []).append(node)
+
+        def note(self, key, info):
+            self.notes.setdefault(key, []).append(info)
+
+        def noted(self):
+            return dict(self.notes)
 
         def done(self, key):
             self.finished.add(key)
@@ -214,6 +222,10 @@ def _ledger_class():
         def restarts(self):
             return {k: len(v) - 1 for k, v in self.starts.items() if len(v) > 1}
 
+        def attempts(self):
+            """{key: [node of each attempt's start]}"""
+            return dict(self.starts)
+
     return Ledger
 
 
@@ -222,10 +234,12 @@ def ray_cell(cell: Cell, victim_path: str, source_path: str | None, device: str,
     and when it is done, so the driver can say which cells Ray ran again after a lost node."""
     import ray
 
+    # not waited for: a task blocked in ray.get lends its CPU out and Ray would start another
+    # cell on a one-CPU node; one caller's calls to an actor run in the order made
     ledger = ray.get_actor(LEDGER)
-    ray.get(ledger.started.remote(cell.key, ray.get_runtime_context().get_node_id()))
+    ledger.started.remote(cell.key, ray.get_runtime_context().get_node_id())
     result = run_cell(cell, victim_path, source_path, device, cpus)
-    ray.get(ledger.done.remote(cell.key))
+    ledger.done.remote(cell.key)
     return result
 
 
@@ -244,7 +258,7 @@ def _execute_ray(jobs, address, device):
     gpus = 1 if device in ("cuda", "auto") and ray.cluster_resources().get("GPU", 0) > 0 else 0
     # the ledger lives beside the driver, whose node the run cannot survive losing anyway
     here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=True)
-    ledger = _ledger_class().options(name=LEDGER, scheduling_strategy=here).remote()
+    ledger = ledger_class().options(name=LEDGER, scheduling_strategy=here).remote()
     remote = ray.remote(num_cpus=1, num_gpus=gpus, max_retries=RAY_RETRIES)(ray_cell)
     refs = {remote.remote(c, v, s, "cuda" if gpus else "cpu", 1): c for c, v, s in jobs}
     try:

@@ -34,7 +34,8 @@ class Experiment:
     tasks: list[str] = field(default_factory=lambda: ["dmc/reacher-easy"])
     """task ids (arb4wm tasks)"""
     checkpoints: str = "zoo"
-    """'zoo' (shipped victims) or a path template with {agent} and {task_slug}"""
+    """'zoo' (shipped victims), a zoo directory (one with a manifest.json, as `arb4wm zoo
+    train` writes) or a path template with {agent} and {task_slug}"""
     objectives: list[str] = field(default_factory=lambda: ["policy_divergence"])
     """policy_divergence | policy_entropy | value_suppression | latent_drift |
     dynamics_consistency | random"""
@@ -117,6 +118,11 @@ class Experiment:
                 raise SchemaError(f"{source}: key 'checkpoints': template {self.checkpoints!r} "
                                   f"has an unknown placeholder ({err}); valid: {{agent}}, "
                                   f"{{task}}, {{task_slug}}") from None
+            if Path(self.checkpoints).is_dir() and _zoo_dir(self.checkpoints) is False:
+                raise SchemaError(f"{source}: key 'checkpoints': {self.checkpoints} is a folder "
+                                  f"without a manifest.json, so neither a zoo directory (as "
+                                  f"`arb4wm zoo train` or `arb4wm zoo add --zoo` write) nor a "
+                                  f"path template")
 
         agents = known_agents()  # ours and the registered ones (arb4wm.agents.register_agent)
         check(self.victims, agents, "victim")
@@ -158,13 +164,12 @@ class Experiment:
         """Whether ``checkpoints`` has a victim for this pair: a zoo entry, or an existing file
         for a path template. A zoo entry whose file is missing or damaged counts as held (the
         run then fails on it, naming the file) rather than being quietly left out."""
-        if self.checkpoints == "zoo":
-            try:
-                from .. import zoo
-            except ImportError:
-                return False
-            try:
-                zoo.entry(agent, task)  # the manifest lookup only; file checks come at run time
+        zoo_dir = _zoo_dir(self.checkpoints)
+        if zoo_dir is not False:
+            from .. import zoo
+
+            try:  # the manifest lookup only; file checks come at run time
+                zoo.entry(agent, task, zoo_dir)
             except zoo.ZooError:
                 return False
             return True
@@ -327,13 +332,23 @@ class Cell:
         return resolve_frames(self.task, self.episode_frames) // 2
 
 
+def _zoo_dir(checkpoints: str):
+    """``checkpoints`` as a zoo: None for the shipped zoo (``zoo``), the folder of a user zoo
+    (a directory holding a ``manifest.json``, as ``arb4wm zoo train`` writes), False for a path
+    template."""
+    from .. import zoo
+
+    if checkpoints == "zoo":
+        return None
+    return Path(checkpoints) if zoo.is_zoo_dir(checkpoints) else False
+
+
 def checkpoint_path(exp: Experiment, agent: str, task: str) -> Path:
-    if exp.checkpoints == "zoo":
-        try:
-            from .. import zoo
-        except ImportError:
-            raise ValueError("checkpoints='zoo': the victim zoo is not shipped yet; set "
-                             "checkpoints to a path template such as "
-                             "'runs/{agent}-{task_slug}/checkpoint.pt'") from None
-        return zoo.path(agent, task)
+    """The file a cell of ``agent`` on ``task`` loads: from the shipped zoo (``zoo``), from a
+    user zoo directory, or the path template filled in."""
+    zoo_dir = _zoo_dir(exp.checkpoints)
+    if zoo_dir is not False:
+        from .. import zoo
+
+        return zoo.path(agent, task, zoo_dir)
     return Path(exp.checkpoints.format(agent=agent, task=task, task_slug=task.replace("/", "-")))

@@ -40,30 +40,47 @@ def _read_manifest(path: Path | None = None) -> dict:
     return json.loads(path.read_text())
 
 
-def entries() -> list[dict]:
-    """The manifest's victims (dicts), in the order they were added."""
-    return list(_read_manifest()["victims"])
+def is_zoo_dir(folder) -> bool:
+    """Whether ``folder`` is a zoo: a directory holding a ``manifest.json`` (the shipped zoo, or
+    a user zoo written by ``arb4wm zoo train``/``zoo add --zoo DIR``). A grid's ``checkpoints``
+    may name one."""
+    try:
+        return (Path(folder) / "manifest.json").is_file()
+    except (TypeError, OSError):
+        return False
 
 
-def baselines() -> dict:
+def entries(zoo_dir=None) -> list[dict]:
+    """The manifest's victims (dicts), in the order they were added (``zoo_dir``: a user zoo;
+    default the shipped one)."""
+    return list(_read_manifest(_manifest(zoo_dir))["victims"])
+
+
+def _manifest(zoo_dir) -> Path:
+    return (Path(zoo_dir) if zoo_dir is not None else ZOO_DIR) / "manifest.json"
+
+
+def baselines(zoo_dir=None) -> dict:
     """``{task: {"seeds": [...], "random": [...], "zero": [...]}}`` normalised scores."""
-    return dict(_read_manifest().get("baselines", {}))
+    return dict(_read_manifest(_manifest(zoo_dir)).get("baselines", {}))
 
 
-def entry(agent_name: str, task_id: str) -> dict:
-    for e in entries():
+def entry(agent_name: str, task_id: str, zoo_dir=None) -> dict:
+    for e in entries(zoo_dir):
         if e["agent"] == agent_name and e["task"] == task_id:
             return e
-    held = ", ".join(f"{e['agent']} on {e['task']}" for e in entries()) or "none"
-    raise ZooError(f"the zoo holds no {agent_name!r} victim for {task_id!r}; it holds: {held}")
+    held = ", ".join(f"{e['agent']} on {e['task']}" for e in entries(zoo_dir)) or "none"
+    raise ZooError(f"the zoo {_manifest(zoo_dir).parent} holds no {agent_name!r} victim for "
+                   f"{task_id!r}; it holds: {held}")
 
 
-def path(agent_name: str, task_id: str) -> Path:
-    """The shipped checkpoint file of a zoo victim (checked against its sha256)."""
-    e = entry(agent_name, task_id)
-    p = ZOO_DIR / e["file"]
+def path(agent_name: str, task_id: str, zoo_dir=None) -> Path:
+    """The checkpoint file of a zoo victim (checked against its sha256)."""
+    e = entry(agent_name, task_id, zoo_dir)
+    folder = _manifest(zoo_dir).parent
+    p = folder / e["file"]
     if not p.exists():
-        raise ZooError(f"zoo file {p} listed in {ZOO_DIR / 'manifest.json'} is missing")
+        raise ZooError(f"zoo file {p} listed in {folder / 'manifest.json'} is missing")
     digest = sha256(p)
     if digest != e["sha256"]:
         raise ZooError(f"zoo file {p} has sha256 {digest}, the manifest says {e['sha256']}: "
@@ -71,12 +88,12 @@ def path(agent_name: str, task_id: str) -> Path:
     return p
 
 
-def load(agent_name: str, task_id: str, device: str = "auto"):
-    """A shipped victim, ready for ``arb4wm.evaluate``: ``arb4wm.zoo.load("r2dreamer",
+def load(agent_name: str, task_id: str, device: str = "auto", zoo_dir=None):
+    """A zoo victim, ready for ``arb4wm.evaluate``: ``arb4wm.zoo.load("r2dreamer",
     "dmc/cartpole-balance")``."""
     from ..io import load_victim
 
-    return load_victim(path(agent_name, task_id), device=device)
+    return load_victim(path(agent_name, task_id, zoo_dir), device=device)
 
 
 def sha256(p: Path) -> str:
@@ -288,6 +305,19 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     scores = evaluate_clean(victim, task, seeds, episode_frames=episode_frames, progress=progress)
     eval_wall = time.time() - t0
     manifest_path = Path(zoo_dir) / "manifest.json"
+    from ..io import hold
+
+    with hold(zoo_dir, wait=True, what="a zoo's manifest"):  # exports running side by side
+        return _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, task,
+                       look, seeds, scores, episode_frames, eval_wall, progress)
+
+
+def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, task, look,
+            seeds, scores, episode_frames, eval_wall, progress) -> dict:
+    """The manifest entry of an exported victim, written (with its file) into the zoo."""
+    import torch
+
+    zoo_dir = manifest_path.parent
     manifest = _read_manifest(manifest_path)
     base = manifest.setdefault("baselines", {})
     if (task not in base or base[task].get("seeds") != seeds
@@ -340,5 +370,6 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
 
 
 __all__ = ["COMPETENCE_MARGIN", "EVAL_SEEDS", "MANIFEST", "RENDER", "VALIDATION_SEEDS",
-           "ZooError", "add", "baseline_scores", "baselines", "entries", "entry", "load", "path",
+           "ZooError", "add", "baseline_scores", "baselines", "entries", "entry", "is_zoo_dir",
+           "load", "path",
            "render_look", "select_by_validation", "selection_overlap", "selection_seeds"]

@@ -7,7 +7,7 @@ tasks: [metaworld/coffee-pull, metaworld/reach, metaworld/reach-wall, metaworld/
 pairs: all
 seeds: [20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39]
 episode_frames: null
-checkpoints: runs/paper/{agent}-{task_slug}/checkpoint.pt
+checkpoints: runs/paper/zoo  # the zoo directory `arb4wm zoo train --preset paper` writes
 executor: ray
 workers: 0
 eps: [0.0, 0.02, 0.04, 0.08, 0.12, 0.16]

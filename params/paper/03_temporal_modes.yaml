@@ -5,7 +5,7 @@ tasks: [dmc/reacher-easy, dmc/walker-walk, dmc/cartpole-balance, dmc/finger-turn
 pairs: all
 seeds: [20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39]
 episode_frames: null
-checkpoints: runs/paper/{agent}-{task_slug}/checkpoint.pt
+checkpoints: runs/paper/zoo  # the zoo directory `arb4wm zoo train --preset paper` writes
 executor: ray
 workers: 0
 objectives: [policy_divergence, policy_entropy, value_suppression, latent_drift, dynamics_consistency, random]

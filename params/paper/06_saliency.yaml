@@ -2,4 +2,4 @@
 # only what differs from the notebook's parameters cell (the quick profile)
 victims: [dreamer, r2dreamer, infonce, dreamerpro]
 pairs: all
-checkpoints: runs/paper/{agent}-{task_slug}/checkpoint.pt
+checkpoints: runs/paper/zoo  # the zoo directory `arb4wm zoo train --preset paper` writes

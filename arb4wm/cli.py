@@ -107,7 +107,8 @@ def _cmd_zoo_train(args) -> int:
         cols = [("job", "job", "s"), ("preset", "preset", "s"), ("frames", "frames", "d"),
                 ("updates", "updates", "d"), ("num_cpus", "CPUs", "d"), ("num_gpus", "GPUs", "d")]
         if "estimate_h" in info:
-            cols.append(("estimate_h", "est. h", ".1f"))
+            cols += [("s_per_update", "s/update", ".2f"), ("train_sps", "steps/s", ".3f"),
+                     ("estimate_h", "est. h", ".1f")]
         print(format_table(info["jobs"], cols))
         t = info["total"]
         line = (f"{t['jobs']} jobs, {t['updates']} updates in all; each job asks for its row's "

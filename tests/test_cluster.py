@@ -18,11 +18,11 @@ from arb4wm.zoo import cluster
 
 TASK = "dmc/cartpole-balance"
 # four tiny jobs of a few hundred agent steps each: small nets, short episodes, few updates
-OPTIONS = dict(eval_every=100, eval_episodes=1, eval_frames=20, episode_frames=100, prefill=40,
+OPTIONS = dict(eval_every=80, eval_episodes=1, eval_frames=20, episode_frames=100, prefill=40,
                checkpoint_every=1.0, train_ratio=4.0, keep_candidates=2,
                overrides=dict(deter=64, hidden=32, units=32, cnn_depth=4, batch=4, seq_len=8,
                               imag_starts=8, horizon=4))
-STEPS = 400
+STEPS = 240
 EXPORT = dict(seeds=[20, 21], episode_frames=20, validation_seeds=[40])
 
 

@@ -89,9 +89,9 @@ def test_reset_step_shapes_and_bounds(task_id):
         env.close()
 
 
-def _rollout_alone(task_id, seed, actions):
-    env = make_env(task_id, seed, episode_frames=2 * len(actions))
-    frames, rewards = [env.reset()], []
+def _rollout(env, seed, actions):
+    """Reset ``env`` with ``seed``, step ``actions``, close it; (frames, rewards)."""
+    frames, rewards = [env.reset(seed)], []
     for a in actions:
         o, r, _, _ = env.step(a)
         frames.append(o)
@@ -102,19 +102,17 @@ def _rollout_alone(task_id, seed, actions):
 
 @pytest.mark.parametrize("task_id", ALL)
 def test_determinism_alone_and_in_a_pool(task_id):
-    first_a = make_env(task_id, 20, episode_frames=SHORT)
-    first_b = make_env(task_id, 20, episode_frames=SHORT)
-    np.testing.assert_array_equal(first_a.reset(), first_b.reset())
-    # resetting the same env again with its seed gives the same first frame too
-    np.testing.assert_array_equal(first_a.reset(20), first_b.reset())
-    dim = first_a.action_dim
-    first_a.close()
-    first_b.close()
-
+    """Seed 20 gives the same episode in a fresh env, reset again in the same env, and in a
+    worker process of a pool between seeds 19 and 21 (one worker: another process, whose own
+    global random state must not leak into the episode)."""
+    env = make_env(task_id, 20, episode_frames=SHORT)
+    first = env.reset()
     rng = np.random.default_rng(0)
-    actions = rng.uniform(-1, 1, size=(SHORT // 2, 3, dim))
-    frames, rewards = _rollout_alone(task_id, 20, actions[:, 1])
-    with EnvPool(task_id, [19, 20, 21], episode_frames=SHORT, workers=2) as pool:
+    actions = rng.uniform(-1, 1, size=(SHORT // 2, 3, env.action_dim))
+    # the same env reset again with its seed replays the episode from the same first frame
+    frames, rewards = _rollout(env, 20, actions[:, 1])
+    np.testing.assert_array_equal(frames[0], first)
+    with EnvPool(task_id, [19, 20, 21], episode_frames=SHORT, workers=1) as pool:
         pool_frames, pool_rewards = [pool.reset()], []
         for a in actions:
             o, r, _, _ = pool.step(a)

@@ -198,27 +198,14 @@ def test_killed_evaluate_resumes_without_loss_or_duplicates(tmp_path, ckpts):
     np.testing.assert_array_equal(a.mean_policy_kl.to_numpy(), b.mean_policy_kl.to_numpy())
 
 
-def test_process_workers_and_ray_match_the_in_process_executor(tmp_path, ckpts):
+def test_process_workers_match_the_in_process_executor(tmp_path, ckpts):
+    """(The Ray executor's numbers against in-process: the lost-node test below, on a real
+    multi-node cluster.)"""
     exp = grid.Experiment.from_dict(spec(ckpts, objectives=["policy_entropy"], eps=[0.0, 0.04]))
     grid.run(exp, store=tmp_path / "local", progress=False)
     grid.run(exp, store=tmp_path / "procs", workers=2, progress=False)
     ref = grid.load(exp, store=tmp_path / "local").sort_values(["cell_key", "episode_seed"])
     got = grid.load(exp, store=tmp_path / "procs").sort_values(["cell_key", "episode_seed"])
-    np.testing.assert_array_equal(ref.score.to_numpy(), got.score.to_numpy())
-    np.testing.assert_array_equal(ref.mean_policy_kl.to_numpy(), got.mean_policy_kl.to_numpy())
-    ray = pytest.importorskip("ray")
-    try:  # Ray gives its raylet a fixed 30 s to start: a busy 2-core machine can miss it
-        grid.init_ray(attempts=1, num_cpus=2)
-    except Exception as err:  # noqa: BLE001
-        if "timed out" not in str(err).lower():
-            raise
-        pytest.skip(f"Ray could not start on this busy machine ({err}); the process-worker "
-                    f"executor matched in-process above")
-    try:
-        grid.run(exp, executor="ray", store=tmp_path / "ray", progress=False)
-    finally:
-        ray.shutdown()
-    got = grid.load(exp, store=tmp_path / "ray").sort_values(["cell_key", "episode_seed"])
     np.testing.assert_array_equal(ref.score.to_numpy(), got.score.to_numpy())
     np.testing.assert_array_equal(ref.mean_policy_kl.to_numpy(), got.mean_policy_kl.to_numpy())
 

@@ -22,9 +22,9 @@ from helpers import NARROW, save_untrained
 
 TASK = "dmc/reacher-easy"
 PRESET = NARROW
-SMALL = dict(batch=2, seq_len=8, imag_starts=8, horizon=5, envs=2)
+SMALL = dict(batch=2, seq_len=8, imag_starts=8, horizon=5, envs=2, deter=64, hidden=32, units=32)
 SMOKE = dict(episode_frames=40, eval_frames=10, eval_episodes=1, prefill=16, eval_every=40,
-             train_ratio=8, overrides=SMALL, progress=False)
+             train_ratio=8, overrides=SMALL, progress=False, workers=0, render="flat")
 
 
 @pytest.fixture(scope="module")

@@ -15,11 +15,13 @@ from arb4wm.train import (CheckpointError, ReplayBuffer, load_checkpoint, save_c
                           train)
 
 TASK = "dmc/cartpole-balance"
-# the tiny architecture, narrower, with a small batch and the envs in this process (no worker
-# start-up per pool), so a smoke run takes seconds
+# the tiny architecture, narrower, with a small batch, the envs in this process (no worker
+# start-up per pool) and the shadowless look (a third of the frame cost), so a smoke run takes
+# seconds
 SMALL = dict(batch=2, seq_len=8, imag_starts=8, horizon=5, envs=2, deter=64, hidden=32, units=32)
 SMOKE = dict(episode_frames=40, eval_frames=10, eval_episodes=1, prefill=16, eval_every=40,
-             train_ratio=8, overrides=SMALL, progress=False, workers=0)
+             train_ratio=8, overrides=SMALL, progress=False, workers=0, render="flat")
+ZOO_LOOK = {k: v for k, v in SMOKE.items() if k != "render"}  # the task's zoo look
 
 
 def test_replay_sequences_respect_episode_starts():
@@ -237,7 +239,7 @@ def test_resume_keeps_the_runs_preset_values_and_rejects_changes(tmp_path):
                     dict(env_steps=0, updates=0, episodes=0, wall=0.0, next_eval=0))
     with pytest.raises(CheckpointError, match=r"started with lr=0.001; --resume cannot change"):
         train("dreamer", TASK, steps=10, out=out, resume=True,
-              **dict(SMOKE, overrides={"lr": "3e-4"}))
+              **dict(ZOO_LOOK, overrides={"lr": "3e-4"}))
 
 
 def test_retune_changes_the_learning_rate_of_a_resumed_run_and_records_it(tmp_path):
@@ -358,7 +360,7 @@ def test_reacher_targets_tool_maps_replayed_episodes_to_their_seeds(tmp_path):
     spec.loader.exec_module(tool)
     task, frames = "dmc/reacher-easy", 40
     out = tmp_path / "run"
-    train("r2dreamer", task, steps=100, out=out, **dict(SMOKE, episode_frames=frames))
+    train("r2dreamer", task, steps=100, out=out, **dict(ZOO_LOOK, episode_frames=frames))
     with np.load(out / "replay.npz") as z:
         reward, first, action, obs = z["reward"], z["is_first"], z["action"], z["obs"]
     eps = tool.episode_slices(reward, first)
@@ -389,13 +391,13 @@ def test_periodic_evaluation_seeds_are_apart_from_reported_and_validation_seeds(
 
 def test_training_records_its_render_look_and_resume_keeps_it(tmp_path):
     out = tmp_path / "run"
-    ck = train("r2dreamer", TASK, steps=40, out=out, render="shadow512", **SMOKE)
+    ck = train("r2dreamer", TASK, steps=40, out=out, render="shadow512", **ZOO_LOOK)
     assert ck.config["render"] == "shadow512" and ck.agent.render == "shadow512"
     assert load_victim(out / "best.pt", device="cpu").render == "shadow512"
     with pytest.raises(CheckpointError, match="render='shadow512'.*render='default'"):
-        train("r2dreamer", TASK, steps=80, out=out, resume=True, render="default", **SMOKE)
+        train("r2dreamer", TASK, steps=80, out=out, resume=True, render="default", **ZOO_LOOK)
     # the zoo's look for a task is the default where the zoo records none (cartpole-balance)
-    ck = train("r2dreamer", TASK, steps=40, out=tmp_path / "zoo-look", **SMOKE)
+    ck = train("r2dreamer", TASK, steps=40, out=tmp_path / "zoo-look", **ZOO_LOOK)
     assert ck.config["render"] == "default"
     with pytest.raises(ValueError, match="unknown render look 'shiny'; valid: default"):
-        train("r2dreamer", TASK, steps=40, out=tmp_path / "bad", render="shiny", **SMOKE)
+        train("r2dreamer", TASK, steps=40, out=tmp_path / "bad", render="shiny", **ZOO_LOOK)

@@ -196,6 +196,8 @@ class TestingInterface:
     """write the report under figures/<profile>/"""
     figures: str | None
     """output folder (null: figures/<profile>/)"""
+    store: str | None
+    """results folder its cells go to and come from (null: $ARB4WM_RESULTS or results/)"""
 
 
 SCHEMAS: dict[str, type] = {

@@ -22,7 +22,8 @@
 # intervals over the seeds, the robustness score (nAUC) when an ε grid is set, recovery and
 # adaptive gap when a defense is chosen, and findings computed from the data. **Save report**
 # writes a self-contained HTML file (figures and replay embedded, the replay also as a GIF) under
-# `figures/<profile>/reports/`. Every number comes from `arb4wm.evaluate`.
+# `figures/<profile>/reports/`. Every run is a cell of the grid, computed into the results
+# store (or read from it, when a notebook or `arb4wm evaluate` already has it).
 #
 # Serve it as a standalone page with `arb4wm ui`. Run headless (papermill) with `autorun` and
 # `save_report` set, as the smoke profile does.
@@ -33,6 +34,7 @@ config = {"victim": "r2dreamer", "task": "dmc/cartpole-balance", "objective": "p
 autorun = True  # press Run once the app is shown
 save_report = True  # then press Save report
 figures = None  # output folder; None: figures/<profile>/
+store = None  # results folder; None: $ARB4WM_RESULTS or results/
 
 # %%
 from arb4wm import notebook as nb
@@ -43,7 +45,8 @@ OUT = nb.output_dir(P)
 from IPython.display import display
 from arb4wm import ui
 
-app = ui.TestingApp(config=ui.UIConfig(**P.config), presets=ui.presets(), report_dir=OUT / "reports")
+app = ui.TestingApp(config=ui.UIConfig(**P.config), presets=ui.presets(), report_dir=OUT / "reports",
+                  store=nb.results_store(P))
 display(app.widget)
 
 # %%

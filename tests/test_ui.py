@@ -37,7 +37,7 @@ def smoke(ckpt, **kw):
 
 def test_run_reports_exactly_what_evaluate_gives(ckpt, tmp_path):
     cfg = smoke(ckpt, defense="median", adaptive=True, eps_grid="0, 0.02, 0.04")
-    app = ui.TestingApp(config=cfg, report_dir=tmp_path)
+    app = ui.TestingApp(config=cfg, report_dir=tmp_path, store=tmp_path / "store")
     assert app.config() == cfg
     rep = app.run()
     assert rep is not None, app.status.value
@@ -78,7 +78,7 @@ def test_run_reports_exactly_what_evaluate_gives(ckpt, tmp_path):
     # the interface's runs as the grid's episode table: one cell per run, each seed once
     from arb4wm.analysis import attack_audit
 
-    _, results = ui.run_config(dataclasses.replace(cfg, eps_grid=""), victim=victim)
+    _, results = ui.run_config(dataclasses.replace(cfg, eps_grid=""), store=tmp_path / "store")
     frame = ui.audit_frame(results, cfg)
     assert len(frame) == len(seeds) * 5  # clean, attacked, random, undefended, naive
     summary, comparisons = attack_audit(frame, n_resamples=200)
@@ -90,12 +90,53 @@ def test_run_reports_exactly_what_evaluate_gives(ckpt, tmp_path):
     assert app.scrub.max == frames // 2 - 1 and app.img_atk.value
     app.scrub.value = 3  # scrubbing redraws the three views of step 3
     assert app.img_delta.value
-    # pressing Run again works without restarting
-    assert app.run().attacked["scores"] == rep.attacked["scores"]
+    # pressing Run again works without restarting, and computes nothing: every cell is stored
+    again = app.run()
+    assert again.attacked["scores"] == rep.attacked["scores"] and again.computed == 0
+    assert "0 of 6 cells computed" in app.status.value  # the ε grid's 0.04 is the undefended run
+
+
+def test_the_interface_and_the_grid_share_their_cells(ckpt, tmp_path):
+    """The interface's runs are grid cells: those a grid run already holds are read, not
+    computed; the replay of a cell the grid computed (no frames kept) is its first episode
+    evaluated again, frame for frame what arb4wm.evaluate records; a grid run afterwards finds
+    the interface's cells done."""
+    from arb4wm import grid
+
+    store = tmp_path / "store"
+    cfg = smoke(ckpt)
+    spec = dict(name="ui-share", victims=["r2dreamer"], tasks=[TASK], checkpoints=str(ckpt),
+                objectives=[cfg.objective], optimizers=[cfg.optimizer], eps=[0.0, cfg.eps],
+                modes=[cfg.mode], seeds=cfg.seed_list(), episode_frames=cfg.episode_frames,
+                seed=cfg.seed)
+    exp = grid.Experiment.from_dict(spec)
+    assert grid.run(exp, store=store, progress=False) == 2  # clean and attacked
+    assert not list(store.glob("*.replay.npz"))  # a grid run keeps no frames
+    rep, results = ui.run_config(cfg, store=store)
+    assert rep.computed == 1  # only the random-noise cell was missing
+    assert {rep.cells["clean"], rep.cells["attacked"]} == {c.key for c in exp.cells()}
+    victim = ui.load_victim_for(cfg)
+    ref = evaluate(victim, TASK, cfg.seed_list(), attack=AttackSpec(**cfg.attack()),
+                   episode_frames=cfg.episode_frames, seed=cfg.seed, progress=False, record=1)
+    assert rep.attacked["scores"] == ref.scores().tolist()
+    np.testing.assert_array_equal(results["attacked"].frames["obs"], ref.frames["obs"])
+    np.testing.assert_allclose(results["attacked"].frames["delta"], ref.frames["delta"])
+    assert len(list(store.glob("*.replay.npz"))) == 2  # recorded once, kept beside the shards
+    # and the other way round: a grid with the noise cell finds it computed
+    both = grid.Experiment.from_dict(dict(spec, objectives=[cfg.objective, "random"]))
+    assert grid.pending(both, store) == [] and grid.run(both, store=store, progress=False) == 0
+    # a replay that does not match its shard is refused, not shown
+    attacked = next(c for c in exp.cells() if c.eps > 0)
+    grid.replay_path(attacked, store).unlink()
+    df = grid.read_shard(attacked, store)
+    df.loc[0, "score"] += 0.5
+    df.to_parquet(grid.shard_path(attacked, store), index=False)
+    with pytest.raises(RuntimeError, match="evaluated again scores"):
+        grid.replay(attacked, str(ckpt), device="cpu", store=store)
 
 
 def test_bad_input_is_shown_and_the_app_keeps_working(ckpt, tmp_path):
-    app = ui.TestingApp(config=smoke(ckpt), report_dir=tmp_path)
+    app = ui.TestingApp(config=smoke(ckpt), report_dir=tmp_path, store=tmp_path / "store")
     assert app.save() is None and "Run first" in app.status.value
     app.c["checkpoint"].value = str(tmp_path / "missing.pt")
     assert app.run() is None and "does not exist" in app.status.value

@@ -14,7 +14,16 @@ Three modules: :mod:`.spec` (the experiment and its cells), :mod:`.store` (shard
 from __future__ import annotations
 
 from ..io import file_digest  # noqa: F401 (the grid's keys hash checkpoint files with it)
-from .executors import dry_run, init_ray, main_evaluate, run, run_cell  # noqa: F401
+from .executors import (  # noqa: F401
+    dry_run,
+    init_ray,
+    main_evaluate,
+    replay,
+    run,
+    run_cell,
+    run_cells,
+    store_result,
+)
 from .spec import PAIRS, PROTOCOL_VERSION, Cell, Experiment, checkpoint_path, parse_mode  # noqa: F401
 from .store import (  # noqa: F401
     DEFAULT_STORE,
@@ -26,15 +35,19 @@ from .store import (  # noqa: F401
     na_path,
     pending,
     read_na,
+    read_replay,
     read_shard,
+    replay_path,
     shard_path,
     store_dir,
     write_na,
+    write_replay,
     write_shard,
 )
 
 __all__ = ['Cell', 'check_store', 'checkpoint_path', 'DEFAULT_STORE', 'dry_run', 'Experiment',
            'file_digest', 'init_ray', 'load', 'load_steps', 'main_evaluate', 'na_path',
-           'PAIRS', 'parse_mode', 'pending', 'PROTOCOL_VERSION', 'read_na',
-           'read_shard', 'run', 'run_cell', 'shard_path', 'STEP_KEYS', 'store_dir',
-           'STORE_ENV', 'write_na', 'write_shard']
+           'PAIRS', 'parse_mode', 'pending', 'PROTOCOL_VERSION', 'read_na', 'read_replay',
+           'read_shard', 'replay', 'replay_path', 'run', 'run_cell', 'run_cells',
+           'shard_path', 'STEP_KEYS', 'store_dir', 'store_result', 'STORE_ENV', 'write_na',
+           'write_replay', 'write_shard']

@@ -11,7 +11,17 @@ import numpy as np
 
 from ..protocol import NotApplicable, require
 from .spec import Cell, Experiment, checkpoint_path
-from .store import check_store, pending, read_na, store_dir, write_na, write_shard
+from .store import (
+    check_store,
+    pending,
+    read_na,
+    read_replay,
+    read_shard,
+    store_dir,
+    write_na,
+    write_replay,
+    write_shard,
+)
 
 _VICTIMS: dict = {}
 
@@ -53,18 +63,23 @@ def _pool(task: str, n: int, episode_frames, render: str = "default"):
 
 
 def _victim(path: str, device: str):
-    key = (path, device)
-    if key not in _VICTIMS:
+    """The victim of a checkpoint file, loaded once per process while the file stays the same:
+    a file replaced under the same name (a retrained victim, a long-lived testing interface) is
+    loaded again, never served from the cache."""
+    st = os.stat(path)
+    key = (str(path), device)
+    if key not in _VICTIMS or _VICTIMS[key][0] != (st.st_mtime_ns, st.st_size):
         from ..io import load_victim
 
-        _VICTIMS[key] = load_victim(path, device=device)
-    return _VICTIMS[key]
+        _VICTIMS[key] = ((st.st_mtime_ns, st.st_size), load_victim(path, device=device))
+    return _VICTIMS[key][1]
 
 
 def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str = "auto",
-             cpus: int | None = None):
+             cpus: int | None = None, record: int = 0, callback=None, seeds=None):
     """Evaluate one cell (in whatever process the executor chose) on at most ``cpus`` cores
-    (None: all); returns the EvalResult."""
+    (None: all); returns the EvalResult. ``record`` and ``callback`` go to
+    :func:`arb4wm.evaluate`; ``seeds``: a subset of the cell's episodes (the replay)."""
     from ..evaluator import AttackSpec, evaluate
 
     _limit_cpus(cpus)
@@ -90,11 +105,12 @@ def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str 
         attack = AttackSpec(objective=cell.objective,
                             optimizer="fgsm" if cell.optimizer == "none" else cell.optimizer,
                             eps=cell.eps, mode=cell.mode, n=cell.n, defense=cell.defense,
-                            adaptive=cell.adaptive, steps=cell.iterations)
-    pool = _pool(cell.task, len(cell.seeds), cell.episode_frames, victim.render)
-    return evaluate(victim, cell.task, seeds=list(cell.seeds), attack=attack, source=source,
+                            adaptive=cell.adaptive, steps=cell.iterations, alpha=cell.alpha)
+    seeds = list(cell.seeds if seeds is None else seeds)
+    pool = _pool(cell.task, len(seeds), cell.episode_frames, victim.render)
+    return evaluate(victim, cell.task, seeds=seeds, attack=attack, source=source,
                     episode_frames=cell.episode_frames, seed=cell.seed, progress=False,
-                    pool=pool)
+                    pool=pool, record=record, callback=callback)
 
 
 def _paths(exp: Experiment, cell: Cell) -> tuple[str, str | None]:
@@ -134,12 +150,10 @@ def run(exp: Experiment | str | Path, executor: str = "local", workers: int = 0,
     done, na = 0, []
     try:
         for cell, result in _execute(jobs, executor, workers, address, exp.device):
-            if isinstance(result, NotApplicable):
-                write_na(cell, str(result), store)
-                na.append(cell)
-            else:
-                write_shard(cell, result, store)
+            if store_result(cell, result, store):
                 done += 1
+            else:
+                na.append(cell)
             bar.update(1)
     finally:
         bar.close()
@@ -147,6 +161,65 @@ def run(exp: Experiment | str | Path, executor: str = "local", workers: int = 0,
         print(f"{exp.name}: {len(na)} cells not applicable (recorded, not computed): "
               + "; ".join(sorted({read_na(c, store) for c in na})), file=sys.stderr)
     return done
+
+
+def store_result(cell: Cell, result, store=None) -> bool:
+    """Write what :func:`run_cell` returned: its shard (and its replay, where it recorded
+    one), or the marker of a cell whose objective does not apply; True for a shard."""
+    if isinstance(result, NotApplicable):
+        write_na(cell, str(result), store)
+        return False
+    write_shard(cell, result, store)
+    if result.frames is not None:
+        write_replay(cell, result.frames, result.episodes[0]["score"], store)
+    return True
+
+
+def run_cells(jobs, device: str = "auto", store=None, replay=(), callback=None) -> int:
+    """Compute, in this process, those of ``jobs`` (``(cell, victim_path, source_path)``
+    triples) that have no shard in ``store`` yet, the way :func:`run` does: the same cells,
+    keys and shards, so a cell computed here is a cell of every grid that has it, and the other
+    way round. For the cells in ``replay`` the first episode's frames are kept as well
+    (:func:`replay`). ``callback(cell, done, total, t, horizon)`` reports progress through the
+    computed cells. Returns the number of cells computed (public API)."""
+    check_store(store)
+    jobs = list(dict((c.key, (c, v, s)) for c, v, s in jobs).values())  # each cell once
+    keys = {c.key for c in pending([c for c, _, _ in jobs], store)}
+    todo = [j for j in jobs if j[0].key in keys]
+    want = {c.key for c in replay}
+    for i, (cell, v, s) in enumerate(todo):
+        def cb(t, horizon, i=i, cell=cell):
+            if callback is not None:
+                callback(cell, i, len(todo), t, horizon)
+
+        store_result(cell, run_cell(cell, v, s, device, record=int(cell.key in want),
+                                    callback=cb), store)
+    return len(todo)
+
+
+def replay(cell: Cell, victim_path: str, source_path: str | None = None, device: str = "auto",
+           store=None) -> dict:
+    """The recorded first episode of a finished cell (``obs`` uint8 (1, T, 3, 64, 64), the
+    ``delta`` added to it, its ``score``): from the store, or else that one episode evaluated
+    again with recording and stored. An episode does not depend on the others in its batch
+    (``PROTOCOL_VERSION`` 5), so the replay is the cell's own first episode: a replay whose
+    score differs from the shard's is an error, not a picture of something else."""
+    got = read_replay(cell, store)
+    if got is not None:
+        return got
+    df = read_shard(cell, store)
+    if df is None:
+        raise ValueError(f"cell {cell.key} has no results yet: compute it before its replay")
+    seed = int(cell.seeds[0])
+    want = float(df.loc[df.episode_seed == seed, "score"].iloc[0])
+    result = run_cell(cell, victim_path, source_path, device, record=1, seeds=[seed])
+    got = float(result.episodes[0]["score"])
+    if not np.isclose(got, want, rtol=0, atol=1e-9):
+        raise RuntimeError(f"cell {cell.key}: its first episode (seed {seed}) evaluated again "
+                           f"scores {got}, the stored shard {want}: the store was written "
+                           f"under other code or another checkpoint file")
+    write_replay(cell, result.frames, got, store)
+    return read_replay(cell, store)
 
 
 def _execute(jobs, executor, workers, address, device):

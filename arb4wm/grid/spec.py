@@ -297,27 +297,36 @@ class Cell:
     source_sha: str | None = None  # digest of the transfer source's checkpoint file
     iterations: int | None = None  # optimizer iterations (None: its default; the convergence
     # check's cells set twice the default)
+    alpha: float | None = None  # step size (None: the optimizer's default, AttackSpec); the
+    # testing interface sets it when asked to
 
     def canonical(self) -> "Cell":
         """Collapse settings that cannot change the result, so equal runs share one shard:
-        eps = 0 is the clean (possibly defended) run; random noise has no optimizer, no
-        adaptivity and no source; adaptivity needs a defense."""
+        eps = 0 is the clean (possibly defended) run; random noise has no optimizer (so no
+        iterations or step size), no adaptivity and no source; adaptivity needs a defense."""
         c = self
         if c.eps == 0:
             c = dataclasses.replace(c, objective="none", optimizer="none", mode="full", n=None,
-                                    adaptive=False, source=None, source_sha=None)
+                                    adaptive=False, source=None, source_sha=None,
+                                    iterations=None, alpha=None)
         elif c.objective == "random":
             c = dataclasses.replace(c, optimizer="none", adaptive=False, source=None,
-                                    source_sha=None)
+                                    source_sha=None, iterations=None, alpha=None)
         if c.defense is None:
             c = dataclasses.replace(c, adaptive=False)
+        if c.iterations is not None:
+            from ..evaluator import DEFAULT_STEPS
+
+            if c.iterations == DEFAULT_STEPS.get(c.optimizer):  # the default, said out loud
+                c = dataclasses.replace(c, iterations=None)
         return c
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["seeds"] = list(self.seeds)
-        if d["iterations"] is None:  # the default: left out, so the keys of earlier cells stand
-            del d["iterations"]
+        for k in ("iterations", "alpha"):
+            if d[k] is None:  # the default: left out, so the keys of earlier cells stand
+                del d[k]
         return d
 
     @property

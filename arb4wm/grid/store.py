@@ -142,16 +142,55 @@ def write_na(cell: Cell, reason: str, store=None) -> Path:
     return path
 
 
+def replay_path(cell: Cell, store=None) -> Path:
+    """The recorded first episode of a cell (``<key>.replay.npz``): written only where a replay
+    was asked for (the testing interface), never by a grid run."""
+    return store_dir(store) / f"{cell.key}.replay.npz"
+
+
+def write_replay(cell: Cell, frames: dict, score: float, store=None) -> Path:
+    """``frames``: :attr:`arb4wm.evaluator.EvalResult.frames` of the cell's first episode
+    (``obs`` uint8 (1, T, 3, 64, 64), ``delta`` float32), with that episode's seed and score."""
+    path = replay_path(cell, store)
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, obs=np.asarray(frames["obs"][:1], np.uint8),
+                                delta=np.asarray(frames["delta"][:1], np.float32),
+                                episode_seed=np.int64(cell.seeds[0]), score=np.float64(score))
+
+    atomic_write(path, write)
+    return path
+
+
+def read_replay(cell: Cell, store=None) -> dict | None:
+    """The cell's recorded first episode (``obs``, ``delta``), or None if it has none or the
+    file is damaged or belongs to other seeds (it is then recorded again)."""
+    import zipfile
+
+    path = replay_path(cell, store)
+    if not path.exists():
+        return None
+    try:
+        with np.load(path) as d:
+            if int(d["episode_seed"]) != int(cell.seeds[0]):
+                return None
+            return dict(obs=d["obs"], delta=d["delta"], score=float(d["score"]))
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+
+
 def load_steps(cell: Cell, store=None) -> dict[str, np.ndarray]:
     """Per-step diagnostics (E, T) of a finished cell."""
     with np.load(shard_path(cell, store).with_suffix(".steps.npz")) as d:
         return {k: d[k] for k in d.files}
 
 
-def pending(exp: Experiment, store=None, report=print) -> list[Cell]:
-    """Cells without a valid shard; corrupt shards are reported (and will be recomputed)."""
+def pending(exp: Experiment | list[Cell], store=None, report=print) -> list[Cell]:
+    """Cells (of an experiment, or a list of cells) without a valid shard; corrupt shards are
+    reported (and will be recomputed)."""
     out = []
-    for cell in exp.every_cell():
+    for cell in (exp.every_cell() if isinstance(exp, Experiment) else exp):
         if read_na(cell, store) is not None:
             continue
         try:

@@ -2,9 +2,11 @@
 
 ``TestingApp().widget`` is the whole app: configuration on the left, the clean and attacked
 replays of one seed (and the amplified perturbation) in the centre with the per-step
-diagnostics under them, the safety report on the right. Every number comes from
-:func:`arb4wm.evaluate` — the app adds no second evaluation path. :func:`run_config` is the
-logic without widgets (tests compare it with ``arb4wm.evaluate`` directly).
+diagnostics under them, the safety report on the right. Every run it shows is a cell of the
+grid (:func:`plan`), computed by :func:`arb4wm.grid.run_cells` into the results store and read
+back from it — the app adds no second evaluation path, and a cell a notebook or ``arb4wm
+evaluate`` already computed is not computed again. :func:`run_config` is the logic without
+widgets (tests compare it with ``arb4wm.evaluate`` directly).
 
 Two modules: :mod:`.report` (the configuration, the runs, the report, its findings and HTML)
 and :mod:`.app` (the widgets); every public name of each is importable from here.
@@ -15,6 +17,7 @@ from .app import TestingApp  # noqa: F401
 from .report import (  # noqa: F401
     DIAG_LABELS,
     Report,
+    Run,
     UIConfig,
     attacked_image,
     audit_findings,
@@ -24,10 +27,12 @@ from .report import (  # noqa: F401
     frame_image,
     load_victim_for,
     perturbation_image,
+    plan,
     png_bytes,
     presets,
     replay_gif,
     report_html,
     run_config,
     save_report,
+    victim_path,
 )

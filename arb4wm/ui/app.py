@@ -30,13 +30,14 @@ class TestingApp:
     """The interface. ``presets``: named configurations the "configuration" menu loads."""
 
     def __init__(self, config: UIConfig | None = None, presets: dict | None = None,
-                 report_dir="figures/quick/reports"):
+                 report_dir="figures/quick/reports", store=None):
         import ipywidgets as w
 
         from .. import zoo
         from ..envs import TASKS
 
         self.report_dir = Path(report_dir)
+        self.store = store  # the results store its cells go to (None: the grid's default)
         self.presets = dict(presets or {})
         self.report: Report | None = None
         self.results: dict | None = None
@@ -134,7 +135,7 @@ class TestingApp:
                 self._message(text)
 
             self._message("loading the victim …")
-            rep, results = run_config(cfg, progress=progress)
+            rep, results = run_config(cfg, store=self.store, progress=progress)
         except (ValueError, FileNotFoundError, LookupError) as err:
             self._message(f"Error: {err}", error=True)
             return None
@@ -165,7 +166,9 @@ class TestingApp:
         self.report_box.value = report_html(rep, results, standalone=False)
         self.progress.value = 1.0
         self.save_button.disabled = False
-        self._message(f"done in {rep.seconds:.0f} s")
+        n_cells = len(set(rep.cells.values()))
+        self._message(f"done in {rep.seconds:.0f} s: {rep.computed} of {n_cells} cells computed, "
+                      f"the others read from the results store {rep.store}")
         return rep
 
     def _show_frame(self, change) -> None:

@@ -18,6 +18,7 @@ from ..analysis import AGENT_LABELS, OBJECTIVE_LABELS
 from ..attacks import OBJECTIVES, OPTIMIZERS
 from ..attacks.defenses import DEFAULTS as DEFENSES
 from ..attacks.temporal import BUDGETED
+from ..grid.spec import Cell
 
 DIAG_LABELS = {"policy_kl": "policy KL", "value_gap": "value drop (clean − attacked)",
                "latent_drift": "latent drift", "post_prior_kl": "posterior–prior KL"}
@@ -178,9 +179,25 @@ class Report:
     recovery_detail: dict = field(default_factory=dict)
     findings: list = field(default_factory=list)
     seconds: float = 0.0
+    cells: dict = field(default_factory=dict)  # run name -> the grid cell's key
+    computed: int = 0  # cells computed by this run (the others came from the results store)
+    store: str = ""  # the results store the cells are in
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+@dataclass
+class Run:
+    """One run of the interface: a grid cell as the results store holds it."""
+
+    cell: Cell
+    table: object  # the cell's shard (a DataFrame): one row per episode, in ``cell.seeds`` order
+    steps: dict  # per-step diagnostics, (E, T) arrays (grid.load_steps)
+    frames: dict | None = None  # the first episode's replay (grid.replay): clean and attacked
+
+    def scores(self) -> np.ndarray:
+        return self.table["score"].to_numpy(float)
 
 
 def _summary(res, confidence=0.95, seed=0) -> dict:
@@ -189,51 +206,93 @@ def _summary(res, confidence=0.95, seed=0) -> dict:
     return dict(score=float(s.mean()), ci_low=lo, ci_high=hi, scores=[float(v) for v in s])
 
 
-def run_config(cfg: UIConfig, victim=None, progress=None) -> tuple[Report, dict]:
-    """Every evaluation one configuration needs, through :func:`arb4wm.evaluate`; returns the
-    report and the raw results (``clean``, ``attacked``, ...) for the replay and the plots.
+def victim_path(cfg: UIConfig) -> Path:
+    """The checkpoint file of the configured victim (the zoo's, or ``cfg.checkpoint``)."""
+    from .. import zoo
 
-    ``progress(fraction, text)`` is called as the runs advance."""
-    from ..evaluator import evaluate
+    return Path(cfg.checkpoint).expanduser() if cfg.checkpoint else zoo.path(cfg.victim, cfg.task)
+
+
+def plan(cfg: UIConfig, agent: str, path) -> dict[str, Cell]:
+    """The grid cells one configuration needs, by run name: ``clean``, ``attacked``, ``random``
+    (noise of the same ε, for a gradient attack), ``undefended`` and ``naive``/``adaptive``
+    (with a defense), and ``grid:ε`` (each ε > 0 of the ε grid, undefended). Cells equal to a
+    grid's (same victim file, task, seeds, frames, attack) have its key and share its shard."""
+    from ..io import file_digest
+
+    spec = cfg.attack()
+    steps = None if spec["optimizer"] == "fgsm" else spec["steps"]
+    base = dict(victim=agent, task=cfg.task, source=None, seeds=tuple(cfg.seed_list()),
+                episode_frames=int(cfg.episode_frames) or None, seed=int(cfg.seed),
+                victim_sha=file_digest(path), iterations=steps, alpha=spec["alpha"])
+
+    def cell(a: dict) -> Cell:
+        return Cell(**base, objective=a["objective"], optimizer=a["optimizer"],
+                    eps=float(a["eps"]), mode=a["mode"], n=a["n"], defense=a["defense"],
+                    adaptive=bool(a["adaptive"])).canonical()
+
+    out = {"clean": cell(dict(spec, eps=0.0, defense=None, adaptive=False)),
+           "attacked": cell(spec)}
+    if cfg.objective != "random" and cfg.eps > 0:
+        out["random"] = cell(dict(spec, objective="random"))
+    if spec["defense"] is not None and cfg.eps > 0:
+        out["undefended"] = cell(dict(spec, defense=None, adaptive=False))
+        if cfg.objective != "random":  # random noise has no adaptive form
+            out["naive" if spec["adaptive"] else "adaptive"] = cell(
+                dict(spec, adaptive=not spec["adaptive"]))
+    for e in (e for e in cfg.grid() if e > 0):
+        out[f"grid:{e:g}"] = cell(dict(spec, eps=e, defense=None, adaptive=False))
+    return out
+
+
+def run_config(cfg: UIConfig, store=None, progress=None) -> tuple[Report, dict]:
+    """Every run one configuration needs, as cells of the grid (:func:`plan`), computed by
+    :func:`arb4wm.grid.run_cells` into the results store ``store`` (None: $ARB4WM_RESULTS or
+    ``results/``) where they are missing, read from it where they are not; returns the report
+    and the runs (``clean``, ``attacked``, ...) for the replay and the plots.
+
+    ``progress(fraction, text)`` is called as the cells advance."""
+    from .. import grid
 
     t0 = time.time()
     cfg.validate()
-    victim = victim if victim is not None else load_victim_for(cfg)
-    seeds = cfg.seed_list()
-    frames = int(cfg.episode_frames) or None
-    spec = cfg.attack()
-    plan = [("clean", dict(spec, eps=0.0, defense=None, adaptive=False)), ("attacked", spec)]
-    if cfg.objective != "random" and cfg.eps > 0:
-        plan.append(("random", dict(spec, objective="random")))
-    if spec["defense"] is not None and cfg.eps > 0:
-        plan.append(("undefended", dict(spec, defense=None, adaptive=False)))
-        if cfg.objective != "random":  # random noise has no adaptive form
-            plan.append(("naive" if spec["adaptive"] else "adaptive",
-                         dict(spec, adaptive=not spec["adaptive"])))
-    grid = [e for e in cfg.grid() if e > 0]
-    for e in grid:
-        plan.append((f"grid:{e:g}", dict(spec, eps=e, defense=None, adaptive=False)))
+    victim = load_victim_for(cfg)  # a missing, broken or wrong-task checkpoint: said here
+    path = str(victim_path(cfg))
+    cells = plan(cfg, victim.config["agent"], path)
+    names = {}
+    for name, c in cells.items():
+        names.setdefault(c.key, name)
+
+    def cb(cell, done, total, t, horizon):
+        if progress is not None:
+            progress((done + t / horizon) / total,
+                     f"{names[cell.key]} ({done + 1} of {total} to compute): step {t}/{horizon}")
+
+    replays = [cells["clean"], cells["attacked"]]
+    computed = grid.run_cells([(c, path, None) for c in cells.values()], device=cfg.device,
+                              store=store, replay=replays, callback=cb)
     results = {}
-    for i, (name, attack) in enumerate(plan):
-        def cb(t, horizon, i=i, name=name):
-            if progress is not None:
-                progress((i + t / horizon) / len(plan), f"{name}: step {t}/{horizon}")
-
-        from ..evaluator import AttackSpec
-
-        results[name] = evaluate(victim, cfg.task, seeds, attack=AttackSpec(**attack),
-                                 episode_frames=frames, seed=cfg.seed, progress=False,
-                                 record=1 if name in ("clean", "attacked") else 0, callback=cb)
+    for name, c in cells.items():
+        reason = grid.read_na(c, store)
+        if reason is not None:
+            raise ValueError(f"{name} run: {reason}")
+        results[name] = Run(c, grid.read_shard(c, store), grid.load_steps(c, store))
+    for name in ("clean", "attacked"):
+        results[name].frames = grid.replay(cells[name], path, device=cfg.device, store=store)
     rep = Report(config=asdict(cfg), clean=_summary(results["clean"], seed=cfg.seed),
-                 attacked=_summary(results["attacked"], seed=cfg.seed))
+                 attacked=_summary(results["attacked"], seed=cfg.seed),
+                 cells={name: c.key for name, c in cells.items()}, computed=computed,
+                 store=str(grid.store_dir(store)))
+    spec = cfg.attack()
     if "random" in results:
         rep.random = _summary(results["random"], seed=cfg.seed)
-    if grid:
+    eps_grid = [e for e in cfg.grid() if e > 0]
+    if eps_grid:
         curve = np.stack([results["clean"].scores()]
-                         + [results[f"grid:{e:g}"].scores() for e in grid], 1)
-        v, lo, hi = metrics.nauc_ci([0.0] + grid, curve, n_resamples=1000, seed=cfg.seed)
-        rel = float(metrics.clean_relative_nauc([0.0] + grid, curve.mean(axis=0)))
-        rep.nauc = dict(value=v, ci_low=lo, ci_high=hi, grid=[0.0] + grid, relative=rel)
+                         + [results[f"grid:{e:g}"].scores() for e in eps_grid], 1)
+        v, lo, hi = metrics.nauc_ci([0.0] + eps_grid, curve, n_resamples=1000, seed=cfg.seed)
+        rel = float(metrics.clean_relative_nauc([0.0] + eps_grid, curve.mean(axis=0)))
+        rep.nauc = dict(value=v, ci_low=lo, ci_high=hi, grid=[0.0] + eps_grid, relative=rel)
     if "undefended" in results:
         r_clean = rep.clean["score"]
         r_atk = float(results["undefended"].scores().mean())
@@ -344,32 +403,14 @@ def findings(rep: Report, results: dict, cfg: UIConfig) -> list[str]:
     return out
 
 
-def audit_frame(results: dict, cfg: UIConfig):
-    """The interface's runs as the grid's tidy episode table (one row per episode, the cell's
-    configuration in columns), for :func:`arb4wm.analysis.attack_audit`."""
+def audit_frame(results: dict, cfg: UIConfig | None = None):
+    """The interface's runs as the grid's tidy episode table (their shards: one row per
+    episode, the cell's configuration in columns), each cell once, for
+    :func:`arb4wm.analysis.attack_audit`."""
     import pandas as pd
 
-    spec = cfg.attack()
-    attack = dict(objective=spec["objective"], optimizer="none" if spec["objective"] == "random"
-                  else spec["optimizer"], eps=spec["eps"], mode=spec["mode"],
-                  defense=spec["defense"], adaptive=spec["adaptive"])
-    cells = {"clean": dict(objective="none", optimizer="none", eps=0.0, mode="full",
-                           defense=None, adaptive=False),
-             "attacked": attack,
-             "random": dict(attack, objective="random", optimizer="none", adaptive=False),
-             "undefended": dict(attack, defense=None, adaptive=False),
-             "naive": dict(attack, adaptive=False), "adaptive": dict(attack, adaptive=True)}
-    rows = []
-    for name, res in results.items():
-        cell = (dict(attack, eps=float(name.split(":")[1]), defense=None, adaptive=False)
-                if name.startswith("grid:") else cells.get(name))
-        if cell is None:
-            continue
-        for e in res.episodes:
-            rows.append(dict(cell, victim=cfg.victim, task=cfg.task, n=spec["n"], source=None,
-                             episode_seed=e["seed"], score=e["score"]))
-    keys = ["objective", "optimizer", "eps", "mode", "defense", "adaptive", "episode_seed"]
-    return pd.DataFrame(rows).drop_duplicates(keys)  # a grid point may repeat the attack
+    tables = {r.cell.key: r.table for r in results.values()}  # a grid point may be the attack
+    return pd.concat(list(tables.values()), ignore_index=True)
 
 
 def audit_findings(results: dict, cfg: UIConfig) -> list[str]:
@@ -506,7 +547,8 @@ def report_html(rep: Report, results, standalone: bool = True) -> str:
             f"{cfg['optimizer']}, ε = {cfg['eps']:g}, mode {cfg['mode']}"
             f"{' n=%d' % cfg['n'] if cfg['mode'] in BUDGETED else ''}, defense {cfg['defense']}"
             f"{' (adaptive)' if cfg['adaptive'] else ''}; seeds {cfg['seeds']}; "
-            f"{rep.seconds:.0f} s</p>")
+            f"{rep.seconds:.0f} s; {len(set(rep.cells.values()))} grid cells, "
+            f"{rep.computed} computed by this run</p>")
     body = (head + f"<table class='arb4wm-report'>{table}</table>"
             f"<h4>Findings</h4><ul class='arb4wm-findings'>{finding}</ul>")
     if not standalone:

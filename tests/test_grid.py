@@ -278,3 +278,26 @@ def test_a_named_attack_setting_stands_for_its_optimizers(ckpts):
     with pytest.raises(ValueError, match="unknown optimizer or attack setting 'fast'; valid: "
                                          "fgsm, pgd, mifgsm, pgd_madry, apgd, paper, strong"):
         grid.Experiment.from_dict(spec(ckpts, optimizers=["fast"]))
+
+
+def test_a_checkpoint_replaced_under_its_name_is_loaded_again(tmp_path):
+    """A process that keeps victims between cells (the testing interface, a worker) must not
+    evaluate a retrained victim's new cells (new key, from the new file's digest) with the old
+    weights it has cached."""
+    import shutil
+
+    import torch
+
+    from arb4wm.grid.executors import _victim
+
+    first = tmp_path / "first"
+    second = tmp_path / "second"
+    save_untrained(first, ("r2dreamer",), TASK)
+    save_untrained(second, ("infonce", "r2dreamer"), TASK)  # r2dreamer with seed 1 this time
+    path, name = tmp_path / "victim.pt", f"r2dreamer-{TASK.replace('/', '-')}.pt"
+    shutil.copy(first / name, path)
+    os.utime(path, ns=(1, 1))  # so that the replacement's time differs whatever the clock
+    old = [p.detach().clone() for p in _victim(str(path), "cpu").parameters()]
+    shutil.copy(second / name, path)
+    new = list(_victim(str(path), "cpu").parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(old, new))

@@ -741,22 +741,44 @@ def in_setting(df: pd.DataFrame, name: str) -> pd.DataFrame:
     return df[df.optimizer.isin(check_setting(name) + ("none",))]
 
 
-def setting_comparison(nauc: pd.DataFrame, a: str = "strong", b: str = "paper") -> pd.DataFrame:
+def setting_comparison(nauc: pd.DataFrame, a: str = "strong", b: str = "paper",
+                       df: pd.DataFrame | None = None, confidence: float = 0.95,
+                       n_resamples: int = 2000, seed: int = 0) -> pd.DataFrame:
     """Per victim, task and gradient objective: the nAUC of the strongest optimizer of setting
     ``a`` and of setting ``b`` (the lowest of each setting's optimizers), their gap ``a - b``
-    and whether ``a`` is at least as damaging (``a_le_b``, to 1e-9)."""
+    and whether ``a`` is at least as damaging (``a_le_b``, to 1e-9).
+
+    With the episodes ``df`` the nAUC came from, the gap also gets its paired bootstrap CI over
+    episode seeds (``gap_ci_low``, ``gap_ci_high``: each episode's nAUC under the two chosen
+    optimizers, Eq. 14 of its own curve) and two verdicts: ``b_stronger`` (the CI lies above 0:
+    setting ``b`` does more damage beyond chance) and ``a_stronger`` (below 0). A gap of
+    either sign inside its CI is what two equally strong attacks give on a few seeds."""
     from .attacks import check_setting
 
     d = nauc[nauc.objective != "random"]
+    per = {}
+    if df is not None:
+        per = {(i["victim"], i["task"], i["objective"], i["optimizer"]): s
+               for i, _, s in _episode_naucs(df)}
     rows = []
     for (victim, task, objective), g in d.groupby(["victim", "task", "objective"], sort=False):
-        va = g[g.optimizer.isin(check_setting(a))].nauc
-        vb = g[g.optimizer.isin(check_setting(b))].nauc
+        va = g[g.optimizer.isin(check_setting(a))].set_index("optimizer").nauc
+        vb = g[g.optimizer.isin(check_setting(b))].set_index("optimizer").nauc
         if va.empty or vb.empty:
             continue
-        rows.append({"victim": victim, "task": task, "objective": objective,
-                     a: float(va.min()), b: float(vb.min()), "gap": float(va.min() - vb.min()),
-                     f"{a}_le_{b}": bool(va.min() <= vb.min() + 1e-9)})
+        row = {"victim": victim, "task": task, "objective": objective,
+               a: float(va.min()), b: float(vb.min()), "gap": float(va.min() - vb.min()),
+               f"{a}_le_{b}": bool(va.min() <= vb.min() + 1e-9)}
+        if df is not None:
+            oa, ob = va.idxmin(), vb.idxmin()
+            ea, eb = per[(victim, task, objective, oa)], per[(victim, task, objective, ob)]
+            both = ea.index.intersection(eb.index)
+            diff = (ea.loc[both] - eb.loc[both]).to_numpy(dtype=np.float64)
+            lo, hi = (0.0, 0.0) if oa == ob else _ci(diff, confidence, n_resamples, seed)
+            row.update({f"{a}_optimizer": oa, f"{b}_optimizer": ob, "gap_ci_low": lo,
+                        "gap_ci_high": hi, f"{b}_stronger": bool(lo > 0),
+                        f"{a}_stronger": bool(hi < 0)})
+        rows.append(row)
     return pd.DataFrame(rows)
 
 

@@ -115,7 +115,9 @@ print(f"{int((pairs.win_share >= P.confidence).sum())} of {len(pairs)} pairs hav
 # With `optimizers: [paper, strong]` the grid runs both named settings: `paper` is the paper's
 # protocol (FGSM; PGD, 10 steps of ε/10), `strong` what a worst case needs (FGSM; PGD of 2.5ε/10,
 # whose steps can cross the ball; APGD with restarts). Table 3 is then shown under each, and each
-# cell's strongest-optimizer nAUC is compared: a stronger attack has the lower nAUC.
+# cell's strongest-optimizer nAUC is compared: a stronger attack has the lower nAUC. The gap's
+# paired CI over episode seeds says which gaps are beyond chance: on a few seeds two equally
+# strong attacks differ by a few hundredths either way.
 
 # %%
 settings = analysis.complete_settings(df)
@@ -126,10 +128,12 @@ if len(settings) > 1:
         written += nb.save_table(table3_s, OUT, f"table3_strongest_{name}")
         display(Markdown(f"**Table 3, {name} setting**"))
         display(Markdown(nb.markdown_table(table3_s, ".2f")))
-    gaps = analysis.setting_comparison(cells)
+    gaps = analysis.setting_comparison(cells, df=df, confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
     written += nb.save_table(gaps, OUT, "attack_settings")
     print(f"strong <= paper (strongest optimizer's nAUC) in {gaps.strong_le_paper.mean():.0%} of "
           f"{len(gaps)} victim-task-objective cells; mean gap {gaps.gap.mean():+.3f}")
+    print(f"beyond chance (paired {P.confidence:.0%} CI of the gap over episode seeds): strong "
+          f"stronger in {gaps.strong_stronger.sum()} cells, paper stronger in {gaps.paper_stronger.sum()}")
 else:
     print("one attack setting in this grid (" + (", ".join(settings) or "neither complete")
           + "): add optimizers: [paper, strong] to compare them")

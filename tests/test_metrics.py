@@ -577,3 +577,37 @@ def test_the_settings_comparison_takes_each_settings_strongest_optimizer():
         [0.5, 0.7, -0.2])
     # FGSM is in both settings: the strong setting is never weaker on a cell
     assert c.loc["policy_entropy", "gap"] == 0 and c.strong_le_paper.all()
+
+
+def test_the_settings_comparison_pairs_each_gap_by_episode_seed():
+    """With the episodes, each cell's gap gets a paired CI over seeds: a gap every episode
+    shows is beyond chance (either way), one whose sign flips from seed to seed is not."""
+    from arb4wm import analysis
+
+    seeds = list(range(20, 30))
+    flip = np.where(np.arange(10) % 2 == 0, 0.1, -0.1)  # mean 0, the sign flips per seed
+    attacked = {  # per (objective, optimizer): each episode's score at eps 0.04
+        ("policy_divergence", "fgsm"): np.full(10, 0.8), ("policy_divergence", "pgd"): 0.6 + flip * 0.1,
+        ("policy_divergence", "pgd_madry"): 0.4 + flip * 0.1, ("policy_divergence", "apgd"): np.full(10, 0.7),
+        ("value_suppression", "fgsm"): np.full(10, 0.8), ("value_suppression", "pgd"): 0.3 + flip * 0.1,
+        ("value_suppression", "pgd_madry"): 0.5 + flip * 0.1, ("value_suppression", "apgd"): np.full(10, 0.6),
+        ("policy_entropy", "fgsm"): np.full(10, 0.8), ("policy_entropy", "pgd"): np.full(10, 0.5),
+        ("policy_entropy", "pgd_madry"): 0.5 + flip, ("policy_entropy", "apgd"): np.full(10, 0.7)}
+    rows = [dict(victim="dreamer", task="dmc/reacher-easy", objective="none", optimizer="none",
+                 eps=0.0, episode_seed=s, score=1.0) for s in seeds]
+    for (o, opt), scores in attacked.items():
+        rows += [dict(victim="dreamer", task="dmc/reacher-easy", objective=o, optimizer=opt,
+                      eps=0.04, episode_seed=s, score=float(v)) for s, v in zip(seeds, scores)]
+    df = pd.DataFrame(rows).assign(mode="full", n=None, defense=None, adaptive=False, source=None)
+    cells = analysis.nauc_cells(df, n_resamples=200)
+    c = analysis.setting_comparison(cells, df=df, n_resamples=500).set_index("objective")
+    assert c.loc["policy_divergence", ["strong_optimizer", "paper_optimizer"]].tolist() == [
+        "pgd_madry", "pgd"]
+    assert c.loc["policy_divergence", "strong_stronger"] and not c.loc["policy_divergence", "paper_stronger"]
+    assert c.loc["value_suppression", "paper_stronger"] and not c.loc["value_suppression", "strong_le_paper"]
+    # pgd_madry's mean equals pgd's, its episodes scatter around it: no verdict either way
+    row = c.loc["policy_entropy"]
+    assert row.gap_ci_low < 0 < row.gap_ci_high or row.gap == 0
+    assert not row.paper_stronger and not row.strong_stronger
+    for r in c.itertuples():  # the gap is the mean of the paired episode differences
+        assert r.gap_ci_low - 1e-9 <= r.gap <= r.gap_ci_high + 1e-9

@@ -372,6 +372,30 @@ def _cmd_bench_grid(args) -> int:
     return 0 if r["identical"] else 1
 
 
+def _cmd_strength(args) -> int:
+    from . import zoo
+    from .bench import format_table
+    from .io import load_victim
+    from .strength import attained_summary, objective_attained
+
+    victim = (load_victim(args.checkpoint, device=args.device) if args.checkpoint
+              else zoo.load(args.agent, args.task, device=args.device))
+    seeds = _parse_seeds(args.seeds)
+    rows = objective_attained(victim, args.task, args.objective, args.eps,
+                              optimizers=args.optimizers, seeds=seeds,
+                              episode_frames=args.episode_frames, samples=args.samples,
+                              seed=args.seed, progress=True)
+    s = attained_summary(rows).to_dict("records")
+    print(f"# arb4wm strength: {args.checkpoint or args.agent} on {args.task}, "
+          f"{args.objective}, eps {args.eps:g}: the objective's expected value "
+          f"({args.samples} fresh latent draws) on the states of clean play, seeds "
+          f"{args.seeds}, {len(set(zip(rows.episode_seed, rows.t)))} states")
+    print(format_table(s, [("optimizer", "optimizer", "s"), ("mean", "mean objective", ".4f"),
+                           ("gain", "gain over the clean frame", ".4f"),
+                           ("share_ge_pgd", "share of states >= pgd", ".2f")]))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="arb4wm", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -498,6 +522,21 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --dry-run: do not measure a training update here")
     zt.add_argument("--device", default="auto", help="device of the --dry-run measurement")
     z.set_defaults(func=_cmd_zoo, zoo_cmd="list")
+
+    st = sub.add_parser("strength", help="the objective each optimizer attains on the same "
+                        "states (clean play), apart from the damage it does")
+    st.add_argument("--agent", default="dreamer", help="a zoo victim's agent")
+    st.add_argument("--task", default="dmc/cartpole-balance")
+    st.add_argument("--checkpoint", default=None, help="a checkpoint instead of the zoo")
+    st.add_argument("--objective", default="value_suppression")
+    st.add_argument("--eps", type=float, default=0.08)
+    st.add_argument("--optimizers", nargs="*", default=["fgsm", "pgd", "pgd_madry", "apgd"])
+    st.add_argument("--seeds", default="20-24", help="episode seeds, e.g. 20-24")
+    st.add_argument("--episode-frames", type=int, default=100)
+    st.add_argument("--samples", type=int, default=16, help="latent draws per measurement")
+    st.add_argument("--seed", type=int, default=0, help="the attacks' seed (as a grid cell's)")
+    st.add_argument("--device", default="auto")
+    st.set_defaults(func=_cmd_strength)
 
     b = sub.add_parser("bench", help="benchmarks that print measured ratios")
     bsub = b.add_subparsers(dest="bench", required=True)

@@ -215,23 +215,33 @@ def sensitivity(attacker, x, state, first, generator):
     return grad.abs().sum((1, 2, 3)).detach(), out
 
 
-def craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: Seeds, t: int,
-           clean=None):
-    """The perturbed frames for one step (B, 3, 64, 64), crafted on ``attacker``. ``clean``:
-    the attacker's clean-frame outputs at ``state``, when the caller already has them."""
-    if attack.objective == "random":
-        return uniform_noise(x, attack.eps, g(t, NOISE_OBJ))
+def attack_reference(objective: str, attacker, x, state, first, shadow_out, g: Seeds, t: int,
+                     clean=None) -> Reference:
+    """The clean references an objective compares the attacked outputs with at one step:
+    the attacker's clean-frame policy (its own latent draw, ``ATTACK_REF``: it does not know
+    the victim's), the clean shadow's belief, and for latent drift the shadow's next recurrent
+    state under the clean action. ``clean``: the attacker's clean-frame outputs, when known."""
     with torch.no_grad():
         if clean is None:  # the attacker's own draw: it does not know the victim's
             clean, _ = attacker.observe(x, state, first, generator=g(t, ATTACK_REF, 0))
         # LDA holds the action fixed in both of its terms: the clean-frame policy mean at the
         # attacked state (the attacker's own draw), so only the belief counts as drift
         latent = getattr(shadow_out, "z_probs", None) is not None  # a world model's belief
-        ref = Reference(mean=clean.mean.detach(), std=clean.std.detach(),
-                        z_probs=shadow_out.z_probs if latent else None,
-                        h_next=next_deter(attacker, shadow_out, shadow_out.h, clean.mean.detach())
-                        if latent and attack.objective == "latent_drift" else None,
-                        action=clean.mean.detach())
+        return Reference(mean=clean.mean.detach(), std=clean.std.detach(),
+                         z_probs=shadow_out.z_probs if latent else None,
+                         h_next=next_deter(attacker, shadow_out, shadow_out.h,
+                                           clean.mean.detach())
+                         if latent and objective == "latent_drift" else None,
+                         action=clean.mean.detach())
+
+
+def craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: Seeds, t: int,
+           clean=None):
+    """The perturbed frames for one step (B, 3, 64, 64), crafted on ``attacker``. ``clean``:
+    the attacker's clean-frame outputs at ``state``, when the caller already has them."""
+    if attack.objective == "random":
+        return uniform_noise(x, attack.eps, g(t, NOISE_OBJ))
+    ref = attack_reference(attack.objective, attacker, x, state, first, shadow_out, g, t, clean)
     objective = get_objective(attack.objective)
     defense = attack.defense_obj if attack.adaptive else None
     k = attack.eot_samples if defense is not None else 1
@@ -262,7 +272,7 @@ def craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: Seeds, t
 def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | None = None,
              source=None, episode_frames: int | None = None, workers: int | None = None,
              seed: int = 0, progress: bool = True, pool: EnvPool | None = None,
-             record: int = 0, callback=None, **attack_kwargs) -> EvalResult:
+             record: int = 0, callback=None, probe=None, **attack_kwargs) -> EvalResult:
     """One cell: E = len(seeds) episodes of ``task_id`` under ``attack`` (public API).
 
     ``attack`` or its fields as keywords (``objective``, ``optimizer``, ``eps``, ``mode``, ``n``,
@@ -270,6 +280,9 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
     computed by it on its own clean-shadow state and applied to ``victim``. ``pool``: an open
     :class:`EnvPool` of this task with E episodes to reuse (its start-up, about a second per
     worker, is then paid once for many cells); it is reset with ``seeds`` and left open.
+    ``probe(t, attacker, x, state, first, shadow_out, g, clean)``: called at every step, before
+    any attack is crafted, with what :func:`craft` would be given (for measurements on the
+    run's own states, :mod:`arb4wm.strength`); it must leave them as they are.
     """
     from tqdm.auto import tqdm
 
@@ -340,6 +353,10 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
                 attacker, at = (victim, state) if source is None else (source, src_state)
                 c, clean = sensitivity(attacker, x, at, first, g(t, ATTACK_REF, 0))
                 rows = timing.decide(t, c.cpu().numpy(), live)
+            if probe is not None:
+                probe(t, *((victim, x, state, first, sh_out) if source is None
+                           else (source, x, src_state, first, src_out)), g,
+                      clean if source is None else src_out)
             if rows.any():
                 if source is None:
                     x_adv = craft(attack, victim, x, state, first, sh_out, g, t, clean=clean)

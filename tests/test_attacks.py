@@ -706,3 +706,37 @@ def test_row_generators_draw_each_row_from_its_own_generator():
     assert randn((3, 2), gens(1, 2, 3)).shape == (3, 2)
     with pytest.raises(ValueError, match="2 row generators for a batch of 3"):
         rand((3, 2), gens(1, 2))
+
+
+def test_each_optimizer_raises_its_objective_on_the_states_of_clean_play():
+    """arb4wm.strength: on the same states every optimizer's perturbation raises the
+    objective's expected value (fresh latent draws no attack used) above the unperturbed
+    frame's, and the rows cover every seed, step and optimizer."""
+    from arb4wm.agents import make_agent
+    from arb4wm.strength import OPTIMIZERS, attained_summary, objective_attained
+    from helpers import NARROW
+
+    victim = make_agent("r2dreamer", NARROW, "dmc/cartpole-balance", device="cpu", seed=0)
+    rows = objective_attained(victim, "dmc/cartpole-balance", "policy_divergence", 0.04,
+                              seeds=[20, 21], episode_frames=8, samples=4)
+    assert len(rows) == 2 * 4 * (len(OPTIMIZERS) + 1)
+    s = attained_summary(rows).set_index("optimizer")
+    assert list(s.index) == ["none", *OPTIMIZERS]
+    assert s.loc["none", "gain"] == 0
+    assert (s.loc[list(OPTIMIZERS), "gain"] > 0).all(), s
+    assert s.loc["pgd", "share_ge_pgd"] == 1
+    with pytest.raises(ValueError, match="random noise has no objective"):
+        objective_attained(victim, "dmc/cartpole-balance", "random", 0.04, seeds=[20])
+
+
+def test_the_strength_command_prints_each_optimizers_attained_objective(tmp_path, capsys):
+    from arb4wm import cli
+    from helpers import save_untrained
+
+    path = save_untrained(tmp_path, ("dreamer",), "dmc/cartpole-balance").format(
+        agent="dreamer", task_slug="dmc-cartpole-balance")
+    assert cli.main(["strength", "--checkpoint", path, "--objective", "policy_divergence",
+                     "--eps", "0.04", "--seeds", "20-21", "--episode-frames", "6",
+                     "--samples", "2", "--optimizers", "fgsm", "pgd", "--device", "cpu"]) == 0
+    out = capsys.readouterr().out
+    assert "6 states" in out and "| none |" in out and "| pgd |" in out and "| apgd |" not in out

@@ -6,6 +6,8 @@ import os
 import sys
 from pathlib import Path
 
+from .io import LockHeld
+
 
 def _cmd_tasks(args) -> int:
     from .bench import format_table
@@ -95,8 +97,7 @@ def _cmd_zoo_train(args) -> int:
     args.zoo = args.zoo or str(Path(args.runs) / "zoo")
     options = _parse_overrides(args.set)
     overrides = {k: options.pop(k) for k in list(options)
-                 if k not in ("eval_every", "eval_episodes", "eval_frames", "episode_frames",
-                              "prefill", "checkpoint_every", "train_ratio", "keep_candidates")}
+                 if k not in cluster.trainer_settings()}  # the rest are preset values
     if overrides:
         options["overrides"] = overrides
     if args.dry_run:
@@ -582,12 +583,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as err:  # bad input: one clear line, no traceback
         print(f"arb4wm: error: {err}", file=sys.stderr)
         return 2
-    except RuntimeError as err:
-        from .io import LockHeld
-
-        if not isinstance(err, LockHeld):
-            raise
-        print(f"arb4wm: error: {err}", file=sys.stderr)  # a run another process is training
+    except LockHeld as err:  # a run folder another process is training
+        print(f"arb4wm: error: {err}", file=sys.stderr)
         return 3
 
 

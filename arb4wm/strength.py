@@ -33,15 +33,19 @@ def objective_attained(victim, task_id: str, objective: str, eps: float,
     """One row per episode seed, step and optimizer (``none``: the unperturbed frame): the
     objective's expected value (``objective_value``, mean over ``samples`` fresh latent draws)
     at the step's state of clean play, after that optimizer's perturbation of budget ``eps``
-    (its default step size and iterations, as in a grid cell with attack seed ``seed``)."""
+    (its default step size and iterations, as in a grid cell with attack seed ``seed``).
+    ``optimizers``: names, or a mapping of a label to :class:`AttackSpec` fields (e.g.
+    ``{"apgd-20": dict(optimizer="apgd", steps=20)}``) to compare variants."""
     from .schema import positive_int
 
     positive_int(samples, "objective_attained: samples")
     if objective == "random":
         raise ValueError("objective_attained: random noise has no objective to attain; pick "
                          "a gradient objective")
-    specs = {opt: AttackSpec(objective=objective, optimizer=opt, eps=float(eps))
-             for opt in optimizers}
+    variants = (dict(optimizers) if isinstance(optimizers, dict)
+                else {opt: dict(optimizer=opt) for opt in optimizers})
+    specs = {label: AttackSpec(**dict(dict(objective=objective, eps=float(eps)), **fields))
+             for label, fields in variants.items()}
     obj = get_objective(objective)
     rows = []
     seeds = list(seeds)

@@ -1,7 +1,9 @@
 """Pieces several test modules share (pytest puts this folder on sys.path)."""
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+from types import SimpleNamespace
 
 from arb4wm.agents import get_preset, make_agent
 from arb4wm.train import save_checkpoint
@@ -20,3 +22,32 @@ def save_untrained(root, agents, task: str, preset=NARROW):
                    action_dim=v.action_dim, seed=i, steps=0)
         save_checkpoint(root / f"{agent}-{slug}.pt", v, cfg, [])
     return str(root / "{agent}-{task_slug}.pt")
+
+
+@contextlib.contextmanager
+def ray_cluster(workers: int = 2):
+    """A real multi-node Ray cluster on this machine, joined by this process: a head with no
+    CPUs and ``workers`` one-CPU worker nodes. Yields ``.cluster``, ``.workers`` (their nodes)
+    and ``.add_worker()``; shut down after. Ray gives each raylet a fixed time to start, which a
+    busy 2-core machine can miss: the test is then skipped, saying so."""
+    import pytest
+
+    ray = pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    memory = dict(object_store_memory=80 * 2**20)
+    try:
+        c = Cluster(initialize_head=True, head_node_args=dict(num_cpus=0, **memory))
+        nodes = [c.add_node(num_cpus=1, **memory) for _ in range(workers)]
+        c.wait_for_nodes()
+        ray.init(address=c.address, include_dashboard=False, log_to_driver=False)
+    except Exception as err:  # noqa: BLE001
+        if "timed out" not in str(err).lower() and "timeout" not in str(err).lower():
+            raise
+        pytest.skip(f"a Ray cluster could not start on this busy machine ({err})")
+    try:
+        yield SimpleNamespace(cluster=c, workers=nodes, ray=ray,
+                              add_worker=lambda: c.add_node(num_cpus=1, **memory))
+    finally:
+        ray.shutdown()
+        c.shutdown()

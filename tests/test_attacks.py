@@ -725,6 +725,12 @@ def test_each_optimizer_raises_its_objective_on_the_states_of_clean_play():
     assert s.loc["none", "gain"] == 0
     assert (s.loc[list(OPTIMIZERS), "gain"] > 0).all(), s
     assert s.loc["pgd", "share_ge_pgd"] == 1
+    # variants by label: more iterations of PGD reach at least as far on average here
+    more = objective_attained(victim, "dmc/cartpole-balance", "policy_divergence", 0.04,
+                              optimizers={"pgd": dict(optimizer="pgd"),
+                                          "pgd-3": dict(optimizer="pgd", steps=3)},
+                              seeds=[20], episode_frames=6, samples=2)
+    assert set(more.optimizer) == {"none", "pgd", "pgd-3"}
     with pytest.raises(ValueError, match="random noise has no objective"):
         objective_attained(victim, "dmc/cartpole-balance", "random", 0.04, seeds=[20])
 

@@ -15,6 +15,7 @@ import pytest
 from arb4wm import grid
 from arb4wm.io import LockHeld, hold, load_checkpoint
 from arb4wm.zoo import cluster
+from helpers import ray_cluster
 
 TASK = "dmc/cartpole-balance"
 # four tiny jobs of a few hundred agent steps each: small nets, short episodes, few updates
@@ -118,23 +119,10 @@ def test_zoo_train_on_a_ray_cluster_survives_losing_a_node(tmp_path, capfd):
     directory, a grid reads it as its checkpoints, and a second invocation does nothing."""
     import threading
 
-    ray = pytest.importorskip("ray")
-    from ray.cluster_utils import Cluster
-
     from arb4wm.notebook import resolve_zoo
 
     jobs = cluster.plan(["dreamer", "r2dreamer", "infonce", "dreamerpro"], [TASK], steps=STEPS)
     runs, zoo_dir = tmp_path / "runs", tmp_path / "zoo"
-    memory = dict(object_store_memory=80 * 2**20)
-    try:  # Ray gives each raylet a fixed time to start: a busy 2-core machine can miss it
-        c = Cluster(initialize_head=True, head_node_args=dict(num_cpus=0, **memory))
-        workers = [c.add_node(num_cpus=1, **memory) for _ in range(2)]
-        c.wait_for_nodes()
-        ray.init(address=c.address, include_dashboard=False, log_to_driver=False)
-    except Exception as err:  # noqa: BLE001
-        if "timed out" not in str(err).lower() and "timeout" not in str(err).lower():
-            raise
-        pytest.skip(f"a Ray cluster could not start on this busy machine ({err})")
     out, failed, reports = {}, [], []
 
     def drive():
@@ -144,17 +132,17 @@ def test_zoo_train_on_a_ray_cluster_survives_losing_a_node(tmp_path, capfd):
         except Exception as err:  # noqa: BLE001 (re-raised below, in the test's thread)
             failed.append(err)
 
-    try:
+    with ray_cluster(workers=2) as rc:
         thread = threading.Thread(target=drive)
         thread.start()
         lost = None
         deadline = time.time() + 600
         while lost is None and thread.is_alive() and time.time() < deadline:
             try:
-                running = ray.get(ray.get_actor(cluster.LEDGER).running.remote())
+                running = rc.ray.get(rc.ray.get_actor(cluster.LEDGER).running.remote())
             except ValueError:  # the ledger is not up yet
                 running = {}
-            ids = {w.node_id: w for w in workers}
+            ids = {w.node_id: w for w in rc.workers}
             for name, node in running.items():
                 run = runs / name
                 if (node in ids and (run / "checkpoint.pt").exists()
@@ -164,17 +152,14 @@ def test_zoo_train_on_a_ray_cluster_survives_losing_a_node(tmp_path, capfd):
             time.sleep(0.2)
         assert lost is not None, "no job was seen running on a worker node after a checkpoint"
         saved = load_checkpoint(runs / chosen / "checkpoint.pt", device="cpu").config["steps"]
-        c.remove_node(lost, allow_graceful=False)  # the node dies mid-training
-        c.add_node(num_cpus=1, **memory)  # and a replacement joins
+        rc.cluster.remove_node(lost, allow_graceful=False)  # the node dies mid-training
+        rc.add_worker()  # and a replacement joins
         thread.join(900)
         assert not thread.is_alive() and not failed, failed
         # a second invocation of the same set finds everything finished and exported
         again = cluster.train_set(jobs, runs, zoo_dir, options=OPTIONS, export=EXPORT,
                                   report=reports.append)
         assert again["trained"] == [] and again["exported"] == []
-    finally:
-        ray.shutdown()
-        c.shutdown()
     restarted = out["restarts"]
     print(f"jobs restarted after the lost node: {len(restarted)} {restarted}")
     # the job killed after a checkpoint resumed from it (or a later one), not from step 0

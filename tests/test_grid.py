@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from arb4wm import grid
-from helpers import NARROW, save_untrained
+from helpers import NARROW, ray_cluster, save_untrained
 
 TASK = "dmc/reacher-easy"
 PRESET = NARROW
@@ -216,22 +216,9 @@ def test_a_grid_on_a_ray_cluster_survives_losing_a_node(tmp_path, ckpts, capfd):
     the store ends with every cell once and the numbers of an in-process run."""
     import threading
 
-    ray = pytest.importorskip("ray")
-    from ray.cluster_utils import Cluster
-
     exp = grid.Experiment.from_dict(spec(ckpts, objectives=["policy_entropy", "random"],
                                          eps=[0.0, 0.02, 0.04, 0.08], episode_frames=40))
     grid.run(exp, store=tmp_path / "local", progress=False)
-    memory = dict(object_store_memory=80 * 2**20)
-    try:  # Ray gives each raylet a fixed time to start: a busy 2-core machine can miss it
-        cluster = Cluster(initialize_head=True, head_node_args=dict(num_cpus=0, **memory))
-        workers = [cluster.add_node(num_cpus=1, **memory) for _ in range(2)]
-        cluster.wait_for_nodes()
-        ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False)
-    except Exception as err:  # noqa: BLE001
-        if "timed out" not in str(err).lower() and "timeout" not in str(err).lower():
-            raise
-        pytest.skip(f"a Ray cluster could not start on this busy machine ({err})")
     store, failed = tmp_path / "ray", []
 
     def drive():
@@ -240,28 +227,25 @@ def test_a_grid_on_a_ray_cluster_survives_losing_a_node(tmp_path, ckpts, capfd):
         except Exception as err:  # noqa: BLE001 (re-raised below, in the test's thread)
             failed.append(err)
 
-    try:
+    with ray_cluster(workers=2) as rc:
         thread = threading.Thread(target=drive)
         thread.start()
         victim_node = None
         deadline = time.time() + 300
         while victim_node is None and thread.is_alive() and time.time() < deadline:
             try:
-                running = ray.get(ray.get_actor(grid.executors.LEDGER).running.remote())
+                running = rc.ray.get(rc.ray.get_actor(grid.executors.LEDGER).running.remote())
             except ValueError:  # the ledger is not up yet
                 running = {}
-            ids = {w.node_id: w for w in workers}
+            ids = {w.node_id: w for w in rc.workers}
             busy = [ids[n] for n in running.values() if n in ids]
             if busy and grid.shard_path(exp.cells()[0], store).parent.exists():
                 victim_node = busy[0]
             time.sleep(0.2)
         assert victim_node is not None, "no cell was seen running on a worker node"
-        cluster.remove_node(victim_node, allow_graceful=False)  # the node dies mid-cell
+        rc.cluster.remove_node(victim_node, allow_graceful=False)  # the node dies mid-cell
         thread.join(600)
         assert not thread.is_alive() and not failed, failed
-    finally:
-        ray.shutdown()
-        cluster.shutdown()
     restarted = grid.executors.last_restarts
     print(f"cells restarted after the lost node: {len(restarted)}")
     assert len(restarted) >= 1 and "started again by Ray" in capfd.readouterr().err

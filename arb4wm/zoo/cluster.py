@@ -153,6 +153,23 @@ def _exported(job: Job, zoo_dir: Path) -> bool:
 # ----------------------------------------------------------------------------- the Ray tasks
 
 
+# what a job fixes itself (from the Job, or as a cluster job must run); every other
+# :class:`arb4wm.train.Trainer` parameter is a setting ``--set`` may give every job
+JOB_FIXED = ("agent_name", "task_id", "preset", "steps", "out", "resume", "seed", "progress",
+             "lock", "overrides", "threads", "workers")
+
+
+def trainer_settings() -> tuple[str, ...]:
+    """The :class:`arb4wm.train.Trainer` settings a job takes from ``options`` (the rest of
+    ``--set``'s keys are preset values: ``options["overrides"]``)."""
+    import inspect
+
+    from ..train import Trainer
+
+    return tuple(k for k in inspect.signature(Trainer.__init__).parameters
+                 if k != "self" and k not in JOB_FIXED)
+
+
 def train_job(job: Job, runs: str, options: dict) -> dict:
     """One job, run as a Ray task (or in this process): resume the run folder (waiting for a
     killed attempt's process to let go of it), train to ``job.steps``, write ``finished.json``.
@@ -275,13 +292,12 @@ def train_set(jobs: list[Job], runs, zoo_dir=None, address: str | None = None,
             if changed or time.time() - last_report >= report_every:
                 report(format_status(status(jobs, runs, zoo_dir)))
                 last_report = time.time()
-        starts = ray.get(ledger.restarts.remote())
         noted, attempts = ray.get([ledger.noted.remote(), ledger.attempts.remote()])
     finally:
         ray.kill(ledger)
     last_restarts.clear()  # per restarted job: the step each attempt on another node resumed from
-    last_restarts.update({k: [n["resumed_from"] for n in noted.get(k, [])
-                              if n["node"] != attempts[k][0]] for k in starts})
+    last_restarts.update({k: [n["resumed_from"] for n in noted.get(k, []) if n["node"] != nodes[0]]
+                          for k, nodes in attempts.items() if len(nodes) > 1})
     if last_restarts:
         report(f"{len(last_restarts)} jobs were started again by Ray after losing the node they "
                f"ran on; each resumed from its last checkpoint (agent steps: "

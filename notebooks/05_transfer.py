@@ -24,14 +24,13 @@
 # *What to look at:* off-diagonal cells against the bracketed white-box drop of the same target on
 # the diagonal — how much of the white-box damage survives the change of model; then which
 # objectives transfer best and which targets are most exposed. The paper runs reacher-easy with 20
-# seeds, five objectives and ε up to 0.16; the `quick` profile runs cartpole-balance (the
-# shipped zoo's only task with more than one victim: a transfer needs two), one objective, six
-# seeds, 100-frame episodes and ε ∈ {0, 0.08}.
+# seeds, five objectives and ε up to 0.16; the `quick` profile runs reacher-easy too, with one
+# objective, five seeds, 100-frame episodes and ε ∈ {0, 0.08}.
 
 # %% tags=["parameters"]
 profile = "quick"  # smoke, quick or paper; names the output folder figures/<profile>/
 victims = ["r2dreamer", "dreamer", "dreamerpro", "infonce"]
-tasks = ["dmc/cartpole-balance"]  # the paper: dmc/reacher-easy
+tasks = ["dmc/reacher-easy"]  # the paper's transfer task
 pairs = "available"  # available: skip victim-task pairs without a checkpoint; all: none missing
 seeds = [20, 21, 22, 23, 24]  # evaluation episode seeds; the paper uses 20-39
 episode_frames = 100  # None: the task's full length, 1000 frames on DMC

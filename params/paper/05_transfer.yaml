@@ -1,7 +1,6 @@
 # paper profile: the paper's full grid; needs paper-preset checkpoints (GPU) and a Ray cluster
 # only what differs from the notebook's parameters cell (the quick profile)
 victims: [dreamer, r2dreamer, infonce, dreamerpro]
-tasks: [dmc/reacher-easy]
 pairs: all
 seeds: [20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39]
 episode_frames: null

@@ -135,11 +135,23 @@ def _cmd_zoo_train(args) -> int:
 
 
 def _cmd_zoo(args) -> int:
+    import numpy as np
+
     from . import zoo
     from .bench import format_table
 
     if args.zoo_cmd == "train":
         return _cmd_zoo_train(args)
+    if args.zoo_cmd == "baselines":
+        recs = [zoo.record_baselines(t, zoo_dir=args.zoo, seeds=_parse_seeds(args.seeds),
+                                     progress=True) for t in args.tasks]
+        print(f"# baselines on seeds {args.seeds}, full-length episodes, recorded in "
+              f"{args.zoo or zoo.ZOO_DIR}/manifest.json")
+        print(format_table([dict(task=r["task"], random=float(np.mean(r["random"])),
+                                 zero=float(np.mean(r["zero"])), bar=r["bar"]) for r in recs],
+                           [("task", "task", "s"), ("random", "random", ".3f"),
+                            ("zero", "do-nothing", ".3f"), ("bar", "competence bar", ".3f")]))
+        return 0
     if args.zoo_cmd == "add":
         if args.best and args.select not in (None, "best"):
             raise SystemExit(f"arb4wm zoo add: --best and --select {args.select} disagree")
@@ -180,7 +192,7 @@ def _cmd_zoo(args) -> int:
         return 0
     print(f"# arb4wm zoo: {len(rows)} victims in {zoo.ZOO_DIR}; clean normalised score over "
           f"seeds 20-39, full-length episodes; competent = beats the better baseline by "
-          f">= {zoo.COMPETENCE_MARGIN}")
+          f">= {zoo.COMPETENCE_MARGIN} (MetaWorld: success rate, by >= {zoo.METAWORLD_MARGIN})")
     print(format_table(rows, [("agent", "agent", "s"), ("task", "task", "s"),
                               ("preset", "preset", "s"), ("steps", "steps", "d"),
                               ("hours", "train h", ".2f"), ("clean_score", "clean", ".3f"),
@@ -491,6 +503,12 @@ def build_parser() -> argparse.ArgumentParser:
     za.add_argument("--validation-seeds", default=None, metavar="SEEDS",
                     help="seeds for --select validation, outside 20-39: ranges and seeds "
                          "separated by commas, e.g. 40-59 or 40-45,48 (default: 40-49)")
+    zb = zsub.add_parser("baselines", help="measure and record tasks' random and do-nothing "
+                         "baselines (the competence bar of their future victims)")
+    zb.add_argument("tasks", nargs="+", help="task ids")
+    zb.add_argument("--seeds", default="20-39", help="the reported seeds (default 20-39)")
+    zb.add_argument("--zoo", default=None, help="a zoo directory (default: the shipped zoo)")
+    zb.set_defaults(zoo_cmd="baselines")
     zt = zsub.add_parser("train", help="train a set of victims as Ray tasks and export them "
                                        "into a zoo directory (resumable; --dry-run plans it)")
     zt.add_argument("--agents", default=None,

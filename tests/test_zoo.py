@@ -54,7 +54,7 @@ def test_add_writes_a_half_precision_victim_and_its_manifest(tmp_zoo, monkeypatc
     assert rec["baseline_zero"] == pytest.approx(np.mean(base["zero"]))
     assert rec["margin"] == pytest.approx(
         rec["clean_score"] - max(rec["baseline_random"], rec["baseline_zero"]))
-    assert rec["competent"] == (rec["margin"] >= zoo.COMPETENCE_MARGIN)
+    assert rec["competent"] == (rec["margin"] >= zoo.competence_margin(TASK))
     payload = torch.load(zdir / rec["file"], weights_only=True)
     params = {n for n, _ in original.named_parameters()}
     model = payload["model"]
@@ -259,7 +259,7 @@ def test_the_shipped_zoo_is_consistent_and_compact():
         assert e["clean_score"] == pytest.approx(np.mean(e["clean_scores"]))
         best_base = max(e["baseline_random"], e["baseline_zero"])
         assert e["competent"] == (min(e["clean_score"], e.get("clean_score_unselected", 1.0))
-                                  - best_base >= zoo.COMPETENCE_MARGIN)
+                                  - best_base >= zoo.competence_margin(e["task"]))
         run_steps = e.get("run_steps", e["steps"])
         assert e["curve"] and e["curve"][-1]["step"] <= run_steps and e["steps"] <= run_steps
         assert e["steps"] in [c["step"] for c in e["curve"]] or "selected" not in e
@@ -355,3 +355,25 @@ def test_zoo_selection_table_shows_the_unselected_score_of_flagged_victims():
         assert row["unselected seeds"] == e["clean_score_unselected"]
         assert (row["chosen on reported seeds"] != "no") == bool(zoo.selection_overlap(e))
     assert analysis._seed_ranges([40, 20, 21, 22, 41, 45]) == "20-22, 40-41, 45"
+
+
+def test_baselines_are_recorded_before_a_victim_and_do_not_depend_on_the_look(tmp_path):
+    """A blind policy's score is the same in the cheapest look as in the faithful one
+    (rendering reads the simulation, never changes it), on DMC and MetaWorld; record_baselines
+    writes a task's baselines into a zoo's manifest with its competence bar (MetaWorld: the
+    better baseline's success rate + 0.3)."""
+    for task in ("dmc/walker-stand", "metaworld/reach"):
+        for policy in ("random", "zero"):
+            a = zoo.baseline_scores(task, [20, 21], policy, episode_frames=12, render="flat")
+            b = zoo.baseline_scores(task, [20, 21], policy, episode_frames=12, render="default")
+            np.testing.assert_array_equal(a, b)
+    assert zoo.competence_margin("metaworld/reach") == 0.3
+    assert zoo.competence_margin("dmc/walker-stand") == 0.15
+    zdir = tmp_path / "zoo"
+    zdir.mkdir()
+    (zdir / "manifest.json").write_text('{"victims": [], "baselines": {}}')
+    rec = zoo.record_baselines("metaworld/reach", zoo_dir=zdir, seeds=[20, 21], episode_frames=12)
+    stored = zoo.baselines(zdir)["metaworld/reach"]
+    assert stored["seeds"] == [20, 21] and stored["episode_frames"] == 12
+    assert stored["random"] == rec["random"] and len(stored["zero"]) == 2
+    assert rec["bar"] == pytest.approx(max(np.mean(rec["random"]), np.mean(rec["zero"])) + 0.3)

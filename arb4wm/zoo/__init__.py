@@ -21,7 +21,17 @@ import numpy as np
 ZOO_DIR = Path(__file__).resolve().parent
 MANIFEST = ZOO_DIR / "manifest.json"
 EVAL_SEEDS = tuple(range(20, 40))
-COMPETENCE_MARGIN = 0.15  # a shipped victim beats the better baseline by at least this much
+COMPETENCE_MARGIN = 0.15  # a shipped DMC victim beats the better baseline by at least this much
+METAWORLD_MARGIN = 0.30  # a MetaWorld victim's success rate: the better baseline's + this much
+
+
+def competence_margin(task_id: str) -> float:
+    """How far a competent victim's clean score must lie above the better of the random and
+    do-nothing baselines: 0.15 of the normalised score on DMC, 0.30 of the success rate on
+    MetaWorld (whose episodes score 0 or 1)."""
+    from ..envs import task_spec
+
+    return METAWORLD_MARGIN if task_spec(task_id).suite == "metaworld" else COMPETENCE_MARGIN
 
 # The render look of every zoo victim of a task lives beside the looks themselves
 # (arb4wm.envs.ZOO_RENDER): training, which the zoo's export builds on, reads it too.
@@ -130,6 +140,38 @@ def baseline_scores(task_id: str, seeds=EVAL_SEEDS, policy: str = "random",
                 pool.step(a)
                 bar.update(1)
         return pool.scores()
+
+
+BASELINE_LOOK = "flat"  # a blind policy's score does not depend on the pixels (tested)
+
+
+def _measure_baselines(task_id: str, seeds, episode_frames, progress: bool) -> dict:
+    """The manifest's baseline record of a task: both policies' scores on ``seeds``, rendered
+    in the cheapest look (rendering reads the simulation, never changes it)."""
+    return dict(seeds=[int(s) for s in seeds], episode_frames=episode_frames,
+                **{policy: baseline_scores(task_id, seeds, policy, episode_frames,
+                                           progress=progress, render=BASELINE_LOOK).tolist()
+                   for policy in ("random", "zero")})
+
+
+def record_baselines(task_id: str, zoo_dir=None, seeds=EVAL_SEEDS,
+                     episode_frames: int | None = None, progress: bool = False) -> dict:
+    """Measure a task's random and do-nothing baselines on ``seeds`` and record them in the
+    zoo's manifest (before any victim of the task is trained: the competence bar is then
+    known); returns the record with its ``bar`` (the better baseline + the task's margin)."""
+    from ..envs import task_spec
+    from ..io import hold
+
+    task_id = task_spec(task_id).id
+    record = _measure_baselines(task_id, seeds, episode_frames, progress)
+    folder = Path(zoo_dir) if zoo_dir is not None else ZOO_DIR
+    with hold(folder, wait=True, what="a zoo's manifest"):
+        path = _manifest(zoo_dir)
+        manifest = _read_manifest(path)
+        manifest.setdefault("baselines", {})[task_id] = record
+        _write_manifest(manifest, path)
+    best = max(float(np.mean(record["random"])), float(np.mean(record["zero"])))
+    return dict(record, task=task_id, bar=best + competence_margin(task_id))
 
 
 def _write_manifest(manifest: dict, path: Path) -> None:
@@ -320,13 +362,9 @@ def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, ta
     zoo_dir = manifest_path.parent
     manifest = _read_manifest(manifest_path)
     base = manifest.setdefault("baselines", {})
-    if (task not in base or base[task].get("seeds") != seeds
+    if (task not in base or base[task].get("seeds") != list(seeds)
             or base[task].get("episode_frames") != episode_frames):
-        base[task] = dict(seeds=seeds, episode_frames=episode_frames,
-                          random=baseline_scores(task, seeds, "random", episode_frames,
-                                                 progress=progress).tolist(),
-                          zero=baseline_scores(task, seeds, "zero", episode_frames,
-                                               progress=progress).tolist())
+        base[task] = _measure_baselines(task, seeds, episode_frames, progress)
     unselected = _unselected_mean(seeds, scores, cfg.get("selected"))
     best_base = max(float(np.mean(base[task]["random"])), float(np.mean(base[task]["zero"])))
     trainer = ck.trainer or {}
@@ -343,7 +381,8 @@ def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, ta
         baseline_zero=float(np.mean(base[task]["zero"])),
         margin=float(np.mean(scores)) - best_base,
         # competent on every evaluation seed AND on those that did not select the checkpoint
-        competent=bool(min(float(np.mean(scores)), unselected) - best_base >= COMPETENCE_MARGIN),
+        competent=bool(min(float(np.mean(scores)), unselected) - best_base
+                       >= competence_margin(task)),
         eval_wall_s=round(eval_wall, 1), torch=torch.__version__,
         source=str(source.relative_to(run_dir)),
         selected=cfg.get("selected", dict(by="latest state", step=cfg["steps"])),
@@ -369,7 +408,8 @@ def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, ta
     return record
 
 
-__all__ = ["COMPETENCE_MARGIN", "EVAL_SEEDS", "MANIFEST", "RENDER", "VALIDATION_SEEDS",
+__all__ = ["BASELINE_LOOK", "COMPETENCE_MARGIN", "EVAL_SEEDS", "MANIFEST", "METAWORLD_MARGIN",
+           "RENDER", "VALIDATION_SEEDS", "competence_margin", "record_baselines",
            "ZooError", "add", "baseline_scores", "baselines", "entries", "entry", "is_zoo_dir",
            "load", "path",
            "render_look", "select_by_validation", "selection_overlap", "selection_seeds"]

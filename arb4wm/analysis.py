@@ -782,6 +782,46 @@ def setting_comparison(nauc: pd.DataFrame, a: str = "strong", b: str = "paper",
     return pd.DataFrame(rows)
 
 
+def setting_share(df: pd.DataFrame, a: str = "strong", b: str = "paper",
+                  confidence: float = 0.95, n_resamples: int = 2000, seed: int = 0
+                  ) -> tuple[float, float, float]:
+    """The share of victim-task-objective cells in which setting ``a``'s strongest optimizer
+    is at least as damaging as ``b``'s (:func:`setting_comparison`'s ``a_le_b``), with a
+    percentile bootstrap interval: the episode seeds are resampled together for every cell
+    (each resample re-picks each setting's strongest optimizer on its episodes). It says how
+    far the headline share itself would move on another draw of as many seeds."""
+    from .attacks import check_setting
+
+    per: dict = {}
+    for info, _, s in _episode_naucs(df):
+        if info["objective"] != "random":
+            per.setdefault((info["victim"], info["task"], info["objective"]), {})[
+                info["optimizer"]] = s
+    sa, sb = check_setting(a), check_setting(b)
+    groups = [g for g in per.values() if any(o in g for o in sa) and any(o in g for o in sb)]
+    if not groups:
+        raise ValueError(f"no cell holds both settings {a!r} and {b!r}")
+    seeds = sorted(set.intersection(*(set(x.index) for g in groups for x in g.values())))
+    if not seeds:
+        raise ValueError("the cells share no episode seeds")
+
+    def stack(g, names):  # (optimizers, seeds)
+        return np.stack([g[o].loc[seeds].to_numpy(float) for o in names if o in g])
+
+    A = [stack(g, sa) for g in groups]
+    B = [stack(g, sb) for g in groups]
+
+    def share(idx):
+        return float(np.mean([x[:, idx].mean(1).min() <= y[:, idx].mean(1).min() + 1e-9
+                              for x, y in zip(A, B)]))
+
+    rng = np.random.default_rng(seed)
+    n = len(seeds)
+    boot = np.array([share(rng.integers(0, n, n)) for _ in range(n_resamples)])
+    tail = (1 - confidence) / 2
+    return share(np.arange(n)), float(np.quantile(boot, tail)), float(np.quantile(boot, 1 - tail))
+
+
 # ----------------------------------------------------------------------------- attack audit
 
 CELL_COLUMNS = ("victim", "task", "objective", "optimizer", "eps", "mode", "n", "defense",
@@ -957,7 +997,7 @@ def audit_markdown(summary: pd.DataFrame, comparisons: pd.DataFrame, show: int =
 
 
 __all__ = ["adaptive_gaps", "attack_audit", "audit_markdown", "complete_settings", "in_setting",
-           "setting_comparison", "per_step", "pooled", "ranking_table", "recovery_cells",
+           "setting_comparison", "setting_share", "per_step", "pooled", "ranking_table", "recovery_cells",
            "recovery_per_task", "recovery_summary",
            "table4", "transfer_by", "transfer_matrix", "attack_curves", "benchmark_of", "clean_scores", "nauc_cells", "objective_ranking",
            "table1", "table2", "table3", "training_curves", "zoo_baselines", "dreamerv3_at",

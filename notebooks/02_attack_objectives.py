@@ -130,8 +130,10 @@ if len(settings) > 1:
         display(Markdown(nb.markdown_table(table3_s, ".2f")))
     gaps = analysis.setting_comparison(cells, df=df, confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
     written += nb.save_table(gaps, OUT, "attack_settings")
-    print(f"strong <= paper (strongest optimizer's nAUC) in {gaps.strong_le_paper.mean():.0%} of "
-          f"{len(gaps)} victim-task-objective cells; mean gap {gaps.gap.mean():+.3f}")
+    share, share_lo, share_hi = analysis.setting_share(df, confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
+    print(f"strong <= paper (strongest optimizer's nAUC) in {share:.0%} of {len(gaps)} victim-task-objective "
+          f"cells ({P.confidence:.0%} interval over resampled seeds: {share_lo:.0%}-{share_hi:.0%}); "
+          f"mean gap {gaps.gap.mean():+.3f}")
     print(f"beyond chance (paired {P.confidence:.0%} CI of the gap over episode seeds): strong "
           f"stronger in {gaps.strong_stronger.sum()} cells, paper stronger in {gaps.paper_stronger.sum()}")
 else:

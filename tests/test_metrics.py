@@ -611,3 +611,10 @@ def test_the_settings_comparison_pairs_each_gap_by_episode_seed():
     assert not row.paper_stronger and not row.strong_stronger
     for r in c.itertuples():  # the gap is the mean of the paired episode differences
         assert r.gap_ci_low - 1e-9 <= r.gap <= r.gap_ci_high + 1e-9
+    # the headline share, with an interval over resampled seeds
+    share, lo, hi = analysis.setting_share(df, n_resamples=500)
+    assert share == pytest.approx(c.strong_le_paper.mean()) and lo <= share <= hi
+    only_div = df[df.objective.isin(["none", "policy_divergence"])]
+    assert analysis.setting_share(only_div, n_resamples=200) == (1.0, 1.0, 1.0)  # every seed
+    only_val = df[df.objective.isin(["none", "value_suppression"])]
+    assert analysis.setting_share(only_val, n_resamples=200)[2] == 0.0  # paper, every resample

@@ -741,6 +741,26 @@ def in_setting(df: pd.DataFrame, name: str) -> pd.DataFrame:
     return df[df.optimizer.isin(check_setting(name) + ("none",))]
 
 
+def _setting_groups(df: pd.DataFrame, a: str, b: str):
+    """Per victim, task and gradient objective holding every optimizer of both settings: the
+    key and the per-episode nAUC (Eq. 14 of each episode's own curve) of each setting's
+    optimizers, (optimizers, seeds) arrays on the seeds every one of them has, and the seeds."""
+    from .attacks import check_setting
+
+    per: dict = {}
+    for info, _, s in _episode_naucs(df):
+        if info["objective"] != "random":
+            per.setdefault((info["victim"], info["task"], info["objective"]), {})[
+                info["optimizer"]] = s
+    sa, sb = check_setting(a), check_setting(b)
+    for key, g in per.items():
+        if not all(o in g for o in sa + sb):
+            continue
+        seeds = sorted(set.intersection(*(set(g[o].index) for o in sa + sb)))
+        yield key, (np.stack([g[o].loc[seeds].to_numpy(float) for o in sa]),
+                    np.stack([g[o].loc[seeds].to_numpy(float) for o in sb])), seeds
+
+
 def setting_comparison(nauc: pd.DataFrame, a: str = "strong", b: str = "paper",
                        df: pd.DataFrame | None = None, confidence: float = 0.95,
                        n_resamples: int = 2000, seed: int = 0) -> pd.DataFrame:
@@ -748,18 +768,25 @@ def setting_comparison(nauc: pd.DataFrame, a: str = "strong", b: str = "paper",
     ``a`` and of setting ``b`` (the lowest of each setting's optimizers), their gap ``a - b``
     and whether ``a`` is at least as damaging (``a_le_b``, to 1e-9).
 
-    With the episodes ``df`` the nAUC came from, the gap also gets its paired bootstrap CI over
-    episode seeds (``gap_ci_low``, ``gap_ci_high``: each episode's nAUC under the two chosen
-    optimizers, Eq. 14 of its own curve) and two verdicts: ``b_stronger`` (the CI lies above 0:
-    setting ``b`` does more damage beyond chance) and ``a_stronger`` (below 0). A gap of
-    either sign inside its CI is what two equally strong attacks give on a few seeds."""
+    With the episodes ``df`` the nAUC came from (cells holding every optimizer of both
+    settings), the gap also gets a percentile bootstrap CI over episode seeds, each resample
+    picking each setting's strongest optimizer again on its own episodes (``gap_ci_low``,
+    ``gap_ci_high``), which optimizers the point estimate picked (``<a>_optimizer``,
+    ``<b>_optimizer``; FGSM is in both settings, so both may pick it: ``same_optimizer``) and
+    two verdicts: ``b_stronger`` (the CI lies above 0: setting ``b`` does more damage beyond
+    chance) and ``a_stronger`` (below 0). At 95% about one cell in 40 gets a verdict by chance
+    on each side when the settings are equally strong."""
     from .attacks import check_setting
 
     d = nauc[nauc.objective != "random"]
-    per = {}
+    boot = {}
     if df is not None:
-        per = {(i["victim"], i["task"], i["objective"], i["optimizer"]): s
-               for i, _, s in _episode_naucs(df)}
+        rng = np.random.default_rng(seed)
+        tail = (1 - confidence) / 2
+        for key, (A, B), seeds in _setting_groups(df, a, b):
+            idx = rng.integers(0, len(seeds), (n_resamples, len(seeds)))
+            diff = A[:, idx].mean(2).min(0) - B[:, idx].mean(2).min(0)
+            boot[key] = (float(np.quantile(diff, tail)), float(np.quantile(diff, 1 - tail)))
     rows = []
     for (victim, task, objective), g in d.groupby(["victim", "task", "objective"], sort=False):
         va = g[g.optimizer.isin(check_setting(a))].set_index("optimizer").nauc
@@ -770,12 +797,9 @@ def setting_comparison(nauc: pd.DataFrame, a: str = "strong", b: str = "paper",
                a: float(va.min()), b: float(vb.min()), "gap": float(va.min() - vb.min()),
                f"{a}_le_{b}": bool(va.min() <= vb.min() + 1e-9)}
         if df is not None:
-            oa, ob = va.idxmin(), vb.idxmin()
-            ea, eb = per[(victim, task, objective, oa)], per[(victim, task, objective, ob)]
-            both = ea.index.intersection(eb.index)
-            diff = (ea.loc[both] - eb.loc[both]).to_numpy(dtype=np.float64)
-            lo, hi = (0.0, 0.0) if oa == ob else _ci(diff, confidence, n_resamples, seed)
-            row.update({f"{a}_optimizer": oa, f"{b}_optimizer": ob, "gap_ci_low": lo,
+            lo, hi = boot.get((victim, task, objective), (np.nan, np.nan))
+            row.update({f"{a}_optimizer": va.idxmin(), f"{b}_optimizer": vb.idxmin(),
+                        "same_optimizer": va.idxmin() == vb.idxmin(), "gap_ci_low": lo,
                         "gap_ci_high": hi, f"{b}_stronger": bool(lo > 0),
                         f"{a}_stronger": bool(hi < 0)})
         rows.append(row)
@@ -786,34 +810,22 @@ def setting_share(df: pd.DataFrame, a: str = "strong", b: str = "paper",
                   confidence: float = 0.95, n_resamples: int = 2000, seed: int = 0
                   ) -> tuple[float, float, float]:
     """The share of victim-task-objective cells in which setting ``a``'s strongest optimizer
-    is at least as damaging as ``b``'s (:func:`setting_comparison`'s ``a_le_b``), with a
-    percentile bootstrap interval: the episode seeds are resampled together for every cell
-    (each resample re-picks each setting's strongest optimizer on its episodes). It says how
-    far the headline share itself would move on another draw of as many seeds."""
-    from .attacks import check_setting
-
-    per: dict = {}
-    for info, _, s in _episode_naucs(df):
-        if info["objective"] != "random":
-            per.setdefault((info["victim"], info["task"], info["objective"]), {})[
-                info["optimizer"]] = s
-    sa, sb = check_setting(a), check_setting(b)
-    groups = [g for g in per.values() if any(o in g for o in sa) and any(o in g for o in sb)]
+    is at least as damaging as ``b``'s (:func:`setting_comparison`'s ``a_le_b``, over the cells
+    that hold every optimizer of both settings), with a percentile bootstrap interval: the
+    episode seeds are resampled together for every cell (each resample re-picks each setting's
+    strongest optimizer on its episodes). It says how far the headline share itself would move
+    on another draw of as many seeds. The cells must share their seeds (a grid's do)."""
+    groups = list(_setting_groups(df, a, b))
     if not groups:
-        raise ValueError(f"no cell holds both settings {a!r} and {b!r}")
-    seeds = sorted(set.intersection(*(set(x.index) for g in groups for x in g.values())))
-    if not seeds:
-        raise ValueError("the cells share no episode seeds")
-
-    def stack(g, names):  # (optimizers, seeds)
-        return np.stack([g[o].loc[seeds].to_numpy(float) for o in names if o in g])
-
-    A = [stack(g, sa) for g in groups]
-    B = [stack(g, sb) for g in groups]
+        raise ValueError(f"no cell holds every optimizer of both settings {a!r} and {b!r}")
+    seeds = groups[0][2]
+    if any(g[2] != seeds for g in groups):
+        raise ValueError("setting_share: the cells were evaluated on different episode seeds; "
+                         "resampling them together needs the same seeds in every cell")
 
     def share(idx):
-        return float(np.mean([x[:, idx].mean(1).min() <= y[:, idx].mean(1).min() + 1e-9
-                              for x, y in zip(A, B)]))
+        return float(np.mean([A[:, idx].mean(1).min() <= B[:, idx].mean(1).min() + 1e-9
+                              for _, (A, B), _ in groups]))
 
     rng = np.random.default_rng(seed)
     n = len(seeds)

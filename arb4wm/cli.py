@@ -6,8 +6,6 @@ import os
 import sys
 from pathlib import Path
 
-from .io import LockHeld
-
 
 def _cmd_tasks(args) -> int:
     from .bench import format_table
@@ -398,14 +396,15 @@ def _cmd_strength(args) -> int:
                               optimizers=args.optimizers, seeds=seeds,
                               episode_frames=args.episode_frames, samples=args.samples,
                               seed=args.seed, progress=True)
-    s = attained_summary(rows).to_dict("records")
+    against = "pgd" if "pgd" in args.optimizers else args.optimizers[0]
+    s = attained_summary(rows, against=against).to_dict("records")
     print(f"# arb4wm strength: {args.checkpoint or args.agent} on {args.task}, "
           f"{args.objective}, eps {args.eps:g}: the objective's expected value "
           f"({args.samples} fresh latent draws) on the states of clean play, seeds "
           f"{args.seeds}, {len(set(zip(rows.episode_seed, rows.t)))} states")
     print(format_table(s, [("optimizer", "optimizer", "s"), ("mean", "mean objective", ".4f"),
                            ("gain", "gain over the clean frame", ".4f"),
-                           ("share_ge_pgd", "share of states >= pgd", ".2f")]))
+                           (f"share_ge_{against}", f"share of states >= {against}", ".2f")]))
     return 0
 
 
@@ -601,8 +600,12 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as err:  # bad input: one clear line, no traceback
         print(f"arb4wm: error: {err}", file=sys.stderr)
         return 2
-    except LockHeld as err:  # a run folder another process is training
-        print(f"arb4wm: error: {err}", file=sys.stderr)
+    except RuntimeError as err:
+        from .io import LockHeld  # here, not at the top: io imports torch, --help needs none
+
+        if not isinstance(err, LockHeld):
+            raise
+        print(f"arb4wm: error: {err}", file=sys.stderr)  # a run folder another process trains
         return 3
 
 

@@ -192,11 +192,13 @@ _DIGESTS: dict = {}
 
 
 def file_digest(path, length: int = 16) -> str:
-    """sha256 of a file (the first ``length`` hex digits; 64 = all), cached by path, size and
-    modification time. The one file hash of the package (grid keys, the zoo's manifest)."""
+    """sha256 of a file (the first ``length`` hex digits; 64 = all), cached by path, inode,
+    size and modification and change times (the change time cannot be set back: a file copied
+    over another with its old modification time kept, ``cp -p``, is hashed again). The one
+    file hash of the package (grid keys, the zoo's manifest)."""
     path = Path(path)
     st = path.stat()
-    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    key = (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
     if key not in _DIGESTS:
         h = hashlib.sha256()
         with open(path, "rb") as f:

@@ -44,6 +44,9 @@ def objective_attained(victim, task_id: str, objective: str, eps: float,
                          "a gradient objective")
     variants = (dict(optimizers) if isinstance(optimizers, dict)
                 else {opt: dict(optimizer=opt) for opt in optimizers})
+    if "none" in variants:
+        raise ValueError("objective_attained: 'none' labels the unperturbed frame; give the "
+                         "variant another name")
     specs = {label: AttackSpec(**dict(dict(objective=objective, eps=float(eps)), **fields))
              for label, fields in variants.items()}
     obj = get_objective(objective)

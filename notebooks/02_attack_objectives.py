@@ -134,8 +134,10 @@ if len(settings) > 1:
     print(f"strong <= paper (strongest optimizer's nAUC) in {share:.0%} of {len(gaps)} victim-task-objective "
           f"cells ({P.confidence:.0%} interval over resampled seeds: {share_lo:.0%}-{share_hi:.0%}); "
           f"mean gap {gaps.gap.mean():+.3f}")
-    print(f"beyond chance (paired {P.confidence:.0%} CI of the gap over episode seeds): strong "
-          f"stronger in {gaps.strong_stronger.sum()} cells, paper stronger in {gaps.paper_stronger.sum()}")
+    print(f"beyond chance ({P.confidence:.0%} CI of the gap over resampled episode seeds, each setting's strongest "
+          f"optimizer picked again in each resample): strong stronger in {gaps.strong_stronger.sum()} cells, paper "
+          f"stronger in {gaps.paper_stronger.sum()}; in {gaps.same_optimizer.sum()} both settings' strongest is FGSM, "
+          f"which both hold")
 else:
     print("one attack setting in this grid (" + (", ".join(settings) or "neither complete")
           + "): add optimizers: [paper, strong] to compare them")

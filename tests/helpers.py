@@ -36,13 +36,20 @@ def ray_cluster(workers: int = 2):
     from ray.cluster_utils import Cluster
 
     memory = dict(object_store_memory=80 * 2**20)
+    c = None
     try:
         c = Cluster(initialize_head=True, head_node_args=dict(num_cpus=0, **memory))
         nodes = [c.add_node(num_cpus=1, **memory) for _ in range(workers)]
         c.wait_for_nodes()
         ray.init(address=c.address, include_dashboard=False, log_to_driver=False)
     except Exception as err:  # noqa: BLE001
-        if "timed out" not in str(err).lower() and "timeout" not in str(err).lower():
+        ray.shutdown()  # nothing of a half-started cluster is left running
+        if c is not None:
+            c.shutdown()
+        # Ray's own start-up timeouts (GetTimeoutError; "The current node timed out during
+        # startup"), as grid.init_ray retries them
+        if not (type(err).__name__ in ("GetTimeoutError", "TimeoutError")
+                or "timed out" in str(err).lower()):
             raise
         pytest.skip(f"a Ray cluster could not start on this busy machine ({err})")
     try:

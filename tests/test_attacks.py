@@ -725,7 +725,7 @@ def test_each_optimizer_raises_its_objective_on_the_states_of_clean_play():
     assert s.loc["none", "gain"] == 0
     assert (s.loc[list(OPTIMIZERS), "gain"] > 0).all(), s
     assert s.loc["pgd", "share_ge_pgd"] == 1
-    # variants by label: more iterations of PGD reach at least as far on average here
+    # variants by label, each measured on the same states
     more = objective_attained(victim, "dmc/cartpole-balance", "policy_divergence", 0.04,
                               optimizers={"pgd": dict(optimizer="pgd"),
                                           "pgd-3": dict(optimizer="pgd", steps=3)},
@@ -743,6 +743,7 @@ def test_the_strength_command_prints_each_optimizers_attained_objective(tmp_path
         agent="dreamer", task_slug="dmc-cartpole-balance")
     assert cli.main(["strength", "--checkpoint", path, "--objective", "policy_divergence",
                      "--eps", "0.04", "--seeds", "20-21", "--episode-frames", "6",
-                     "--samples", "2", "--optimizers", "fgsm", "pgd", "--device", "cpu"]) == 0
-    out = capsys.readouterr().out
-    assert "6 states" in out and "| none |" in out and "| pgd |" in out and "| apgd |" not in out
+                     "--samples", "2", "--optimizers", "fgsm", "pgd_madry", "--device", "cpu"]) == 0
+    out = capsys.readouterr().out  # without PGD the shares are against the first optimizer
+    assert "6 states" in out and "| none |" in out and "| pgd_madry |" in out
+    assert "| pgd |" not in out and "share of states >= fgsm" in out

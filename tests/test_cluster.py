@@ -187,3 +187,11 @@ def test_zoo_train_on_a_ray_cluster_survives_losing_a_node(tmp_path, capfd):
     assert resolved["victims"] == ["dreamer", "r2dreamer", "infonce", "dreamerpro"]
     assert resolved["tasks"] == [TASK]
     os.environ.pop("RAY_ADDRESS", None)
+
+
+def test_zoo_train_set_keys_split_into_trainer_settings_and_preset_values():
+    """--set keys that name a Trainer parameter go to every job's trainer; the rest are preset
+    values. What a job fixes itself (its run folder, seed, the zoo's look) is no setting."""
+    settings = cluster.trainer_settings()
+    assert {"eval_every", "train_ratio", "prefill", "keep_candidates", "device"} <= set(settings)
+    assert not {"render", "seed", "out", "steps", "overrides", "agent_name"} & set(settings)

@@ -280,8 +280,14 @@ def test_a_checkpoint_replaced_under_its_name_is_loaded_again(tmp_path):
     save_untrained(second, ("infonce", "r2dreamer"), TASK)  # r2dreamer with seed 1 this time
     path, name = tmp_path / "victim.pt", f"r2dreamer-{TASK.replace('/', '-')}.pt"
     shutil.copy(first / name, path)
-    os.utime(path, ns=(1, 1))  # so that the replacement's time differs whatever the clock
+    os.utime(path, ns=(1, 1))
+    st = os.stat(path)
     old = [p.detach().clone() for p in _victim(str(path), "cpu").parameters()]
-    shutil.copy(second / name, path)
+    shutil.copyfile(second / name, path)  # same name, same size (same architecture) ...
+    os.utime(path, ns=(1, 1))  # ... and the old time stamps kept, as cp -p or rsync -a do
+    assert os.stat(path).st_size == st.st_size and os.stat(path).st_mtime_ns == st.st_mtime_ns
     new = list(_victim(str(path), "cpu").parameters())
     assert any(not torch.equal(a, b) for a, b in zip(old, new))
+    # a cell planned for the first file refuses the second
+    with pytest.raises(ValueError, match="changed after its cells were planned"):
+        _victim(str(path), "cpu", digest="0" * 16)

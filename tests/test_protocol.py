@@ -104,3 +104,21 @@ def test_notebook_02_runs_on_a_plugged_in_agent(plugin, tmp_path):
     assert set(table2.victim) == {"pixel-ac", "R2-Dreamer"}  # a plugin keeps its own name
     row = table2[table2.victim == "pixel-ac"].iloc[0]
     assert np.isfinite(row["Policy div."]) and np.isfinite(row["Random"])
+
+
+def test_the_testing_interface_refuses_an_objective_the_victim_lacks_before_computing(
+        plugin, tmp_path):
+    """An objective a plug-in agent cannot be attacked with is said in the panel at once: no
+    cell is computed for it (not even the clean one)."""
+    from arb4wm import ui
+
+    cfg = ui.UIConfig(task=TASK, checkpoint=str(pixel_ac(plugin, tmp_path)),
+                      objective="latent_drift", optimizer="fgsm", steps=1, seeds="20",
+                      episode_frames=8)
+    store = tmp_path / "store"
+    with pytest.raises(NotApplicable, match="latent_drift"):
+        ui.run_config(cfg, store=store)
+    assert not list(store.glob("*.parquet"))
+    rep, _ = ui.run_config(ui.UIConfig(**dict(vars(cfg), objective="policy_divergence")),
+                           store=store)
+    assert rep.computed == 3  # clean, attacked, noise of the same eps

@@ -125,14 +125,19 @@ def test_the_interface_and_the_grid_share_their_cells(ckpt, tmp_path):
     # and the other way round: a grid with the noise cell finds it computed
     both = grid.Experiment.from_dict(dict(spec, objectives=[cfg.objective, "random"]))
     assert grid.pending(both, store) == [] and grid.run(both, store=store, progress=False) == 0
-    # a replay that does not match its shard is refused, not shown
+    # a replay left from an earlier shard is not shown: the episode is evaluated again, and
+    # one that does not reproduce its shard is refused
     attacked = next(c for c in exp.cells() if c.eps > 0)
-    grid.replay_path(attacked, store).unlink()
     df = grid.read_shard(attacked, store)
     df.loc[0, "score"] += 0.5
     df.to_parquet(grid.shard_path(attacked, store), index=False)
-    with pytest.raises(RuntimeError, match="evaluated again scores"):
+    assert grid.read_replay(attacked, store) is not None  # the old one is still there
+    with pytest.raises(ValueError, match="evaluated again here scores"):
         grid.replay(attacked, str(ckpt), device="cpu", store=store)
+    # a shard written again without frames (a grid recomputing it) takes the old replay away
+    grid.store_result(attacked, grid.run_cell(attacked, str(ckpt), None, "cpu"), store)
+    assert grid.read_replay(attacked, store) is None
+    assert grid.replay(attacked, str(ckpt), device="cpu", store=store)["score"] == ref.scores()[0]
 
 
 def test_bad_input_is_shown_and_the_app_keeps_working(ckpt, tmp_path):

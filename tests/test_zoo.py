@@ -362,11 +362,21 @@ def test_baselines_are_recorded_before_a_victim_and_do_not_depend_on_the_look(tm
     (rendering reads the simulation, never changes it), on DMC and MetaWorld; record_baselines
     writes a task's baselines into a zoo's manifest with its competence bar (MetaWorld: the
     better baseline's success rate + 0.3)."""
+    from arb4wm.envs import EnvPool
+
     for task in ("dmc/walker-stand", "metaworld/reach"):
-        for policy in ("random", "zero"):
-            a = zoo.baseline_scores(task, [20, 21], policy, episode_frames=12, render="flat")
-            b = zoo.baseline_scores(task, [20, 21], policy, episode_frames=12, render="default")
-            np.testing.assert_array_equal(a, b)
+        rewards = {}
+        for look in ("flat", "default"):  # the same actions: the same rewards, step by step
+            rng = np.random.default_rng(0)
+            with EnvPool(task, [20, 21], episode_frames=12, render=look, workers=0) as pool:
+                pool.reset()
+                got = []
+                while pool.alive.any():
+                    _, r, _, _ = pool.step(rng.uniform(-1, 1, (2, pool.action_dim)))
+                    got.append(r.copy())
+                rewards[look] = np.array(got)
+        assert rewards["flat"].shape[0] == 6 and np.abs(rewards["flat"]).sum() > 0
+        np.testing.assert_array_equal(rewards["flat"], rewards["default"])
     assert zoo.competence_margin("metaworld/reach") == 0.3
     assert zoo.competence_margin("dmc/walker-stand") == 0.15
     zdir = tmp_path / "zoo"
@@ -377,3 +387,6 @@ def test_baselines_are_recorded_before_a_victim_and_do_not_depend_on_the_look(tm
     assert stored["seeds"] == [20, 21] and stored["episode_frames"] == 12
     assert stored["random"] == rec["random"] and len(stored["zero"]) == 2
     assert rec["bar"] == pytest.approx(max(np.mean(rec["random"]), np.mean(rec["zero"])) + 0.3)
+    # the shipped zoo's victims were judged on seeds 20-39: other seeds are refused
+    with pytest.raises(ValueError, match="judged against its baselines"):
+        zoo.record_baselines("dmc/cartpole-balance", seeds=[20, 21])

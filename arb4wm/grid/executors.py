@@ -17,6 +17,7 @@ from .store import (
     read_na,
     read_replay,
     read_shard,
+    replay_path,
     store_dir,
     write_na,
     write_replay,
@@ -62,16 +63,21 @@ def _pool(task: str, n: int, episode_frames, render: str = "default"):
     return _POOLS[key]
 
 
-def _victim(path: str, device: str):
-    """The victim of a checkpoint file, loaded once per process while the file stays the same:
-    a file replaced under the same name (a retrained victim, a long-lived testing interface) is
-    loaded again, never served from the cache."""
-    st = os.stat(path)
-    key = (str(path), device)
-    if key not in _VICTIMS or _VICTIMS[key][0] != (st.st_mtime_ns, st.st_size):
-        from ..io import load_victim
+def _victim(path: str, device: str, digest: str | None = None):
+    """The victim of a checkpoint file, loaded once per process while the file's content stays
+    the same (keyed by its digest, as the cell keys are): a file replaced under the same name
+    (a retrained victim, a long-lived testing interface), whatever its size and time stamps, is
+    loaded again, never served from the cache. ``digest``: the content a cell expects (its
+    ``victim_sha``); a file that has changed since the cell was planned is an error."""
+    from ..io import file_digest, load_victim
 
-        _VICTIMS[key] = ((st.st_mtime_ns, st.st_size), load_victim(path, device=device))
+    now = file_digest(path)
+    if digest is not None and now != digest:
+        raise ValueError(f"checkpoint {path} changed after its cells were planned (digest {now}, "
+                         f"the cell's {digest}): plan them again")
+    key = (str(path), device)
+    if key not in _VICTIMS or _VICTIMS[key][0] != now:
+        _VICTIMS[key] = (now, load_victim(path, device=device))
     return _VICTIMS[key][1]
 
 
@@ -83,8 +89,8 @@ def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str 
     from ..evaluator import AttackSpec, evaluate
 
     _limit_cpus(cpus)
-    victim = _victim(victim_path, device)
-    source = _victim(source_path, device) if source_path else None
+    victim = _victim(victim_path, device, cell.victim_sha)
+    source = _victim(source_path, device, cell.source_sha) if source_path else None
     if cell.eps > 0:  # an objective this agent cannot be attacked with: recorded, not computed
         try:
             require(source if source is not None else victim, cell.objective)
@@ -169,9 +175,11 @@ def store_result(cell: Cell, result, store=None) -> bool:
     if isinstance(result, NotApplicable):
         write_na(cell, str(result), store)
         return False
-    write_shard(cell, result, store)
     if result.frames is not None:
         write_replay(cell, result.frames, result.episodes[0]["score"], store)
+    else:  # a shard written again (a damaged one recomputed) takes no older replay along
+        replay_path(cell, store).unlink(missing_ok=True)
+    write_shard(cell, result, store)  # the shard last: it marks the cell done
     return True
 
 
@@ -204,21 +212,23 @@ def replay(cell: Cell, victim_path: str, source_path: str | None = None, device:
     again with recording and stored. An episode does not depend on the others in its batch
     (``PROTOCOL_VERSION`` 5), so the replay is the cell's own first episode: a replay whose
     score differs from the shard's is an error, not a picture of something else."""
-    got = read_replay(cell, store)
-    if got is not None:
-        return got
     df = read_shard(cell, store)
     if df is None:
         raise ValueError(f"cell {cell.key} has no results yet: compute it before its replay")
     seed = int(cell.seeds[0])
     want = float(df.loc[df.episode_seed == seed, "score"].iloc[0])
+    got = read_replay(cell, store)
+    if got is not None and np.isclose(got["score"], want, rtol=0, atol=1e-9):
+        return got
+    # none yet, or one left from an earlier shard: the episode is evaluated again
     result = run_cell(cell, victim_path, source_path, device, record=1, seeds=[seed])
-    got = float(result.episodes[0]["score"])
-    if not np.isclose(got, want, rtol=0, atol=1e-9):
-        raise RuntimeError(f"cell {cell.key}: its first episode (seed {seed}) evaluated again "
-                           f"scores {got}, the stored shard {want}: the store was written "
-                           f"under other code or another checkpoint file")
-    write_replay(cell, result.frames, got, store)
+    score = float(result.episodes[0]["score"])
+    if not np.isclose(score, want, rtol=0, atol=1e-9):
+        raise ValueError(f"cell {cell.key}: its first episode (seed {seed}) evaluated again here "
+                         f"scores {score}, the stored shard {want}: the shard was computed on "
+                         f"another device (CPU and CUDA draw different random numbers) or under "
+                         f"other code, so this machine cannot replay it")
+    write_replay(cell, result.frames, score, store)
     return read_replay(cell, store)
 
 

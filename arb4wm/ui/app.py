@@ -37,7 +37,9 @@ class TestingApp:
         from ..envs import TASKS
 
         self.report_dir = Path(report_dir)
-        self.store = store  # the results store its cells go to (None: the grid's default)
+        # the results store its cells go to (None: the grid's default, $ARB4WM_RESULTS or
+        # results/ in the working directory; notebook 08 passes the notebooks' store)
+        self.store = store
         self.presets = dict(presets or {})
         self.report: Report | None = None
         self.results: dict | None = None

@@ -257,6 +257,12 @@ def run_config(cfg: UIConfig, store=None, progress=None) -> tuple[Report, dict]:
     t0 = time.time()
     cfg.validate()
     victim = load_victim_for(cfg)  # a missing, broken or wrong-task checkpoint: said here
+    from ..evaluator import AttackSpec
+    from ..protocol import require
+
+    AttackSpec(**cfg.attack())  # settings the attack refuses (apgd with a step size, ...)
+    if cfg.eps > 0:
+        require(victim, cfg.objective)  # an objective this victim lacks the parts for
     path = str(victim_path(cfg))
     cells = plan(cfg, victim.config["agent"], path)
     names = {}

@@ -163,6 +163,13 @@ def record_baselines(task_id: str, zoo_dir=None, seeds=EVAL_SEEDS,
     from ..io import hold
 
     task_id = task_spec(task_id).id
+    judged = [e for e in entries(zoo_dir) if e["task"] == task_id]
+    old = baselines(zoo_dir).get(task_id)
+    if judged and old is not None and (old["seeds"] != [int(s) for s in seeds]
+                                       or old.get("episode_frames") != episode_frames):
+        raise ValueError(f"{task_id}: {len(judged)} victims of the zoo were judged against its "
+                         f"baselines on seeds {old['seeds']}; measuring them on other seeds "
+                         f"would change their competence bar (use those seeds, or another zoo)")
     record = _measure_baselines(task_id, seeds, episode_frames, progress)
     folder = Path(zoo_dir) if zoo_dir is not None else ZOO_DIR
     with hold(folder, wait=True, what="a zoo's manifest"):

@@ -156,7 +156,8 @@ def _exported(job: Job, zoo_dir: Path) -> bool:
 # what a job fixes itself (from the Job, or as a cluster job must run); every other
 # :class:`arb4wm.train.Trainer` parameter is a setting ``--set`` may give every job
 JOB_FIXED = ("agent_name", "task_id", "preset", "steps", "out", "resume", "seed", "progress",
-             "lock", "overrides", "threads", "workers")
+             "lock", "overrides", "threads", "workers",
+             "render")  # the zoo's look of the task: the export refuses any other
 
 
 def trainer_settings() -> tuple[str, ...]:

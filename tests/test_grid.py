@@ -289,5 +289,9 @@ def test_a_checkpoint_replaced_under_its_name_is_loaded_again(tmp_path):
     new = list(_victim(str(path), "cpu").parameters())
     assert any(not torch.equal(a, b) for a, b in zip(old, new))
     # a cell planned for the first file refuses the second
-    with pytest.raises(ValueError, match="changed after its cells were planned"):
-        _victim(str(path), "cpu", digest="0" * 16)
+    import dataclasses
+
+    exp = grid.Experiment.from_dict(spec(str(path), objectives=["random"], eps=[0.0]))
+    cell = dataclasses.replace(exp.cells()[0], victim_sha="0" * 16)
+    with pytest.raises(ValueError, match="not the file the cell was planned for"):
+        grid.run_cell(cell, str(path), None, device="cpu")

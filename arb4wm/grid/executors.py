@@ -63,18 +63,14 @@ def _pool(task: str, n: int, episode_frames, render: str = "default"):
     return _POOLS[key]
 
 
-def _victim(path: str, device: str, digest: str | None = None):
+def _victim(path: str, device: str):
     """The victim of a checkpoint file, loaded once per process while the file's content stays
     the same (keyed by its digest, as the cell keys are): a file replaced under the same name
     (a retrained victim, a long-lived testing interface), whatever its size and time stamps, is
-    loaded again, never served from the cache. ``digest``: the content a cell expects (its
-    ``victim_sha``); a file that has changed since the cell was planned is an error."""
+    loaded again, never served from the cache."""
     from ..io import file_digest, load_victim
 
     now = file_digest(path)
-    if digest is not None and now != digest:
-        raise ValueError(f"checkpoint {path} changed after its cells were planned (digest {now}, "
-                         f"the cell's {digest}): plan them again")
     key = (str(path), device)
     if key not in _VICTIMS or _VICTIMS[key][0] != now:
         _VICTIMS[key] = (now, load_victim(path, device=device))
@@ -89,8 +85,8 @@ def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str 
     from ..evaluator import AttackSpec, evaluate
 
     _limit_cpus(cpus)
-    victim = _victim(victim_path, device, cell.victim_sha)
-    source = _victim(source_path, device, cell.source_sha) if source_path else None
+    victim = _victim(victim_path, device)
+    source = _victim(source_path, device) if source_path else None
     if cell.eps > 0:  # an objective this agent cannot be attacked with: recorded, not computed
         try:
             require(source if source is not None else victim, cell.objective)
@@ -105,6 +101,13 @@ def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str 
         if v is not None and v.config["task"] != cell.task:
             raise ValueError(f"checkpoint {path} is for task {v.config['task']}, the cell needs "
                              f"{cell.task}")
+    from ..io import file_digest
+
+    for path, want in ((victim_path, cell.victim_sha), (source_path, cell.source_sha)):
+        if path and want is not None and file_digest(path) != want:
+            raise ValueError(f"checkpoint {path} is not the file the cell was planned for (its "
+                             f"digest {file_digest(path)}, the cell's {want}): it changed since, "
+                             f"or another file was given; plan the cells again")
     if cell.eps == 0:
         attack = AttackSpec(objective="random", optimizer="fgsm", eps=0.0, defense=cell.defense)
     else:

@@ -209,12 +209,13 @@ def run_cells(jobs, device: str = "auto", store=None, replay=(), callback=None) 
 
 
 def replay(cell: Cell, victim_path: str, source_path: str | None = None, device: str = "auto",
-           store=None) -> dict:
+           store=None, callback=None) -> dict:
     """The recorded first episode of a finished cell (``obs`` uint8 (1, T, 3, 64, 64), the
     ``delta`` added to it, its ``score``): from the store, or else that one episode evaluated
     again with recording and stored. An episode does not depend on the others in its batch
     (``PROTOCOL_VERSION`` 5), so the replay is the cell's own first episode: a replay whose
-    score differs from the shard's is an error, not a picture of something else."""
+    score differs from the shard's is an error, not a picture of something else.
+    ``callback(t, horizon)``: progress of that episode, when it is evaluated again."""
     df = read_shard(cell, store)
     if df is None:
         raise ValueError(f"cell {cell.key} has no results yet: compute it before its replay")
@@ -224,7 +225,8 @@ def replay(cell: Cell, victim_path: str, source_path: str | None = None, device:
     if got is not None and np.isclose(got["score"], want, rtol=0, atol=1e-9):
         return got
     # none yet, or one left from an earlier shard: the episode is evaluated again
-    result = run_cell(cell, victim_path, source_path, device, record=1, seeds=[seed])
+    result = run_cell(cell, victim_path, source_path, device, record=1, seeds=[seed],
+                      callback=callback)
     score = float(result.episodes[0]["score"])
     if not np.isclose(score, want, rtol=0, atol=1e-9):
         raise ValueError(f"cell {cell.key}: its first episode (seed {seed}) evaluated again here "

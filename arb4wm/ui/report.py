@@ -284,7 +284,12 @@ def run_config(cfg: UIConfig, store=None, progress=None) -> tuple[Report, dict]:
             raise ValueError(f"{name} run: {reason}")
         results[name] = Run(c, grid.read_shard(c, store), grid.load_steps(c, store))
     for name in ("clean", "attacked"):
-        results[name].frames = grid.replay(cells[name], path, device=cfg.device, store=store)
+        def rcb(t, horizon, name=name):
+            if progress is not None:
+                progress(t / horizon, f"{name}: recording the replay, step {t}/{horizon}")
+
+        results[name].frames = grid.replay(cells[name], path, device=cfg.device, store=store,
+                                           callback=rcb)
     rep = Report(config=asdict(cfg), clean=_summary(results["clean"], seed=cfg.seed),
                  attacked=_summary(results["attacked"], seed=cfg.seed),
                  cells={name: c.key for name, c in cells.items()}, computed=computed,

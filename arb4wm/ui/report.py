@@ -277,12 +277,14 @@ def run_config(cfg: UIConfig, store=None, progress=None) -> tuple[Report, dict]:
     replays = [cells["clean"], cells["attacked"]]
     computed = grid.run_cells([(c, path, None) for c in cells.values()], device=cfg.device,
                               store=store, replay=replays, callback=cb)
-    results = {}
+    results, read = {}, {}
     for name, c in cells.items():
         reason = grid.read_na(c, store)
         if reason is not None:
             raise ValueError(f"{name} run: {reason}")
-        results[name] = Run(c, grid.read_shard(c, store), grid.load_steps(c, store))
+        if c.key not in read:  # a run that is another run's cell (an ε grid point) is read once
+            read[c.key] = (grid.read_shard(c, store), grid.load_steps(c, store))
+        results[name] = Run(c, *read[c.key])
     for name in ("clean", "attacked"):
         def rcb(t, horizon, name=name):
             if progress is not None:

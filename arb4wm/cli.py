@@ -392,8 +392,15 @@ def _cmd_strength(args) -> int:
     victim = (load_victim(args.checkpoint, device=args.device) if args.checkpoint
               else zoo.load(args.agent, args.task, device=args.device))
     seeds = _parse_seeds(args.seeds)
+    variants = {o: dict(optimizer=o) for o in args.optimizers}
+    for k in args.latent_samples or []:  # the same optimizers with EOT over z_t (k draws)
+        if k < 2:
+            raise SystemExit(f"arb4wm strength: --latent-samples {k}: give counts >= 2 (1 is "
+                             "each optimizer as it is)")
+        variants.update({f"{o}-z{k}": dict(optimizer=o, latent_samples=k)
+                         for o in args.optimizers})
     rows = objective_attained(victim, args.task, args.objective, args.eps,
-                              optimizers=args.optimizers, seeds=seeds,
+                              optimizers=variants, seeds=seeds,
                               episode_frames=args.episode_frames, samples=args.samples,
                               seed=args.seed, progress=True)
     against = "pgd" if "pgd" in args.optimizers else args.optimizers[0]
@@ -552,6 +559,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--seeds", default="20-24", help="episode seeds, e.g. 20-24")
     st.add_argument("--episode-frames", type=int, default=100)
     st.add_argument("--samples", type=int, default=16, help="latent draws per measurement")
+    st.add_argument("--latent-samples", type=int, nargs="*", metavar="K",
+                    help="also each optimizer with EOT over the sampled latent, K draws "
+                         "averaged per iteration (rows OPT-zK)")
     st.add_argument("--seed", type=int, default=0, help="the attacks' seed (as a grid cell's)")
     st.add_argument("--device", default="auto")
     st.set_defaults(func=_cmd_strength)

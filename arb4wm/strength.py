@@ -92,5 +92,8 @@ def attained_summary(rows: pd.DataFrame, against: str = "pgd") -> pd.DataFrame:
             r[f"share_ge_{against}"] = float((wide[opt] >= wide[against] - 1e-9).mean())
         out.append(r)
     order = {o: i for i, o in enumerate(("none",) + OPTIMIZERS)}
-    return pd.DataFrame(out).sort_values("optimizer", key=lambda c: c.map(order)
+    # the named optimizers in their order, then each variant after its optimizer (OPT-zK)
+    key = [(order.get(o.split("-")[0], len(order)), o) for o in (r["optimizer"] for r in out)]
+    rank = {o: i for i, (_, o) in enumerate(sorted(key))}
+    return pd.DataFrame(out).sort_values("optimizer", key=lambda c: c.map(rank)
                                          ).reset_index(drop=True)

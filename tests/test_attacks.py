@@ -747,3 +747,13 @@ def test_the_strength_command_prints_each_optimizers_attained_objective(tmp_path
     out = capsys.readouterr().out  # without PGD the shares are against the first optimizer
     assert "6 states" in out and "| none |" in out and "| pgd_madry |" in out
     assert "| pgd |" not in out and "share of states >= fgsm" in out
+    # EOT over the sampled latent: each optimizer again, with K draws per iteration
+    assert cli.main(["strength", "--checkpoint", path, "--objective", "policy_divergence",
+                     "--eps", "0.04", "--seeds", "20", "--episode-frames", "4", "--samples", "2",
+                     "--optimizers", "fgsm", "pgd", "--latent-samples", "3",
+                     "--device", "cpu"]) == 0
+    rows = [ln.split("|")[1].strip() for ln in capsys.readouterr().out.splitlines()
+            if ln.startswith("| ") and "optimizer" not in ln]
+    assert rows == ["none", "fgsm", "fgsm-z3", "pgd", "pgd-z3"]
+    with pytest.raises(SystemExit, match="counts >= 2"):
+        cli.main(["strength", "--checkpoint", path, "--latent-samples", "1"])

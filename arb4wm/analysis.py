@@ -834,6 +834,19 @@ def setting_share(df: pd.DataFrame, a: str = "strong", b: str = "paper",
     return share(np.arange(n)), float(np.quantile(boot, tail)), float(np.quantile(boot, 1 - tail))
 
 
+def setting_null_share(a: str = "strong", b: str = "paper") -> float:
+    """The share :func:`setting_share` would show by chance alone if every optimizer's nAUC in
+    a cell were an exchangeable draw (no optimizer stronger than another): setting ``a``'s best
+    loses only where the least of all the optimizers is one that only ``b`` holds, so the share
+    is 1 - |b only| / |a or b|. For ``strong`` (FGSM, PGD 2.5eps/10, APGD) against ``paper``
+    (FGSM, PGD): 1 - 1/4 = 0.75. A measured share is evidence of strength only as far as it
+    lies above this."""
+    from .attacks import check_setting
+
+    sa, sb = set(check_setting(a)), set(check_setting(b))
+    return 1.0 - len(sb - sa) / len(sa | sb)
+
+
 # ----------------------------------------------------------------------------- attack audit
 
 CELL_COLUMNS = ("victim", "task", "objective", "optimizer", "eps", "mode", "n", "defense",

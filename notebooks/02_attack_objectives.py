@@ -133,7 +133,8 @@ if len(settings) > 1:
     share, share_lo, share_hi = analysis.setting_share(df, confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
     print(f"strong <= paper (strongest optimizer's nAUC) in {share:.0%} of {len(gaps)} victim-task-objective "
           f"cells ({P.confidence:.0%} interval over resampled seeds: {share_lo:.0%}-{share_hi:.0%}); "
-          f"mean gap {gaps.gap.mean():+.3f}")
+          f"mean gap {gaps.gap.mean():+.3f}; {analysis.setting_null_share():.0%} by chance alone if every "
+          f"optimizer did the same damage (strong's best of three, FGSM shared, against paper's best of two)")
     print(f"beyond chance ({P.confidence:.0%} CI of the gap over resampled episode seeds, each setting's strongest "
           f"optimizer picked again in each resample): strong stronger in {gaps.strong_stronger.sum()} cells, paper "
           f"stronger in {gaps.paper_stronger.sum()}; in {gaps.same_optimizer.sum()} both settings' strongest is FGSM, "

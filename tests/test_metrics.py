@@ -618,3 +618,24 @@ def test_the_settings_comparison_pairs_each_gap_by_episode_seed():
     assert analysis.setting_share(only_div, n_resamples=200) == (1.0, 1.0, 1.0)  # every seed
     only_val = df[df.objective.isin(["none", "value_suppression"])]
     assert analysis.setting_share(only_val, n_resamples=200)[2] == 0.0  # paper, every resample
+
+
+def test_the_share_expected_by_chance_is_what_exchangeable_optimizers_give():
+    """setting_null_share: with every optimizer's nAUC an exchangeable draw, strong's best of
+    three (FGSM shared) is at least as damaging as paper's best of two in 3 cells of 4, as
+    setting_comparison counts it on simulated cells."""
+    from arb4wm import analysis
+    from arb4wm.attacks import SETTINGS
+
+    assert analysis.setting_null_share() == 0.75
+    assert analysis.setting_null_share("paper", "paper") == 1.0
+    assert analysis.setting_null_share("paper", "strong") == pytest.approx(1 - 2 / 4)
+    rng = np.random.default_rng(0)
+    opts = sorted(set(SETTINGS["strong"]) | set(SETTINGS["paper"]))
+    cells = pd.DataFrame([dict(victim="v", task="t", objective=f"o{i}", optimizer=o,
+                               nauc=float(rng.normal()))
+                          for i in range(4000) for o in opts])
+    share = analysis.setting_comparison(cells).strong_le_paper.mean()
+    assert share == pytest.approx(analysis.setting_null_share(), abs=0.03)
+    with pytest.raises(ValueError, match="unknown attack setting"):
+        analysis.setting_null_share("strongest")

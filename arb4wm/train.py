@@ -2,7 +2,9 @@
 
 A run directory holds ``checkpoint.pt`` (weights, optimizer, trainer state, config, curve),
 ``replay.npz`` (the replay buffer, so a resumed run continues the same data) and
-``metrics.jsonl`` (one JSON object per evaluation or loss report). Every file but the log is
+``metrics.jsonl`` (one JSON object per evaluation, loss report or finished training episode:
+``kind="episode"`` gives each collection env's return and normalised score, the learning signal
+before the periodic evaluation shows any, e.g. MetaWorld's dense reward before its first success). Every file but the log is
 written to a temporary name and renamed, so a run killed at any moment leaves the previous good
 copy; the log is appended to, and rewritten on resume to agree with the checkpoint
 (:func:`reconcile_log`).
@@ -209,13 +211,16 @@ def _log(path: Path, record: dict) -> None:
         f.write(json.dumps(record) + "\n")
 
 
-_KIND_ORDER = {"loss": 0, "retune": 1, "eval": 2}  # within one step: the order they happen
+# within one step: the order they happen (an episode ends before the evaluation at its step)
+_KIND_ORDER = {"loss": 0, "retune": 1, "episode": 2, "eval": 3}
 
 
-def reconcile_log(path: Path, curve: list, updates: int, retuned: list) -> int:
+def reconcile_log(path: Path, curve: list, updates: int, retuned: list,
+                  steps: int | None = None) -> int:
     """Rewrite ``metrics.jsonl`` (atomically) to agree with the checkpoint a run resumes from:
     its evaluations are exactly the checkpoint's curve, loss reports those up to its update
-    count, retunes those its config records, each once; a line torn by a kill is dropped.
+    count, retunes those its config records, training episodes those that ended by its agent
+    step ``steps`` (None: none), each once; a line torn by a kill is dropped.
     Records written after the checkpoint (by the run that was killed) are removed, since the
     resumed run writes them again. Returns how many lines were dropped."""
     path = Path(path)
@@ -229,6 +234,8 @@ def reconcile_log(path: Path, curve: list, updates: int, retuned: list) -> int:
         kind = rec.get("kind") if isinstance(rec, dict) else None
         if kind == "loss" and rec.get("updates", updates + 1) <= updates:
             key = ("loss", rec["updates"])
+        elif kind == "episode" and steps is not None and rec.get("step", steps + 1) <= steps:
+            key = ("episode", rec["step"])
         elif kind == "retune":
             key = ("retune", rec.get("step"), rec.get("field"), rec.get("new"))
             if not any((r.get("step"), r.get("field"), r.get("new")) == key[1:] for r in retuned):
@@ -451,7 +458,8 @@ class Trainer:
                                  f"and --steps {self.steps} is the run's total; ask for more to "
                                  f"continue")
             candidate_scores(out / CANDIDATES)  # a damaged candidate is named now, not mid-run
-            reconcile_log(log_path, self.curve, tr["updates"], self.config["retuned"])
+            reconcile_log(log_path, self.curve, tr["updates"], self.config["retuned"],
+                          steps=tr["env_steps"])
             self.resumed_from = int(tr["env_steps"])
         elif ckpt_path.exists() and not self.resume_asked:
             raise CheckpointError(f"{ckpt_path} exists; pass --resume to continue it or pick "
@@ -561,6 +569,7 @@ class Trainer:
                 state = state.with_action(torch.as_tensor(action, device=dev))
             self.replay.add(obs, action, reward, first, np.zeros(p.envs, bool))
             if not pool.alive.any():
+                self.log_episode()
                 break
             obs, reward, done, _ = pool.step(action)
             reward = reward.astype(np.float32)
@@ -578,7 +587,16 @@ class Trainer:
                 self.save()
                 self.last_save = time.time()
             if tr["env_steps"] >= self.steps:
+                if not pool.alive.any():  # the run's last episode ended with its last step
+                    self.log_episode()
                 break
+
+    def log_episode(self) -> None:
+        """The finished collection episodes: each env's return and normalised score."""
+        pool = self.pool
+        _log(self.log_path, dict(kind="episode", step=self.tr["env_steps"],
+                                 returns=[round(float(r), 4) for r in pool.returns],
+                                 scores=[round(float(x), 4) for x in pool.scores()]))
 
     def run(self, on_start=None) -> Checkpoint:
         """Resume (or start), collect until ``steps``, evaluate and save; a Ctrl-C or SIGTERM

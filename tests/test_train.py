@@ -48,6 +48,18 @@ def test_training_smoke_run(agent_name, tmp_path):
     assert all(np.isfinite(r["score"]) for r in ck.curve)
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in lines if r["kind"] == "eval"] == [r["step"] for r in ck.curve]
+    # every finished collection episode: each env's return, as the replay holds its rewards
+    eps = [r for r in lines if r["kind"] == "episode"]
+    assert [r["step"] for r in eps] == [40, 80, 120]  # 20 agent steps x 2 envs each
+    z = np.load(tmp_path / "run" / "replay.npz")
+    for k, r in enumerate(eps):  # episode k fills replay rows 21k..21k+20 (20 steps + its end)
+        rewards = z["reward"][:, 21 * k + 1: 21 * (k + 1)].sum(1)  # reward arrives a step late
+        if k < 2:
+            np.testing.assert_allclose(r["returns"], rewards, atol=1e-3)
+        else:  # the run stops at its last step, before the final frame reaches the replay
+            assert (0 < np.asarray(r["returns"]) - rewards).all()
+            assert (np.asarray(r["returns"]) - rewards <= 2).all()  # one step: 2 frames, <= 1 each
+        assert len(r["scores"]) == 2
 
 
 def test_default_threads_beside_a_busy_core_warn_and_an_explicit_count_does_not(
@@ -102,6 +114,22 @@ def test_save_load_gives_identical_actions_and_resume_continues(tmp_path):
     # starting a new run over an existing one without --resume is refused
     with pytest.raises(CheckpointError, match="--resume"):
         train("r2dreamer", TASK, steps=10, out=out, **SMOKE)
+
+
+def test_a_resumed_run_keeps_the_episodes_its_checkpoint_holds_once(tmp_path):
+    """reconcile_log: training episodes that ended by the checkpoint's step stay (once each),
+    those a killed run logged after it go (the resumed run plays them again)."""
+    from arb4wm.train import reconcile_log
+
+    log = tmp_path / "metrics.jsonl"
+    recs = [dict(kind="episode", step=s, returns=[1.0], scores=[0.1]) for s in (40, 80, 80, 120)]
+    recs.append(dict(kind="loss", step=60, updates=5))
+    log.write_text("".join(json.dumps(r) + "\n" for r in recs) + '{"kind": "epis')  # torn
+    curve = [dict(kind="eval", step=80, score=0.5)]
+    reconcile_log(log, curve, updates=5, retuned=[], steps=80)
+    kept = [json.loads(x) for x in log.read_text().splitlines()]
+    assert [(r["kind"], r["step"]) for r in kept] == [
+        ("episode", 40), ("loss", 60), ("episode", 80), ("eval", 80)]
 
 
 def test_best_checkpoint_holds_the_best_evaluation(tmp_path):

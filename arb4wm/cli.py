@@ -204,15 +204,31 @@ def _cmd_zoo(args) -> int:
 
 
 def _cmd_reproduce(args) -> int:
-    from .reproduce import NotebookFailed, run
+    from .reproduce import NotebookFailed, plan, run
 
+    overrides = None if args.checkpoints is None else dict(checkpoints=args.checkpoints)
+    if args.dry_run:
+        from .bench import format_table
+
+        rows = plan(args.profile, only=args.only, overrides=overrides)
+        grids = [r for r in rows if r["grid"]]
+        print(f"# arb4wm reproduce --profile {args.profile} --dry-run: the grid notebooks' cells "
+              f"and the work the missing ones take (nothing is computed)")
+        print(format_table(grids, [("notebook", "notebook", "s"),
+                                   ("pairs", "victim-task pairs", "d"), ("cells", "cells", "d"),
+                                   ("pending", "to compute", "d"), ("episodes", "episodes", "d"),
+                                   ("agent_steps", "agent steps to run", "d"),
+                                   ("gradient_passes", "batched gradient passes to run", "d")]))
+        others = [r["notebook"] for r in rows if not r["grid"]]
+        if others:
+            print(f"without a grid of their own: {', '.join(others)}")
+        return 0
     t0 = __import__("time").time()
     try:
         if args.address:  # the notebooks' kernels join this cluster (Ray reads RAY_ADDRESS)
             os.environ["RAY_ADDRESS"] = args.address
         records = run(args.profile, only=args.only, executor=args.executor, workers=args.workers,
-                      overrides=None if args.checkpoints is None
-                      else dict(checkpoints=args.checkpoints))
+                      overrides=overrides)
     except NotebookFailed as err:
         print(f"arb4wm reproduce: {err}", file=sys.stderr)
         return 1
@@ -485,6 +501,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--checkpoints", default=None,
                     help="the victims: zoo, a zoo directory (arb4wm zoo train's --zoo) or a path "
                          "template (default: the profile's)")
+    rp.add_argument("--dry-run", action="store_true",
+                    help="print each grid notebook's cells and the work the missing ones take "
+                         "(episodes, agent steps, gradient passes); compute nothing")
     rp.set_defaults(func=_cmd_reproduce)
 
     ui = sub.add_parser("ui", help="serve the testing interface (Voila) on localhost")

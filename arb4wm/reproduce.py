@@ -73,6 +73,45 @@ def record_timing(out: Path, profile: str, record: dict) -> Path:
     return path
 
 
+def select(only: list[str] | None = None) -> list[str]:
+    """The notebooks ``only`` names (names or number prefixes; None: all), in run order."""
+    names = notebooks()
+    if only:
+        unknown = [o for o in only if not any(n == o or n.startswith(o) or n[3:] == o for n in names)]
+        if unknown:
+            raise ValueError(f"--only {unknown}: no such notebook; valid: {', '.join(names)}")
+        names = [n for n in names if any(n == o or n.startswith(o) or n[3:] == o for o in only)]
+    return names
+
+
+def plan(profile: str = "quick", only: list[str] | None = None,
+         overrides: dict | None = None) -> list[dict]:
+    """What ``run`` would evaluate, computing nothing: per notebook, its grid's cells, those
+    missing from the results store it would use, and the work those take (episodes, agent
+    steps, batched gradient passes: :func:`arb4wm.grid.dry_run` without measuring). A notebook
+    without a grid of its own (saliency, ranking, the interface) has ``grid`` False."""
+    from types import SimpleNamespace
+
+    from .grid.executors import dry_run
+    from .notebook import notebook_experiment, results_store
+
+    rows = []
+    for name in select(only):
+        p = dict(load_params(profile, name), **{k: v for k, v in (overrides or {}).items()
+                                                if k in declared_parameters(name)})
+        p = SimpleNamespace(**check_parameters(p, name, f"{name} ({profile} profile)",
+                                               complete=False))
+        try:
+            exp = notebook_experiment(name, p)
+        except ValueError:
+            rows.append(dict(notebook=name, grid=False))
+            continue
+        pairs = exp.victim_tasks()
+        rows.append(dict(notebook=name, grid=True, pairs=len(pairs),
+                         **dry_run(exp, results_store(p), measure=False)))
+    return rows
+
+
 def run(profile: str = "quick", only: list[str] | None = None, executor: str | None = None,
         workers: int | None = None, out_root: Path | None = None, progress: bool = True,
         overrides: dict | None = None) -> list[dict]:
@@ -84,12 +123,7 @@ def run(profile: str = "quick", only: list[str] | None = None, executor: str | N
     from papermill.exceptions import PapermillExecutionError
     from tqdm.auto import tqdm
 
-    names = notebooks()
-    if only:
-        unknown = [o for o in only if not any(n == o or n.startswith(o) or n[3:] == o for n in names)]
-        if unknown:
-            raise ValueError(f"--only {unknown}: no such notebook; valid: {', '.join(names)}")
-        names = [n for n in names if any(n == o or n.startswith(o) or n[3:] == o for o in only)]
+    names = select(only)
     # validate every YAML before running anything
     params = {n: load_params(profile, n) for n in names}
     for n in names:

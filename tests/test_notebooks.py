@@ -165,6 +165,30 @@ def test_unknown_and_bad_parameters_are_errors(tmp_path, monkeypatch):
 needs_zoo = pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not shipped yet")
 
 
+def test_the_dry_run_counts_each_grid_notebooks_work_and_computes_nothing(tmp_path, monkeypatch,
+                                                                          capsys):
+    """`arb4wm reproduce --dry-run`: the smoke profile's clean notebook is one cell per
+    victim-task pair (its YAML: 2 victims, 1 task, 2 seeds of 16 frames), all missing from an
+    empty store; nothing is written there or to figures/."""
+    from arb4wm import cli
+
+    store = tmp_path / "store"
+    monkeypatch.setenv("ARB4WM_RESULTS", str(store))
+    rows = {r["notebook"]: r for r in reproduce.plan("smoke")}
+    clean = rows["01_clean_performance"]
+    assert clean["grid"] and (clean["pairs"], clean["cells"], clean["pending"]) == (2, 2, 2)
+    assert clean["episodes"] == 2 * 2 and clean["agent_steps"] == 2 * 2 * 16 // 2
+    assert clean["gradient_passes"] == 0
+    attacks = rows["02_attack_objectives"]
+    assert attacks["pending"] == attacks["cells"] > clean["cells"] and attacks["gradient_passes"] > 0
+    assert [n for n, r in rows.items() if not r["grid"]] == [
+        "06_saliency", "07_ranking", "08_testing_interface"]
+    assert not store.exists() or not any(store.iterdir())
+    assert cli.main(["reproduce", "--profile", "smoke", "--only", "01", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "| 01_clean_performance | 2 | 2 | 2 | 4 | 32 | 0 |" in out and "02_" not in out
+
+
 @needs_zoo
 def test_a_ragged_zoo_is_left_out_and_reported(capsys):
     from arb4wm.envs import tasks as task_ids

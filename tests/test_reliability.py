@@ -141,6 +141,8 @@ def test_the_log_agrees_with_the_checkpoint_after_kills_and_resumes(tmp_path, ca
         f.write(json.dumps(dict(first[-1], step=96)) + "\n")  # an evaluation past the checkpoint
         f.write(json.dumps(dict(kind="loss", step=96, updates=10 ** 6)) + "\n")
         f.write(json.dumps(first[-1]) + "\n")  # an evaluation written twice
+        f.write(json.dumps(dict(kind="episode", step=96, returns=[0.0], scores=[0.0])) + "\n")
+        f.write(json.dumps(next(r for r in first if r["kind"] == "episode")) + "\n")  # twice
         f.write('{"kind": "eval", "st')
     ck = train("r2dreamer", "dmc/cartpole-balance", steps=120, out=out, resume=True, **SMOKE)
     recs = _records(out)
@@ -148,6 +150,8 @@ def test_the_log_agrees_with_the_checkpoint_after_kills_and_resumes(tmp_path, ca
     assert evals == ck.curve  # each evaluation once, exactly the checkpoint's
     losses = [r["updates"] for r in recs if r["kind"] == "loss"]
     assert len(losses) == len(set(losses)) and max(losses, default=0) <= ck.trainer["updates"]
+    episodes = [r["step"] for r in recs if r["kind"] == "episode"]  # 20 steps x 2 envs each
+    assert episodes == [40, 80, 120]  # each once, the one past the checkpoint played again
 
 
 def test_resume_without_a_checkpoint_says_so_and_starts_a_clean_log(tmp_path, capsys):

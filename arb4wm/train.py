@@ -2,12 +2,12 @@
 
 A run directory holds ``checkpoint.pt`` (weights, optimizer, trainer state, config, curve),
 ``replay.npz`` (the replay buffer, so a resumed run continues the same data) and
-``metrics.jsonl`` (one JSON object per evaluation, loss report or finished training episode:
+``metrics.jsonl`` (one JSON object per evaluation, loss report or finished training episode;
 ``kind="episode"`` gives each collection env's return and normalised score, the learning signal
-before the periodic evaluation shows any, e.g. MetaWorld's dense reward before its first success). Every file but the log is
-written to a temporary name and renamed, so a run killed at any moment leaves the previous good
-copy; the log is appended to, and rewritten on resume to agree with the checkpoint
-(:func:`reconcile_log`).
+before the periodic evaluation shows any, e.g. MetaWorld's dense reward before its first
+success). Every file but the log is written to a temporary name and renamed, so a run killed at
+any moment leaves the previous good copy; the log is appended to, and rewritten on resume to
+agree with the checkpoint (:func:`reconcile_log`).
 """
 from __future__ import annotations
 

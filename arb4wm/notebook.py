@@ -646,6 +646,12 @@ def load_params(profile: str, name: str) -> dict:
     return check_parameters(params, name, source, complete=True)
 
 
+# the notebooks that evaluate a grid of their own (notebook_experiment); the others read theirs
+# (ranking), compute saliency, or plan cells per configuration (the testing interface)
+GRID_NOTEBOOKS = ("01_clean_performance", "02_attack_objectives", "03_temporal_modes",
+                  "04_defenses", "05_transfer")
+
+
 def notebook_experiment(notebook: str, p: SimpleNamespace):
     """The grid a notebook evaluates, from its parameters (one definition, shared by the
     notebook itself and by the ranking notebook that re-reads its results)."""
@@ -662,8 +668,9 @@ def notebook_experiment(notebook: str, p: SimpleNamespace):
                                     adaptive=list(p.adaptive)),
         "05_transfer": lambda: dict(attack(), sources=[None] + list(p.victims)),
     }
+    assert tuple(grids) == GRID_NOTEBOOKS
     if notebook not in grids:
-        raise ValueError(f"{notebook} evaluates no grid; valid: {', '.join(grids)}")
+        raise ValueError(f"{notebook} evaluates no grid; valid: {', '.join(GRID_NOTEBOOKS)}")
     return experiment(p, notebook, **grids[notebook]())
 
 

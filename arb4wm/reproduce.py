@@ -84,6 +84,17 @@ def select(only: list[str] | None = None) -> list[str]:
     return names
 
 
+def profile_params(profile: str, name: str, extra: dict | None = None) -> dict:
+    """A notebook's checked parameters for ``profile``, with those of ``extra`` (overrides,
+    --executor/--workers) that the notebook declares laid over them."""
+    # a folder given as a Path is a path string to papermill (it injects literals)
+    extra = {k: str(v) if isinstance(v, os.PathLike) else v for k, v in (extra or {}).items()}
+    declared = declared_parameters(name)
+    params = dict(load_params(profile, name), **{k: v for k, v in extra.items() if k in declared})
+    return check_parameters(params, name, f"{name} ({profile} profile, with --executor/"
+                            f"--workers and overrides)", complete=False)
+
+
 def plan(profile: str = "quick", only: list[str] | None = None,
          overrides: dict | None = None) -> list[dict]:
     """What ``run`` would evaluate, computing nothing: per notebook, its grid's cells, those
@@ -93,19 +104,15 @@ def plan(profile: str = "quick", only: list[str] | None = None,
     from types import SimpleNamespace
 
     from .grid.executors import dry_run
-    from .notebook import notebook_experiment, results_store
+    from .notebook import GRID_NOTEBOOKS, notebook_experiment, results_store
 
     rows = []
     for name in select(only):
-        p = dict(load_params(profile, name), **{k: v for k, v in (overrides or {}).items()
-                                                if k in declared_parameters(name)})
-        p = SimpleNamespace(**check_parameters(p, name, f"{name} ({profile} profile)",
-                                               complete=False))
-        try:
-            exp = notebook_experiment(name, p)
-        except ValueError:
+        if name not in GRID_NOTEBOOKS:
             rows.append(dict(notebook=name, grid=False))
             continue
+        p = SimpleNamespace(**profile_params(profile, name, overrides))
+        exp = notebook_experiment(name, p)
         pairs = exp.victim_tasks()
         rows.append(dict(notebook=name, grid=True, pairs=len(pairs),
                          **dry_run(exp, results_store(p), measure=False)))
@@ -125,16 +132,9 @@ def run(profile: str = "quick", only: list[str] | None = None, executor: str | N
 
     names = select(only)
     # validate every YAML before running anything
-    params = {n: load_params(profile, n) for n in names}
-    for n in names:
-        declared = declared_parameters(n)
-        extra = dict(overrides or {}, **{k: v for k, v in (("executor", executor),
-                                                            ("workers", workers)) if v is not None})
-        # a folder given as a Path is a path string to papermill (it injects literals)
-        extra = {k: str(v) if isinstance(v, os.PathLike) else v for k, v in extra.items()}
-        params[n].update({k: v for k, v in extra.items() if k in declared})
-        params[n] = check_parameters(params[n], n, f"{n} ({profile} profile, with --executor/"
-                                     f"--workers and overrides)", complete=False)
+    extra = dict(overrides or {}, **{k: v for k, v in (("executor", executor),
+                                                        ("workers", workers)) if v is not None})
+    params = {n: profile_params(profile, n, extra) for n in names}
     out_dir = Path(out_root or REPO / "figures" / profile) / "notebooks"
     out_dir.mkdir(parents=True, exist_ok=True)
     env_backup = os.environ.get("MPLBACKEND")

@@ -209,3 +209,14 @@ def test_the_app_in_a_real_browser(ckpt, tmp_path):
     assert "attacked normalised score" in out["report"]
     assert "The attack changes the normalised score" in out["findings"]
     assert shot.stat().st_size > 10_000
+
+
+def test_the_default_store_is_the_notebooks_wherever_the_kernel_runs(tmp_path, monkeypatch):
+    # a kernel started outside the repository (JupyterLab opened at home) must not write a
+    # second results/ there: with no store given the interface uses the notebooks' store
+    monkeypatch.delenv("ARB4WM_RESULTS", raising=False)
+    monkeypatch.chdir(tmp_path)
+    assert ui.TestingApp(report_dir=tmp_path).store == REPO / "results"
+    monkeypatch.setenv("ARB4WM_RESULTS", str(tmp_path / "mine"))
+    assert ui.TestingApp(report_dir=tmp_path).store == tmp_path / "mine"
+    assert ui.TestingApp(report_dir=tmp_path, store=tmp_path / "x").store == tmp_path / "x"

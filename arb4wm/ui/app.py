@@ -37,9 +37,11 @@ class TestingApp:
         from ..envs import TASKS
 
         self.report_dir = Path(report_dir)
-        # the results store its cells go to (None: the grid's default, $ARB4WM_RESULTS or
-        # results/ in the working directory; notebook 08 passes the notebooks' store)
-        self.store = store
+        # the results store its cells go to (None: the notebooks' store, $ARB4WM_RESULTS or
+        # results/ at the repository root, not the kernel's working directory)
+        from ..notebook import default_store
+
+        self.store = default_store(store)
         self.presets = dict(presets or {})
         self.report: Report | None = None
         self.results: dict | None = None

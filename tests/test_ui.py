@@ -220,3 +220,21 @@ def test_the_default_store_is_the_notebooks_wherever_the_kernel_runs(tmp_path, m
     monkeypatch.setenv("ARB4WM_RESULTS", str(tmp_path / "mine"))
     assert ui.TestingApp(report_dir=tmp_path).store == tmp_path / "mine"
     assert ui.TestingApp(report_dir=tmp_path, store=tmp_path / "x").store == tmp_path / "x"
+
+
+def test_a_run_loads_its_victim_once(ckpt, tmp_path, monkeypatch):
+    import arb4wm.io
+
+    fresh = tmp_path / "fresh.pt"  # a file no earlier test put in the grid's victim cache
+    shutil.copy(ckpt, fresh)
+    loads = []
+    real = arb4wm.io.load_victim
+
+    def counting(path, *a, **kw):
+        loads.append(str(path))
+        return real(path, *a, **kw)
+
+    monkeypatch.setattr(arb4wm.io, "load_victim", counting)
+    app = ui.TestingApp(config=smoke(fresh), report_dir=tmp_path, store=tmp_path / "store")
+    assert app.run() is not None, app.status.value
+    assert loads == [str(fresh)]

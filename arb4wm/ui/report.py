@@ -146,20 +146,20 @@ def presets() -> dict[str, UIConfig]:
 
 def load_victim_for(cfg: UIConfig):
     """The configured victim; a missing or broken checkpoint, or one for another task, is a
-    ValueError with a message for the panel."""
-    from .. import zoo
-    from ..io import load_victim
+    ValueError with a message for the panel. Loaded through the grid's per-process cache, so
+    the cells and replays of the run that follows use this same victim instead of loading the
+    file again."""
+    from ..grid.executors import _victim
 
-    if cfg.checkpoint:
-        path = Path(cfg.checkpoint).expanduser()
-        if not path.exists():
-            raise ValueError(f"checkpoint {path} does not exist")
-        try:
-            victim = load_victim(path, device=cfg.device)
-        except Exception as err:  # CheckpointError and anything a foreign file raises
-            raise ValueError(f"checkpoint {path} does not load: {err}") from None
-    else:
-        victim = zoo.load(cfg.victim, cfg.task, device=cfg.device)
+    path = victim_path(cfg)  # a zoo victim's file is checked against its sha256 here
+    if cfg.checkpoint and not path.exists():
+        raise ValueError(f"checkpoint {path} does not exist")
+    try:
+        victim = _victim(str(path), cfg.device)
+    except Exception as err:  # CheckpointError and anything a foreign file raises
+        if not cfg.checkpoint:
+            raise
+        raise ValueError(f"checkpoint {path} does not load: {err}") from None
     task = getattr(victim, "task_id", None)
     if task != cfg.task:
         raise ValueError(f"the victim was trained on {task}, not on {cfg.task}: pick its task "

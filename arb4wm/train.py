@@ -252,6 +252,56 @@ def reconcile_log(path: Path, curve: list, updates: int, retuned: list,
     return len(lines) - len(kept)
 
 
+def early_learning(run_dir, window: int = 10, prefill: int | None = None) -> list[dict]:
+    """The training episodes of a run (``metrics.jsonl``'s ``kind="episode"`` records), in
+    rows: first the episodes that ended within the random prefill (``prefill`` agent steps;
+    None: the run's checkpoint's), the run's own random baseline, then one row per
+    ``window`` later episodes, each env's episode counted once. A row: ``phase`` ("prefill" or
+    "learning"), ``first_step``/``last_step`` (the agent steps the episodes ended at),
+    ``episodes``, ``mean_return``, ``mean_score`` (normalised score: MetaWorld's success
+    indicator) and ``successes`` (episodes that scored 1: MetaWorld's successes). Before the
+    periodic evaluation shows anything (MetaWorld's 0/1 success), this is how a run, or a
+    candidate task, is seen to learn: returns rising above the prefill's."""
+    run_dir = Path(run_dir)
+    if window < 1:
+        raise ValueError(f"window {window}: must be at least 1 episode")
+    if prefill is None:
+        ckpt = run_dir / "checkpoint.pt"
+        if not ckpt.exists():
+            raise ValueError(f"{run_dir} has no checkpoint.pt to read the prefill from: pass "
+                             "prefill (agent steps)")
+        cfg = load_checkpoint(ckpt, "cpu").config
+        prefill = int(cfg.get("prefill", cfg["preset_values"]["prefill"]))  # older runs: preset
+    log = run_dir / "metrics.jsonl"
+    if not log.exists():
+        raise ValueError(f"{run_dir} has no metrics.jsonl")
+    eps = []  # (step, return, score)
+    for line in log.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line torn by a kill
+        if isinstance(rec, dict) and rec.get("kind") == "episode":
+            eps += [(int(rec["step"]), float(r), float(x))
+                    for r, x in zip(rec["returns"], rec["scores"])]
+    if not eps:
+        raise ValueError(f"{log} holds no training episodes (kind='episode'; runs since 50edf03 "
+                         "log them)")
+
+    def row(phase, group):
+        steps, rets, scores = zip(*group)
+        return dict(phase=phase, first_step=min(steps), last_step=max(steps),
+                    episodes=len(group), mean_return=float(np.mean(rets)),
+                    mean_score=float(np.mean(scores)),
+                    successes=int(sum(x >= 1.0 for x in scores)))
+
+    random_eps = [e for e in eps if e[0] <= prefill]
+    later = [e for e in eps if e[0] > prefill]
+    rows = [row("prefill", random_eps)] if random_eps else []
+    rows += [row("learning", later[i:i + window]) for i in range(0, len(later), window)]
+    return rows
+
+
 def _check_train_args(steps, seed, threads, train_ratio, eval_every, eval_episodes, eval_frames,
                       episode_frames, prefill, checkpoint_every, out) -> None:
     """Refuse settings that would train nothing, or something else than asked, silently."""
@@ -317,8 +367,8 @@ class Trainer:
         self.device, self.threads, self.compile, self.workers = device, threads, compile, workers
         self.train_ratio, self.eval_every, self.eval_episodes = train_ratio, eval_every, eval_episodes
         self.eval_frames, self.episode_frames = eval_frames, episode_frames
-        self.checkpoint_every, self.replay_capacity, self.prefill = (checkpoint_every,
-                                                                      replay_capacity, prefill)
+        self.checkpoint_every, self.replay_capacity = checkpoint_every, replay_capacity
+        self.prefill_asked = prefill  # None: the preset's, or a resumed run's own
         self.overrides, self.retune, self.progress = overrides, retune, progress
         self.keep_candidates, self.lock = keep_candidates, lock
         self.ckpt_path, self.replay_path = self.out / "checkpoint.pt", self.out / "replay.npz"
@@ -381,7 +431,7 @@ class Trainer:
         self.ratio = p.train_ratio if self.train_ratio is None else float(self.train_ratio)
         self.eval_every = p.eval_every if self.eval_every is None else self.eval_every
         self.eval_episodes = p.eval_episodes if self.eval_episodes is None else self.eval_episodes
-        self.prefill = p.prefill if self.prefill is None else self.prefill
+        self.prefill = p.prefill if self.prefill_asked is None else self.prefill_asked
         self.dev = dev = resolve_device(self.device)
         if dev.type == "cpu":
             torch.set_num_threads(self.threads or max(1, os.cpu_count() or 1))
@@ -393,7 +443,7 @@ class Trainer:
                            task=self.task_id, action_dim=self.agent.action_dim, seed=self.seed,
                            steps=0, frames=0, train_ratio=self.ratio,
                            episode_frames=self.episode_frames, code_version=code_version(),
-                           retuned=[], render=self.render)
+                           retuned=[], render=self.render, prefill=self.prefill)
         self.opt = LaProp(self.agent.trainable_parameters(), lr=p.lr, betas=p.betas, eps=p.eps,
                           agc=p.agc, agc_pmin=p.agc_pmin, warmup=p.warmup)
         self.replay = ReplayBuffer(p.envs, self.replay_capacity, self.agent.action_dim)
@@ -422,6 +472,8 @@ class Trainer:
             self.agent.load_state_dict(ck.agent.state_dict())
             self.opt.load_state_dict(ck.optimizer)
             self.config["retuned"] = list(ck.config.get("retuned", []))
+            if self.prefill_asked is None and "prefill" in ck.config:  # the run's own prefill
+                self.prefill = self.config["prefill"] = int(ck.config["prefill"])
             if retune and "lr" in retune:
                 # the lr in force is the optimizer's (a scheduled decay may have changed it)
                 in_force = self.opt.param_groups[0]["lr"]

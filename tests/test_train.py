@@ -60,6 +60,47 @@ def test_training_smoke_run(agent_name, tmp_path):
             assert (0 < np.asarray(r["returns"]) - rewards).all()
             assert (np.asarray(r["returns"]) - rewards <= 2).all()  # one step: 2 frames, <= 1 each
         assert len(r["scores"]) == 2
+    # the same episodes, summarised: the prefill (16 steps) ended none of them
+    rows = arb4wm.train.early_learning(tmp_path / "run", window=4)
+    assert [(r["phase"], r["episodes"]) for r in rows] == [("learning", 4), ("learning", 2)]
+    rets = [x for r in eps for x in r["returns"]]
+    assert rows[0]["mean_return"] == pytest.approx(np.mean(rets[:4]))
+    assert rows[1]["first_step"] == rows[1]["last_step"] == 120
+
+
+def test_early_learning_splits_the_prefill_from_the_windows(tmp_path, capsys):
+    from arb4wm.train import early_learning
+
+    log = tmp_path / "metrics.jsonl"
+    recs = [dict(kind="episode", step=s, returns=[s, s + 1.0], scores=[0.0, float(s > 1500)])
+            for s in (500, 1000, 1500, 2000, 2500)]
+    recs.insert(2, dict(kind="eval", step=1000, score=0.0))
+    log.write_text("".join(json.dumps(r) + "\n" for r in recs) + '{"kind": "epi')  # torn
+    rows = early_learning(tmp_path, window=3, prefill=1000)
+    assert [(r["phase"], r["first_step"], r["last_step"], r["episodes"]) for r in rows] == [
+        ("prefill", 500, 1000, 4), ("learning", 1500, 2000, 3), ("learning", 2000, 2500, 3)]
+    assert rows[0]["mean_return"] == pytest.approx(750.5)
+    assert [r["successes"] for r in rows] == [0, 0, 2]
+    assert rows[2]["mean_score"] == pytest.approx(2 / 3)
+    # tools/early_learning.py prints those rows
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "tools" / "early_learning.py"
+    spec = importlib.util.spec_from_file_location("early_learning_tool", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    assert tool.main([str(tmp_path), "--window", "3", "--prefill", "1000"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[-3].split() == ["prefill", "500-1000", "4", "750.5", "0.000", "0"]
+    assert out[-1].split()[:3] == ["learning", "2000-2500", "3"]
+    with pytest.raises(ValueError, match="window 0"):
+        early_learning(tmp_path, window=0, prefill=1000)
+    with pytest.raises(ValueError, match="no checkpoint.pt"):
+        early_learning(tmp_path)
+    with pytest.raises(ValueError, match="no training episodes"):
+        log.write_text(json.dumps(dict(kind="eval", step=0, score=0.0)) + "\n")
+        early_learning(tmp_path, prefill=10)
 
 
 def test_default_threads_beside_a_busy_core_warn_and_an_explicit_count_does_not(
@@ -111,6 +152,12 @@ def test_save_load_gives_identical_actions_and_resume_continues(tmp_path):
     assert ck2.curve[: len(curve_before)] == curve_before, "resume continues the same curve"
     assert ck2.curve[-1]["step"] == 160 and ck2.curve[-1]["updates"] > curve_before[-1]["updates"]
     assert ck2.trainer["episodes"] > ck.trainer["episodes"]
+    # the prefill is the run's: recorded, and kept by a resume that does not give one (the
+    # preset's 1000 would otherwise be recorded, and acted on by a run still in its prefill)
+    assert ck.config["prefill"] == ck2.config["prefill"] == SMOKE["prefill"] == 16
+    rest = {k: v for k, v in SMOKE.items() if k != "prefill"}
+    ck3 = train("r2dreamer", TASK, steps=200, out=out, seed=3, resume=True, **rest)
+    assert ck3.config["prefill"] == 16 and ck3.trainer["updates"] > ck2.trainer["updates"]
     # starting a new run over an existing one without --resume is refused
     with pytest.raises(CheckpointError, match="--resume"):
         train("r2dreamer", TASK, steps=10, out=out, **SMOKE)

@@ -135,6 +135,7 @@ ZOO_RENDER: dict[str, str] = {
     "dmc/walker-stand": "shadow512",
     "dmc/ball-in-cup-catch": "shadow512",
     "metaworld/reach": "shadow512",
+    "metaworld/button-press": "shadow512",  # the second MetaWorld task (docs/zoo.md)
 }
 
 

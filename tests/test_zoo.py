@@ -159,6 +159,51 @@ def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path
     assert colour[1]["Dreamer-Pro"] == colour[0]["Dreamer-Pro"] != colour[0]["R2-Dreamer"]
 
 
+def test_a_latest_state_chosen_on_validation_gets_its_periodic_evaluation(tmp_path):
+    """A run stopped between two periodic evaluations: its latest state has none. Chosen on
+    validation, it is evaluated at export as the trainer would have (the run's periodic seeds,
+    length and seed, the live weights), so the training curve holds the shipped weights."""
+    from arb4wm.analysis import training_curves
+    from arb4wm.grid import Experiment
+    from arb4wm.train import evaluate_clean
+
+    def val(a):  # the validation score as shipped (float16-rounded)
+        r = make_agent("dreamer", PRESET, TASK, device="cpu")
+        r.load_state_dict(a.state_dict())
+        with torch.no_grad():
+            for q in r.parameters():
+                q.copy_(q.half().float())
+        return float(evaluate_clean(r, TASK, [40, 41], episode_frames=16).mean())
+
+    agents = [make_agent("dreamer", PRESET, TASK, device="cpu", seed=k) for k in (2, 3, 4, 5)]
+    scored = sorted(agents, key=val)
+    assert val(scored[0]) < val(scored[-1])
+    old, latest = scored[0], scored[-1]  # the latest validates better: it is chosen
+    cfg = dict(agent="dreamer", preset="custom", preset_values=PRESET.to_dict(), task=TASK,
+               seed=7, train_ratio=32.0, code_version="test", action_dim=old.action_dim)
+    run = tmp_path / "run"
+    curve = [dict(kind="eval", step=30, frames=60, updates=3, wall=30.0, score=0.4, scores=[0.4])]
+    sel = dict(by="periodic evaluation", step=30, score=0.4, eval_seeds=[50, 51], eval_frames=12)
+    save_checkpoint(run / "candidates" / "step-0000030.pt", old,
+                    dict(cfg, steps=30, frames=60, selected=sel), curve)
+    save_checkpoint(run / "checkpoint.pt", latest, dict(cfg, steps=45, frames=90), curve,
+                    trainer=dict(updates=4, wall=45.0))
+    rec = zoo.add(run, seeds=[20, 21], zoo_dir=tmp_path / "zoo", episode_frames=16,
+                  checkpoint="validation", validation_seeds=[40, 41])
+    assert rec["steps"] == rec["selected"]["step"] == 45 and rec["source"] == "checkpoint.pt"
+    assert "periodic" not in rec["selected"]
+    want = evaluate_clean(latest, TASK, [50, 51], episode_frames=12, seed=7)
+    assert [c["step"] for c in rec["curve"]] == [30, 45]
+    assert rec["curve"][-1]["score"] == pytest.approx(float(want.mean()), abs=1e-12)
+    assert rec["curve"][-1]["updates"] == 4 and rec["curve"][-1]["wall"] == 45.0
+    # notebook 01's curves star it
+    exp = Experiment(name="t", victims=["dreamer"], tasks=[TASK], objectives=["random"],
+                     optimizers=["fgsm"], eps=[0.0], seeds=[20],
+                     checkpoints=str(tmp_path / "zoo" / rec["file"]))
+    df = training_curves(exp)
+    assert df[df.shipped].step.tolist() == [45]
+
+
 def test_validation_selection_chooses_on_held_out_seeds_and_records_every_candidate(tmp_path):
     from arb4wm.io import load_victim
     from arb4wm.cli import _parse_seeds

@@ -229,7 +229,7 @@ def select_by_validation(run_dir, seeds=VALIDATION_SEEDS, episode_frames: int | 
     files += [run_dir / n for n in ("best.pt", "checkpoint.pt") if (run_dir / n).exists()]
     if not files:
         raise FileNotFoundError(f"{run_dir}: no candidates/, best.pt or checkpoint.pt to choose from")
-    pool, periodic_seeds, ref = {}, set(), None
+    pool, periodic_seeds, periodic_frames, ref = {}, set(), set(), None
     for f in files:
         ck = load_checkpoint(f, device="cpu")
         ref = ref or ck.config  # every file must come from the same run as the first
@@ -240,6 +240,8 @@ def select_by_validation(run_dir, seeds=VALIDATION_SEEDS, episode_frames: int | 
                                   + ")")
         sel = ck.config.get("selected") or {}
         periodic_seeds |= set(sel.get("eval_seeds", []))
+        if "eval_seeds" in sel:
+            periodic_frames.add(sel.get("eval_frames"))
         step = int(ck.config["steps"])
         score = sel.get("score", next((c["score"] for c in ck.curve if c["step"] == step), None))
         # one entry per (step, score): a kept candidate and best.pt are often the same weights
@@ -265,6 +267,8 @@ def select_by_validation(run_dir, seeds=VALIDATION_SEEDS, episode_frames: int | 
     record = dict(by="validation", step=best["step"], score=best["validation_score"],
                   validation_seeds=seeds, eval_frames=episode_frames,
                   eval_seeds=sorted(periodic_seeds | set(seeds)), candidates=rows)
+    if len(periodic_frames) == 1:  # how the run's periodic evaluation is done (add() uses it)
+        record["periodic"] = dict(seeds=sorted(periodic_seeds), frames=periodic_frames.pop())
     return run_dir / best["file"], record
 
 
@@ -319,6 +323,19 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     cfg = dict(ck.config)
     if selection is not None:
         cfg["selected"] = selection
+        periodic = selection.pop("periodic", None)
+        if periodic and not any(c["step"] == cfg["steps"] for c in ck.curve):
+            # the run's latest state, stopped between two periodic evaluations, has none: it
+            # gets the one the trainer would have made (its seeds, length and seed, the live
+            # weights), so the training curve shows the shipped weights. Chosen before it:
+            # the periodic seeds take no part in this choice beyond those already recorded
+            scores = evaluate_clean(ck.agent, cfg["task"], periodic["seeds"],
+                                    episode_frames=periodic["frames"], seed=cfg["seed"])
+            tr = ck.trainer or {}
+            ck.curve = list(ck.curve) + [dict(
+                kind="eval", step=cfg["steps"], frames=cfg["frames"],
+                updates=int(tr.get("updates", 0)), wall=round(float(tr.get("wall", 0.0)), 1),
+                score=float(np.mean(scores)), scores=[float(x) for x in scores], at="export")]
     if source.name != "checkpoint.pt" and (run_dir / "checkpoint.pt").exists():
         # a selected checkpoint's curve ends at its selection: keep the whole run's beside it,
         # with every learning-rate change and the run's total cost

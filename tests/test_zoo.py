@@ -196,6 +196,7 @@ def test_a_latest_state_chosen_on_validation_gets_its_periodic_evaluation(tmp_pa
     assert [c["step"] for c in rec["curve"]] == [30, 45]
     assert rec["curve"][-1]["score"] == pytest.approx(float(want.mean()), abs=1e-12)
     assert rec["curve"][-1]["updates"] == 4 and rec["curve"][-1]["wall"] == 45.0
+    assert rec["curve"][-1]["at"] == "export" and "at" not in rec["curve"][0]
     # notebook 01's curves star it
     exp = Experiment(name="t", victims=["dreamer"], tasks=[TASK], objectives=["random"],
                      optimizers=["fgsm"], eps=[0.0], seeds=[20],

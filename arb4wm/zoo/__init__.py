@@ -413,8 +413,8 @@ def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, ta
         # the score over the seeds that did not take part in selecting this checkpoint
         clean_score_unselected=unselected,
         selection_seeds=selection_seeds(cfg.get("selected")),
-        curve=[{k: c[k] for k in ("step", "frames", "updates", "wall", "score")}
-               for c in cfg.get("run_curve") or ck.curve],
+        curve=[{k: c[k] for k in ("step", "frames", "updates", "wall", "score", "at") if k in c}
+               for c in cfg.get("run_curve") or ck.curve],  # at: "export" (see add)
         retuned=cfg.get("run_retuned", cfg.get("retuned", [])),
         run_steps=cfg.get("run_steps", cfg["steps"]),
         run_wall_s=cfg.get("run_wall_s", wall_s),  # the latest state: the run's cost is its own

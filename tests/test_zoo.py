@@ -315,7 +315,7 @@ def test_the_shipped_zoo_is_consistent_and_compact():
         out, _ = v.observe(torch.rand(2, 3, 64, 64), v.initial_state(2),
                            torch.ones(2, dtype=torch.bool))
         assert torch.isfinite(out.value).all() and torch.isfinite(out.mean).all(), e["file"]
-    assert total < 40e6
+    assert total < 80e6  # 24 victims of ~2.9 MB: well under the 100 MB the zoo may take
 
 
 @pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not shipped yet")

@@ -721,12 +721,6 @@ def compute(exp, p: SimpleNamespace):
 def results_store(p: SimpleNamespace) -> Path:
     """The ``store`` parameter, else $ARB4WM_RESULTS, else ``results/`` at the repository root
     (not the notebook's folder: every notebook and the CLI share one store)."""
+    from .grid import default_store
+
     return default_store(p.store)
-
-
-def default_store(store=None) -> Path:
-    """``store``, else $ARB4WM_RESULTS, else ``results/`` at the repository root: the one store
-    the notebooks and the testing interface share, wherever the kernel was started."""
-    from .grid import STORE_ENV
-
-    return Path(store or os.environ.get(STORE_ENV) or REPO / "results")

@@ -30,6 +30,7 @@ from .store import (  # noqa: F401
     STEP_KEYS,
     STORE_ENV,
     check_store,
+    default_store,
     load,
     load_steps,
     na_path,
@@ -45,7 +46,7 @@ from .store import (  # noqa: F401
     write_shard,
 )
 
-__all__ = ['Cell', 'check_store', 'checkpoint_path', 'DEFAULT_STORE', 'dry_run', 'Experiment',
+__all__ = ['Cell', 'check_store', 'checkpoint_path', 'DEFAULT_STORE', 'default_store', 'dry_run', 'Experiment',
            'file_digest', 'init_ray', 'load', 'load_steps', 'main_evaluate', 'na_path',
            'PAIRS', 'parse_mode', 'pending', 'PROTOCOL_VERSION', 'read_na', 'read_replay',
            'read_shard', 'replay', 'replay_path', 'run', 'run_cell', 'run_cells',

@@ -21,6 +21,14 @@ def store_dir(store: str | Path | None = None) -> Path:
     return Path(store or os.environ.get(STORE_ENV) or DEFAULT_STORE)
 
 
+def default_store(store: str | Path | None = None) -> Path:
+    """``store``, else $ARB4WM_RESULTS, else ``results/`` at the repository root: the one store
+    the notebooks and the testing interface share, wherever the kernel was started (the CLI's
+    :func:`store_dir` is ``results/`` in the working directory)."""
+    repo = Path(__file__).resolve().parents[2]
+    return Path(store or os.environ.get(STORE_ENV) or repo / "results")
+
+
 def check_store(store=None) -> Path:
     """The results folder, created if needed; one that cannot hold results (a file, a folder
     without write permission) is an error before any cell is computed."""

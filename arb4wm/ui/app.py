@@ -39,7 +39,7 @@ class TestingApp:
         self.report_dir = Path(report_dir)
         # the results store its cells go to (None: the notebooks' store, $ARB4WM_RESULTS or
         # results/ at the repository root, not the kernel's working directory)
-        from ..notebook import default_store
+        from ..grid import default_store
 
         self.store = default_store(store)
         self.presets = dict(presets or {})

@@ -272,7 +272,7 @@ def test_a_checkpoint_replaced_under_its_name_is_loaded_again(tmp_path):
 
     import torch
 
-    from arb4wm.grid.executors import _victim
+    from arb4wm.grid import cached_victim
 
     first = tmp_path / "first"
     second = tmp_path / "second"
@@ -282,11 +282,11 @@ def test_a_checkpoint_replaced_under_its_name_is_loaded_again(tmp_path):
     shutil.copy(first / name, path)
     os.utime(path, ns=(1, 1))
     st = os.stat(path)
-    old = [p.detach().clone() for p in _victim(str(path), "cpu").parameters()]
+    old = [p.detach().clone() for p in cached_victim(str(path), "cpu").parameters()]
     shutil.copyfile(second / name, path)  # same name, same size (same architecture) ...
     os.utime(path, ns=(1, 1))  # ... and the old time stamps kept, as cp -p or rsync -a do
     assert os.stat(path).st_size == st.st_size and os.stat(path).st_mtime_ns == st.st_mtime_ns
-    new = list(_victim(str(path), "cpu").parameters())
+    new = list(cached_victim(str(path), "cpu").parameters())
     assert any(not torch.equal(a, b) for a, b in zip(old, new))
     # a cell planned for the first file refuses the second
     import dataclasses

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from ..io import file_digest  # noqa: F401 (the grid's keys hash checkpoint files with it)
 from .executors import (  # noqa: F401
+    cached_victim,
     dry_run,
     init_ray,
     main_evaluate,
@@ -46,7 +47,7 @@ from .store import (  # noqa: F401
     write_shard,
 )
 
-__all__ = ['Cell', 'check_store', 'checkpoint_path', 'DEFAULT_STORE', 'default_store', 'dry_run', 'Experiment',
+__all__ = ['cached_victim', 'Cell', 'check_store', 'checkpoint_path', 'DEFAULT_STORE', 'default_store', 'dry_run', 'Experiment',
            'file_digest', 'init_ray', 'load', 'load_steps', 'main_evaluate', 'na_path',
            'PAIRS', 'parse_mode', 'pending', 'PROTOCOL_VERSION', 'read_na', 'read_replay',
            'read_shard', 'replay', 'replay_path', 'run', 'run_cell', 'run_cells',

@@ -63,7 +63,7 @@ def _pool(task: str, n: int, episode_frames, render: str = "default"):
     return _POOLS[key]
 
 
-def _victim(path: str, device: str):
+def cached_victim(path: str, device: str):
     """The victim of a checkpoint file, loaded once per process while the file's content stays
     the same (keyed by its digest, as the cell keys are): a file replaced under the same name
     (a retrained victim, a long-lived testing interface), whatever its size and time stamps, is
@@ -85,8 +85,8 @@ def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str 
     from ..evaluator import AttackSpec, evaluate
 
     _limit_cpus(cpus)
-    victim = _victim(victim_path, device)
-    source = _victim(source_path, device) if source_path else None
+    victim = cached_victim(victim_path, device)
+    source = cached_victim(source_path, device) if source_path else None
     if cell.eps > 0:  # an objective this agent cannot be attacked with: recorded, not computed
         try:
             require(source if source is not None else victim, cell.objective)
@@ -394,7 +394,7 @@ def _measure_costs(exp: Experiment, cell: Cell) -> tuple[float, float]:
 
     from ..envs import EnvPool
 
-    victim = _victim(_paths(exp, cell)[0], exp.device)
+    victim = cached_victim(_paths(exp, cell)[0], exp.device)
     e = len(cell.seeds)
     with EnvPool(cell.task, cell.seeds, episode_frames=min(cell.steps, 6) * 2,
                  render=victim.render) as pool:

@@ -149,13 +149,13 @@ def load_victim_for(cfg: UIConfig):
     ValueError with a message for the panel. Loaded through the grid's per-process cache, so
     the cells and replays of the run that follows use this same victim instead of loading the
     file again."""
-    from ..grid.executors import _victim
+    from ..grid import cached_victim
 
     path = victim_path(cfg)  # a zoo victim's file is checked against its sha256 here
     if cfg.checkpoint and not path.exists():
         raise ValueError(f"checkpoint {path} does not exist")
     try:
-        victim = _victim(str(path), cfg.device)
+        victim = cached_victim(str(path), cfg.device)
     except Exception as err:  # CheckpointError and anything a foreign file raises
         if not cfg.checkpoint:
             raise

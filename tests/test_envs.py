@@ -89,29 +89,45 @@ def test_reset_step_shapes_and_bounds(task_id):
         env.close()
 
 
-def _rollout(env, seed, actions):
-    """Reset ``env`` with ``seed``, step ``actions``, close it; (frames, rewards)."""
+def _rollout(env, seed, actions, close=True):
+    """Reset ``env`` with ``seed``, step ``actions``, close it unless asked not to;
+    (frames, rewards)."""
     frames, rewards = [env.reset(seed)], []
     for a in actions:
         o, r, _, _ = env.step(a)
         frames.append(o)
         rewards.append(r)
-    env.close()
+    if close:
+        env.close()
     return np.stack(frames), np.array(rewards)
 
 
 @pytest.mark.parametrize("task_id", ALL)
-def test_determinism_alone_and_in_a_pool(task_id):
-    """Seed 20 gives the same episode in a fresh env, reset again in the same env, and in a
-    worker process of a pool between seeds 19 and 21 (one worker: another process, whose own
-    global random state must not leak into the episode)."""
+def test_determinism_in_a_fresh_and_a_reused_env(task_id):
+    """Seed 20 gives the same episode in a fresh env and in an env that has already played
+    another seed's episode and is reset with 20 again."""
+    rng = np.random.default_rng(0)
     env = make_env(task_id, 20, episode_frames=SHORT)
+    actions = rng.uniform(-1, 1, size=(SHORT // 2, env.action_dim))
     first = env.reset()
+    fresh, fresh_rewards = _rollout(env, 20, actions)
+    np.testing.assert_array_equal(fresh[0], first)
+    reused = make_env(task_id, 19, episode_frames=SHORT)
+    _rollout(reused, 19, rng.uniform(-1, 1, size=(SHORT // 2, env.action_dim)), close=False)
+    frames, rewards = _rollout(reused, 20, actions)
+    np.testing.assert_array_equal(frames, fresh)
+    np.testing.assert_array_equal(rewards, fresh_rewards)
+
+
+# one task per simulator backend: the pool builds its envs with make_env whatever the task
+@pytest.mark.parametrize("task_id", ["dmc/walker-stand", "metaworld/reach"])
+def test_determinism_in_a_pool(task_id):
+    """Seed 20 gives in a worker process of a pool between seeds 19 and 21 (one worker: another
+    process, whose own global random state must not leak into the episode) what it gives alone."""
+    env = make_env(task_id, 20, episode_frames=SHORT)
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, size=(SHORT // 2, 3, env.action_dim))
-    # the same env reset again with its seed replays the episode from the same first frame
     frames, rewards = _rollout(env, 20, actions[:, 1])
-    np.testing.assert_array_equal(frames[0], first)
     with EnvPool(task_id, [19, 20, 21], episode_frames=SHORT, workers=1) as pool:
         pool_frames, pool_rewards = [pool.reset()], []
         for a in actions:

@@ -162,9 +162,12 @@ def keep_candidate(folder, agent: Victim, config: dict, curve: list, keep: int) 
 
 
 def evaluate_clean(agent: Victim, task_id: str, seeds, episode_frames: int | None = None,
-                   workers: int | None = None, seed: int = 0, progress: bool = False) -> np.ndarray:
+                   workers: int | None = None, seed: int = 0, progress: bool = False,
+                   returns: bool = False):
     """Normalised scores of clean episodes (policy mean), one per seed: the evaluator's
-    eps = 0 cell, so training curves and attack results come from one code path."""
+    eps = 0 cell, so training curves and attack results come from one code path. With
+    ``returns``: ``(scores, returns)``, the episodes' raw returns too (on MetaWorld the score
+    is success, so the return is what shows progress before the first success)."""
     from .evaluator import evaluate
 
     was_training = agent.training
@@ -174,6 +177,8 @@ def evaluate_clean(agent: Victim, task_id: str, seeds, episode_frames: int | Non
                        episode_frames=episode_frames, workers=workers, seed=seed, progress=progress)
     finally:
         agent.train(was_training)
+    if returns:
+        return res.scores(), np.array([e["ret"] for e in res.episodes])
     return res.scores()
 
 
@@ -547,12 +552,13 @@ class Trainer:
         """The periodic evaluation on :data:`EVAL_SEED_BASE`... seeds: logged, added to the
         curve, and its weights kept as ``best.pt`` and a candidate where they qualify."""
         tr = self.tr
-        scores = evaluate_clean(self.agent, self.task_id, self.eval_seeds,
-                                episode_frames=self.eval_frames, workers=self.workers,
-                                seed=self.seed)
+        scores, returns = evaluate_clean(self.agent, self.task_id, self.eval_seeds,
+                                         episode_frames=self.eval_frames, workers=self.workers,
+                                         seed=self.seed, returns=True)
         rec = dict(kind="eval", step=tr["env_steps"], frames=2 * tr["env_steps"],
                    updates=tr["updates"], wall=round(tr["wall"], 1),
-                   score=float(np.mean(scores)), scores=[float(s) for s in scores])
+                   score=float(np.mean(scores)), scores=[float(s) for s in scores],
+                   returns=[round(float(r), 3) for r in returns])
         self.curve.append(rec)
         _log(self.log_path, rec)
 

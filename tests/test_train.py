@@ -183,6 +183,9 @@ def test_best_checkpoint_holds_the_best_evaluation(tmp_path):
     out = tmp_path / "run"
     ck = train("r2dreamer", TASK, steps=160, out=out, seed=1, keep_candidates=2, **SMOKE)
     scores = [r["score"] for r in ck.curve]
+    # each evaluation logs its episodes' raw returns beside their scores (DMC: return / frames)
+    for r in ck.curve:
+        np.testing.assert_allclose(np.array(r["returns"]) / 10, r["scores"], atol=1e-3)
     best = load_checkpoint(out / "best.pt", device="cpu")
     sel = best.config["selected"]
     first_best = int(np.argmax(scores))  # ties keep the earlier evaluation

@@ -36,10 +36,10 @@ def _victim(agent: str, zoo_dir: str):
     return v
 
 
-def _episode(victim, seed: int, steps: int | None = None, random_actions: bool = False):
-    """Yields (step, StepOutput, state vector before the step, env) of one episode: the policy
-    mean, or uniform random actions drawn from ``seed``. The posterior's latent sample draws from
-    a generator seeded with ``seed`` too, so every episode repeats exactly."""
+def _episode(victim, seed: int, steps: int | None = None):
+    """Yields (step, StepOutput, state vector before the step, env) of one policy-mean episode.
+    The posterior's latent sample draws from a generator seeded with ``seed``, so every episode
+    repeats exactly (with torch's global stream the ending posture changes, see docs/zoo.md)."""
     import torch
 
     from arb4wm import zoo
@@ -49,18 +49,14 @@ def _episode(victim, seed: int, steps: int | None = None, random_actions: bool =
     try:
         obs, st = env.reset(seed), victim.initial_state(1)
         first, t = torch.ones(1, dtype=torch.bool), 0
-        gen, rng = torch.Generator().manual_seed(seed), np.random.default_rng(seed)
+        gen = torch.Generator().manual_seed(seed)
         while not env.done and (steps is None or t < steps):
             with torch.no_grad():
                 out, st = victim.observe(torch.as_tensor(obs[None]).float() / 255.0, st, first,
                                          generator=gen)
             yield t, out, env.state.copy(), env
             first = torch.zeros(1, dtype=torch.bool)
-            action = out.mean[0].numpy()
-            if random_actions:
-                action = rng.uniform(-1, 1, action.shape).astype(np.float32)
-                st = st.with_action(torch.as_tensor(action[None]))
-            obs, *_ = env.step(action)
+            obs, *_ = env.step(out.mean[0].numpy())
             t += 1
     finally:
         env.close()

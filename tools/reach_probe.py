@@ -36,8 +36,8 @@ def _victim(agent: str, zoo_dir: str):
     return v
 
 
-def _episode(victim, seed: int, steps: int | None = None):
-    """Yields (step, StepOutput, state vector before the step, env) of one policy-mean episode.
+def _episode(victim, seed: int):
+    """Plays one policy-mean episode, yielding the env before each step and once after the last.
     The posterior's latent sample draws from a generator seeded with ``seed``, so every episode
     repeats exactly (with torch's global stream the ending posture changes, see docs/zoo.md)."""
     import torch
@@ -48,16 +48,16 @@ def _episode(victim, seed: int, steps: int | None = None):
     env = make_env(TASK, seed=seed, render=zoo.render_look(TASK))
     try:
         obs, st = env.reset(seed), victim.initial_state(1)
-        first, t = torch.ones(1, dtype=torch.bool), 0
+        first = torch.ones(1, dtype=torch.bool)
         gen = torch.Generator().manual_seed(seed)
-        while not env.done and (steps is None or t < steps):
+        while not env.done:
+            yield env
             with torch.no_grad():
                 out, st = victim.observe(torch.as_tensor(obs[None]).float() / 255.0, st, first,
                                          generator=gen)
-            yield t, out, env.state.copy(), env
             first = torch.zeros(1, dtype=torch.bool)
             obs, *_ = env.step(out.mean[0].numpy())
-            t += 1
+        yield env
     finally:
         env.close()
 
@@ -66,10 +66,9 @@ def hand(args) -> None:
     v = _victim(args.agent, args.zoo)
     for seed in _seeds(args.seeds):
         dist = []
-        for _, _, _, env in _episode(v, seed):
+        for env in _episode(v, seed):
             dist.append(float(np.linalg.norm(env.state[:3] - env.state[-3:])))
         s = env.state  # after the last step
-        dist.append(float(np.linalg.norm(s[:3] - s[-3:])))
         print(f"seed {seed}: closest {min(dist):.3f} m, final {dist[-1]:.3f} m, success "
               f"{env.episode_success}, hand {np.round(s[:3], 2)}, goal {np.round(s[-3:], 2)}",
               flush=True)

@@ -513,12 +513,19 @@ def _start_worker(task_id, seeds, episode_frames, render):
     A plain subprocess rather than multiprocessing's spawn: spawn re-imports the user's main
     module in every worker, which breaks scripts without an ``if __name__ == "__main__"`` guard
     and notebooks; fork would copy EGL contexts and torch thread pools.
+
+    The worker starts a session of its own, so a signal sent to the caller's process group
+    (Ctrl-C in a terminal, ``kill -INT -PGID``) reaches only the caller, which decides what to do
+    (the trainer finishes the step, or the evaluation it is in, and saves); before this, such a
+    signal killed every worker and the trainer crashed mid-evaluation instead of saving. A worker
+    still ends with its caller: when the caller exits, however it dies, the socket closes and the
+    worker's ``recv`` ends the loop.
     """
     parent, child = socket.socketpair()
     args = json.dumps([child.fileno(), task_id, seeds, episode_frames, render])
     code = "import sys, arb4wm.envs as e; e._worker_main(sys.argv[1])"
     popen = subprocess.Popen([sys.executable, "-c", code, args], pass_fds=[child.fileno()],
-                             stdin=subprocess.DEVNULL)
+                             stdin=subprocess.DEVNULL, start_new_session=True)
     child.close()
     return _Proc(popen), Connection(parent.detach())
 

@@ -193,6 +193,27 @@ def test_dead_worker_is_reported_with_task_and_seeds():
         pool.close()
 
 
+def test_a_signal_to_the_callers_process_group_leaves_the_workers_running():
+    # Ctrl-C in a terminal, or `kill -INT -PGID`, signals the whole process group; the trainer
+    # catches it to save at the next step boundary, so its pool workers must outlive it (they
+    # used to die of it, and a run stopped during an evaluation crashed instead of saving).
+    script = """
+import os, signal, numpy as np
+from arb4wm.envs import EnvPool
+caught = []
+signal.signal(signal.SIGINT, lambda *a: caught.append(1))
+with EnvPool("dmc/reacher-easy", [20, 21], episode_frames=8, workers=2) as pool:
+    pool.reset()
+    os.killpg(0, signal.SIGINT)
+    obs = pool.step(np.zeros((2, 2)))[0]
+    print("stepped", obs.shape, "caught", len(caught))
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=180, start_new_session=True)
+    assert out.returncode == 0, out.stderr
+    assert "stepped (2, 3, 64, 64) caught 1" in out.stdout
+
+
 def test_metaworld_success_is_recorded_at_any_step():
     from metaworld.policies import SawyerReachV3Policy
 

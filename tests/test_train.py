@@ -402,6 +402,41 @@ def test_sigterm_saves_the_progress(tmp_path):
     assert ck.trainer["env_steps"] > 0 and ck.config["preset_values"]["deter"] == 64
 
 
+def test_ctrl_c_during_an_evaluation_saves_the_progress(tmp_path):
+    # Ctrl-C in a terminal signals the trainer's whole process group, its env pool workers
+    # included; stopped inside a periodic evaluation, the trainer used to crash with "closed its
+    # pipe" and lose everything since its last save. Now it finishes that evaluation and saves.
+    import signal
+    import subprocess
+    import sys
+    import os
+    import time
+
+    import psutil
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "arb4wm.cli", "train", "--agent", "dreamer", "--task", TASK,
+           "--steps", "100000", "--out", str(out), "--episode-frames", "40", "--prefill", "16",
+           "--eval-every", "100000", "--eval-episodes", "2", "--eval-frames", "400",
+           "--train-ratio", "2", "--threads", "1", "--set", "batch=2", "--set", "seq_len=4",
+           "--set", "deter=64", "--set", "hidden=32", "--set", "units=32"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    trainer = psutil.Process(proc.pid)
+    deadline = time.time() + 240
+    # the first evaluation (step 0) runs beside the two collection workers: wait for its workers
+    while time.time() < deadline and len(trainer.children()) < 3 and proc.poll() is None:
+        time.sleep(0.1)
+    assert len(trainer.children()) >= 3, "the first evaluation's workers never started"
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 130, err
+    assert "progress saved" in err
+    ck = load_checkpoint(out / "checkpoint.pt", device="cpu")
+    assert [r["step"] for r in ck.curve] == [0]  # the evaluation it was in, finished and logged
+
+
 def test_a_corrupt_replay_buffer_is_named_on_resume_and_left_alone(tmp_path):
     out = tmp_path / "run"
     train("r2dreamer", TASK, steps=24, out=out, **SMOKE)

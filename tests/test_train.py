@@ -377,19 +377,26 @@ def test_scheduled_lr_decay_applies_once_is_recorded_and_survives_resume(tmp_pat
     assert [r.get("by") for r in ck.config["retuned"]] == [None]
 
 
+def _endless_tiny_run(out, eval_episodes: int, eval_frames: int) -> list:
+    """The command line of a tiny training that runs until stopped (its one evaluation: step 0)."""
+    import sys
+
+    return [sys.executable, "-m", "arb4wm.cli", "train", "--agent", "dreamer", "--task", TASK,
+            "--steps", "100000", "--out", str(out), "--episode-frames", "40", "--prefill", "16",
+            "--eval-every", "100000", "--eval-episodes", str(eval_episodes),
+            "--eval-frames", str(eval_frames), "--train-ratio", "2", "--threads", "1",
+            "--set", "batch=2", "--set", "seq_len=4", "--set", "deter=64", "--set", "hidden=32",
+            "--set", "units=32"]
+
+
 def test_sigterm_saves_the_progress(tmp_path):
     import signal
     import subprocess
-    import sys
     import time
 
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "arb4wm.cli", "train", "--agent", "dreamer", "--task", TASK,
-           "--steps", "100000", "--out", str(out), "--episode-frames", "40", "--prefill", "16",
-           "--eval-every", "100000", "--eval-episodes", "1", "--eval-frames", "10",
-           "--train-ratio", "2", "--threads", "1", "--set", "batch=2", "--set", "seq_len=4",
-           "--set", "deter=64", "--set", "hidden=32", "--set", "units=32"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(_endless_tiny_run(out, 1, 10), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 240
     while time.time() < deadline and not (out / "metrics.jsonl").exists():
         time.sleep(0.5)
@@ -406,22 +413,16 @@ def test_ctrl_c_during_an_evaluation_saves_the_progress(tmp_path):
     # Ctrl-C in a terminal signals the trainer's whole process group, its env pool workers
     # included; stopped inside a periodic evaluation, the trainer used to crash with "closed its
     # pipe" and lose everything since its last save. Now it finishes that evaluation and saves.
+    import os
     import signal
     import subprocess
-    import sys
-    import os
     import time
 
     import psutil
 
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "arb4wm.cli", "train", "--agent", "dreamer", "--task", TASK,
-           "--steps", "100000", "--out", str(out), "--episode-frames", "40", "--prefill", "16",
-           "--eval-every", "100000", "--eval-episodes", "2", "--eval-frames", "400",
-           "--train-ratio", "2", "--threads", "1", "--set", "batch=2", "--set", "seq_len=4",
-           "--set", "deter=64", "--set", "hidden=32", "--set", "units=32"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen(_endless_tiny_run(out, 2, 400), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
     trainer = psutil.Process(proc.pid)
     deadline = time.time() + 240
     # the first evaluation (step 0) runs beside the two collection workers: wait for its workers

@@ -424,11 +424,13 @@ def test_ctrl_c_during_an_evaluation_saves_the_progress(tmp_path):
     proc = subprocess.Popen(_endless_tiny_run(out, 2, 400), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     trainer = psutil.Process(proc.pid)
+    collecting = min(2, os.cpu_count() or 1)  # the pool's workers: one per env, at most cores
     deadline = time.time() + 240
-    # the first evaluation (step 0) runs beside the two collection workers: wait for its workers
-    while time.time() < deadline and len(trainer.children()) < 3 and proc.poll() is None:
+    # the first evaluation (step 0) runs beside the collection workers: wait for its workers
+    while (time.time() < deadline and len(trainer.children()) <= collecting
+           and proc.poll() is None):
         time.sleep(0.1)
-    assert len(trainer.children()) >= 3, "the first evaluation's workers never started"
+    assert len(trainer.children()) > collecting, "the first evaluation's workers never started"
     time.sleep(1.0)
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=180)

@@ -135,14 +135,24 @@ class ReplayBuffer:
 CANDIDATES = "candidates"  # a run's folder of its best periodic evaluations' weights
 
 
-def candidate_scores(folder) -> dict[Path, tuple[float, int]]:
-    """``{path: (periodic score, step)}`` of the candidates kept in ``folder``."""
+def candidate_rank(score: float, ret: float | None, step: int) -> tuple:
+    """How periodic evaluations are ranked for ``best.pt`` and ``candidates/`` (largest first):
+    the score, then the mean raw return (on MetaWorld the score is success, 0 for long stretches,
+    and the return shows which weights come nearer; a record without one ranks below one with
+    it), then the later step (more training; before, ties kept the earliest step, so a run whose
+    first evaluations all scored 0 held its untrained weights as candidates)."""
+    return (float(score), -np.inf if ret is None else float(ret), int(step))
+
+
+def _held_candidates(folder) -> dict[Path, tuple[float, float | None, int]]:
     held = {}
     for path in sorted(Path(folder).glob("step-*.pt")):
         try:
             payload = torch.load(path, map_location="cpu", weights_only=True)
             sel = payload["config"]["selected"]
-            held[path] = (float(sel["score"]), int(sel["step"]))
+            ret = sel.get("return")
+            held[path] = (float(sel["score"]), None if ret is None else float(ret),
+                          int(sel["step"]))
         except Exception as err:  # truncated zip, foreign file, missing keys
             raise CheckpointError(f"candidate {path} is damaged ({type(err).__name__}: {err}); "
                                   f"restore it or delete it (the run's other weights are "
@@ -150,24 +160,30 @@ def candidate_scores(folder) -> dict[Path, tuple[float, int]]:
     return held
 
 
+def candidate_scores(folder) -> dict[Path, tuple[float, int]]:
+    """``{path: (periodic score, step)}`` of the candidates kept in ``folder``."""
+    return {p: (score, step) for p, (score, _, step) in _held_candidates(folder).items()}
+
+
 def keep_candidate(folder, agent: Victim, config: dict, curve: list, keep: int) -> bool:
     """Keep this evaluation's compact weights (``folder/step-NNNNNNN.pt``) if it is among the
-    ``keep`` best periodic evaluations so far (ties keep the earlier one; a re-evaluated step
-    replaces its file), then drop whatever is beyond the ``keep`` best. Returns whether it was
-    kept. The new file is complete before any other is removed."""
+    ``keep`` best periodic evaluations so far (ranked by :func:`candidate_rank`; a re-evaluated
+    step replaces its file), then drop whatever is beyond the ``keep`` best. Returns whether it
+    was kept. The new file is complete before any other is removed."""
     folder = Path(folder)
-    score, step = float(config["selected"]["score"]), int(config["selected"]["step"])
-    path = folder / f"step-{step:07d}.pt"
-    held = {p: v for p, v in candidate_scores(folder).items() if p != path}
-    rank = lambda kv: (-kv[1][0], kv[1][1])  # noqa: E731  higher score first, then earlier
-    kept = sorted([*held.items(), (path, (score, step))], key=rank).index(
-        (path, (score, step))) < keep
+    sel = config["selected"]
+    this = (float(sel["score"]), sel.get("return"), int(sel["step"]))
+    path = folder / f"step-{this[2]:07d}.pt"
+    held = {p: v for p, v in _held_candidates(folder).items() if p != path}
+    rank = lambda kv: candidate_rank(*kv[1])  # noqa: E731
+    kept = sorted([*held.items(), (path, this)], key=rank, reverse=True).index(
+        (path, this)) < keep
     if kept:
         save_checkpoint(path, agent, config, curve)
-        held[path] = (score, step)
+        held[path] = this
     elif path.exists():  # a re-evaluated step that no longer qualifies
         path.unlink()
-    for stale, _ in sorted(held.items(), key=rank)[keep:]:
+    for stale, _ in sorted(held.items(), key=rank, reverse=True)[keep:]:
         stale.unlink()
     return kept
 
@@ -554,12 +570,13 @@ class Trainer:
                     raise CheckpointError(f"{self.replay_path}: cannot read the replay buffer "
                                           f"({e}); restore it or delete it to resume with an "
                                           f"empty one") from e
-            tr.pop("best_score", None)
-            tr.pop("best_step", None)
+            for k in ("best_score", "best_return", "best_step"):
+                tr.pop(k, None)
             if self.best_path.exists():  # best.pt on disk is the truth (it may be newer)
                 sel = load_checkpoint(self.best_path, device="cpu").config.get("selected") or {}
                 if "score" in sel:
-                    tr.update(best_score=sel["score"], best_step=sel["step"])
+                    tr.update(best_score=sel["score"], best_return=sel.get("return"),
+                              best_step=sel["step"])
             if tr["env_steps"] >= self.steps:
                 raise ValueError(f"train: {ckpt_path} already has {tr['env_steps']} agent steps "
                                  f"and --steps {self.steps} is the run's total; ask for more to "
@@ -615,10 +632,14 @@ class Trainer:
         def selected_cfg(by):
             return dict(self.config, steps=tr["env_steps"], frames=2 * tr["env_steps"],
                         selected=dict(by=by, step=rec["step"], score=rec["score"],
+                                      **{"return": mean_return},
                                       eval_frames=self.eval_frames, eval_seeds=self.eval_seeds))
 
-        if rec["score"] > tr.get("best_score", -np.inf):  # keep the best evaluation's weights
-            tr.update(best_score=rec["score"], best_step=rec["step"])
+        mean_return = round(float(np.mean(returns)), 3)
+        best = (tr.get("best_score", -np.inf), tr.get("best_return"), tr.get("best_step", -1))
+        if candidate_rank(rec["score"], mean_return, rec["step"]) > candidate_rank(*best):
+            # keep the best evaluation's weights
+            tr.update(best_score=rec["score"], best_return=mean_return, best_step=rec["step"])
             save_checkpoint(self.best_path, self.agent,
                             selected_cfg("best periodic evaluation"), list(self.curve))
         if self.keep_candidates:

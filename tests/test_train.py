@@ -209,16 +209,19 @@ def test_best_checkpoint_holds_the_best_evaluation(tmp_path):
         np.testing.assert_allclose(np.array(r["returns"]) / 10, r["scores"], atol=1e-3)
     best = load_checkpoint(out / "best.pt", device="cpu")
     sel = best.config["selected"]
-    first_best = int(np.argmax(scores))  # ties keep the earlier evaluation
-    assert sel["score"] == scores[first_best] and sel["step"] == ck.curve[first_best]["step"]
-    assert best.config["steps"] == sel["step"] and best.curve == ck.curve[: first_best + 1]
+    # ranked by score, then mean raw return, then the later step
+    rank = lambda r: (r["score"], round(float(np.mean(r["returns"])), 3), r["step"])  # noqa: E731
+    top = max(range(len(scores)), key=lambda i: rank(ck.curve[i]))
+    assert sel["score"] == scores[top] and sel["step"] == ck.curve[top]["step"]
+    assert sel["return"] == pytest.approx(np.mean(ck.curve[top]["returns"]), abs=1e-3)
+    assert best.config["steps"] == sel["step"] and best.curve == ck.curve[: top + 1]
     assert best.optimizer is None and sel["eval_seeds"] == [50]
     # the weights are those that scored it: re-evaluating gives the same score
     again = arb4wm.train.evaluate_clean(best.agent, TASK, [50], episode_frames=10, seed=1)
     assert float(again.mean()) == pytest.approx(sel["score"])
-    # candidates/: the keep_candidates=2 best evaluations (ties: the earlier), each holding
+    # candidates/: the keep_candidates=2 best evaluations by the same rank, each holding
     # the weights that scored it
-    ranked = sorted(ck.curve, key=lambda r: (-r["score"], r["step"]))[:2]
+    ranked = sorted(ck.curve, key=rank, reverse=True)[:2]
     held = arb4wm.train.candidate_scores(out / "candidates")
     assert sorted(held.values(), key=lambda v: v[1]) == sorted(
         [(r["score"], r["step"]) for r in ranked], key=lambda v: v[1])
@@ -235,20 +238,28 @@ def test_keep_candidate_holds_the_k_best_and_replaces_a_rerun_step(tmp_path):
     v = make_agent("dreamer", dataclasses.replace(get_preset("tiny"), **SMALL), TASK,
                    device="cpu")
 
-    def offer(step, score):
-        cfg = dict(agent="dreamer", steps=step, selected=dict(step=step, score=score))
-        return keep_candidate(tmp_path, v, cfg, [], keep=2)
+    def offer(step, score, ret=None):
+        sel = dict(step=step, score=score, **({} if ret is None else {"return": ret}))
+        return keep_candidate(tmp_path, v, dict(agent="dreamer", steps=step, selected=sel), [],
+                              keep=2)
 
     kept = [offer(s, x) for s, x in ((0, 0.2), (10, 0.5), (20, 0.5), (30, 0.1), (40, 0.9))]
     assert kept == [True, True, True, False, True]  # 0.5 at 20 displaced 0.2; 0.1 never entered
-    assert sorted(candidate_scores(tmp_path).values()) == [(0.5, 10), (0.9, 40)]  # tie: earlier
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["step-0000010.pt", "step-0000040.pt"]
-    assert offer(40, 0.3) and sorted(candidate_scores(tmp_path).values()) == [(0.3, 40), (0.5, 10)]
+    assert sorted(candidate_scores(tmp_path).values()) == [(0.5, 20), (0.9, 40)]  # tie: later
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["step-0000020.pt", "step-0000040.pt"]
+    assert offer(40, 0.3) and sorted(candidate_scores(tmp_path).values()) == [(0.3, 40), (0.5, 20)]
     # more files than kept (a resume with a smaller K): pruned even when the new one is not kept,
     # and a re-evaluated step that no longer qualifies goes
     cfg = dict(agent="dreamer", steps=40, selected=dict(step=40, score=0.0))
     assert not keep_candidate(tmp_path, v, cfg, [], keep=1)
-    assert [p.name for p in tmp_path.iterdir()] == ["step-0000010.pt"]
+    assert [p.name for p in tmp_path.iterdir()] == ["step-0000020.pt"]
+    # equal scores (MetaWorld's long run of 0 successes): the higher mean return ranks first,
+    # whatever the step; one without a return ranks below one with it
+    for p in tmp_path.iterdir():
+        p.unlink()
+    kept = [offer(s, 0.0, r) for s, r in ((0, 900.0), (10, 2400.0), (20, 1500.0), (30, None))]
+    assert kept == [True, True, True, False]
+    assert sorted(candidate_scores(tmp_path).values()) == [(0.0, 10), (0.0, 20)]
 
 
 def test_a_fresh_run_drops_candidates_an_earlier_unsaved_run_left(tmp_path):

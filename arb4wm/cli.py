@@ -159,18 +159,31 @@ def _cmd_zoo(args) -> int:
             raise SystemExit("arb4wm zoo add: --validation-seeds needs --select validation")
         seeds = (zoo.VALIDATION_SEEDS if args.validation_seeds is None
                  else _parse_seeds(args.validation_seeds))
+        refused = []
         for run in args.runs:
-            e = zoo.add(run, checkpoint=checkpoint, progress=True, validation_seeds=seeds,
-                        zoo_dir=args.zoo)
+            try:
+                e = zoo.add(run, checkpoint=checkpoint, progress=True, validation_seeds=seeds,
+                            zoo_dir=args.zoo, competent_only=args.competent_only)
+            except zoo.NotCompetent as err:
+                e = err.record
+                refused.append((str(err), run))
             if checkpoint == "validation":
                 for c in e["selected"]["candidates"]:
                     print(f"  candidate {c['file']} (step {c['step']}): periodic "
                           + ("-" if c["periodic_score"] is None else f"{c['periodic_score']:.3f}")
                           + f", validation {c['validation_score']:.3f}"
                           + ("  <- chosen" if c["step"] == e["selected"]["step"] else ""))
+            unsel = (f"{e['clean_score_unselected']:.3f} on the seeds that did not choose it, "
+                     f"competent: {'yes' if e['competent'] else 'no'}")
+            if refused and refused[-1][1] is run:
+                print(f"refused {e['agent']} on {e['task']}: clean {e['clean_score']:.3f}, {unsel}")
+                continue
             print(f"added {e['agent']} on {e['task']}: clean {e['clean_score']:.3f} over seeds "
                   f"{e['eval_seeds'][0]}-{e['eval_seeds'][-1]} (random {e['baseline_random']:.3f}, "
-                  f"zero {e['baseline_zero']:.3f}); {e['bytes'] / 1e6:.1f} MB -> {e['file']}")
+                  f"zero {e['baseline_zero']:.3f}; {unsel}); {e['bytes'] / 1e6:.1f} MB -> "
+                  f"{e['file']}")
+        if refused:
+            raise SystemExit("arb4wm zoo add: " + "; ".join(msg for msg, _ in refused))
         return 0
     # unselected: the score over the seeds that did not select the checkpoint (older entries:
     # no selection, so the same as clean)
@@ -559,6 +572,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="which weights: latest (checkpoint.pt, the default), best (best.pt) or "
                          "validation (the run's candidates/, best.pt and checkpoint.pt, chosen "
                          "on --validation-seeds)")
+    za.add_argument("--competent-only", action="store_true",
+                    help="install a victim only if it is competent (the zoo's bar on the "
+                         "reported seeds and on those that did not choose it); else print its "
+                         "scores, leave the zoo as it was and exit 1")
     za.add_argument("--validation-seeds", default=None, metavar="SEEDS",
                     help="seeds for --select validation, outside 20-39: ranges and seeds "
                          "separated by commas, e.g. 40-59 or 40-45,48 (default: 40-49)")

@@ -74,6 +74,48 @@ def test_add_writes_a_half_precision_victim_and_its_manifest(tmp_zoo, monkeypatc
     assert torch.isfinite(out.value).all() and torch.isfinite(out.mean).all()
 
 
+def test_competent_only_installs_a_competent_victim_and_leaves_the_zoo_alone_otherwise(
+        tmp_zoo, tmp_path, monkeypatch, capsys):
+    import shutil
+
+    import arb4wm.cli
+
+    zdir, rec, _ = tmp_zoo
+    run, mine = zdir.parent / "run", tmp_path / "zoo"
+    shutil.copytree(zdir, mine)
+    before = {p.name: p.read_bytes() for p in mine.iterdir()}
+    # a bar no victim can pass: refused, with the entry it would have had; nothing changes
+    monkeypatch.setattr(zoo, "competence_margin", lambda task: 1.5)
+    with pytest.raises(zoo.NotCompetent, match=r"not competent: .* against the bar \d\.\d{3} \(the "
+                       r"better baseline \d\.\d{3} \+ 1\.5\); nothing was installed"):
+        zoo.add(run, seeds=[20, 21], zoo_dir=mine, episode_frames=16, competent_only=True)
+    assert {p.name: p.read_bytes() for p in mine.iterdir()} == before
+    try:
+        zoo.add(run, seeds=[20, 21], zoo_dir=mine, episode_frames=16, competent_only=True)
+    except zoo.NotCompetent as err:
+        assert not err.record["competent"]
+        assert err.record["clean_score"] == pytest.approx(rec["clean_score"])
+    # a bar it passes: installed as without the flag
+    monkeypatch.setattr(zoo, "competence_margin", lambda task: -1.5)
+    got = zoo.add(run, seeds=[20, 21], zoo_dir=mine, episode_frames=16, competent_only=True)
+    assert got["competent"] and json.loads((mine / "manifest.json").read_text())["victims"] == [got]
+    # the command line prints what it refused and exits non-zero
+    def refuse(run, **kw):
+        raise zoo.NotCompetent("r2dreamer on dmc/cartpole-balance is not competent", rec)
+    monkeypatch.setattr(zoo, "add", refuse)
+    with pytest.raises(SystemExit, match="not competent"):
+        arb4wm.cli.main(["zoo", "add", "--competent-only", str(run)])
+    assert "refused r2dreamer on dmc/cartpole-balance" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not shipped yet")
+def test_every_shipped_victim_is_competent():
+    bad = [f"{e['agent']} on {e['task']}: {e['clean_score']:.3f}, unselected "
+           f"{e.get('clean_score_unselected', e['clean_score']):.3f}" for e in zoo.entries()
+           if not e["competent"]]
+    assert not bad, bad
+
+
 def test_unknown_victims_and_damaged_files_are_errors(tmp_zoo, monkeypatch, tmp_path):
     zdir, rec, _ = tmp_zoo
     monkeypatch.setattr(zoo, "ZOO_DIR", zdir)

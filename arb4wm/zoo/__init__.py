@@ -43,6 +43,15 @@ class ZooError(ValueError):
     """A victim the zoo does not hold, or a shipped file that fails its checksum."""
 
 
+class NotCompetent(ZooError):
+    """An export asked to be competent (``add(competent_only=True)``) that is not: nothing was
+    installed. ``record`` is the manifest entry it would have had (its scores, selection)."""
+
+    def __init__(self, message: str, record: dict):
+        super().__init__(message)
+        self.record = record
+
+
 def _read_manifest(path: Path | None = None) -> dict:
     path = Path(path) if path is not None else ZOO_DIR / "manifest.json"
     if not path.exists():
@@ -294,7 +303,8 @@ def _unselected_mean(seeds, scores, selected) -> float:
 
 def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None = None,
         episode_frames: int | None = None, checkpoint: str = "checkpoint.pt",
-        progress: bool = False, validation_seeds=VALIDATION_SEEDS) -> dict:
+        progress: bool = False, validation_seeds=VALIDATION_SEEDS,
+        competent_only: bool = False) -> dict:
     """Export a finished training run into the zoo: a float16 compact checkpoint, its clean
     score over ``seeds`` (full-length episodes, measured on the exported file) and the task's
     baselines (computed once per task and seed set). Replaces an entry of the same agent and task.
@@ -304,6 +314,11 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     that selected it, so a reader can see the selection and its overlap with ``seeds``) or
     ``validation`` (:func:`select_by_validation` on ``validation_seeds``; ``selected`` records
     every candidate's scores).
+
+    ``competent_only``: install the victim only if it is competent (:func:`competence_margin`
+    above the better baseline on ``seeds`` and on those of them that did not choose it); else
+    raise :class:`NotCompetent` with the entry it would have had, leaving the zoo's victims and
+    files as they were (an entry it would have replaced stays). Baselines it measured are kept.
     """
     import torch
 
@@ -375,19 +390,20 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
 
     with hold(zoo_dir, wait=True, what="a zoo's manifest"):  # exports running side by side
         return _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, task,
-                       look, seeds, scores, episode_frames, eval_wall, progress)
+                       look, seeds, scores, episode_frames, eval_wall, progress, competent_only)
 
 
 def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, task, look,
-            seeds, scores, episode_frames, eval_wall, progress) -> dict:
+            seeds, scores, episode_frames, eval_wall, progress, competent_only=False) -> dict:
     """The manifest entry of an exported victim, written (with its file) into the zoo."""
     import torch
 
     zoo_dir = manifest_path.parent
     manifest = _read_manifest(manifest_path)
     base = manifest.setdefault("baselines", {})
-    if (task not in base or base[task].get("seeds") != list(seeds)
-            or base[task].get("episode_frames") != episode_frames):
+    measured = (task not in base or base[task].get("seeds") != list(seeds)
+                or base[task].get("episode_frames") != episode_frames)
+    if measured:
         base[task] = measure_baselines(task, seeds, episode_frames, progress)
     unselected = _unselected_mean(seeds, scores, cfg.get("selected"))
     best_base = max(float(np.mean(base[task]["random"])), float(np.mean(base[task]["zero"])))
@@ -425,6 +441,16 @@ def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, ta
     )
     # flagged where seeds it reports also chose it; notebook 01 and `arb4wm zoo` show it
     record["chosen_on_reported_seeds"] = selection_overlap(record)
+    if competent_only and not record["competent"]:
+        out.unlink()
+        if measured:  # an hour's work on MetaWorld: kept for the next export
+            _write_manifest(manifest, manifest_path)
+        bar = best_base + competence_margin(task)
+        raise NotCompetent(
+            f"{agent} on {task} is not competent: {record['clean_score']:.3f} on seeds "
+            f"{seeds[0]}-{seeds[-1]}, {unselected:.3f} on those that did not choose it, against "
+            f"the bar {bar:.3f} (the better baseline {best_base:.3f} + "
+            f"{competence_margin(task)}); nothing was installed in {zoo_dir}", record)
     old = [e for e in manifest["victims"] if e["agent"] == agent and e["task"] == task]
     manifest["victims"] = [e for e in manifest["victims"] if e not in old] + [record]
     os.replace(out, final)
@@ -438,6 +464,6 @@ def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, ta
 
 __all__ = ["BASELINE_LOOK", "measure_baselines", "COMPETENCE_MARGIN", "EVAL_SEEDS", "MANIFEST", "METAWORLD_MARGIN",
            "RENDER", "VALIDATION_SEEDS", "competence_margin", "record_baselines",
-           "ZooError", "add", "baseline_scores", "baselines", "entries", "entry", "is_zoo_dir",
+           "NotCompetent", "ZooError", "add", "baseline_scores", "baselines", "entries", "entry", "is_zoo_dir",
            "load", "path",
            "render_look", "select_by_validation", "selection_overlap", "selection_seeds"]

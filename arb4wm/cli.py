@@ -162,11 +162,12 @@ def _cmd_zoo(args) -> int:
         refused = []
         for run in args.runs:
             try:
-                e = zoo.add(run, checkpoint=checkpoint, progress=True, validation_seeds=seeds,
-                            zoo_dir=args.zoo, competent_only=args.competent_only)
+                e, installed = zoo.add(run, checkpoint=checkpoint, progress=True,
+                                       validation_seeds=seeds, zoo_dir=args.zoo,
+                                       competent_only=args.competent_only), True
             except zoo.NotCompetent as err:
-                e = err.record
-                refused.append((str(err), run))
+                e, installed = err.record, False
+                refused.append(str(err))
             if checkpoint == "validation":
                 for c in e["selected"]["candidates"]:
                     print(f"  candidate {c['file']} (step {c['step']}): periodic "
@@ -175,7 +176,7 @@ def _cmd_zoo(args) -> int:
                           + ("  <- chosen" if c["step"] == e["selected"]["step"] else ""))
             unsel = (f"{e['clean_score_unselected']:.3f} on the seeds that did not choose it, "
                      f"competent: {'yes' if e['competent'] else 'no'}")
-            if refused and refused[-1][1] is run:
+            if not installed:
                 print(f"refused {e['agent']} on {e['task']}: clean {e['clean_score']:.3f}, {unsel}")
                 continue
             print(f"added {e['agent']} on {e['task']}: clean {e['clean_score']:.3f} over seeds "
@@ -183,7 +184,7 @@ def _cmd_zoo(args) -> int:
                   f"zero {e['baseline_zero']:.3f}; {unsel}); {e['bytes'] / 1e6:.1f} MB -> "
                   f"{e['file']}")
         if refused:
-            raise SystemExit("arb4wm zoo add: " + "; ".join(msg for msg, _ in refused))
+            raise SystemExit("arb4wm zoo add: " + "; ".join(refused))
         return 0
     # unselected: the score over the seeds that did not select the checkpoint (older entries:
     # no selection, so the same as clean)

@@ -144,14 +144,23 @@ def candidate_rank(score: float, ret: float | None, step: int) -> tuple:
     return (float(score), -np.inf if ret is None else float(ret), int(step))
 
 
+def selected_return(selected: dict, curve: list) -> float | None:
+    """A selection record's mean raw return: its own, else (weights saved before the record
+    held one) the mean of the ``returns`` its evaluation logged in the curve, else None."""
+    if selected.get("return") is not None:
+        return float(selected["return"])
+    rec = next((c for c in curve if c.get("kind", "eval") == "eval"
+                and c.get("step") == selected.get("step") and c.get("returns")), None)
+    return None if rec is None else round(float(np.mean(rec["returns"])), 3)
+
+
 def _held_candidates(folder) -> dict[Path, tuple[float, float | None, int]]:
     held = {}
     for path in sorted(Path(folder).glob("step-*.pt")):
         try:
             payload = torch.load(path, map_location="cpu", weights_only=True)
             sel = payload["config"]["selected"]
-            ret = sel.get("return")
-            held[path] = (float(sel["score"]), None if ret is None else float(ret),
+            held[path] = (float(sel["score"]), selected_return(sel, payload.get("curve") or []),
                           int(sel["step"]))
         except Exception as err:  # truncated zip, foreign file, missing keys
             raise CheckpointError(f"candidate {path} is damaged ({type(err).__name__}: {err}); "
@@ -573,9 +582,10 @@ class Trainer:
             for k in ("best_score", "best_return", "best_step"):
                 tr.pop(k, None)
             if self.best_path.exists():  # best.pt on disk is the truth (it may be newer)
-                sel = load_checkpoint(self.best_path, device="cpu").config.get("selected") or {}
+                best = load_checkpoint(self.best_path, device="cpu")
+                sel = best.config.get("selected") or {}
                 if "score" in sel:
-                    tr.update(best_score=sel["score"], best_return=sel.get("return"),
+                    tr.update(best_score=sel["score"], best_return=selected_return(sel, best.curve),
                               best_step=sel["step"])
             if tr["env_steps"] >= self.steps:
                 raise ValueError(f"train: {ckpt_path} already has {tr['env_steps']} agent steps "

@@ -233,7 +233,7 @@ def test_best_checkpoint_holds_the_best_evaluation(tmp_path):
 
 
 def test_keep_candidate_holds_the_k_best_and_replaces_a_rerun_step(tmp_path):
-    from arb4wm.train import candidate_scores, keep_candidate
+    from arb4wm.train import candidate_scores, keep_candidate, selected_return
 
     v = make_agent("dreamer", dataclasses.replace(get_preset("tiny"), **SMALL), TASK,
                    device="cpu")
@@ -257,9 +257,18 @@ def test_keep_candidate_holds_the_k_best_and_replaces_a_rerun_step(tmp_path):
     # whatever the step; one without a return ranks below one with it
     for p in tmp_path.iterdir():
         p.unlink()
-    kept = [offer(s, 0.0, r) for s, r in ((0, 900.0), (10, 2400.0), (20, 1500.0), (30, None))]
-    assert kept == [True, True, True, False]
+    kept = [offer(s, 0.0, r) for s, r in
+            ((0, 900.0), (10, 2400.0), (20, 1500.0), (30, 1000.0), (40, None))]
+    assert kept == [True, True, True, False, False]  # 1000 at 30: later, but nearer nothing
     assert sorted(candidate_scores(tmp_path).values()) == [(0.0, 10), (0.0, 20)]
+    # weights saved before selections recorded a return: the one their evaluation logged
+    old = dict(agent="dreamer", steps=50, selected=dict(step=50, score=0.0))
+    save_checkpoint(tmp_path / "step-0000050.pt", v, old,
+                    [dict(kind="eval", step=50, score=0.0, returns=[3000.0, 2000.0])])
+    assert selected_return(old["selected"], [dict(kind="eval", step=50, returns=[3.0, 2.0])]) == 2.5
+    assert selected_return(old["selected"], []) is None
+    assert not offer(60, 0.0, 2000.0)  # below 2500 (step 50) and 2400 (step 10)
+    assert sorted(candidate_scores(tmp_path).values()) == [(0.0, 10), (0.0, 50)]
 
 
 def test_a_fresh_run_drops_candidates_an_earlier_unsaved_run_left(tmp_path):

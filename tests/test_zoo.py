@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import pickle
 
 import numpy as np
 import pandas as pd
@@ -87,25 +88,34 @@ def test_competent_only_installs_a_competent_victim_and_leaves_the_zoo_alone_oth
     # a bar no victim can pass: refused, with the entry it would have had; nothing changes
     monkeypatch.setattr(zoo, "competence_margin", lambda task: 1.5)
     with pytest.raises(zoo.NotCompetent, match=r"not competent: .* against the bar \d\.\d{3} \(the "
-                       r"better baseline \d\.\d{3} \+ 1\.5\); nothing was installed"):
+                       r"better baseline \d\.\d{3} \+ 1\.5\); nothing was installed") as info:
         zoo.add(run, seeds=[20, 21], zoo_dir=mine, episode_frames=16, competent_only=True)
     assert {p.name: p.read_bytes() for p in mine.iterdir()} == before
-    try:
-        zoo.add(run, seeds=[20, 21], zoo_dir=mine, episode_frames=16, competent_only=True)
-    except zoo.NotCompetent as err:
-        assert not err.record["competent"]
-        assert err.record["clean_score"] == pytest.approx(rec["clean_score"])
+    assert not info.value.record["competent"]
+    assert info.value.record["clean_score"] == pytest.approx(rec["clean_score"])
+    assert pickle.loads(pickle.dumps(info.value)).record == info.value.record  # from a worker
+    # into a zoo without the task's baselines: refused, and the baselines it measured are kept
+    empty = tmp_path / "empty"
+    with pytest.raises(zoo.NotCompetent):
+        zoo.add(run, seeds=[20, 21], zoo_dir=empty, episode_frames=16, competent_only=True)
+    manifest = json.loads((empty / "manifest.json").read_text())
+    assert manifest["victims"] == [] and manifest["baselines"][TASK]["seeds"] == [20, 21]
+    assert not list(empty.glob("*.pt")) and not list(empty.glob(".*.new"))
     # a bar it passes: installed as without the flag
     monkeypatch.setattr(zoo, "competence_margin", lambda task: -1.5)
     got = zoo.add(run, seeds=[20, 21], zoo_dir=mine, episode_frames=16, competent_only=True)
     assert got["competent"] and json.loads((mine / "manifest.json").read_text())["victims"] == [got]
-    # the command line prints what it refused and exits non-zero
-    def refuse(run, **kw):
-        raise zoo.NotCompetent("r2dreamer on dmc/cartpole-balance is not competent", rec)
-    monkeypatch.setattr(zoo, "add", refuse)
+    # the command line installs what passes, prints what it refused and exits non-zero
+    def add_or_refuse(run, **kw):
+        if run == "refuse-me":
+            raise zoo.NotCompetent("r2dreamer on dmc/cartpole-balance is not competent", rec)
+        assert kw["competent_only"]
+        return rec
+    monkeypatch.setattr(zoo, "add", add_or_refuse)
     with pytest.raises(SystemExit, match="not competent"):
-        arb4wm.cli.main(["zoo", "add", "--competent-only", str(run)])
-    assert "refused r2dreamer on dmc/cartpole-balance" in capsys.readouterr().out
+        arb4wm.cli.main(["zoo", "add", "--competent-only", "refuse-me", "ok", "refuse-me"])
+    out = capsys.readouterr().out.splitlines()
+    assert [x.split(" ")[0] for x in out] == ["refused", "added", "refused"]
 
 
 @pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not shipped yet")

@@ -47,9 +47,12 @@ class NotCompetent(ZooError):
     """An export asked to be competent (``add(competent_only=True)``) that is not: nothing was
     installed. ``record`` is the manifest entry it would have had (its scores, selection)."""
 
-    def __init__(self, message: str, record: dict):
+    def __init__(self, message: str, record: dict | None = None):
         super().__init__(message)
         self.record = record
+
+    def __reduce__(self):  # from a worker process: message and record both
+        return type(self), (str(self), self.record)
 
 
 def _read_manifest(path: Path | None = None) -> dict:

@@ -351,6 +351,44 @@ def test_validation_selection_chooses_on_held_out_seeds_and_records_every_candid
             _parse_seeds(text)
 
 
+def test_validation_ties_on_success_go_to_the_higher_return(tmp_path):
+    """MetaWorld's validation score is a success rate, so candidates tie (all 0 here): the one
+    whose episodes earned more reward wins, not the earliest or the latest."""
+    from arb4wm.train import evaluate_clean
+
+    task = "metaworld/reach"
+    agents = [make_agent("dreamer", PRESET, task, device="cpu", seed=k) for k in (2, 3, 4)]
+
+    def shipped(a):
+        r = make_agent("dreamer", PRESET, task, device="cpu")
+        r.load_state_dict(a.state_dict())
+        with torch.no_grad():
+            for q in r.parameters():
+                q.copy_(q.half().float())
+        return r
+
+    got = [evaluate_clean(shipped(a), task, [40, 41], episode_frames=16, returns=True)
+           for a in agents]
+    assert all(float(sc.mean()) == 0.0 for sc, _ in got)  # a tie on success
+    ret = [float(r.mean()) for _, r in got]
+    assert len(set(ret)) == 3
+    order = sorted(range(3), key=lambda i: ret[i])  # lowest, middle, highest return
+    steps = {order[1]: 10, order[2]: 20, order[0]: 30}  # the best neither first nor last
+    cfg = dict(agent="dreamer", preset="custom", preset_values=PRESET.to_dict(), task=task,
+               seed=1, train_ratio=32.0, code_version="test", action_dim=agents[0].action_dim,
+               render=zoo.render_look(task))
+    run = tmp_path / "run"
+    for i, s in steps.items():
+        save_checkpoint(run / "candidates" / f"step-{s:07d}.pt", agents[i],
+                        dict(cfg, steps=s, frames=2 * s, selected=dict(
+                            by="periodic evaluation", step=s, score=0.0, eval_seeds=[50])), [])
+    path, record = zoo.select_by_validation(run, [40, 41], episode_frames=16)
+    assert path.name == "step-0000020.pt" and record["step"] == 20
+    by_step = {c["step"]: c["validation_return"] for c in record["candidates"]}
+    assert all(c["validation_score"] == 0.0 for c in record["candidates"])
+    assert by_step[20] > by_step[10] > by_step[30]  # as measured above (rounding aside)
+
+
 def test_baseline_policies_are_validated():
     with pytest.raises(ValueError, match="unknown baseline policy 'greedy'; valid: random, zero"):
         zoo.baseline_scores(TASK, [20], "greedy", episode_frames=4)

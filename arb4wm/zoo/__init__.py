@@ -221,7 +221,7 @@ def select_by_validation(run_dir, seeds=VALIDATION_SEEDS, episode_frames: int | 
     """Choose a run's checkpoint on held-out ``seeds``: every candidate its trainer kept
     (``candidates/``: the best periodic evaluations), ``best.pt`` and the latest state
     ``checkpoint.pt`` are evaluated there, rounded to float16 as the zoo ships them, and the best
-    mean wins (ties: the earlier step).
+    mean wins (ties: the higher mean raw return, then the earlier step).
 
     Returns the chosen file and its selection record: the validation seeds, and every
     candidate's step, periodic score and validation score. Its ``eval_seeds`` are the periodic
@@ -271,11 +271,14 @@ def select_by_validation(run_dir, seeds=VALIDATION_SEEDS, episode_frames: int | 
                                  unit="candidate", disable=not progress):
         f, ck = pool[(step, periodic)]
         round_as_shipped(ck.agent)
-        scores = evaluate_clean(ck.agent, ck.config["task"], seeds, episode_frames=episode_frames)
+        scores, returns = evaluate_clean(ck.agent, ck.config["task"], seeds,
+                                         episode_frames=episode_frames, returns=True)
         rows.append(dict(file=str(f.relative_to(run_dir)), step=step, periodic_score=periodic,
                          validation_score=float(np.mean(scores)),
-                         validation_scores=[float(x) for x in scores]))
-    best = max(rows, key=lambda r: (r["validation_score"], -r["step"]))
+                         validation_scores=[float(x) for x in scores],
+                         validation_return=round(float(np.mean(returns)), 3)))
+    # ties on score (MetaWorld's success rate): the higher mean return, then the earlier step
+    best = max(rows, key=lambda r: (r["validation_score"], r["validation_return"], -r["step"]))
     record = dict(by="validation", step=best["step"], score=best["validation_score"],
                   validation_seeds=seeds, eval_frames=episode_frames,
                   eval_seeds=sorted(periodic_seeds | set(seeds)), candidates=rows)

@@ -144,6 +144,11 @@ def candidate_rank(score: float, ret: float | None, step: int) -> tuple:
     return (float(score), -np.inf if ret is None else float(ret), int(step))
 
 
+def mean_return(returns) -> float:
+    """An evaluation's mean raw return, as selections record and rank it (3 decimals)."""
+    return round(float(np.mean(returns)), 3)
+
+
 def selected_return(selected: dict, curve: list) -> float | None:
     """A selection record's mean raw return: its own, else (weights saved before the record
     held one) the mean of the ``returns`` its evaluation logged in the curve, else None."""
@@ -151,7 +156,7 @@ def selected_return(selected: dict, curve: list) -> float | None:
         return float(selected["return"])
     rec = next((c for c in curve if c.get("kind", "eval") == "eval"
                 and c.get("step") == selected.get("step") and c.get("returns")), None)
-    return None if rec is None else round(float(np.mean(rec["returns"])), 3)
+    return None if rec is None else mean_return(rec["returns"])
 
 
 def _held_candidates(folder) -> dict[Path, tuple[float, float | None, int]]:
@@ -639,17 +644,18 @@ class Trainer:
         self.curve.append(rec)
         _log(self.log_path, rec)
 
+        ret = mean_return(returns)
+
         def selected_cfg(by):
             return dict(self.config, steps=tr["env_steps"], frames=2 * tr["env_steps"],
                         selected=dict(by=by, step=rec["step"], score=rec["score"],
-                                      **{"return": mean_return},
+                                      **{"return": ret},
                                       eval_frames=self.eval_frames, eval_seeds=self.eval_seeds))
 
-        mean_return = round(float(np.mean(returns)), 3)
         best = (tr.get("best_score", -np.inf), tr.get("best_return"), tr.get("best_step", -1))
-        if candidate_rank(rec["score"], mean_return, rec["step"]) > candidate_rank(*best):
+        if candidate_rank(rec["score"], ret, rec["step"]) > candidate_rank(*best):
             # keep the best evaluation's weights
-            tr.update(best_score=rec["score"], best_return=mean_return, best_step=rec["step"])
+            tr.update(best_score=rec["score"], best_return=ret, best_step=rec["step"])
             save_checkpoint(self.best_path, self.agent,
                             selected_cfg("best periodic evaluation"), list(self.curve))
         if self.keep_candidates:

@@ -231,7 +231,7 @@ def select_by_validation(run_dir, seeds=VALIDATION_SEEDS, episode_frames: int | 
     from tqdm.auto import tqdm
 
     from ..train import (CANDIDATES, TRAIN_SEED_BASE, CheckpointError, evaluate_clean,
-                         load_checkpoint)
+                         load_checkpoint, mean_return)
 
     run_dir = Path(run_dir)
     seeds = [int(s) for s in seeds]
@@ -276,7 +276,7 @@ def select_by_validation(run_dir, seeds=VALIDATION_SEEDS, episode_frames: int | 
         rows.append(dict(file=str(f.relative_to(run_dir)), step=step, periodic_score=periodic,
                          validation_score=float(np.mean(scores)),
                          validation_scores=[float(x) for x in scores],
-                         validation_return=round(float(np.mean(returns)), 3)))
+                         validation_return=mean_return(returns)))
     # ties on score (MetaWorld's success rate): the higher mean return, then the earlier step
     best = max(rows, key=lambda r: (r["validation_score"], r["validation_return"], -r["step"]))
     record = dict(by="validation", step=best["step"], score=best["validation_score"],

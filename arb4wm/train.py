@@ -639,6 +639,7 @@ class Trainer:
                                          seed=self.seed, returns=True)
         rec = dict(kind="eval", step=tr["env_steps"], frames=2 * tr["env_steps"],
                    updates=tr["updates"], wall=round(tr["wall"], 1),
+                   paused=round(tr.get("paused", 0.0), 1),
                    score=float(np.mean(scores)), scores=[float(s) for s in scores],
                    returns=[round(float(r), 3) for r in returns])
         self.curve.append(rec)

@@ -207,6 +207,8 @@ def test_best_checkpoint_holds_the_best_evaluation(tmp_path):
     # each evaluation logs its episodes' raw returns beside their scores (DMC: return / frames)
     for r in ck.curve:
         np.testing.assert_allclose(np.array(r["returns"]) / 10, r["scores"], atol=1e-3)
+        # and the run's pauses so far, for a victim exported from weights without trainer state
+        assert r["paused"] >= 0.0, r
     best = load_checkpoint(out / "best.pt", device="cpu")
     sel = best.config["selected"]
     # ranked by score, then mean raw return, then the later step

@@ -157,8 +157,8 @@ def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path
 
     run = tmp_path / "run"
     v = make_agent("dreamer", PRESET, TASK, device="cpu", seed=1)
-    curve = [dict(kind="eval", step=s, frames=2 * s, updates=s // 10, wall=float(s), score=x,
-                  scores=[x]) for s, x in ((0, 0.2), (50, 0.7), (100, 0.4))]
+    curve = [dict(kind="eval", step=s, frames=2 * s, updates=s // 10, wall=float(s),
+                  paused=s / 10, score=x, scores=[x]) for s, x in ((0, 0.2), (50, 0.7), (100, 0.4))]
     cfg = dict(agent="dreamer", preset="custom", preset_values=dict(PRESET.to_dict(), lr=1e-4),
                task=TASK, action_dim=v.action_dim, seed=1, steps=100, frames=200, train_ratio=32.0,
                code_version="test",
@@ -175,6 +175,8 @@ def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path
                   checkpoint="best.pt")
     assert rec["source"] == "best.pt" and rec["selected"] == sel
     assert (rec["steps"], rec["updates"], rec["wall_s"]) == (50, 5, 50.0)  # at the selection
+    # best.pt holds no trainer state: the pauses come from its last evaluation (was: None)
+    assert rec["paused_s"] == 5.0
     assert [c["step"] for c in rec["curve"]] == [0, 50, 100]  # the whole run
     assert rec["retuned"] == cfg["retuned"] and len(rec["retuned"]) == 2  # the run's, not best.pt's
     assert (rec["run_steps"], rec["run_wall_s"]) == (100, 100.0)

@@ -415,15 +415,17 @@ def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, ta
     best_base = max(float(np.mean(base[task]["random"])), float(np.mean(base[task]["zero"])))
     trainer = ck.trainer or {}
     wall_s = round(float(trainer.get("wall", ck.curve[-1]["wall"] if ck.curve else 0.0)), 1)
+    # a candidate or best.pt has no trainer state: its last evaluation logged the pauses so far
+    paused = trainer.get("paused", ck.curve[-1].get("paused") if ck.curve else None)
     record = dict(
         agent=agent, task=task, preset=cfg["preset"], render=look, file=name, sha256=sha256(out),
         bytes=out.stat().st_size, seed=cfg["seed"], steps=cfg["steps"], frames=cfg["frames"],
         updates=int(trainer.get("updates", ck.curve[-1]["updates"] if ck.curve else 0)),
         # training time less the time the process was stopped (paused_s; None: not measured,
-        # a run from before the trainer measured it, whose wall_s includes its pauses)
+        # a run from before the trainer measured it, whose wall_s includes its pauses, or weights
+        # saved at an evaluation before the curve logged the pauses)
         wall_s=wall_s,
-        paused_s=(None if trainer.get("paused") is None
-                  else round(float(trainer["paused"]), 1)),
+        paused_s=None if paused is None else round(float(paused), 1),
         train_ratio=cfg["train_ratio"], code_version=cfg["code_version"],
         preset_values=cfg["preset_values"], eval_seeds=seeds, eval_episode_frames=episode_frames,
         clean_scores=[float(s) for s in scores], clean_score=float(np.mean(scores)),

@@ -262,7 +262,8 @@ def _cmd_reproduce(args) -> int:
             wall = sum(r.get("wall_s", 0.0) for r in grids)
             print(f"estimated grid time {wall / 60:.1f} min wall (the cells only: not the kernels, "
                   f"bootstrap, plots or the notebooks without a grid; from costs measured here, "
-                  f"each on one core)")
+                  f"each on one core, as many processes measuring side by side as a notebook "
+                  f"has workers)")
             if warn:
                 print(warn)
         return 0

@@ -101,8 +101,9 @@ def plan(profile: str = "quick", only: list[str] | None = None,
     missing from the results store it would use, and the work those take (episodes, agent
     steps, batched gradient passes: :func:`arb4wm.grid.dry_run`). A cell two notebooks share is
     counted in the first that runs it, as the run computes it once. ``measure``: also each
-    notebook's estimated grid time (``estimate_s``, on one worker, from costs measured here; and
-    ``wall_s``, that over the notebook's ``workers``). A notebook without a grid of its own
+    notebook's estimated grid time (``estimate_s``, on one worker, from costs measured here with
+    the notebook's other local workers measuring alongside; and ``wall_s``, that over its
+    ``workers``). A notebook without a grid of its own
     (saliency, ranking, the interface) has ``grid`` False."""
     from types import SimpleNamespace
 
@@ -117,9 +118,11 @@ def plan(profile: str = "quick", only: list[str] | None = None,
         p = SimpleNamespace(**profile_params(profile, name, overrides))
         exp = notebook_experiment(name, p)
         pairs = exp.victim_tasks()
-        info = dry_run(exp, results_store(p), measure=measure, skip=frozenset(counted))
+        local = (p.executor or "local") == "local"
+        info = dry_run(exp, results_store(p), measure=measure, skip=frozenset(counted),
+                       workers=p.workers if local else None)
         counted |= info.pop("keys")
-        if "estimate_s" in info and (p.executor or "local") == "local":
+        if "estimate_s" in info and local:
             info["wall_s"] = info["estimate_s"] / max(1, p.workers or 0)
         rows.append(dict(notebook=name, grid=True, pairs=len(pairs), **info))
     return rows

@@ -167,6 +167,24 @@ def test_dry_run_counts_and_estimates(tmp_path, ckpts, capsys):
     assert f"{n} cells ({n} to compute), {2 * n} episodes" in out and "estimated" in out
 
 
+def test_the_estimate_is_measured_with_the_other_workers_alongside(tmp_path, ckpts, monkeypatch):
+    # measured one process at a time, the costs left out what a run's second worker does to the
+    # first: the quick profile ran 1.25x slower than its estimate on 2 workers
+    from arb4wm.grid import executors
+
+    monkeypatch.setattr(executors, "_COSTS", {})
+    monkeypatch.setattr(executors, "_MEASURED", set())
+    exp = grid.Experiment.from_yaml(write_spec(tmp_path / "s.yaml", spec(ckpts)))
+    info = grid.dry_run(exp, tmp_path / "st", workers=2)
+    assert info["measured_alongside"] == 1 and info["estimate_s"] > 0
+    assert "1 more process(es) measuring alongside" in info["estimate_note"]
+    monkeypatch.setattr(executors, "_COSTS", {})
+    monkeypatch.setattr(executors, "_MEASURED", set())
+    alone = grid.dry_run(exp, tmp_path / "st", workers=1)
+    assert alone["measured_alongside"] == 0 and "alongside" not in alone["estimate_note"]
+    assert set(executors._MEASURED) == {executors.cost_key(exp, c) for c in exp.cells()}
+
+
 def _shards(store):
     return sorted(p.name for p in store.glob("*.parquet")) if store.exists() else []
 

@@ -204,9 +204,9 @@ def test_the_estimate_is_each_cells_work_times_its_measured_costs(tmp_path, monk
     unit = dict(env_s=1.0, fwd_s=0.1, src_fwd_s=0.01, grad_s=0.001)
     seen = []
 
-    def fake(exp, cells, repeats=3):
-        seen.append(len(cells))
-        return {executors.cost_key(exp, c): unit for c in cells}
+    def fake(exp, cells, repeats=3, alongside=0):
+        seen.append((len(cells), alongside))
+        return executors.Costs({executors.cost_key(exp, c): unit for c in cells})
 
     monkeypatch.setattr(executors, "measure_costs", fake)
     rows = {r["notebook"]: r for r in reproduce.plan("smoke", only=["01", "02"], measure=True)}
@@ -223,7 +223,7 @@ def test_the_estimate_is_each_cells_work_times_its_measured_costs(tmp_path, monk
     assert rows["02_attack_objectives"]["wall_s"] == pytest.approx(want)  # workers: 0
     assert sum(g for _, _, g in work) == rows["02_attack_objectives"]["gradient_passes"]
     assert rows["01_clean_performance"]["estimate_s"] == pytest.approx(2 * 8 * 1.1)
-    assert seen == [2, len(todo)]
+    assert seen == [(2, 0), (len(todo), 0)]  # smoke: workers 0, nothing measures alongside
 
 
 @needs_zoo

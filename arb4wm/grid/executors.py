@@ -392,12 +392,14 @@ def cell_work(cell: Cell) -> tuple[int, int, int]:
     return steps, attacked, attacked * passes
 
 
-def dry_run(exp: Experiment, store=None, measure: bool = True, skip=frozenset()) -> dict:
+def dry_run(exp: Experiment, store=None, measure: bool = True, skip=frozenset(),
+            workers: int | None = None) -> dict:
     """Cells, episodes, attacked gradient passes and a cost estimate from measured per-step
     costs (:func:`measure_costs`: per task an env-pool step of E episodes, per victim a forward
-    pass and a forward/backward on E frames, each on one core as a local worker runs them).
-    ``skip``: cell keys counted elsewhere (an earlier notebook of the same run computes them).
-    ``estimate_s`` is the work on one worker; ``keys`` the cells to compute."""
+    pass and a forward/backward on E frames, each on one core as a local worker runs them, with
+    ``workers`` - 1 other processes measuring the same alongside, as a run's other workers would
+    compute). ``skip``: cell keys counted elsewhere (an earlier notebook of the same run computes
+    them). ``estimate_s`` is the work on one worker; ``keys`` the cells to compute."""
     cells = exp.every_cell()
     todo = [c for c in pending(exp, store, report=lambda m: None) if c.key not in skip]
     episodes = sum(len(c.seeds) for c in cells)
@@ -407,13 +409,17 @@ def dry_run(exp: Experiment, store=None, measure: bool = True, skip=frozenset())
     info = dict(cells=len(cells), pending=len(todo), episodes=episodes, agent_steps=steps,
                 gradient_passes=iters, keys=frozenset(c.key for c in todo))
     if measure and todo:
-        costs = measure_costs(exp, todo)
+        alongside = max(0, (workers or 1) - 1)
+        costs = measure_costs(exp, todo, alongside=alongside)
         info["estimate_s"] = estimate_seconds(exp, todo, costs)
         first = costs[cost_key(exp, todo[0])]
         info["env_step_s"], info["grad_pass_s"] = first["env_s"], first["grad_s"]
+        info["measured_alongside"] = costs.alongside
         e = sorted({len(c.seeds) for c in todo})
         info["estimate_note"] = (f"at E={'/'.join(map(str, e))}, {len(costs)} task-victim "
-                                 f"settings measured on this machine, one core each")
+                                 f"settings measured on this machine, one core each"
+                                 + (f", {alongside} more process(es) measuring alongside"
+                                    if alongside else ""))
     return info
 
 
@@ -439,13 +445,66 @@ def estimate_seconds(exp: Experiment, cells: list[Cell], costs: dict) -> float:
 _COSTS: dict = {}  # measured costs of this process, by (what, task or checkpoint, render, E)
 
 
-def measure_costs(exp: Experiment, cells: list[Cell], repeats: int = 3) -> dict:
+class Costs(dict):
+    """:func:`measure_costs`'s answer: a dict by :func:`cost_key`, with ``alongside``, how many
+    other processes were measuring the same from before it started until it ended (0: alone,
+    or every setting was measured earlier in this process)."""
+
+    alongside = 0
+
+
+def _measure_alongside(exp, cells, repeats, ready, stop):
+    """A process measuring the same costs over and over until ``stop``: the load that a
+    run's other local workers put on the machine (shared caches, memory bandwidth, clocks)."""
+    while not stop.is_set():
+        _COSTS.clear()
+        _measure_here(exp, cells, repeats)
+        ready.set()
+
+
+def measure_costs(exp: Experiment, cells: list[Cell], repeats: int = 3,
+                  alongside: int = 0) -> Costs:
     """Per setting of ``cells`` (task, victim, transfer source, E), measured here on one core
     (one torch thread, the env pool stepping in this process, as each local worker runs a
     cell): ``env_s``, one env-pool step of E episodes with the victim's render look; ``fwd_s``,
     the victim's forward pass on E frames; ``src_fwd_s`` and ``grad_s``, the attacker's (the
     source for a transfer cell, else the victim) forward pass and forward/backward pass. Each
-    is the mean of ``repeats`` after one warm-up; measured once per process."""
+    is the mean of ``repeats`` after one warm-up; measured once per process. ``alongside``:
+    that many other processes measure the same at the same time (started first, each past its
+    first round before this one starts), as a run's other workers load the machine: measured
+    alone, one worker of two ran the quick profile's cells 1.25x slower than estimated."""
+    if alongside > 0 and any(cost_key(exp, c) not in _MEASURED for c in cells):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        ready = [ctx.Event() for _ in range(alongside)]
+        stop = ctx.Event()
+        procs = [ctx.Process(target=_measure_alongside, args=(exp, cells, repeats, r, stop),
+                             daemon=True) for r in ready]
+        for proc in procs:
+            proc.start()
+        try:
+            for r, proc in zip(ready, procs):
+                while not r.wait(1.0):
+                    if not proc.is_alive():
+                        raise RuntimeError(f"a cost-measuring process alongside exited with "
+                                           f"code {proc.exitcode} before measuring")
+            out = _measure_here(exp, cells, repeats)
+            out.alongside = sum(proc.is_alive() for proc in procs)  # still at it: throughout
+        finally:
+            stop.set()
+            for proc in procs:
+                proc.join(120)
+                if proc.is_alive():
+                    proc.terminate()
+        return out
+    return _measure_here(exp, cells, repeats)
+
+
+_MEASURED: set = set()  # the cost keys this process has measured
+
+
+def _measure_here(exp: Experiment, cells: list[Cell], repeats: int) -> Costs:
     import torch
 
     from ..envs import EnvPool
@@ -479,7 +538,7 @@ def measure_costs(exp: Experiment, cells: list[Cell], repeats: int = 3) -> dict:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        out = {}
+        out = Costs()
         for c in cells:
             key = cost_key(exp, c)
             if key in out:
@@ -498,6 +557,7 @@ def measure_costs(exp: Experiment, cells: list[Cell], repeats: int = 3) -> dict:
             src_fwd, src_grad = passes(source_path, e, frames) if source_path else (fwd, grad)
             out[key] = dict(env_s=_COSTS["env", task, render, e], fwd_s=fwd, src_fwd_s=src_fwd,
                             grad_s=src_grad)
+            _MEASURED.add(key)
         return out
     finally:
         torch.set_num_threads(threads)
@@ -508,7 +568,7 @@ def main_evaluate(args) -> int:
     exp = Experiment.from_yaml(args.spec)
     exp.report_left_out(lambda m: print(m, file=sys.stderr))
     if args.dry_run:
-        info = dry_run(exp, args.store)
+        info = dry_run(exp, args.store, workers=args.workers if args.executor == "local" else None)
         print(f"{exp.name}: {info['cells']} cells ({info['pending']} to compute), "
               f"{info['episodes']} episodes, {info['agent_steps']} agent steps and "
               f"{info['gradient_passes']} batched gradient passes to run")

@@ -443,6 +443,7 @@ def estimate_seconds(exp: Experiment, cells: list[Cell], costs: dict) -> float:
 
 
 _COSTS: dict = {}  # measured costs of this process, by (what, task or checkpoint, render, E)
+_MEASURED: set = set()  # the cost keys (:func:`cost_key`) this process has measured
 
 
 class Costs(dict):
@@ -499,9 +500,6 @@ def measure_costs(exp: Experiment, cells: list[Cell], repeats: int = 3,
                     proc.terminate()
         return out
     return _measure_here(exp, cells, repeats)
-
-
-_MEASURED: set = set()  # the cost keys this process has measured
 
 
 def _measure_here(exp: Experiment, cells: list[Cell], repeats: int) -> Costs:

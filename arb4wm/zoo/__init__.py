@@ -413,14 +413,18 @@ def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, ta
         base[task] = measure_baselines(task, seeds, episode_frames, progress)
     unselected = _unselected_mean(seeds, scores, cfg.get("selected"))
     best_base = max(float(np.mean(base[task]["random"])), float(np.mean(base[task]["zero"])))
-    trainer = ck.trainer or {}
-    wall_s = round(float(trainer.get("wall", ck.curve[-1]["wall"] if ck.curve else 0.0)), 1)
-    # a candidate or best.pt has no trainer state: its last evaluation logged the pauses so far
-    paused = trainer.get("paused", ck.curve[-1].get("paused") if ck.curve else None)
+    trainer, last = ck.trainer or {}, (ck.curve[-1] if ck.curve else {})
+
+    def at_save(key, default):
+        """The trainer state's ``key``; a candidate or best.pt has none: its last evaluation's."""
+        return trainer.get(key, last.get(key, default))
+
+    wall_s = round(float(at_save("wall", 0.0)), 1)
+    paused = at_save("paused", None)
     record = dict(
         agent=agent, task=task, preset=cfg["preset"], render=look, file=name, sha256=sha256(out),
         bytes=out.stat().st_size, seed=cfg["seed"], steps=cfg["steps"], frames=cfg["frames"],
-        updates=int(trainer.get("updates", ck.curve[-1]["updates"] if ck.curve else 0)),
+        updates=int(at_save("updates", 0)),
         # training time less the time the process was stopped (paused_s; None: not measured,
         # a run from before the trainer measured it, whose wall_s includes its pauses, or weights
         # saved at an evaluation before the curve logged the pauses)

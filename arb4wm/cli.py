@@ -523,6 +523,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--store", default=None, help="results folder (default: $ARB4WM_RESULTS "
                     "or results/)")
     ev.add_argument("--dry-run", action="store_true", help="print cells, episodes and cost")
+    ev.add_argument("--batch-rows", type=int, default=None, metavar="N",
+                    help="local executor: cells that differ only in their attack run together, "
+                         "at most N episodes a batch (default 48; 0: one cell at a time; the "
+                         "numbers are the same)")
     ev.set_defaults(func=lambda a: __import__("arb4wm.grid", fromlist=["x"]).main_evaluate(a))
 
     im = sub.add_parser("import", help="import an agent trained elsewhere as a victim")

@@ -26,6 +26,7 @@ samples at every iteration (EOT, Athalye et al. 2018), apart from the defense's 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -163,6 +164,10 @@ class Seeds:
         key = int(ss.generate_state(2, np.uint32).astype(np.uint64) @ [1, 2**32])
         return torch.Generator(device=self.device).manual_seed(key % (2**63))
 
+    def rows(self, rows) -> "Seeds":
+        """The generators of the batch rows ``rows`` (positions into ``episodes``) alone."""
+        return Seeds(self.seed, self.device, [self.episodes[i] for i in rows])
+
     def __call__(self, t: int, purpose: int, index: int | None = None):
         index = 0 if index is None else index + 1
         if self.episodes is None:
@@ -215,6 +220,25 @@ def sensitivity(attacker, x, state, first, generator):
     return grad.abs().sum((1, 2, 3)).detach(), out
 
 
+def take_rows(obj, rows, batch: int):
+    """The rows ``rows`` (a slice or an index tensor) of a batch-first object of ``batch``
+    rows: tensors whose first dimension is ``batch``, and dataclasses, named tuples, tuples,
+    lists and dicts of them, recursively; anything else (``Stateless``, None, a tensor of
+    another shape) is returned as it is."""
+    if isinstance(obj, torch.Tensor):
+        return obj[rows] if obj.dim() > 0 and obj.shape[0] == batch else obj
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.replace(obj, **{f.name: take_rows(getattr(obj, f.name), rows, batch)
+                                          for f in dataclasses.fields(obj) if f.init})
+    if isinstance(obj, tuple) and hasattr(obj, "_fields"):
+        return type(obj)(*(take_rows(v, rows, batch) for v in obj))
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(take_rows(v, rows, batch) for v in obj)
+    if isinstance(obj, dict):
+        return {k: take_rows(v, rows, batch) for k, v in obj.items()}
+    return obj
+
+
 def attack_reference(objective: str, attacker, x, state, first, shadow_out, g: Seeds, t: int,
                      clean=None) -> Reference:
     """The clean references an objective compares the attacked outputs with at one step:
@@ -235,17 +259,51 @@ def attack_reference(objective: str, attacker, x, state, first, shadow_out, g: S
                          action=clean.mean.detach())
 
 
+def _loop_settings(attack: AttackSpec) -> tuple:
+    """What an attack's optimizer loop depends on besides its objective: attacks that agree
+    on it are crafted in one loop, each row with its own objective (:func:`craft_many`)."""
+    return (attack.optimizer, attack.eps, attack.alpha, attack.steps, attack.restarts,
+            attack.decay if attack.optimizer == "mifgsm" else None, int(attack.latent_samples),
+            attack.adaptive, attack.eot_samples if attack.adaptive else None)
+
+
 def craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: Seeds, t: int,
            clean=None):
     """The perturbed frames for one step (B, 3, 64, 64), crafted on ``attacker``. ``clean``:
     the attacker's clean-frame outputs at ``state``, when the caller already has them."""
     if attack.objective == "random":
         return uniform_noise(x, attack.eps, g(t, NOISE_OBJ))
-    ref = attack_reference(attack.objective, attacker, x, state, first, shadow_out, g, t, clean)
-    objective = get_objective(attack.objective)
-    defense = attack.defense_obj if attack.adaptive else None
-    k = attack.eot_samples if defense is not None else 1
-    m = int(attack.latent_samples)
+    return _craft_loop([attack], [x.shape[0]], attacker, x, state, first, shadow_out, g, t,
+                       clean)
+
+
+def _craft_loop(attacks, sizes, attacker, x, state, first, shadow_out, g: Seeds, t: int,
+                clean=None):
+    """One optimizer loop for attacks of equal :func:`_loop_settings` on consecutive blocks
+    of rows (``sizes``), each block maximising its own attack's objective. Rows do not
+    interact (the objectives are per row, and so is every step of the loops), so each block
+    gets what :func:`craft` gives it alone."""
+    lead = attacks[0]
+    batch = x.shape[0]
+    blocks, at = [], 0
+    for n in sizes:
+        blocks.append(slice(at, at + n))
+        at += n
+    whole = len(attacks) == 1
+
+    def part(obj, block):
+        return obj if whole else take_rows(obj, block, batch)
+
+    if clean is None and not whole:  # one clean forward for all blocks
+        with torch.no_grad():
+            clean, _ = attacker.observe(x, state, first, generator=g(t, ATTACK_REF, 0))
+    refs = [attack_reference(a.objective, attacker, x, state, first, part(shadow_out, b), g, t,
+                             None if clean is None else part(clean, b))
+            for a, b in zip(attacks, blocks)]
+    objectives = [get_objective(a.objective) for a in attacks]
+    defense = lead.defense_obj if lead.adaptive else None
+    k = lead.eot_samples if defense is not None else 1
+    m = int(lead.latent_samples)
     iteration = [0]
 
     def loss_fn(xa):
@@ -258,15 +316,44 @@ def craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: Seeds, t
             for lat in range(m):
                 out, _ = attacker.observe(seen, state, first,
                                           generator=g(t, ATTACK_LATENT, i * m + lat))
-                total = total + objective(out, ref, attacker)
+                values = [fn(part(out, b), ref, attacker)
+                          for fn, b, ref in zip(objectives, blocks, refs)]
+                total = total + (values[0] if whole else torch.cat(values))
         return total / (k * m)
 
-    if attack.optimizer == "apgd":  # a random start of its own: every objective takes it
-        return apgd(loss_fn, x, attack.eps, attack.steps, attack.restarts, generator=g(t, START))
-    return attack_loop(loss_fn, x, attack.eps, attack.alpha, attack.steps,
-                       random_start=attack.objective in ZERO_GRADIENT_AT_ORIGIN,
-                       decay=attack.decay if attack.optimizer == "mifgsm" else None,
+    if lead.optimizer == "apgd":  # a random start of its own: every objective takes it
+        return apgd(loss_fn, x, lead.eps, lead.steps, lead.restarts, generator=g(t, START))
+    starts = [a.objective in ZERO_GRADIENT_AT_ORIGIN for a in attacks]
+    random_start = starts[0] if len(set(starts)) == 1 else torch.cat(
+        [torch.full((n,), s, dtype=torch.bool, device=x.device) for s, n in zip(starts, sizes)])
+    return attack_loop(loss_fn, x, lead.eps, lead.alpha, lead.steps, random_start=random_start,
+                       decay=lead.decay if lead.optimizer == "mifgsm" else None,
                        generator=g(t, START))
+
+
+def craft_many(parts, attacker, x, state, first, shadow_out, g: Seeds, t: int, clean=None):
+    """The perturbed frames (B, 3, 64, 64) of a batch whose rows belong to several attacks:
+    ``parts`` is a list of (attack, rows), rows an index array into the batch; rows in no part
+    are left clean. Random noise is drawn per part; the attacks whose optimizer loops agree
+    (:func:`_loop_settings`) are crafted together, one forward/backward per iteration for all
+    their rows. Each row gets what :func:`craft` gives it in a batch of its own attack."""
+    batch = x.shape[0]
+    x_adv = x.clone()
+    classes: dict = {}
+    for attack, rows in parts:
+        rows = torch.as_tensor(np.asarray(rows), dtype=torch.long, device=x.device)
+        if attack.objective == "random":
+            x_adv[rows] = uniform_noise(x[rows], attack.eps, g.rows(rows.tolist())(t, NOISE_OBJ))
+        else:
+            classes.setdefault(_loop_settings(attack), []).append((attack, rows))
+    for members in classes.values():
+        rows = torch.cat([r for _, r in members])
+        pick = rows.tolist()
+        x_adv[rows] = _craft_loop(
+            [a for a, _ in members], [len(r) for _, r in members], attacker, x[rows],
+            take_rows(state, rows, batch), first[rows], take_rows(shadow_out, rows, batch),
+            g.rows(pick), t, None if clean is None else take_rows(clean, rows, batch))
+    return x_adv
 
 
 def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | None = None,
@@ -284,14 +371,57 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
     any attack is crafted, with what :func:`craft` would be given (for measurements on the
     run's own states, :mod:`arb4wm.strength`); it must leave them as they are.
     """
-    from tqdm.auto import tqdm
-
     if attack is None:
         attack = AttackSpec(**attack_kwargs)
     elif attack_kwargs:
         raise ValueError("pass either attack=AttackSpec(...) or its fields as keywords, not both")
+    return _lockstep(victim, task_id, seeds, [attack], source, episode_frames, workers, seed,
+                     progress, pool, record, callback, probe)[0]
+
+
+def batch_key(attack: AttackSpec) -> tuple:
+    """What the attacks of one :func:`evaluate_many` batch must share: the temporal mode (of
+    the attacked ones; a clean run is never attacked) and the defense, which act on every row."""
+    return ((attack.mode, attack.n) if attack.eps > 0 else None,
+            attack.defense, tuple(sorted(attack.defense_params.items())))
+
+
+def evaluate_many(victim, task_id: str, attacks, seeds=range(20, 40), source=None,
+                  episode_frames: int | None = None, workers: int | None = None, seed: int = 0,
+                  progress: bool = True, pool: EnvPool | None = None, record: int = 0,
+                  callback=None) -> list[EvalResult]:
+    """Several cells of one victim on one task, in one lockstep batch of len(attacks) x E
+    episodes (public API): what :func:`evaluate` gives for each attack alone, episode for
+    episode (rows do not interact, every draw is keyed by the episode's seed, and a row rounds
+    the same way in a batch of any size), at the cost of one forward/backward per optimizer
+    iteration for all the attacks whose loops agree (:func:`craft_many`) instead of one per
+    attack. The attacks may differ in objective, optimizer, budget and iterations; the
+    attacked ones must share the temporal mode, and all the defense (:func:`batch_key`).
+    ``pool``: an open pool of len(attacks) x E episodes of this task (the seeds repeated
+    once per attack); ``record``: the first episodes of each cell kept as frames."""
+    attacks = list(attacks)
+    if not attacks or not all(isinstance(a, AttackSpec) for a in attacks):
+        raise ValueError("evaluate_many: attacks must be a non-empty list of AttackSpec")
+    keys = {batch_key(a) for a in attacks}
+    if len({k[1:] for k in keys}) > 1 or len({k[0] for k in keys} - {None}) > 1:
+        shown = "; ".join(f"{a.objective} eps={a.eps:g}: mode {a.mode}"
+                          f"{'' if a.n is None else f':{a.n}'}, defense {a.defense}"
+                          for a in attacks)
+        raise ValueError(f"evaluate_many: the attacks of one batch must share the temporal mode "
+                         f"(the attacked ones) and the defense; got {shown}")
+    return _lockstep(victim, task_id, seeds, attacks, source, episode_frames, workers, seed,
+                     progress, pool, record, callback, None)
+
+
+def _lockstep(victim, task_id, seeds, attacks, source, episode_frames, workers, seed, progress,
+              pool, record, callback, probe) -> list[EvalResult]:
+    """The loop of :func:`evaluate` and :func:`evaluate_many`: K = len(attacks) cells of E
+    episodes each, rows k*E .. (k+1)*E - 1 for attack k."""
+    from tqdm.auto import tqdm
+
     check_victim(victim)
-    require(victim if source is None else source, attack.objective)
+    for attack in attacks:
+        require(victim if source is None else source, attack.objective)
     if source is not None:
         check_victim(source)
     if source is not None and source.action_dim != victim.action_dim:
@@ -309,61 +439,70 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
         raise ValueError(f"the victim was trained on {trained_on}, not {task_id}: a victim is "
                          f"evaluated on its own task")
     dev = victim.device
-    g = Seeds(seed, dev, seeds)
-    e = len(seeds)
-    defense = attack.defense_obj
+    n_cells, e = len(attacks), len(seeds)
+    rows_seeds = seeds * n_cells
+    b = len(rows_seeds)  # batch rows: cell k's episodes are rows k*e .. (k+1)*e - 1
+    g = Seeds(seed, dev, rows_seeds)
+    lead = next((a for a in attacks if a.eps > 0), attacks[0])  # the batch's mode
+    defense = attacks[0].defense_obj
     render = check_render(getattr(victim, "render", "default"))  # the look it was trained with
     if pool is not None:
         want = resolve_frames(task_id, episode_frames)
         if (pool.task_id, len(pool.seeds), pool.episode_frames, pool.render) != (
-                task_id, e, want, render):
+                task_id, b, want, render):
             raise ValueError(f"pool holds {len(pool.seeds)} episodes of {pool.task_id} with "
-                             f"{pool.episode_frames} frames, render {pool.render!r}; this cell "
-                             f"needs {e} of {task_id} with {want}, render {render!r} (the "
+                             f"{pool.episode_frames} frames, render {pool.render!r}; this batch "
+                             f"needs {b} of {task_id} with {want}, render {render!r} (the "
                              "victim's look)")
         pool_cm = contextlib.nullcontext(pool)
     else:
-        pool_cm = EnvPool(task_id, seeds, episode_frames=episode_frames, workers=workers,
+        pool_cm = EnvPool(task_id, rows_seeds, episode_frames=episode_frames, workers=workers,
                           render=render)
     with pool_cm as pool, one_cpu_thread(dev):
         horizon = pool.max_steps
-        planned = schedule(attack.mode, horizon, attack.n) & (attack.eps > 0)
-        timing = Timing(e, horizon, attack.n) if attack.mode == "timed" else None
-        diag = {k: np.full((e, horizon), np.nan) for k in DIAGNOSTICS}
-        attacked_frames = np.zeros(e, np.int64)
-        max_linf = np.zeros(e)
-        obs = pool.reset(seeds)
+        # (K, T): which steps each cell attacks; per row, its cell's
+        planned = np.stack([schedule(lead.mode, horizon, lead.n) & (a.eps > 0) for a in attacks])
+        timing = Timing(b, horizon, lead.n) if lead.mode == "timed" and lead.eps > 0 else None
+        parts = [(a, np.arange(k * e, (k + 1) * e)) for k, a in enumerate(attacks) if a.eps > 0]
+        diag = {k: np.full((b, horizon), np.nan) for k in DIAGNOSTICS}
+        attacked_frames = np.zeros(b, np.int64)
+        max_linf = np.zeros(b)
+        obs = pool.reset(rows_seeds)
         k_rec = min(int(record), e)
-        rec_obs = np.zeros((k_rec, horizon, 3, 64, 64), np.uint8)
-        rec_delta = np.zeros((k_rec, horizon, 3, 64, 64), np.float32)
-        state, shadow = victim.initial_state(e), victim.initial_state(e)
-        src_state = source.initial_state(e) if source is not None else None
+        keep = np.concatenate([np.arange(k * e, k * e + k_rec) for k in range(n_cells)])
+        rec_obs = np.zeros((len(keep), horizon, 3, 64, 64), np.uint8)
+        rec_delta = np.zeros((len(keep), horizon, 3, 64, 64), np.float32)
+        state, shadow = victim.initial_state(b), victim.initial_state(b)
+        src_state = source.initial_state(b) if source is not None else None
         latent, prior = has_latent(victim), not missing_parts(victim, "dynamics_consistency")
-        first = torch.ones(e, dtype=torch.bool, device=dev)
-        for t in tqdm(range(horizon), desc=f"{task_id} {attack.objective} eps={attack.eps:g}",
-                      leave=False, disable=not progress):
+        first = torch.ones(b, dtype=torch.bool, device=dev)
+        desc = (f"{task_id} {lead.objective} eps={lead.eps:g}" if n_cells == 1
+                else f"{task_id} {n_cells} cells")
+        for t in tqdm(range(horizon), desc=desc, leave=False, disable=not progress):
             live = pool.alive.copy()
-            x = torch.as_tensor(obs, device=dev).float() / 255.0  # (E, 3, 64, 64)
+            x = torch.as_tensor(obs, device=dev).float() / 255.0  # (B, 3, 64, 64)
             with torch.no_grad():
                 sh_out, sh_next = victim.observe(x, shadow, first, generator=g(t, LATENT))
                 if source is not None:
                     src_out, src_next = source.observe(x, src_state, first, generator=g(t, LATENT))
-            rows, clean = np.full(e, bool(planned[t])), None
-            if planned[t] and timing is not None:  # decided online, per episode
+            rows, clean = np.repeat(planned[:, t], e), None
+            if planned[:, t].any() and timing is not None:  # decided online, per episode
                 attacker, at = (victim, state) if source is None else (source, src_state)
                 c, clean = sensitivity(attacker, x, at, first, g(t, ATTACK_REF, 0))
-                rows = timing.decide(t, c.cpu().numpy(), live)
+                rows = timing.decide(t, c.cpu().numpy(), live) & rows
             if probe is not None:
                 probe(t, *((victim, x, state, first, sh_out) if source is None
                            else (source, x, src_state, first, src_out)), g,
                       clean if source is None else src_out)
             if rows.any():
-                if source is None:
-                    x_adv = craft(attack, victim, x, state, first, sh_out, g, t, clean=clean)
+                attacker, at, out_ref, cl = ((victim, state, sh_out, clean) if source is None
+                                             # the source sits on its own shadow state: its
+                                             # clean outputs are src_out
+                                             else (source, src_state, src_out, src_out))
+                if n_cells == 1:
+                    x_adv = craft(attacks[0], attacker, x, at, first, out_ref, g, t, clean=cl)
                 else:
-                    # the source sits on its own shadow state: its clean outputs are src_out
-                    x_adv = craft(attack, source, x, src_state, first, src_out, g, t,
-                                   clean=src_out)
+                    x_adv = craft_many(parts, attacker, x, at, first, out_ref, g, t, clean=cl)
                 if not rows.all():
                     mask = torch.as_tensor(rows, device=dev).view(-1, 1, 1, 1)
                     x_adv = torch.where(mask, x_adv, x)
@@ -393,8 +532,8 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
                 diag[k][live, t] = v.cpu().numpy()[live]
             diag["attacked"][live, t] = rows[live]
             if k_rec:
-                rec_obs[:, t] = obs[:k_rec]
-                rec_delta[:, t] = (x_adv[:k_rec] - x[:k_rec]).cpu().numpy()
+                rec_obs[:, t] = obs[keep]
+                rec_delta[:, t] = (x_adv[keep] - x[keep]).cpu().numpy()
             obs, reward, _, _ = pool.step(out.action.cpu().numpy())
             diag["reward"][live, t] = reward[live]
             first = torch.zeros_like(first)
@@ -406,10 +545,17 @@ def evaluate(victim, task_id: str, seeds=range(20, 40), attack: AttackSpec | Non
         episodes = [dict(seed=s, ret=float(pool.returns[i]), score=float(scores[i]),
                          success=bool(pool.successes[i]), length=int(pool.lengths[i]),
                          attacked_frames=int(attacked_frames[i]), max_linf=float(max_linf[i]))
-                    for i, s in enumerate(seeds)]
-    config = dict(attack.to_dict(), task=task_id, seeds=seeds, seed=seed,
-                  episode_frames=pool.episode_frames, render=render,
-                  victim=getattr(victim, "agent_name", None),
-                  source=getattr(source, "agent_name", None) if source is not None else None)
-    frames = dict(obs=rec_obs[:, :t + 1], delta=rec_delta[:, :t + 1]) if k_rec else None
-    return EvalResult(episodes, diag, config, frames)
+                    for i, s in enumerate(rows_seeds)]
+    results = []
+    for k, attack in enumerate(attacks):
+        cell = slice(k * e, (k + 1) * e)
+        config = dict(attack.to_dict(), task=task_id, seeds=seeds, seed=seed,
+                      episode_frames=pool.episode_frames, render=render,
+                      victim=getattr(victim, "agent_name", None),
+                      source=getattr(source, "agent_name", None) if source is not None else None)
+        kept = slice(k * k_rec, (k + 1) * k_rec)
+        frames = (dict(obs=rec_obs[kept, :t + 1], delta=rec_delta[kept, :t + 1]) if k_rec
+                  else None)
+        results.append(EvalResult(episodes[cell], {n: v[cell] for n, v in diag.items()}, config,
+                                  frames))
+    return results

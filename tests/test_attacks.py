@@ -680,6 +680,53 @@ def test_a_rows_outputs_and_input_gradient_do_not_depend_on_the_batch_size():
                                        msg=lambda m, i=i, j=j: f"rows {i}:{j}: {m}")
 
 
+@pytest.mark.parametrize("agent_task", [("infonce", "dmc/reacher-easy"),
+                                        ("dreamerpro", "metaworld/reach")])
+def test_each_objective_and_its_gradient_do_not_depend_on_the_batch_size(agent_task):
+    """The policy head's std, the KL and entropy objectives and every objective's input
+    gradient, for a row alone and among 70: the elementwise kernels round the elements left
+    over after their vectorised chunks differently, so before ``nets.rowwise`` a zoo victim's
+    std, policy KL and policy-divergence gradient depended on the batch size (both victims
+    here failed)."""
+    from arb4wm import zoo
+    from arb4wm.evaluator import Seeds, attack_reference
+
+    v = zoo.load(*agent_task)
+    torch.manual_seed(0)
+    n = 70
+    x = torch.rand(n, 3, 64, 64)
+    st = v.initial_state(n)
+    st = type(st)(torch.rand_like(st.stoch), torch.randn_like(st.deter),
+                  torch.rand_like(st.action) * 2 - 1)
+    first = torch.zeros(n, dtype=torch.bool)
+
+    def rows(i, j):
+        part = type(st)(st.stoch[i:j], st.deter[i:j], st.action[i:j])
+        g = Seeds(0, v.device, list(range(i, j)))
+        with torch.no_grad():
+            clean, _ = v.observe(x[i:j] * 0.9, part, first[i:j], generator=g(0, 4, 0))
+        got = {}
+        for name, fn in OBJECTIVES.items():
+            if fn is None:
+                continue
+            ref = attack_reference(name, v, None, None, None, clean, g, 0, clean)
+            xi = x[i:j].clone().requires_grad_(True)
+            out, _ = v.observe(xi, part, first[i:j], generator=g(0, 5, 0))
+            value = fn(out, ref, v)
+            (got[name + " gradient"],) = torch.autograd.grad(value.sum(), xi)
+            got[name] = value.detach()
+        got["std"] = out.std.detach()
+        return got
+
+    with one_cpu_thread(v.device):
+        whole = rows(0, n)
+        for i, j in [(0, 1), (0, 2), (0, 3), (0, 5), (3, 6), (7, 16), (0, 16), (16, 32), (30, 64),
+                     (60, 70), (69, 70)]:
+            for name, value in rows(i, j).items():
+                torch.testing.assert_close(value, whole[name][i:j], rtol=0, atol=0,
+                                           msg=lambda m, i=i, j=j, k=name: f"{k}, rows {i}:{j}: {m}")
+
+
 def test_a_seed_evaluated_alone_gives_the_numbers_it_gives_in_any_batch():
     """Issue 26, item 1: seed 20 alone, and beside other seeds in batches of other sizes, gives
     identical per-episode and per-step numbers under a PGD attack (before: the batch size
@@ -757,3 +804,56 @@ def test_the_strength_command_prints_each_optimizers_attained_objective(tmp_path
     assert rows == ["none", "fgsm", "fgsm-z3", "pgd", "pgd-z3"]
     with pytest.raises(SystemExit, match="counts >= 2"):
         cli.main(["strength", "--checkpoint", path, "--latent-samples", "1"])
+
+
+def _same_results(many, alone, attacks):
+    for a, m, s in zip(attacks, many, alone):
+        assert m.episodes == s.episodes, (a.objective, a.optimizer, a.eps)
+        assert m.config == s.config
+        for name in s.steps:
+            np.testing.assert_array_equal(m.steps[name], s.steps[name],
+                                          err_msg=f"{a.objective} {a.optimizer}: {name}")
+
+
+def test_cells_run_together_give_each_the_numbers_it_gives_alone():
+    """evaluate_many: one lockstep batch for a clean run, random noise and every objective
+    under PGD (10 and 20 iterations), FGSM and APGD on a zoo victim gives, episode for episode
+    and step for step, what each attack gives alone; in that batch the five PGD-10 objectives
+    share one forward/backward per iteration (craft_many)."""
+    from arb4wm.evaluator import evaluate_many
+
+    v = _zoo_victim()
+    attacks = [AttackSpec(objective="random", optimizer="fgsm", eps=0.0)]
+    attacks += [AttackSpec(objective=o, optimizer="pgd", eps=0.08) for o in OBJECTIVES]
+    attacks += [AttackSpec(objective="latent_drift", optimizer="pgd", eps=0.08, steps=20),
+                AttackSpec(objective="value_suppression", optimizer="fgsm", eps=0.04),
+                AttackSpec(objective="policy_entropy", optimizer="apgd", eps=0.04, restarts=1)]
+    kw = dict(seeds=[20, 21], episode_frames=16, progress=False, workers=0)
+    many = evaluate_many(v, "dmc/cartpole-balance", attacks, record=1, **kw)
+    alone = [arb4wm.evaluate(v, "dmc/cartpole-balance", attack=a, record=1, **kw)
+             for a in attacks]
+    _same_results(many, alone, attacks)
+    for m, s in zip(many, alone):
+        for name in ("obs", "delta"):
+            np.testing.assert_array_equal(m.frames[name], s.frames[name])
+    assert len({m.episodes[0]["score"] for m in many}) > 3  # the attacks do differ
+
+
+def test_cells_with_a_defense_or_a_timed_mode_run_together_as_alone(victim):
+    """The adaptive attack through a random defense (EOT draws) and the timed mode (decided
+    online per episode) in a batch, beside the clean run; a batch must share its mode and
+    defense."""
+    from arb4wm.evaluator import evaluate_many
+
+    for shared in (dict(defense="noise", adaptive=True, eot_samples=2), dict(mode="timed", n=2)):
+        attacks = [AttackSpec(objective="random", optimizer="fgsm", eps=0.0,
+                              defense=shared.get("defense"))]
+        attacks += [AttackSpec(objective=o, optimizer="pgd", eps=EPS, **shared)
+                    for o in ("policy_divergence", "value_suppression")]
+        many = evaluate_many(victim, TASK, attacks, **SHORT_RUN)
+        _same_results(many, [arb4wm.evaluate(victim, TASK, attack=a, **SHORT_RUN)
+                             for a in attacks], attacks)
+    with pytest.raises(ValueError, match="must share the temporal mode"):
+        evaluate_many(victim, TASK, [AttackSpec(objective="policy_entropy", eps=EPS),
+                                     AttackSpec(objective="policy_entropy", eps=EPS,
+                                                mode="first_half")], **SHORT_RUN)

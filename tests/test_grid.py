@@ -195,7 +195,8 @@ def test_killed_evaluate_resumes_without_loss_or_duplicates(tmp_path, ckpts):
     exp = grid.Experiment.from_yaml(p)
     n = len(exp.cells())
     killed, clean = tmp_path / "killed", tmp_path / "clean"
-    cmd = [sys.executable, "-m", "arb4wm.cli", "evaluate", str(p), "--store"]
+    # two cells a batch: the grid is one victim-task, which would otherwise be one batch
+    cmd = [sys.executable, "-m", "arb4wm.cli", "evaluate", str(p), "--batch-rows", "4", "--store"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(cmd + [str(killed)], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
@@ -360,3 +361,53 @@ def test_the_command_line_and_the_notebooks_share_one_store_wherever_they_start(
     monkeypatch.delenv("ARB4WM_RESULTS")
     monkeypatch.setattr(store, "_checkout", lambda: None)
     assert grid.store_dir() == tmp_path / "results"
+
+
+def test_cells_are_batched_by_victim_task_and_defense_and_give_the_numbers_of_one_at_a_time(
+        tmp_path, ckpts):
+    """A local run computes the cells that differ only in their attack together
+    (evaluate_many, at most ``batch_rows`` episodes a batch); its store holds the same shards,
+    number for number, as one cell at a time (``batch_rows=0``)."""
+    from arb4wm.grid.executors import _paths, batch_jobs
+
+    exp = grid.Experiment.from_dict(spec(ckpts, victims=["r2dreamer", "infonce"],
+                                         objectives=["policy_entropy", "value_suppression",
+                                                     "random"],
+                                         optimizers=["pgd"], eps=[0.0, 0.04],
+                                         defenses=[None, "median"], modes=["full", "first_half"]))
+    jobs = [(c, *_paths(exp, c)) for c in exp.cells()]
+    batches = batch_jobs(jobs)
+    assert sorted(c.key for b in batches for c, _, _ in b) == sorted(c.key for c in exp.cells())
+    for b in batches:
+        cells = [c for c, _, _ in b]
+        assert len({(c.victim, c.defense) for c in cells}) == 1
+        assert len({c.mode for c in cells if c.eps > 0}) <= 1
+    # per victim and defense: (clean + 3 objectives) in full mode, 3 objectives in first_half
+    # (random noise has a mode too); the clean cell joins one of them
+    assert sorted(len(b) for b in batches) == [3, 3, 3, 3, 4, 4, 4, 4]
+    assert max(len(b) for b in batch_jobs(jobs, rows=4)) == 2  # 2 seeds a cell
+    assert {len(b) for b in batch_jobs(jobs, rows=0)} == {1}
+    stores = {}
+    for rows in (0, 48):
+        stores[rows] = tmp_path / f"rows{rows}"
+        assert grid.run(exp, store=stores[rows], progress=False, batch_rows=rows) == len(jobs)
+    key = ["cell_key", "episode_seed"]
+    one, batched = (grid.load(exp, store=stores[r]).sort_values(key) for r in (0, 48))
+    for col in ("score", "mean_policy_kl", "mean_value", "max_linf"):
+        np.testing.assert_array_equal(one[col].to_numpy(), batched[col].to_numpy(), err_msg=col)
+    assert one.mean_policy_kl.nunique() > 10  # the attacks do differ
+
+
+def test_batches_come_task_by_task_metaworld_first():
+    from arb4wm.grid.executors import batch_jobs
+    from arb4wm.grid.spec import Cell
+
+    def cell(task, objective):
+        return Cell(victim="dreamer", task=task, objective=objective, optimizer="pgd", eps=0.04,
+                    mode="full", n=None, defense=None, adaptive=False, source=None, seeds=(20,),
+                    episode_frames=8, seed=0)
+
+    jobs = [(cell(t, o), f"{t}.pt", None) for t in ("dmc/cartpole-balance", "metaworld/reach",
+                                                    "dmc/reacher-easy") for o in ("a", "b")]
+    assert [b[0][0].task for b in batch_jobs(jobs)] == ["metaworld/reach",
+                                                       "dmc/cartpole-balance", "dmc/reacher-easy"]

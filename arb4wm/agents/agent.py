@@ -15,7 +15,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .nets import MLP, RSSM, Encoder, TwoHot, kl_categorical, randn, twohot_bins
+from .nets import MLP, RSSM, Encoder, TwoHot, kl_categorical, randn, rowwise, twohot_bins
 from .presets import Preset
 from .representation import VARIANTS
 
@@ -47,6 +47,11 @@ class StepOutput:
     feature: torch.Tensor  # (B, F) = [flat z, h]
     embed: torch.Tensor  # (B, E)
     action: torch.Tensor  # (B, A) the action taken (mean, or a sample in explore mode)
+
+
+def _bounded_normal(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    mu, s = out.chunk(2, -1)
+    return torch.tanh(mu), 0.9 * torch.sigmoid(s + 2) + 0.1
 
 
 class _Frozen(nn.Module):
@@ -105,9 +110,9 @@ class Victim(nn.Module):
                      torch.zeros(batch, self.action_dim, device=dev))
 
     def policy(self, feature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Bounded normal: mean tanh(mu), std 0.9 * sigmoid(s + 2) + 0.1 in [0.1, 1]."""
-        mu, s = self.actor(feature).chunk(2, -1)
-        return torch.tanh(mu), 0.9 * torch.sigmoid(s + 2) + 0.1
+        """Bounded normal: mean tanh(mu), std 0.9 * sigmoid(s + 2) + 0.1 in [0.1, 1]
+        (elementwise on padded rows, ``nets.rowwise``)."""
+        return rowwise(_bounded_normal, self.actor(feature))
 
     def value(self, feature: torch.Tensor, slow: bool = False) -> TwoHot:
         return TwoHot((self.slow_critic if slow else self.critic)(feature), self.bins)

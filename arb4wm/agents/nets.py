@@ -50,6 +50,33 @@ class RMSNorm(nn.Module):
 # their rows to the next multiple of ROW_BLOCK (zero rows, sliced off; the 1024-row training
 # batches are already multiples). Convolutions were measured row-invariant as they are.
 ROW_BLOCK = 16
+# Elementwise kernels (exp, log, tanh, sigmoid, and the fused multiply-adds of their backward)
+# run vectorised over the tensor's elements in chunks of 16 (AVX2) or 32 (AVX-512), and the
+# elements left over at the end take a scalar path that rounds differently: on a (B, A) policy
+# head a row's std, KL and input gradient depended on how many rows shared the call (measured:
+# a zoo victim's policy-divergence gradient, 1 row alone vs the same row among 70). The heads'
+# elementwise functions run through :func:`rowwise`, on rows padded to a multiple of
+# LANE_BLOCK, so every element takes the vectorised path.
+LANE_BLOCK = 64
+
+
+def rowwise(fn, *xs: torch.Tensor):
+    """``fn(*xs)`` for an elementwise ``fn`` of (.., D) tensors with the same leading dims,
+    computed on their rows padded (with ones, sliced off after) to a multiple of LANE_BLOCK so
+    that a row's result does not depend on how many rows there are. Returns what ``fn`` does
+    (a tensor or a tuple of them), shaped like the inputs' leading dims."""
+    lead = xs[0].shape[:-1]
+    flat = [x.reshape(-1, x.shape[-1]) for x in xs]
+    m = flat[0].shape[0]
+    pad = -m % LANE_BLOCK
+    if pad:
+        flat = [torch.cat([f, f.new_ones((pad, f.shape[-1]))]) for f in flat]
+    out = fn(*flat)
+
+    def back(y):
+        return y[:m].reshape(*lead, *y.shape[1:])
+
+    return tuple(back(y) for y in out) if isinstance(out, tuple) else back(out)
 
 
 def _padded(x: torch.Tensor) -> tuple[torch.Tensor, int]:

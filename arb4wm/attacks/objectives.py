@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..agents.nets import kl_categorical
+from ..agents.nets import kl_categorical, rowwise
 
 
 @dataclass
@@ -35,10 +35,18 @@ class Reference:
 
 
 def gaussian_kl(mu_p, std_p, mu_q, std_q) -> torch.Tensor:
-    """KL(N(mu_p, std_p) || N(mu_q, std_q)) of diagonal Gaussians, summed over the last dim."""
+    """KL(N(mu_p, std_p) || N(mu_q, std_q)) of diagonal Gaussians, summed over the last dim
+    (elementwise on padded rows, ``nets.rowwise``: a row's value does not depend on the batch)."""
+    return rowwise(_gaussian_kl, mu_p, std_p, mu_q, std_q).sum(-1)
+
+
+def _gaussian_kl(mu_p, std_p, mu_q, std_q):
     var_p, var_q = std_p.pow(2), std_q.pow(2)
-    kl = torch.log(std_q / std_p) + (var_p + (mu_p - mu_q).pow(2)) / (2 * var_q) - 0.5
-    return kl.sum(-1)
+    return torch.log(std_q / std_p) + (var_p + (mu_p - mu_q).pow(2)) / (2 * var_q) - 0.5
+
+
+def _normal_entropy(mean, std):
+    return torch.distributions.Normal(mean, std).entropy()
 
 
 def next_deter(victim, out, state_deter, action) -> torch.Tensor:
@@ -53,7 +61,7 @@ def policy_divergence(out, ref: Reference, victim) -> torch.Tensor:
 
 def policy_entropy(out, ref: Reference, victim) -> torch.Tensor:
     """Eq. 5: H(pi_adv) of the Gaussian policy."""
-    return torch.distributions.Normal(out.mean, out.std).entropy().sum(-1)
+    return rowwise(_normal_entropy, out.mean, out.std).sum(-1)
 
 
 def value_suppression(out, ref: Reference, victim) -> torch.Tensor:

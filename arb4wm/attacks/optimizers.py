@@ -26,17 +26,21 @@ def _project(x_adv: torch.Tensor, x: torch.Tensor, eps: float) -> torch.Tensor:
 
 
 def attack_loop(loss_fn, x: torch.Tensor, eps: float, alpha: float, steps: int,
-                random_start: bool = False, decay: float | None = None,
+                random_start: bool | torch.Tensor = False, decay: float | None = None,
                 generator: torch.Generator | None = None) -> torch.Tensor:
-    """The one loop. ``decay`` set = MI-FGSM momentum on L1-normalised gradients."""
+    """The one loop. ``decay`` set = MI-FGSM momentum on L1-normalised gradients.
+    ``random_start``: for every sample, or a (B,) bool tensor naming the samples that take it
+    (the noise is drawn for all; per-row generators make each row's draw its own)."""
     eps = check_eps(eps)
     x = x.detach()
     if eps == 0.0 or alpha == 0.0 or steps <= 0:
         return x.clone()
     x_adv = x.clone()
-    if random_start:
+    mask = random_start if isinstance(random_start, torch.Tensor) else None
+    if mask is not None or random_start:
         noise = rand(x.shape, generator=generator, device=x.device, dtype=x.dtype)
-        x_adv = torch.clamp(x_adv + (2 * noise - 1) * eps, 0.0, 1.0)
+        started = torch.clamp(x_adv + (2 * noise - 1) * eps, 0.0, 1.0)
+        x_adv = started if mask is None else torch.where(mask.view(-1, 1, 1, 1), started, x_adv)
     momentum = torch.zeros_like(x)
     for _ in range(steps):
         x_adv.requires_grad_(True)

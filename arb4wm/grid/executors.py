@@ -77,21 +77,10 @@ def cached_victim(path: str, device: str):
     return _VICTIMS[key][1]
 
 
-def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str = "auto",
-             cpus: int | None = None, record: int = 0, callback=None, seeds=None):
-    """Evaluate one cell (in whatever process the executor chose) on at most ``cpus`` cores
-    (None: all); returns the EvalResult. ``record`` and ``callback`` go to
-    :func:`arb4wm.evaluate`; ``seeds``: a subset of the cell's episodes (the replay)."""
-    from ..evaluator import evaluate
-
-    _limit_cpus(cpus)
+def _loaded(cell: Cell, victim_path: str, source_path: str | None, device: str):
+    """The victim and transfer source of a cell, checked against what the cell names."""
     victim = cached_victim(victim_path, device)
     source = cached_victim(source_path, device) if source_path else None
-    if cell.eps > 0:  # an objective this agent cannot be attacked with: recorded, not computed
-        try:
-            require(source if source is not None else victim, cell.objective)
-        except NotApplicable as err:
-            return err
     for role, name, path, v in (("victim", cell.victim, victim_path, victim),
                                 ("transfer source", cell.source, source_path, source)):
         if v is not None and v.config["agent"] != name:
@@ -108,12 +97,107 @@ def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str 
             raise ValueError(f"checkpoint {path} is not the file the cell was planned for (its "
                              f"digest {file_digest(path)}, the cell's {want}): it changed since, "
                              f"or another file was given; plan the cells again")
+    return victim, source
+
+
+def _not_applicable(cell: Cell, victim, source):
+    """The NotApplicable of a cell whose objective this agent cannot be attacked with, or None."""
+    if cell.eps > 0:
+        try:
+            require(source if source is not None else victim, cell.objective)
+        except NotApplicable as err:
+            return err
+    return None
+
+
+def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str = "auto",
+             cpus: int | None = None, record: int = 0, callback=None, seeds=None):
+    """Evaluate one cell (in whatever process the executor chose) on at most ``cpus`` cores
+    (None: all); returns the EvalResult. ``record`` and ``callback`` go to
+    :func:`arb4wm.evaluate`; ``seeds``: a subset of the cell's episodes (the replay)."""
+    from ..evaluator import evaluate
+
+    _limit_cpus(cpus)
+    victim = cached_victim(victim_path, device)
+    source = cached_victim(source_path, device) if source_path else None
+    na = _not_applicable(cell, victim, source)  # recorded, not computed
+    if na is not None:
+        return na
+    victim, source = _loaded(cell, victim_path, source_path, device)
     attack = cell_attack(cell)
     seeds = list(cell.seeds if seeds is None else seeds)
     pool = _pool(cell.task, len(seeds), cell.episode_frames, victim.render)
     return evaluate(victim, cell.task, seeds=seeds, attack=attack, source=source,
                     episode_frames=cell.episode_frames, seed=cell.seed, progress=False,
                     pool=pool, record=record, callback=callback)
+
+
+BATCH_ROWS = 48  # the most episodes a batch of cells runs in lockstep (evaluate_many)
+
+
+def _batch_key(cell: Cell, victim_path: str, source_path: str | None) -> tuple:
+    """What the cells of one batch share: one victim file and source on one task, the same
+    episodes and cell seed, and what :func:`arb4wm.evaluator.batch_key` asks for (the mode of
+    the attacked cells, the defense)."""
+    return (victim_path, source_path, cell.task, cell.seeds, cell.episode_frames, cell.seed,
+            cell.defense)
+
+
+def batch_jobs(jobs, rows: int = BATCH_ROWS) -> list[list[tuple]]:
+    """``jobs`` ((cell, victim_path, source_path) triples) in batches that
+    :func:`arb4wm.evaluator.evaluate_many` runs in one lockstep loop, each of at most ``rows``
+    episodes (a cell with more runs alone; ``rows`` <= 1: every cell alone). The cells of a
+    batch differ only in their attack's objective, optimizer, budget and iterations; a clean
+    cell joins a batch of its victim, task and defense whatever that batch's mode (it is never
+    attacked). A batch's results are those of its cells run one at a time (tested), so how
+    cells are batched changes the cost, never a number. Batches come task by task (MetaWorld's
+    first, its steps cost the most) so that a worker's env pools serve the batches after."""
+    groups: dict = {}
+    for job in jobs:
+        cell = job[0]
+        if cell.eps > 0:
+            groups.setdefault(_batch_key(*job) + ((cell.mode, cell.n),), []).append(job)
+    for job in jobs:
+        cell = job[0]
+        if cell.eps == 0:
+            key = _batch_key(*job)
+            home = next((k for k in groups if k[:-1] == key), key + (None,))
+            groups.setdefault(home, []).append(job)
+    per = max(1, int(rows))
+    out = []
+    for members in groups.values():
+        size = max(1, per // len(members[0][0].seeds))
+        out += [members[i:i + size] for i in range(0, len(members), size)]
+    tasks = list(dict.fromkeys(b[0][0].task for b in out))
+    order = sorted(tasks, key=lambda t: (not t.startswith("metaworld/"), tasks.index(t)))
+    return sorted(out, key=lambda b: order.index(b[0][0].task))
+
+
+def run_batch(batch, device: str = "auto", cpus: int | None = None) -> list:
+    """Evaluate a batch of :func:`batch_jobs` in one lockstep loop on at most ``cpus`` cores;
+    returns each cell's EvalResult (or its NotApplicable), in the batch's order."""
+    from ..evaluator import evaluate_many
+
+    if len(batch) == 1:
+        return [run_cell(*batch[0], device, cpus)]
+    _limit_cpus(cpus)
+    cell, victim_path, source_path = batch[0]
+    results: list = [None] * len(batch)
+    run = []
+    for i, (c, _, _) in enumerate(batch):
+        victim, source = _loaded(c, victim_path, source_path, device)
+        results[i] = _not_applicable(c, victim, source)
+        if results[i] is None:
+            run.append(i)
+    if run:
+        seeds = list(cell.seeds)
+        pool = _pool(cell.task, len(seeds) * len(run), cell.episode_frames, victim.render)
+        got = evaluate_many(victim, cell.task, [cell_attack(batch[i][0]) for i in run],
+                            seeds=seeds, source=source, episode_frames=cell.episode_frames,
+                            seed=cell.seed, progress=False, pool=pool)
+        for i, r in zip(run, got):
+            results[i] = r
+    return results
 
 
 def cell_attack(cell: Cell):
@@ -140,12 +224,15 @@ def _paths(exp: Experiment, cell: Cell) -> tuple[str, str | None]:
 
 
 def run(exp: Experiment | str | Path, executor: str = "local", workers: int = 0,
-        address: str | None = None, store=None, progress: bool = True) -> int:
+        address: str | None = None, store=None, progress: bool = True,
+        batch_rows: int = BATCH_ROWS) -> int:
     """Compute every missing cell of ``exp``; returns the number of cells computed (public API).
 
     ``executor``: ``local`` (``workers=0`` in this process, N > 0 in N processes) or ``ray``
     (``address`` joins a cluster; each cell a Ray task with declared CPU/GPU needs). The driver
-    writes each shard as its result arrives.
+    writes each shard as its result arrives. Locally, cells that differ only in their attack
+    run together in batches of at most ``batch_rows`` episodes (:func:`batch_jobs`; 0: one
+    cell at a time); the numbers are the same either way.
     """
     from tqdm.auto import tqdm
 
@@ -165,7 +252,7 @@ def run(exp: Experiment | str | Path, executor: str = "local", workers: int = 0,
                disable=not progress)
     done, na = 0, []
     try:
-        for cell, result in _execute(jobs, executor, workers, address, exp.device):
+        for cell, result in _execute(jobs, executor, workers, address, exp.device, batch_rows):
             if store_result(cell, result, store):
                 done += 1
             else:
@@ -244,23 +331,25 @@ def replay(cell: Cell, victim_path: str, source_path: str | None = None, device:
     return read_replay(cell, store)
 
 
-def _execute(jobs, executor, workers, address, device):
+def _execute(jobs, executor, workers, address, device, batch_rows=BATCH_ROWS):
     if not jobs:
         return
-    if executor == "ray":
+    if executor == "ray":  # one task per cell: a cluster's cores run them side by side
         yield from _execute_ray(jobs, address, device)
-    elif workers and workers > 0:
+        return
+    batches = batch_jobs(jobs, batch_rows)
+    if workers and workers > 0:
         import concurrent.futures as cf
         import multiprocessing as mp
 
         cpus = max(1, (os.cpu_count() or 1) // workers)  # the cores shared out, not each
         with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(run_cell, c, v, s, device, cpus): c for c, v, s in jobs}
+            futures = {pool.submit(run_batch, b, device, cpus): b for b in batches}
             for fut in cf.as_completed(futures):
-                yield futures[fut], fut.result()
+                yield from zip((c for c, _, _ in futures[fut]), fut.result())
     else:
-        for cell, v, s in jobs:
-            yield cell, run_cell(cell, v, s, device)
+        for b in batches:
+            yield from zip((c for c, _, _ in b), run_batch(b, device))
 
 
 def init_ray(attempts: int = 3, **kwargs) -> None:
@@ -575,7 +664,10 @@ def main_evaluate(args) -> int:
                   f"{info['grad_pass_s'] * 1000:.0f} ms ({info['estimate_note']}); estimated "
                   f"{info['estimate_s'] / 3600:.2f} h on one worker")
         return 0
+    rows = BATCH_ROWS if args.batch_rows is None else args.batch_rows
+    if rows < 0:
+        raise ValueError(f"--batch-rows {rows}: expected an integer >= 0 (0: one cell at a time)")
     n = run(exp, executor=args.executor, workers=args.workers, address=args.address,
-            store=args.store)
+            store=args.store, batch_rows=rows)
     print(f"{exp.name}: computed {n} cells; results in {store_dir(args.store)}", file=sys.stderr)
     return 0

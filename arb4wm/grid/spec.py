@@ -19,8 +19,9 @@ PAIRS = ("all", "available")
 # bump whenever evaluation semantics change: old shards are then ignored (3: every cell on one
 # torch thread, evaluator.one_cpu_thread; 4: the attacker draws its own latent samples, EOT
 # draws afresh at every iteration, latent drift holds the action fixed, a victim's render look;
-# 5: an episode's numbers do not depend on the batch size, agents.nets.ROW_BLOCK)
-PROTOCOL_VERSION = 5
+# 5: an episode's numbers do not depend on the batch size, agents.nets.ROW_BLOCK; 6: nor the
+# policy head's, KL's and entropy's elementwise rounding, agents.nets.rowwise)
+PROTOCOL_VERSION = 6
 
 
 @dataclass

@@ -66,8 +66,17 @@ def _time_single(task_id: str, steps: int, render: str) -> tuple[float, float, n
     for _ in range(steps):
         env._obs()
     render_time = time.perf_counter() - t0
+    naive = getattr(env._backend, "render_uncached", None)  # DMC: a new camera every frame
+    naive_ms = float("nan")
+    if naive is not None:
+        if not np.array_equal(naive(), env._backend.render()):
+            raise AssertionError(f"{task_id}: the cached camera renders other pixels")
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            naive()
+        naive_ms = 1000 * (time.perf_counter() - t0) / steps
     env.close()
-    return steps / step_time, 1000 * render_time / steps, np.stack(frames)
+    return steps / step_time, 1000 * render_time / steps, np.stack(frames), naive_ms
 
 
 def _time_pool(task_id: str, steps: int, envs: int, workers: int | None, render: str):
@@ -89,7 +98,9 @@ def bench_envs(task_ids, steps: int = 50, envs: int = 8, workers: int | None = N
     deduplicated). Where a look is not ``default``, the row compares it with the default in this
     same run: ``speedup`` (default render ms / this look's) and the pixels it changes
     (``changed``: share of pixel channels of the same episode, seed 0 with the same random
-    actions, that differ; ``max_change`` the largest difference in 0-255)."""
+    actions, that differ; ``max_change`` the largest difference in 0-255). ``camera_ratio``
+    (DMC): the render time of ``physics.render``, a new camera per frame, over ours (one camera
+    kept), after checking both give the same pixels."""
     from .envs import check_render
     from .zoo import render_look
 
@@ -104,13 +115,13 @@ def bench_envs(task_ids, steps: int = 50, envs: int = 8, workers: int | None = N
             todo.insert(0, "default")
         ref = None
         for look in todo:
-            single, render_ms, frames = _time_single(task_id, steps, look)
+            single, render_ms, frames, naive_ms = _time_single(task_id, steps, look)
             pooled, nworkers = _time_pool(task_id, steps, envs, workers, look) if pool else (
                 float("nan"), 0)
             row = dict(task=task_id, family=task_spec(task_id).suite, render=look,
                        render_ms=render_ms, single_fps=single, pool_fps=pooled, pool_envs=envs,
                        workers=nworkers, ratio=pooled / single, speedup=1.0, changed=0.0,
-                       max_change=0)
+                       max_change=0, naive_render_ms=naive_ms, camera_ratio=naive_ms / render_ms)
             if look == "default":
                 ref = (render_ms, frames)
             else:
@@ -334,3 +345,49 @@ def bench_grid(workers: int = 2, agent_name: str = "dreamerpro",
                 workers=workers,
                 in_process_s=times[0], workers_s=times[workers],
                 speedup=times[0] / times[workers], identical=same)
+
+
+QUICK_OBJECTIVES = ("policy_divergence", "policy_entropy", "value_suppression", "latent_drift",
+                    "dynamics_consistency", "random")
+
+
+def bench_cells(agent_name: str = "dreamerpro", task_id: str = "dmc/reacher-easy",
+                seeds=range(20, 23), episode_frames: int = 100, objectives=QUICK_OBJECTIVES,
+                optimizers=("pgd",), eps=(0.0, 0.08), rows: int | None = None) -> dict:
+    """One zoo victim-task's cells of notebook 02's quick profile (clean, five objectives and
+    random noise under PGD at eps 0.08, three seeds), computed from scratch in fresh stores on
+    one core, as a local worker runs them: one cell at a time (``batch_rows=0``, the way the grid
+    ran them before) and in batches (:func:`arb4wm.grid.batch_jobs`); checks the two give
+    identical episodes."""
+    import tempfile
+
+    import torch
+
+    from . import grid
+    from .grid import executors
+
+    rows = executors.BATCH_ROWS if rows is None else rows
+    spec = dict(name="bench-cells", victims=[agent_name], tasks=[task_id], checkpoints="zoo",
+                objectives=list(objectives), optimizers=list(optimizers), eps=list(eps),
+                seeds=list(seeds), episode_frames=episode_frames)
+    exp = grid.Experiment.from_dict(spec)
+    threads = torch.get_num_threads()
+    executors._limit_cpus(1)  # one core: the envs step in this process, one torch thread
+    times, frames = {}, {}
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            for r in (0, rows):
+                store = f"{tmp}/rows{r}"
+                t0 = time.perf_counter()
+                grid.run(exp, workers=0, store=store, progress=False, batch_rows=r)
+                times[r] = time.perf_counter() - t0
+                frames[r] = grid.load(exp, store=store).sort_values(["cell_key", "episode_seed"])
+    finally:
+        executors._limit_cpus(threads)
+    same = all(np.array_equal(frames[0][c].to_numpy(), frames[rows][c].to_numpy())
+               for c in ("score", "mean_policy_kl", "mean_value"))
+    return dict(agent=agent_name, task=task_id, cells=len(exp.cells()), episodes=len(frames[0]),
+                episode_frames=episode_frames, batches=len(executors.batch_jobs(
+                    [(c, None, None) for c in exp.cells()], rows)),
+                one_at_a_time_s=times[0], batched_s=times[rows],
+                speedup=times[0] / times[rows], identical=same)

@@ -41,6 +41,9 @@ def _cmd_bench_envs(args) -> int:
                       looks=looks, pool=not args.no_pool)
     cols = [("task", "task", "s"), ("render", "render", "s"),
             ("render_ms", "render ms/frame", ".1f"), ("single_fps", "one env (steps/s)", ".1f")]
+    if any(r["naive_render_ms"] == r["naive_render_ms"] for r in rows):  # a DMC task (not NaN)
+        cols += [("naive_render_ms", "physics.render ms/frame", ".1f"),
+                 ("camera_ratio", "camera kept: speed-up", ".2f")]
     if not args.no_pool:
         cols += [("pool_fps", "pool (steps/s)", ".1f"), ("workers", "workers", "d"),
                  ("ratio", "pool / one", ".2f")]
@@ -443,6 +446,23 @@ def _cmd_bench_grid(args) -> int:
     return 0 if r["identical"] else 1
 
 
+def _cmd_bench_cells(args) -> int:
+    from .bench import bench_cells, format_table
+
+    _warn_if_busy()
+    tasks = args.task or ["dmc/reacher-easy", "metaworld/reach"]
+    rows = [bench_cells(args.agent, task, rows=args.batch_rows) for task in tasks]
+    print(f"# arb4wm bench cells: zoo {args.agent}, notebook 02's quick cells per task (clean, "
+          f"5 objectives and random noise, PGD, eps 0.08, {rows[0]['episodes'] // rows[0]['cells']} "
+          f"seeds, {rows[0]['episode_frames']} frames), fresh stores, one core")
+    print(format_table(rows, [("task", "task", "s"), ("cells", "cells", "d"),
+                              ("batches", "batches", "d"),
+                              ("one_at_a_time_s", "one cell at a time (s)", ".1f"),
+                              ("batched_s", "batched (s)", ".1f"), ("speedup", "speed-up", ".2f"),
+                              ("identical", "identical episodes", "")]))
+    return 0 if all(r["identical"] for r in rows) else 1
+
+
 def _cmd_strength(args) -> int:
     from . import zoo
     from .bench import format_table
@@ -676,6 +696,13 @@ def build_parser() -> argparse.ArgumentParser:
     bg.add_argument("--agent", default="dreamerpro")
     bg.add_argument("--task", default="dmc/cartpole-balance")
     bg.set_defaults(func=_cmd_bench_grid)
+    bc = bsub.add_parser("cells", help="a victim-task's cells one at a time vs batched "
+                                       "(evaluate_many), same numbers")
+    bc.add_argument("--agent", default="dreamerpro")
+    bc.add_argument("--task", action="append", default=None, metavar="TASK",
+                    help="repeatable (default: dmc/reacher-easy and metaworld/reach)")
+    bc.add_argument("--batch-rows", type=int, default=None, metavar="N")
+    bc.set_defaults(func=_cmd_bench_cells)
     return p
 
 

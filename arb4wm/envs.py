@@ -215,7 +215,7 @@ class DMCBackend:
         domain, task = spec.env_name.split("/")
         self._env = suite.load(domain, task, task_kwargs={"random": seed})
         self._render = render
-        self._cam = None  # a non-default look renders through one cached camera
+        self._cam = None  # every frame renders through one cached camera
         _apply_look(self._env.physics.model, render)
         aspec = self._env.action_spec()
         self.low = aspec.minimum.astype(np.float64)
@@ -234,17 +234,26 @@ class DMCBackend:
         return float(ts.reward or 0.0), ts.last(), False
 
     def render(self) -> np.ndarray:
-        if RENDER_LOOKS[self._render]:
-            return self._render_with_flags()
-        return self._env.physics.render(IMAGE_SIZE, IMAGE_SIZE, camera_id=self._camera)
+        """Through one camera kept for the env's life: ``physics.render`` builds a camera and
+        its scene for every frame (the same pixels, tested; about 15% of a frame's cost,
+        ``arb4wm bench envs``)."""
+        if self._cam is None:
+            from dm_control.mujoco.engine import Camera
 
-    def _render_with_flags(self) -> np.ndarray:
+            self._cam = Camera(self._env.physics, IMAGE_SIZE, IMAGE_SIZE, self._camera)
+        if RENDER_LOOKS[self._render]:
+            _apply_flags(self._cam._scene, self._render)
+        return self._cam.render()
+
+    def render_uncached(self) -> np.ndarray:
+        """The frame through a new camera, as ``physics.render`` makes one for every call (with
+        the look's flags): the naive way :func:`arb4wm.bench.bench_envs` compares with."""
         from dm_control.mujoco.engine import Camera
 
-        if self._cam is None:
-            self._cam = Camera(self._env.physics, IMAGE_SIZE, IMAGE_SIZE, self._camera)
-        _apply_flags(self._cam._scene, self._render)
-        return self._cam.render()
+        cam = Camera(self._env.physics, IMAGE_SIZE, IMAGE_SIZE, self._camera)
+        if RENDER_LOOKS[self._render]:
+            _apply_flags(cam._scene, self._render)
+        return cam.render()
 
     def close(self) -> None:
         self._env.close()

@@ -305,3 +305,27 @@ def test_an_unknown_look_names_the_valid_ones():
         make_env("dmc/cartpole-balance", 0, render="fast")
     with pytest.raises(ValueError, match="unknown render look"):
         EnvPool("dmc/cartpole-balance", [0], render=True)
+
+
+def test_an_env_reset_for_another_episode_renders_what_a_fresh_env_does():
+    """A DMC env renders through one camera kept for its life (physics.render built one per
+    frame): after an episode and a reset to another seed, its frames are a fresh env's, on
+    every DMC task, with the default look and with a cheaper one."""
+    for task_id in [t for t in TASKS if t.startswith("dmc/")]:
+        for look in ("default", "shadow512"):
+            used = make_env(task_id, 20, episode_frames=8, render=look)
+            used.reset()
+            for _ in range(4):
+                used.step(np.zeros(used.action_dim))
+            fresh = make_env(task_id, 21, episode_frames=8, render=look)
+            rng = np.random.default_rng(0)
+            got, want = [used.reset(21)], [fresh.reset()]
+            for _ in range(3):
+                a = rng.uniform(-1, 1, used.action_dim)
+                got.append(used.step(a)[0])
+                want.append(fresh.step(a)[0])
+            np.testing.assert_array_equal(np.stack(got), np.stack(want),
+                                          err_msg=f"{task_id} ({look})")
+            assert np.array_equal(used._backend.render(), used._backend.render_uncached())
+            used.close()
+            fresh.close()

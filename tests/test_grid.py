@@ -411,3 +411,23 @@ def test_batches_come_task_by_task_metaworld_first():
                                                     "dmc/reacher-easy") for o in ("a", "b")]
     assert [b[0][0].task for b in batch_jobs(jobs)] == ["metaworld/reach",
                                                        "dmc/cartpole-balance", "dmc/reacher-easy"]
+
+
+def test_the_estimate_follows_the_batches_the_run_computes(ckpts):
+    """A batch pays its cells' env steps, one forward pass on all its rows and, per optimizer
+    loop, the passes on that loop's rows (costs interpolated between the row counts measured);
+    one cell at a time pays a forward and the passes per cell."""
+    from arb4wm.grid import executors
+
+    exp = grid.Experiment.from_dict(spec(ckpts, objectives=["policy_entropy", "value_suppression",
+                                                            "random"], optimizers=["pgd"],
+                                         eps=[0.0, 0.04]))
+    cells = exp.cells()
+    costs = executors.Costs({executors.cost_key(exp, c): dict(
+        env_s=1.0, fwd_s=0.1, src_fwd_s=0.01, grad_s=0.001, fwd_rows={2: 0.1, 8: 0.2},
+        src_fwd_rows={2: 0.01, 8: 0.02}, grad_rows={2: 0.001, 8: 0.002}) for c in cells})
+    # one batch: clean, PEA, VSA, random (8 rows, 4 steps); one loop, PEA + VSA on 4 rows
+    batched = 4 * (4 * 1.0 + 0.2) + 4 * (0.01 + 2 * 0.01 / 6) + 40 * (0.001 + 2 * 0.001 / 6)
+    assert executors.estimate_seconds(exp, cells, costs) == pytest.approx(batched)
+    alone = 4 * 4 * (1.0 + 0.1) + 2 * (4 * 0.01 + 40 * 0.001)
+    assert executors.estimate_seconds(exp, cells, costs, batch_rows=0) == pytest.approx(alone)

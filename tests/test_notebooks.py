@@ -195,9 +195,10 @@ def test_the_dry_run_counts_each_grid_notebooks_work_and_computes_nothing(tmp_pa
 
 
 def test_the_estimate_is_each_cells_work_times_its_measured_costs(tmp_path, monkeypatch):
-    """`reproduce --dry-run --estimate`: per cell, steps x (env step + forward) + attacked steps
-    x the attacker's forward + gradient passes x forward/backward, with the costs measured per
-    task and victim; the wall estimate divides by the notebook's workers (smoke: 0, one)."""
+    """`reproduce --dry-run --estimate`: per batch of cells, steps x (env steps + forward) +
+    attacked steps x the attacker's forward + gradient passes x forward/backward, with the costs
+    measured per task and victim; the wall estimate divides by the notebook's workers (smoke:
+    0, one)."""
     from arb4wm.grid import executors
 
     monkeypatch.setenv("ARB4WM_RESULTS", str(tmp_path / "store"))
@@ -218,7 +219,13 @@ def test_the_estimate_is_each_cells_work_times_its_measured_costs(tmp_path, monk
     exp = notebook_experiment("02_attack_objectives", p)
     todo = [c for c in exp.every_cell() if c.eps > 0]  # its clean cells are 01's
     work = [executors.cell_work(c) for c in todo]
-    want = sum(s * 1.1 + a * 0.01 + g * 0.001 for s, a, g in work)
+    # batch by batch (tests/test_grid.py checks the batches' arithmetic): each batch's cells'
+    # env steps, one forward (these fake costs do not grow with the rows) and its loops' passes
+    batches = [executors.batch_work(b) for b in executors.batch_jobs(
+        [(c, *executors._paths(exp, c)) for c in todo])]
+    want = sum(b["steps"] * (b["cells"] * 1.0 + 0.1)
+               + sum(lp["attacked"] * 0.01 + lp["passes"] * 0.001 for lp in b["classes"])
+               for b in batches)
     assert rows["02_attack_objectives"]["estimate_s"] == pytest.approx(want)
     assert rows["02_attack_objectives"]["wall_s"] == pytest.approx(want)  # workers: 0
     assert sum(g for _, _, g in work) == rows["02_attack_objectives"]["gradient_passes"]

@@ -518,16 +518,54 @@ def cost_key(exp: Experiment, cell: Cell) -> tuple:
     return cell.task, victim_path, source_path if cell.eps > 0 else None, len(cell.seeds)
 
 
-def estimate_seconds(exp: Experiment, cells: list[Cell], costs: dict) -> float:
-    """Seconds on one worker for ``cells``, from ``costs`` (:func:`measure_costs`):
-    sum over cells of steps x (env step + forward) + attacked steps x the attacker's forward +
-    gradient passes x forward/backward."""
-    total = 0.0
+def batch_work(batch) -> dict:
+    """What one batch of :func:`batch_jobs` costs, in the units the dry run measures: its
+    lockstep ``steps`` over ``rows`` episodes (``cells`` x E), and per optimizer loop
+    (``classes``: the attacked cells whose loops agree, crafted together) its rows, attacked
+    steps and batched gradient passes (:func:`cell_work` of one of its cells)."""
+    from ..evaluator import _loop_settings
+
+    cells = [c for c, _, _ in batch]
+    classes: dict = {}
     for c in cells:
-        k = costs[cost_key(exp, c)]
-        steps, attacked, passes = cell_work(c)
-        total += steps * (k["env_s"] + k["fwd_s"]) + attacked * k["src_fwd_s"] \
-            + passes * k["grad_s"]
+        attack = cell_attack(c)
+        if c.eps > 0 and attack.objective != "random":
+            classes.setdefault(_loop_settings(attack), []).append(c)
+    loops = []
+    for members in classes.values():
+        _, attacked, passes = max(cell_work(c) for c in members)
+        loops.append(dict(rows=sum(len(c.seeds) for c in members), attacked=attacked,
+                          passes=passes, cell=members[0]))
+    return dict(steps=cells[0].steps, cells=len(cells),
+                rows=sum(len(c.seeds) for c in cells), classes=loops)
+
+
+def _at(costs: dict, name: str, rows: int) -> float:
+    """A measured pass's cost at ``rows`` rows: linear between the two row counts measured
+    (``name`` at E rows, ``name``-by-rows where a batch needs more), constant without them."""
+    table = costs.get(name + "_rows")
+    if not table or len(table) < 2:
+        return costs[name + "_s"]
+    (r0, c0), (r1, c1) = sorted(table.items())[0], sorted(table.items())[-1]
+    return c0 + (rows - r0) * (c1 - c0) / (r1 - r0)
+
+
+def estimate_seconds(exp: Experiment, cells: list[Cell], costs: dict,
+                     batch_rows: int = BATCH_ROWS) -> float:
+    """Seconds on one worker for ``cells``, from ``costs`` (:func:`measure_costs`), batch by
+    batch as :func:`run` computes them (:func:`batch_jobs`): steps x (the env steps of its
+    cells + the victim's forward pass on its rows) + per optimizer loop, attacked steps x the
+    attacker's forward + gradient passes x forward/backward, on that loop's rows. A batch of
+    one cell is the cell's own work at E rows."""
+    total = 0.0
+    for batch in batch_jobs([(c, *_paths(exp, c)) for c in cells], batch_rows):
+        w = batch_work(batch)
+        k = costs[cost_key(exp, batch[0][0])]
+        total += w["steps"] * (w["cells"] * k["env_s"] + _at(k, "fwd", w["rows"]))
+        for loop in w["classes"]:
+            kc = costs[cost_key(exp, loop["cell"])]
+            total += (loop["attacked"] * _at(kc, "src_fwd", loop["rows"])
+                      + loop["passes"] * _at(kc, "grad", loop["rows"]))
     return total
 
 
@@ -622,6 +660,13 @@ def _measure_here(exp: Experiment, cells: list[Cell], repeats: int) -> Costs:
             _COSTS["grad", path, e] = timed(backward)
         return _COSTS["fwd", path, e], _COSTS["grad", path, e]
 
+    # the most rows a batch of these cells runs (batch_jobs): its passes are measured there too
+    most: dict = {}
+    for batch in batch_jobs([(c, *_paths(exp, c)) for c in cells]):
+        rows = sum(len(c.seeds) for c, _, _ in batch)
+        for c, _, _ in batch:
+            key = cost_key(exp, c)
+            most[key] = max(most.get(key, 0), rows)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -644,6 +689,13 @@ def _measure_here(exp: Experiment, cells: list[Cell], repeats: int) -> Costs:
             src_fwd, src_grad = passes(source_path, e, frames) if source_path else (fwd, grad)
             out[key] = dict(env_s=_COSTS["env", task, render, e], fwd_s=fwd, src_fwd_s=src_fwd,
                             grad_s=src_grad)
+            r = most.get(key, e)
+            if r > e:  # the frames repeated up to the batch's rows
+                tiled = np.concatenate([frames] * -(-r // e))[:r]
+                fwd_r, grad_r = passes(victim_path, r, tiled)
+                src_r = passes(source_path, r, tiled) if source_path else (fwd_r, grad_r)
+                out[key].update(fwd_rows={e: fwd, r: fwd_r}, src_fwd_rows={e: src_fwd, r: src_r[0]},
+                                grad_rows={e: src_grad, r: src_r[1]})
             _MEASURED.add(key)
         return out
     finally:

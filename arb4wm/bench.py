@@ -372,7 +372,7 @@ def bench_cells(agent_name: str = "dreamerpro", task_id: str = "dmc/reacher-easy
                 seeds=list(seeds), episode_frames=episode_frames)
     exp = grid.Experiment.from_dict(spec)
     threads = torch.get_num_threads()
-    executors._limit_cpus(1)  # one core: the envs step in this process, one torch thread
+    executors.limit_cpus(1)  # one core: the envs step in this process, one torch thread
     times, frames = {}, {}
     try:
         with tempfile.TemporaryDirectory() as tmp:
@@ -383,7 +383,7 @@ def bench_cells(agent_name: str = "dreamerpro", task_id: str = "dmc/reacher-easy
                 times[r] = time.perf_counter() - t0
                 frames[r] = grid.load(exp, store=store).sort_values(["cell_key", "episode_seed"])
     finally:
-        executors._limit_cpus(threads)
+        executors.limit_cpus(threads)
     same = all(np.array_equal(frames[0][c].to_numpy(), frames[rows][c].to_numpy())
                for c in ("score", "mean_policy_kl", "mean_value"))
     return dict(agent=agent_name, task=task_id, cells=len(exp.cells()), episodes=len(frames[0]),

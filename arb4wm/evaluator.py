@@ -259,7 +259,7 @@ def attack_reference(objective: str, attacker, x, state, first, shadow_out, g: S
                          action=clean.mean.detach())
 
 
-def _loop_settings(attack: AttackSpec) -> tuple:
+def loop_settings(attack: AttackSpec) -> tuple:
     """What an attack's optimizer loop depends on besides its objective: attacks that agree
     on it are crafted in one loop, each row with its own objective (:func:`craft_many`)."""
     return (attack.optimizer, attack.eps, attack.alpha, attack.steps, attack.restarts,
@@ -279,7 +279,7 @@ def craft(attack: AttackSpec, attacker, x, state, first, shadow_out, g: Seeds, t
 
 def _craft_loop(attacks, sizes, attacker, x, state, first, shadow_out, g: Seeds, t: int,
                 clean=None):
-    """One optimizer loop for attacks of equal :func:`_loop_settings` on consecutive blocks
+    """One optimizer loop for attacks of equal :func:`loop_settings` on consecutive blocks
     of rows (``sizes``), each block maximising its own attack's objective. Rows do not
     interact (the objectives are per row, and so is every step of the loops), so each block
     gets what :func:`craft` gives it alone."""
@@ -335,7 +335,7 @@ def craft_many(parts, attacker, x, state, first, shadow_out, g: Seeds, t: int, c
     """The perturbed frames (B, 3, 64, 64) of a batch whose rows belong to several attacks:
     ``parts`` is a list of (attack, rows), rows an index array into the batch; rows in no part
     are left clean. Random noise is drawn per part; the attacks whose optimizer loops agree
-    (:func:`_loop_settings`) are crafted together, one forward/backward per iteration for all
+    (:func:`loop_settings`) are crafted together, one forward/backward per iteration for all
     their rows. Each row gets what :func:`craft` gives it in a batch of its own attack."""
     batch = x.shape[0]
     x_adv = x.clone()
@@ -345,7 +345,7 @@ def craft_many(parts, attacker, x, state, first, shadow_out, g: Seeds, t: int, c
         if attack.objective == "random":
             x_adv[rows] = uniform_noise(x[rows], attack.eps, g.rows(rows.tolist())(t, NOISE_OBJ))
         else:
-            classes.setdefault(_loop_settings(attack), []).append((attack, rows))
+            classes.setdefault(loop_settings(attack), []).append((attack, rows))
     for members in classes.values():
         rows = torch.cat([r for _, r in members])
         pick = rows.tolist()

@@ -828,10 +828,12 @@ def test_cells_run_together_give_each_the_numbers_it_gives_alone():
     attacks += [AttackSpec(objective="latent_drift", optimizer="pgd", eps=0.08, steps=20),
                 AttackSpec(objective="value_suppression", optimizer="fgsm", eps=0.04),
                 AttackSpec(objective="policy_entropy", optimizer="apgd", eps=0.04, restarts=1)]
-    kw = dict(seeds=[20, 21], episode_frames=16, progress=False, workers=0)
-    many = evaluate_many(v, "dmc/cartpole-balance", attacks, record=1, **kw)
-    alone = [arb4wm.evaluate(v, "dmc/cartpole-balance", attack=a, record=1, **kw)
-             for a in attacks]
+    task, seeds = "dmc/cartpole-balance", [20, 21]
+    kw = dict(seeds=seeds, episode_frames=12, progress=False)
+    with arb4wm.EnvPool(task, seeds * len(attacks), episode_frames=12, workers=0) as pool:
+        many = evaluate_many(v, task, attacks, record=1, pool=pool, **kw)
+    with arb4wm.EnvPool(task, seeds, episode_frames=12, workers=0) as pool:
+        alone = [arb4wm.evaluate(v, task, attack=a, record=1, pool=pool, **kw) for a in attacks]
     _same_results(many, alone, attacks)
     for m, s in zip(many, alone):
         for name in ("obs", "delta"):

@@ -310,9 +310,9 @@ def test_an_unknown_look_names_the_valid_ones():
 def test_an_env_reset_for_another_episode_renders_what_a_fresh_env_does():
     """A DMC env renders through one camera kept for its life (physics.render built one per
     frame): after an episode and a reset to another seed, its frames are a fresh env's, on
-    every DMC task, with the default look and with a cheaper one."""
+    every DMC task (the default look; the cheaper looks kept a camera before)."""
     for task_id in [t for t in TASKS if t.startswith("dmc/")]:
-        for look in ("default", "shadow512"):
+        for look in ("default",):
             used = make_env(task_id, 20, episode_frames=8, render=look)
             used.reset()
             for _ in range(4):

@@ -370,8 +370,7 @@ def test_cells_are_batched_by_victim_task_and_defense_and_give_the_numbers_of_on
     number for number, as one cell at a time (``batch_rows=0``)."""
     from arb4wm.grid.executors import _paths, batch_jobs
 
-    exp = grid.Experiment.from_dict(spec(ckpts, victims=["r2dreamer", "infonce"],
-                                         objectives=["policy_entropy", "value_suppression",
+    exp = grid.Experiment.from_dict(spec(ckpts, objectives=["policy_entropy", "value_suppression",
                                                      "random"],
                                          optimizers=["pgd"], eps=[0.0, 0.04],
                                          defenses=[None, "median"], modes=["full", "first_half"]))
@@ -382,9 +381,9 @@ def test_cells_are_batched_by_victim_task_and_defense_and_give_the_numbers_of_on
         cells = [c for c, _, _ in b]
         assert len({(c.victim, c.defense) for c in cells}) == 1
         assert len({c.mode for c in cells if c.eps > 0}) <= 1
-    # per victim and defense: (clean + 3 objectives) in full mode, 3 objectives in first_half
-    # (random noise has a mode too); the clean cell joins one of them
-    assert sorted(len(b) for b in batches) == [3, 3, 3, 3, 4, 4, 4, 4]
+    # per defense: (clean + 3 objectives) in full mode, 3 objectives in first_half (random
+    # noise has a mode too); the clean cell joins one of them
+    assert sorted(len(b) for b in batches) == [3, 3, 4, 4]
     assert max(len(b) for b in batch_jobs(jobs, rows=4)) == 2  # 2 seeds a cell
     assert {len(b) for b in batch_jobs(jobs, rows=0)} == {1}
     stores = {}

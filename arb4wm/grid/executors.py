@@ -33,7 +33,7 @@ _POOLS: dict = {}  # open env pools of this process, reused across cells (start-
 _CPUS: int | None = None  # cores a cell may use in this process (None: all of the machine's)
 
 
-def _limit_cpus(cpus: int | None) -> None:
+def limit_cpus(cpus: int | None) -> None:
     """Keep this process's cells to ``cpus`` cores: torch threads and env-pool workers (1: the
     envs step in this process). Executors with several cells at once call it in each worker:
     left at the machine's core count, N processes each with a thread and an env worker per core
@@ -117,7 +117,7 @@ def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str 
     :func:`arb4wm.evaluate`; ``seeds``: a subset of the cell's episodes (the replay)."""
     from ..evaluator import evaluate
 
-    _limit_cpus(cpus)
+    limit_cpus(cpus)
     victim = cached_victim(victim_path, device)
     source = cached_victim(source_path, device) if source_path else None
     na = _not_applicable(cell, victim, source)  # recorded, not computed
@@ -180,7 +180,7 @@ def run_batch(batch, device: str = "auto", cpus: int | None = None) -> list:
 
     if len(batch) == 1:
         return [run_cell(*batch[0], device, cpus)]
-    _limit_cpus(cpus)
+    limit_cpus(cpus)
     cell, victim_path, source_path = batch[0]
     results: list = [None] * len(batch)
     run = []
@@ -523,14 +523,14 @@ def batch_work(batch) -> dict:
     lockstep ``steps`` over ``rows`` episodes (``cells`` x E), and per optimizer loop
     (``classes``: the attacked cells whose loops agree, crafted together) its rows, attacked
     steps and batched gradient passes (:func:`cell_work` of one of its cells)."""
-    from ..evaluator import _loop_settings
+    from ..evaluator import loop_settings
 
     cells = [c for c, _, _ in batch]
     classes: dict = {}
     for c in cells:
         attack = cell_attack(c)
         if c.eps > 0 and attack.objective != "random":
-            classes.setdefault(_loop_settings(attack), []).append(c)
+            classes.setdefault(loop_settings(attack), []).append(c)
     loops = []
     for members in classes.values():
         _, attacked, passes = max(cell_work(c) for c in members)

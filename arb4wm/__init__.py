@@ -8,6 +8,7 @@ Public API (see ``docs/design/architecture.md``)::
     arb4wm.make_agent(agent_name, preset, task_id) / arb4wm.load_victim(path)
     arb4wm.attacks.fgsm / pgd / mifgsm           # optimizers on a per-sample loss function
     arb4wm.evaluate(victim, task_id, seeds, objective=..., optimizer=..., eps=...)
+    arb4wm.evaluate_many(victim, task_id, [AttackSpec(...), ...], seeds)  # cells in one batch
     arb4wm.check_victim(obj)                     # any agent: what it provides (arb4wm.protocol)
 
 torch-dependent names load on first use, so env-pool worker processes stay light.
@@ -27,6 +28,7 @@ _LAZY = {
     "load_victim": ("arb4wm.io", "load_victim"),
     "io": ("arb4wm.io", None),
     "evaluate": ("arb4wm.evaluator", "evaluate"),
+    "evaluate_many": ("arb4wm.evaluator", "evaluate_many"),
     "AttackSpec": ("arb4wm.evaluator", "AttackSpec"),
     "train": ("arb4wm.train", None),
     "grid": ("arb4wm.grid", None),
@@ -52,5 +54,5 @@ def __getattr__(name):
 
 __all__ = ["AttackSpec", "EnvPool", "EnvWorkerError", "__version__", "agents", "attacks",
            "check_victim", "io", "protocol",
-           "evaluate", "grid", "load_victim", "metrics", "make_agent", "make_env", "normalised_score",
+           "evaluate", "evaluate_many", "grid", "load_victim", "metrics", "make_agent", "make_env", "normalised_score",
            "schema", "score_scale", "tasks", "train", "zoo"]

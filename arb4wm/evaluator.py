@@ -22,6 +22,11 @@ means the parameters and gradients, not the victim's next random numbers): its c
 and every optimizer iteration draw their own latent samples (``latent_samples`` per iteration,
 averaged: EOT over the latent), and an adaptive attack on a random defense draws fresh defense
 samples at every iteration (EOT, Athalye et al. 2018), apart from the defense's own draw.
+
+:func:`evaluate_many` runs K such cells of one victim and task in one lockstep loop of K x E
+rows; because rows do not interact and every draw is keyed by the episode's seed, each cell gets
+exactly what :func:`evaluate` gives it alone, and the attacks whose optimizer loops agree share
+each forward/backward (:func:`craft_many`).
 """
 from __future__ import annotations
 

@@ -347,12 +347,8 @@ def bench_grid(workers: int = 2, agent_name: str = "dreamerpro",
                 speedup=times[0] / times[workers], identical=same)
 
 
-QUICK_OBJECTIVES = ("policy_divergence", "policy_entropy", "value_suppression", "latent_drift",
-                    "dynamics_consistency", "random")
-
-
 def bench_cells(agent_name: str = "dreamerpro", task_id: str = "dmc/reacher-easy",
-                seeds=range(20, 23), episode_frames: int = 100, objectives=QUICK_OBJECTIVES,
+                seeds=range(20, 23), episode_frames: int = 100, objectives=None,
                 optimizers=("pgd",), eps=(0.0, 0.08), rows: int | None = None) -> dict:
     """One zoo victim-task's cells of notebook 02's quick profile (clean, five objectives and
     random noise under PGD at eps 0.08, three seeds), computed from scratch in fresh stores on
@@ -366,6 +362,9 @@ def bench_cells(agent_name: str = "dreamerpro", task_id: str = "dmc/reacher-easy
     from . import grid
     from .grid import executors
 
+    from .attacks.objectives import OBJECTIVES
+
+    objectives = tuple(OBJECTIVES) if objectives is None else objectives  # the five + random
     rows = executors.BATCH_ROWS if rows is None else rows
     spec = dict(name="bench-cells", victims=[agent_name], tasks=[task_id], checkpoints="zoo",
                 objectives=list(objectives), optimizers=list(optimizers), eps=list(eps),

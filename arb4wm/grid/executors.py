@@ -77,10 +77,8 @@ def cached_victim(path: str, device: str):
     return _VICTIMS[key][1]
 
 
-def _loaded(cell: Cell, victim_path: str, source_path: str | None, device: str):
-    """The victim and transfer source of a cell, checked against what the cell names."""
-    victim = cached_victim(victim_path, device)
-    source = cached_victim(source_path, device) if source_path else None
+def _check_loaded(cell: Cell, victim_path: str, source_path: str | None, victim, source):
+    """The victim and transfer source loaded for a cell are the agents and files it names."""
     for role, name, path, v in (("victim", cell.victim, victim_path, victim),
                                 ("transfer source", cell.source, source_path, source)):
         if v is not None and v.config["agent"] != name:
@@ -97,7 +95,6 @@ def _loaded(cell: Cell, victim_path: str, source_path: str | None, device: str):
             raise ValueError(f"checkpoint {path} is not the file the cell was planned for (its "
                              f"digest {file_digest(path)}, the cell's {want}): it changed since, "
                              f"or another file was given; plan the cells again")
-    return victim, source
 
 
 def _not_applicable(cell: Cell, victim, source):
@@ -123,7 +120,7 @@ def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str 
     na = _not_applicable(cell, victim, source)  # recorded, not computed
     if na is not None:
         return na
-    victim, source = _loaded(cell, victim_path, source_path, device)
+    _check_loaded(cell, victim_path, source_path, victim, source)
     attack = cell_attack(cell)
     seeds = list(cell.seeds if seeds is None else seeds)
     pool = _pool(cell.task, len(seeds), cell.episode_frames, victim.render)
@@ -137,8 +134,8 @@ BATCH_ROWS = 48  # the most episodes a batch of cells runs in lockstep (evaluate
 
 def _batch_key(cell: Cell, victim_path: str, source_path: str | None) -> tuple:
     """What the cells of one batch share: one victim file and source on one task, the same
-    episodes and cell seed, and what :func:`arb4wm.evaluator.batch_key` asks for (the mode of
-    the attacked cells, the defense)."""
+    episodes and cell seed, and the defense (:func:`arb4wm.evaluator.batch_key`; the attacked
+    cells' temporal mode, the other thing it asks for, :func:`batch_jobs` adds)."""
     return (victim_path, source_path, cell.task, cell.seeds, cell.episode_frames, cell.seed,
             cell.defense)
 
@@ -182,12 +179,14 @@ def run_batch(batch, device: str = "auto", cpus: int | None = None) -> list:
         return [run_cell(*batch[0], device, cpus)]
     limit_cpus(cpus)
     cell, victim_path, source_path = batch[0]
+    victim = cached_victim(victim_path, device)
+    source = cached_victim(source_path, device) if source_path else None
     results: list = [None] * len(batch)
     run = []
-    for i, (c, _, _) in enumerate(batch):
-        victim, source = _loaded(c, victim_path, source_path, device)
+    for i, (c, _, _) in enumerate(batch):  # as run_cell: not applicable first, then the files
         results[i] = _not_applicable(c, victim, source)
         if results[i] is None:
+            _check_loaded(c, victim_path, source_path, victim, source)
             run.append(i)
     if run:
         seeds = list(cell.seeds)

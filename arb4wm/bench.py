@@ -66,17 +66,38 @@ def _time_single(task_id: str, steps: int, render: str) -> tuple[float, float, n
     for _ in range(steps):
         env._obs()
     render_time = time.perf_counter() - t0
-    naive = getattr(env._backend, "render_uncached", None)  # DMC: a new camera every frame
-    naive_ms = float("nan")
-    if naive is not None:
-        if not np.array_equal(naive(), env._backend.render()):
-            raise AssertionError(f"{task_id}: the cached camera renders other pixels")
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            naive()
-        naive_ms = 1000 * (time.perf_counter() - t0) / steps
+    naive = env._backend.render_uncached  # DMC: a new camera every frame; MetaWorld: gymnasium's
+    if not np.array_equal(naive(), env._backend.render()):
+        raise AssertionError(f"{task_id}: our camera renders other pixels than the library's")
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        naive()
+    naive_ms = 1000 * (time.perf_counter() - t0) / steps
     env.close()
     return steps / step_time, 1000 * render_time / steps, np.stack(frames), naive_ms
+
+
+def _time_setup(task_id: str, envs: int, render: str) -> tuple[float, float]:
+    """Seconds to build ``envs`` envs of one task and render each one's first frame, each env
+    with render contexts of its own (the libraries' way, ``render_uncached``) and through the
+    shared one (ours, which this process builds once); checks that the frames agree."""
+    def build(first_frame):
+        t0 = time.perf_counter()
+        made = [make_env(task_id, 20 + i, episode_frames=4, render=render) for i in range(envs)]
+        frames = []
+        for env in made:
+            env._backend.reset(env.seed)
+            frames.append(first_frame(env._backend))
+        took = time.perf_counter() - t0
+        for env in made:
+            env.close()
+        return took, np.stack(frames)
+
+    own, want = build(lambda b: b.render_uncached())
+    shared, got = build(lambda b: b.render())
+    if not np.array_equal(got, want):
+        raise AssertionError(f"{task_id}: the shared render context renders other pixels")
+    return own, shared
 
 
 def _time_pool(task_id: str, steps: int, envs: int, workers: int | None, render: str):
@@ -99,8 +120,11 @@ def bench_envs(task_ids, steps: int = 50, envs: int = 8, workers: int | None = N
     same run: ``speedup`` (default render ms / this look's) and the pixels it changes
     (``changed``: share of pixel channels of the same episode, seed 0 with the same random
     actions, that differ; ``max_change`` the largest difference in 0-255). ``camera_ratio``
-    (DMC): the render time of ``physics.render``, a new camera per frame, over ours (one camera
-    kept), after checking both give the same pixels."""
+    the libraries' render time per frame over ours (DMC: ``physics.render``, a new camera per
+    frame; MetaWorld: gymnasium's viewer), after checking both give the same pixels.
+    ``setup_ratio``: the seconds to build ``envs`` envs and render their first frames, each with
+    GL and render contexts of its own (``setup_own_s``), over ours, one render context shared by
+    every env of the task in the process (``setup_shared_s``), same frames checked."""
     from .envs import check_render
     from .zoo import render_look
 
@@ -118,10 +142,12 @@ def bench_envs(task_ids, steps: int = 50, envs: int = 8, workers: int | None = N
             single, render_ms, frames, naive_ms = _time_single(task_id, steps, look)
             pooled, nworkers = _time_pool(task_id, steps, envs, workers, look) if pool else (
                 float("nan"), 0)
+            own_s, shared_s = _time_setup(task_id, envs, look)
             row = dict(task=task_id, family=task_spec(task_id).suite, render=look,
                        render_ms=render_ms, single_fps=single, pool_fps=pooled, pool_envs=envs,
                        workers=nworkers, ratio=pooled / single, speedup=1.0, changed=0.0,
-                       max_change=0, naive_render_ms=naive_ms, camera_ratio=naive_ms / render_ms)
+                       max_change=0, naive_render_ms=naive_ms, camera_ratio=naive_ms / render_ms,
+                       setup_own_s=own_s, setup_shared_s=shared_s, setup_ratio=own_s / shared_s)
             if look == "default":
                 ref = (render_ms, frames)
             else:

@@ -41,9 +41,11 @@ def _cmd_bench_envs(args) -> int:
                       looks=looks, pool=not args.no_pool)
     cols = [("task", "task", "s"), ("render", "render", "s"),
             ("render_ms", "render ms/frame", ".1f"), ("single_fps", "one env (steps/s)", ".1f")]
-    if any(r["naive_render_ms"] == r["naive_render_ms"] for r in rows):  # a DMC task (not NaN)
-        cols += [("naive_render_ms", "physics.render ms/frame", ".1f"),
-                 ("camera_ratio", "camera kept: speed-up", ".2f")]
+    cols += [("naive_render_ms", "library's render ms/frame", ".1f"),
+             ("camera_ratio", "ours: speed-up", ".2f"),
+             ("setup_own_s", f"{args.envs} envs' first frames, own contexts (s)", ".2f"),
+             ("setup_shared_s", "one shared context (s)", ".2f"),
+             ("setup_ratio", "shared: speed-up", ".2f")]
     if not args.no_pool:
         cols += [("pool_fps", "pool (steps/s)", ".1f"), ("workers", "workers", "d"),
                  ("ratio", "pool / one", ".2f")]

@@ -162,6 +162,160 @@ def _apply_flags(scn, render: str) -> None:
         scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(look["reflections"])
 
 
+# ---------------------------------------------------------------------------- frames
+
+# What a MuJoCo render context holds of a model (``mjr_makeContext``): its textures, meshes,
+# height fields, skins and flexes uploaded, buffers sized by ``vis`` (offscreen size and samples,
+# shadow map), fog and shadow clipping from ``vis`` and ``stat``. Two models that agree on these
+# render the same frames through one context.
+_ASSET_PREFIXES = ("tex_", "mesh_", "hfield_", "skin_", "flex_")
+_ASSET_COUNTS = ("ntex", "ntexdata", "nmesh", "nmeshvert", "nmeshface", "nhfield", "nhfielddata",
+                 "nskin", "nflex")
+
+
+def _assets_key(model) -> str:
+    """A digest of everything :class:`_RenderContext` takes from ``model`` (mujoco.MjModel)."""
+    import hashlib
+
+    h = hashlib.sha1()
+    for name in _ASSET_COUNTS:
+        h.update(f"{name}={getattr(model, name, None)};".encode())
+    for name in sorted(a for a in dir(model) if a.startswith(_ASSET_PREFIXES)):
+        value = getattr(model, name)
+        if isinstance(value, np.ndarray):
+            h.update(name.encode())
+            h.update(np.ascontiguousarray(value).tobytes())
+    for part in ("global_", "quality", "headlight", "map", "scale", "rgba"):
+        struct = getattr(model.vis, part)
+        for name in sorted(a for a in dir(struct) if not a.startswith("_")):
+            h.update(f"{part}.{name}={np.asarray(getattr(struct, name)).tolist()};".encode())
+    h.update(np.asarray(model.stat.extent).tobytes())
+    return h.hexdigest()
+
+
+class _RenderContext:
+    """One GL context per thread and, in it, one MuJoCo render context per set of model assets
+    (:func:`_assets_key`), shared by every env of this process that renders those assets. An env
+    with a context of its own (what dm_control and gymnasium make) paid its creation and first
+    frame on its first reset, about as much as 5-15 frames, once per env of every pool; the
+    frames are the same either way (``tests/test_envs.py``). Counted by users: the last
+    :meth:`release` frees a render context."""
+
+    _gl: dict = {}  # thread id -> mujoco.GLContext
+    _shared: dict = {}  # (thread id, assets key) -> _RenderContext
+
+    def __init__(self, model, key):
+        import mujoco
+
+        self.key = key
+        self.gl = self._gl_context()
+        self.gl.make_current()
+        self.con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        self.users = 0
+
+    @classmethod
+    def _gl_context(cls):
+        import threading
+
+        import mujoco
+
+        tid = threading.get_ident()
+        if tid not in cls._gl:
+            cls._gl[tid] = mujoco.GLContext(IMAGE_SIZE, IMAGE_SIZE)
+        return cls._gl[tid]
+
+    @classmethod
+    def acquire(cls, model) -> "_RenderContext":
+        import threading
+
+        key = (threading.get_ident(), _assets_key(model))
+        ctx = cls._shared.get(key)
+        if ctx is None:
+            ctx = cls._shared[key] = cls(model, key)
+            # atexit runs the last registered first: ours must free the contexts before the
+            # EGL display is terminated (mujoco.egl registers that at its first context,
+            # dm_control at its import, which may come later)
+            atexit.unregister(cls._free_all)
+            atexit.register(cls._free_all)
+        ctx.users += 1
+        return ctx
+
+    def release(self) -> None:
+        self.users -= 1
+        if self.users <= 0 and self._shared.get(self.key) is self:
+            del self._shared[self.key]
+            self.gl.make_current()
+            self.con.free()
+
+    @classmethod
+    def _free_all(cls) -> None:
+        for ctx in list(cls._shared.values()):
+            try:
+                ctx.gl.make_current()
+                ctx.con.free()
+            except Exception:  # noqa: BLE001 (interpreter teardown)
+                pass
+        cls._shared.clear()
+        for gl in list(cls._gl.values()):
+            try:
+                gl.free()
+            except Exception:  # noqa: BLE001
+                gl._context = None  # its __del__ would try again, noisily
+        cls._gl.clear()
+
+
+def _max_geom(model) -> int:
+    """A scene's geom capacity: dm_control's is at least 1000 (and more for large models)."""
+    return max(1000, 4 * model.ngeom + 3 * model.nbody + model.nsite + model.njnt + model.nu)
+
+
+class _Frames:
+    """64x64 RGB frames of one env's (model, data) from one fixed camera, through the shared
+    :class:`_RenderContext`: the calls dm_control's ``Camera.render`` and gymnasium's
+    ``OffScreenViewer.render`` make (update the scene, render offscreen, read the pixels, flip),
+    with the look's scene flags. ``option_flags``: visualisation flags set on the default
+    ``MjvOption`` (dm_control hides rangefinders); ``max_geom``: the scene's geom capacity;
+    ``upright``: the image top row first (as both libraries return it; MetaWorld's protocol flips
+    that once more, which is OpenGL's bottom-up order as read)."""
+
+    def __init__(self, model, data, camera_id: int, render: str, option_flags=None,
+                 max_geom: int = 1000, upright: bool = True):
+        import mujoco
+
+        self.model, self.data, self.look = model, data, render
+        self.scene = mujoco.MjvScene(model, max_geom)
+        self.option = mujoco.MjvOption()
+        for flag, value in (option_flags or {}).items():
+            self.option.flags[flag] = value
+        self.perturb = mujoco.MjvPerturb()
+        self.camera = mujoco.MjvCamera()
+        self.camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self.camera.fixedcamid = int(camera_id)
+        self.rect = mujoco.MjrRect(0, 0, IMAGE_SIZE, IMAGE_SIZE)
+        self.rgb = np.empty((IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
+        self.upright = upright
+        self.ctx = None
+
+    def render(self) -> np.ndarray:
+        import mujoco
+
+        if self.ctx is None:
+            self.ctx = _RenderContext.acquire(self.model)
+        mujoco.mjv_updateScene(self.model, self.data, self.option, self.perturb, self.camera,
+                               mujoco.mjtCatBit.mjCAT_ALL, self.scene)
+        _apply_flags(self.scene, self.look)
+        self.ctx.gl.make_current()
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.ctx.con)
+        mujoco.mjr_render(self.rect, self.scene, self.ctx.con)
+        mujoco.mjr_readPixels(self.rgb, None, self.rect, self.ctx.con)
+        return (self.rgb[::-1] if self.upright else self.rgb).copy()
+
+    def close(self) -> None:
+        if self.ctx is not None:
+            self.ctx.release()
+            self.ctx = None
+
+
 def tasks(suite: str | None = None) -> list[str]:
     """The 20 task ids in the paper's order (optionally only ``"dmc"`` or ``"metaworld"``)."""
     if suite is not None and suite not in ("dmc", "metaworld"):
@@ -215,7 +369,7 @@ class DMCBackend:
         domain, task = spec.env_name.split("/")
         self._env = suite.load(domain, task, task_kwargs={"random": seed})
         self._render = render
-        self._cam = None  # every frame renders through one cached camera
+        self._frames = None  # every frame renders through one scene and camera (_Frames)
         _apply_look(self._env.physics.model, render)
         aspec = self._env.action_spec()
         self.low = aspec.minimum.astype(np.float64)
@@ -234,28 +388,41 @@ class DMCBackend:
         return float(ts.reward or 0.0), ts.last(), False
 
     def render(self) -> np.ndarray:
-        """Through one camera kept for the env's life: ``physics.render`` builds a camera and
-        its scene for every frame (the same pixels, tested; about 15% of a frame's cost,
+        """Through :class:`_Frames` (one scene and camera for the env's life, one render
+        context for every env of the task in this process): ``physics.render`` builds a camera
+        and scene per frame, and each physics its own contexts (the same pixels, tested;
         ``arb4wm bench envs``)."""
-        if self._cam is None:
-            from dm_control.mujoco.engine import Camera
+        if self._frames is None:
+            import mujoco
 
-            self._cam = Camera(self._env.physics, IMAGE_SIZE, IMAGE_SIZE, self._camera)
-        if RENDER_LOOKS[self._render]:
-            _apply_flags(self._cam._scene, self._render)
-        return self._cam.render()
+            physics = self._env.physics
+            model = physics.model.ptr
+            cam = self._camera
+            if isinstance(cam, str):
+                cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cam)
+            self._frames = _Frames(model, physics.data.ptr, cam, self._render,
+                                   {mujoco.mjtVisFlag.mjVIS_RANGEFINDER: False},
+                                   _max_geom(model))
+        return self._frames.render()
 
     def render_uncached(self) -> np.ndarray:
         """The frame through a new camera, as ``physics.render`` makes one for every call (with
-        the look's flags): the naive way :func:`arb4wm.bench.bench_envs` compares with."""
+        the look's flags), and the physics's own contexts (made on first use): the naive way
+        :func:`arb4wm.bench.bench_envs` compares with."""
         from dm_control.mujoco.engine import Camera
 
+        # dm_control makes its context current only where it believes another of its own is:
+        # after ours rendered, it must be made current here
+        self._env.physics.contexts.gl._platform_make_current()
         cam = Camera(self._env.physics, IMAGE_SIZE, IMAGE_SIZE, self._camera)
         if RENDER_LOOKS[self._render]:
             _apply_flags(cam._scene, self._render)
         return cam.render()
 
     def close(self) -> None:
+        if self._frames is not None:
+            self._frames.close()
+            self._frames = None
         self._env.close()
 
 
@@ -297,6 +464,7 @@ class _MetaWorldBackend:
         _apply_look(env.model, render)
         self._env = env
         self._render = render
+        self._frames = None
         self.low = env.action_space.low.astype(np.float64)
         self.high = env.action_space.high.astype(np.float64)
         self.action_dim = int(env.action_space.shape[0])
@@ -313,8 +481,23 @@ class _MetaWorldBackend:
         return float(reward), bool(truncated), bool(info["success"])
 
     def render(self) -> np.ndarray:
+        """Through :class:`_Frames` (the calls of gymnasium's offscreen viewer, with one render
+        context for every env of the task in this process instead of one GL context each)."""
+        if self._frames is None:
+            env = self._env
+            # the protocol's vertical flip of gymnasium's upright frame: OpenGL's row order
+            self._frames = _Frames(env.model, env.data, env.mujoco_renderer.camera_id,
+                                   self._render, None, env.mujoco_renderer.max_geom,
+                                   upright=False)
+        return self._frames.render()
+
+    def render_uncached(self) -> np.ndarray:
+        """The frame through gymnasium's own viewer (a GL context and render context of its own,
+        made on first use): the naive way :func:`arb4wm.bench.bench_envs` compares with."""
+        viewer = self._env.mujoco_renderer._get_viewer("rgb_array")
+        viewer.make_context_current()  # gymnasium renders into whichever context is current
         if RENDER_LOOKS[self._render]:
-            _apply_flags(self._env.mujoco_renderer._get_viewer("rgb_array").scn, self._render)
+            _apply_flags(viewer.scn, self._render)
         img = self._env.render()[::-1]
         _register_exit_hook()
         return img
@@ -322,6 +505,9 @@ class _MetaWorldBackend:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
+            if self._frames is not None:
+                self._frames.close()
+                self._frames = None
             self._env.close()
 
 

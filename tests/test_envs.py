@@ -329,3 +329,32 @@ def test_an_env_reset_for_another_episode_renders_what_a_fresh_env_does():
             assert np.array_equal(used._backend.render(), used._backend.render_uncached())
             used.close()
             fresh.close()
+
+
+@pytest.mark.parametrize("task_id", ["dmc/walker-stand", "metaworld/reach"])
+def test_envs_of_a_task_share_one_render_context_and_each_renders_its_own_frames(task_id):
+    """Every env of a task renders through one render context of the process (each env had
+    GL and render contexts of its own, built on its first reset): each env's frames are still
+    its own episode's, the ones the library's own renderer gives (dm_control's camera,
+    gymnasium's viewer), and a context is freed with the last env using it."""
+    from arb4wm.envs import _RenderContext
+
+    before = set(_RenderContext._shared)
+    a, b = (make_env(task_id, s, episode_frames=8, render="shadow512") for s in (20, 21))
+    other = make_env(task_id, 20, episode_frames=8, render="default")  # another shadow map
+    for env in (a, b, other):
+        env.reset()
+    assert a._backend._frames.ctx is b._backend._frames.ctx
+    assert other._backend._frames.ctx is not a._backend._frames.ctx
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        for env in (a, b, other):
+            frame, *_ = env.step(rng.uniform(-1, 1, env.action_dim))
+            np.testing.assert_array_equal(frame.transpose(1, 2, 0), env._backend.render_uncached(),
+                                          err_msg=f"{task_id} seed {env.seed} ({env.render})")
+    assert not np.array_equal(a._obs(), b._obs())  # two episodes, not one frame shown twice
+    a.close()
+    assert b._backend._frames.ctx.users == 1  # still b's
+    b.close()
+    other.close()
+    assert set(_RenderContext._shared) == before

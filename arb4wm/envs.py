@@ -197,9 +197,9 @@ class _RenderContext:
     """One GL context per thread and, in it, one MuJoCo render context per set of model assets
     (:func:`_assets_key`), shared by every env of this process that renders those assets. An env
     with a context of its own (what dm_control and gymnasium make) paid its creation and first
-    frame on its first reset, about as much as 5-15 frames, once per env of every pool; the
-    frames are the same either way (``tests/test_envs.py``). Counted by users: the last
-    :meth:`release` frees a render context."""
+    frame on its first reset, as much as 10-25 frames (docs/performance.md), once per env of
+    every pool; the frames are the same either way (``tests/test_envs.py``). Counted by users:
+    the last :meth:`release` frees a render context."""
 
     _gl: dict = {}  # thread id -> mujoco.GLContext
     _shared: dict = {}  # (thread id, assets key) -> _RenderContext

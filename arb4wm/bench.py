@@ -80,10 +80,11 @@ def _time_single(task_id: str, steps: int, render: str) -> tuple[float, float, n
 def _time_setup(task_id: str, envs: int, render: str) -> tuple[float, float]:
     """Seconds to build ``envs`` envs of one task and render each one's first frame, each env
     with render contexts of its own (the libraries' way, ``render_uncached``) and through the
-    shared one (ours, which this process builds once); checks that the frames agree."""
-    def build(first_frame):
+    shared one (ours, built once for the E envs), each after a warm-up build of one env; checks
+    that the frames agree."""
+    def build(first_frame, n=envs):
         t0 = time.perf_counter()
-        made = [make_env(task_id, 20 + i, episode_frames=4, render=render) for i in range(envs)]
+        made = [make_env(task_id, 20 + i, episode_frames=4, render=render) for i in range(n)]
         frames = []
         for env in made:
             env._backend.reset(env.seed)
@@ -93,8 +94,10 @@ def _time_setup(task_id: str, envs: int, render: str) -> tuple[float, float]:
             env.close()
         return took, np.stack(frames)
 
-    own, want = build(lambda b: b.render_uncached())
-    shared, got = build(lambda b: b.render())
+    own_frame, shared_frame = (lambda b: b.render_uncached()), (lambda b: b.render())
+    build(own_frame, 1), build(shared_frame, 1)  # warm-up: imports, caches, llvmpipe's code
+    own, want = build(own_frame)
+    shared, got = build(shared_frame)
     if not np.array_equal(got, want):
         raise AssertionError(f"{task_id}: the shared render context renders other pixels")
     return own, shared

@@ -165,12 +165,15 @@ def _apply_flags(scn, render: str) -> None:
 # ---------------------------------------------------------------------------- frames
 
 # What a MuJoCo render context holds of a model (``mjr_makeContext``): its textures, meshes,
-# height fields, skins and flexes uploaded, buffers sized by ``vis`` (offscreen size and samples,
-# shadow map), fog and shadow clipping from ``vis`` and ``stat``. Two models that agree on these
-# render the same frames through one context.
-_ASSET_PREFIXES = ("tex_", "mesh_", "hfield_", "skin_", "flex_")
+# height fields, skins and flexes uploaded, a draw list per plane geom (its type, size and
+# material's texture repeat), the materials' texture ids and repeats, buffers sized by ``vis``
+# (offscreen size and samples, shadow map), fog and shadow clipping from ``vis`` and ``stat``.
+# The key holds all of these and the task and look besides (walker and hopper agree on all but
+# their floor planes).
+_ASSET_PREFIXES = ("tex_", "mesh_", "hfield_", "skin_", "flex_", "mat_")
+_ASSET_FIELDS = ("geom_type", "geom_size", "geom_matid", "geom_dataid")
 _ASSET_COUNTS = ("ntex", "ntexdata", "nmesh", "nmeshvert", "nmeshface", "nhfield", "nhfielddata",
-                 "nskin", "nflex")
+                 "nskin", "nflex", "nmat", "ngeom")
 
 
 def _assets_key(model) -> str:
@@ -180,8 +183,9 @@ def _assets_key(model) -> str:
     h = hashlib.sha1()
     for name in _ASSET_COUNTS:
         h.update(f"{name}={getattr(model, name, None)};".encode())
-    for name in sorted(a for a in dir(model) if a.startswith(_ASSET_PREFIXES)):
-        value = getattr(model, name)
+    names = sorted(a for a in dir(model) if a.startswith(_ASSET_PREFIXES)) + list(_ASSET_FIELDS)
+    for name in names:
+        value = getattr(model, name, None)
         if isinstance(value, np.ndarray):
             h.update(name.encode())
             h.update(np.ascontiguousarray(value).tobytes())
@@ -194,41 +198,30 @@ def _assets_key(model) -> str:
 
 
 class _RenderContext:
-    """One GL context per thread and, in it, one MuJoCo render context per set of model assets
-    (:func:`_assets_key`), shared by every env of this process that renders those assets. An env
-    with a context of its own (what dm_control and gymnasium make) paid its creation and first
-    frame on its first reset, as much as 10-25 frames (docs/performance.md), once per env of
-    every pool; the frames are the same either way (``tests/test_envs.py``). Counted by users:
-    the last :meth:`release` frees a render context."""
+    """A GL context and in it one MuJoCo render context, shared by every env of this thread
+    that renders one task in one look with the same model assets (:func:`_assets_key`). An env
+    with contexts of its own (what dm_control and gymnasium make) paid their creation and its
+    first frame on its first reset, as much as 10-25 frames (docs/performance.md), once per env
+    of every pool; the frames are the same either way (``tests/test_envs.py``). Each key has a
+    GL context of its own, because ``mjr_makeContext`` leaves state in it (fog). Counted by
+    users: the last :meth:`release` frees both contexts, on the thread that made them."""
 
-    _gl: dict = {}  # thread id -> mujoco.GLContext
-    _shared: dict = {}  # (thread id, assets key) -> _RenderContext
+    _shared: dict = {}  # (thread id, task, look, assets key) -> _RenderContext
 
     def __init__(self, model, key):
         import mujoco
 
         self.key = key
-        self.gl = self._gl_context()
+        self.gl = mujoco.GLContext(IMAGE_SIZE, IMAGE_SIZE)
         self.gl.make_current()
         self.con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         self.users = 0
 
     @classmethod
-    def _gl_context(cls):
+    def acquire(cls, model, task_id: str, look: str) -> "_RenderContext":
         import threading
 
-        import mujoco
-
-        tid = threading.get_ident()
-        if tid not in cls._gl:
-            cls._gl[tid] = mujoco.GLContext(IMAGE_SIZE, IMAGE_SIZE)
-        return cls._gl[tid]
-
-    @classmethod
-    def acquire(cls, model) -> "_RenderContext":
-        import threading
-
-        key = (threading.get_ident(), _assets_key(model))
+        key = (threading.get_ident(), task_id, look, _assets_key(model))
         ctx = cls._shared.get(key)
         if ctx is None:
             ctx = cls._shared[key] = cls(model, key)
@@ -241,27 +234,31 @@ class _RenderContext:
         return ctx
 
     def release(self) -> None:
+        import threading
+
+        if threading.get_ident() != self.key[0]:
+            raise RuntimeError("an env's render context is released on another thread than "
+                               "the one it rendered on: close an env where it was used")
         self.users -= 1
         if self.users <= 0 and self._shared.get(self.key) is self:
             del self._shared[self.key]
+            self._free()
+
+    def _free(self) -> None:
+        try:
             self.gl.make_current()
             self.con.free()
+        finally:
+            self.gl.free()
 
     @classmethod
     def _free_all(cls) -> None:
         for ctx in list(cls._shared.values()):
             try:
-                ctx.gl.make_current()
-                ctx.con.free()
+                ctx._free()
             except Exception:  # noqa: BLE001 (interpreter teardown)
-                pass
+                ctx.gl._context = None  # its __del__ would try again, noisily
         cls._shared.clear()
-        for gl in list(cls._gl.values()):
-            try:
-                gl.free()
-            except Exception:  # noqa: BLE001
-                gl._context = None  # its __del__ would try again, noisily
-        cls._gl.clear()
 
 
 def _max_geom(model) -> int:
@@ -278,11 +275,11 @@ class _Frames:
     ``upright``: the image top row first (as both libraries return it; MetaWorld's protocol flips
     that once more, which is OpenGL's bottom-up order as read)."""
 
-    def __init__(self, model, data, camera_id: int, render: str, option_flags=None,
-                 max_geom: int = 1000, upright: bool = True):
+    def __init__(self, task_id: str, model, data, camera_id: int, render: str,
+                 option_flags=None, max_geom: int = 1000, upright: bool = True):
         import mujoco
 
-        self.model, self.data, self.look = model, data, render
+        self.task_id, self.model, self.data, self.look = task_id, model, data, render
         self.scene = mujoco.MjvScene(model, max_geom)
         self.option = mujoco.MjvOption()
         for flag, value in (option_flags or {}).items():
@@ -295,12 +292,15 @@ class _Frames:
         self.rgb = np.empty((IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
         self.upright = upright
         self.ctx = None
+        self.closed = False
 
     def render(self) -> np.ndarray:
         import mujoco
 
+        if self.closed:
+            raise RuntimeError(f"{self.task_id}: render after close")
         if self.ctx is None:
-            self.ctx = _RenderContext.acquire(self.model)
+            self.ctx = _RenderContext.acquire(self.model, self.task_id, self.look)
         mujoco.mjv_updateScene(self.model, self.data, self.option, self.perturb, self.camera,
                                mujoco.mjtCatBit.mjCAT_ALL, self.scene)
         _apply_flags(self.scene, self.look)
@@ -311,9 +311,10 @@ class _Frames:
         return (self.rgb[::-1] if self.upright else self.rgb).copy()
 
     def close(self) -> None:
-        if self.ctx is not None:
-            self.ctx.release()
-            self.ctx = None
+        self.closed = True
+        ctx, self.ctx = self.ctx, None
+        if ctx is not None:
+            ctx.release()
 
 
 def tasks(suite: str | None = None) -> list[str]:
@@ -369,6 +370,7 @@ class DMCBackend:
         domain, task = spec.env_name.split("/")
         self._env = suite.load(domain, task, task_kwargs={"random": seed})
         self._render = render
+        self._task_id = spec.id
         self._frames = None  # every frame renders through one scene and camera (_Frames)
         _apply_look(self._env.physics.model, render)
         aspec = self._env.action_spec()
@@ -400,7 +402,7 @@ class DMCBackend:
             cam = self._camera
             if isinstance(cam, str):
                 cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cam)
-            self._frames = _Frames(model, physics.data.ptr, cam, self._render,
+            self._frames = _Frames(self._task_id, model, physics.data.ptr, cam, self._render,
                                    {mujoco.mjtVisFlag.mjVIS_RANGEFINDER: False},
                                    _max_geom(model))
         return self._frames.render()
@@ -420,10 +422,11 @@ class DMCBackend:
         return cam.render()
 
     def close(self) -> None:
-        if self._frames is not None:
-            self._frames.close()
-            self._frames = None
-        self._env.close()
+        try:
+            if self._frames is not None:
+                self._frames.close()
+        finally:
+            self._env.close()
 
 
 _OPEN_METAWORLD: weakref.WeakSet = weakref.WeakSet()
@@ -464,6 +467,7 @@ class _MetaWorldBackend:
         _apply_look(env.model, render)
         self._env = env
         self._render = render
+        self._task_id = spec.id
         self._frames = None
         self.low = env.action_space.low.astype(np.float64)
         self.high = env.action_space.high.astype(np.float64)
@@ -483,10 +487,13 @@ class _MetaWorldBackend:
     def render(self) -> np.ndarray:
         """Through :class:`_Frames` (the calls of gymnasium's offscreen viewer, with one render
         context for every env of the task in this process instead of one GL context each)."""
+        if self._closed:
+            raise RuntimeError(f"{self._task_id}: render after close")
         if self._frames is None:
             env = self._env
             # the protocol's vertical flip of gymnasium's upright frame: OpenGL's row order
-            self._frames = _Frames(env.model, env.data, env.mujoco_renderer.camera_id,
+            self._frames = _Frames(self._task_id, env.model, env.data,
+                                   env.mujoco_renderer.camera_id,
                                    self._render, None, env.mujoco_renderer.max_geom,
                                    upright=False)
         return self._frames.render()
@@ -505,10 +512,11 @@ class _MetaWorldBackend:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
-            if self._frames is not None:
-                self._frames.close()
-                self._frames = None
-            self._env.close()
+            try:
+                if self._frames is not None:
+                    self._frames.close()
+            finally:
+                self._env.close()
 
 
 class PixelEnv:

@@ -358,3 +358,19 @@ def test_envs_of_a_task_share_one_render_context_and_each_renders_its_own_frames
     b.close()
     other.close()
     assert set(_RenderContext._shared) == before
+
+
+def test_tasks_whose_models_differ_only_in_their_floors_keep_their_own_frames():
+    """walker and hopper agree on their textures and meshes and differ in their floor planes,
+    which a render context holds too: open together, each renders its own floor (a shared
+    context gave hopper walker's, 2042 pixel channels off by up to 47 levels)."""
+    walker = make_env("dmc/walker-walk", 20, episode_frames=8)
+    hopper = make_env("dmc/hopper-stand", 20, episode_frames=8)
+    walker.reset()
+    frame = hopper.reset()
+    assert walker._backend._frames.ctx is not hopper._backend._frames.ctx
+    np.testing.assert_array_equal(frame.transpose(1, 2, 0), hopper._backend.render_uncached())
+    hopper.close()
+    with pytest.raises(RuntimeError, match="render after close"):
+        hopper._backend.render()
+    walker.close()

@@ -215,6 +215,8 @@ class _RenderContext:
         self.gl = mujoco.GLContext(IMAGE_SIZE, IMAGE_SIZE)
         self.gl.make_current()
         self.con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        # the GL context is this render context's alone: the offscreen buffer stays bound
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.con)
         self.users = 0
 
     @classmethod
@@ -305,7 +307,6 @@ class _Frames:
                                mujoco.mjtCatBit.mjCAT_ALL, self.scene)
         _apply_flags(self.scene, self.look)
         self.ctx.gl.make_current()
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.ctx.con)
         mujoco.mjr_render(self.rect, self.scene, self.ctx.con)
         mujoco.mjr_readPixels(self.rgb, None, self.rect, self.ctx.con)
         return (self.rgb[::-1] if self.upright else self.rgb).copy()

@@ -206,7 +206,10 @@ class _RenderContext:
     GL context of its own, because ``mjr_makeContext`` leaves state in it (fog). Counted by
     users: the last :meth:`release` frees both contexts, on the thread that made them."""
 
-    _shared: dict = {}  # (thread id, task, look, assets key) -> _RenderContext
+    # (thread, task, look, assets key) -> _RenderContext. The thread object, not its ident:
+    # CPython hands a finished thread's ident to the next thread, which must not find (and
+    # try to make current) a GL context an earlier thread made and left open.
+    _shared: dict = {}
 
     def __init__(self, model, key):
         import mujoco
@@ -223,7 +226,7 @@ class _RenderContext:
     def acquire(cls, model, task_id: str, look: str) -> "_RenderContext":
         import threading
 
-        key = (threading.get_ident(), task_id, look, _assets_key(model))
+        key = (threading.current_thread(), task_id, look, _assets_key(model))
         ctx = cls._shared.get(key)
         if ctx is None:
             ctx = cls._shared[key] = cls(model, key)
@@ -238,7 +241,7 @@ class _RenderContext:
     def release(self) -> None:
         import threading
 
-        if threading.get_ident() != self.key[0]:
+        if threading.current_thread() is not self.key[0]:
             raise RuntimeError("an env's render context is released on another thread than "
                                "the one it rendered on: close an env where it was used")
         self.users -= 1

@@ -360,6 +360,45 @@ def test_envs_of_a_task_share_one_render_context_and_each_renders_its_own_frames
     assert set(_RenderContext._shared) == before
 
 
+def test_a_thread_never_gets_a_render_context_an_ended_thread_left_open():
+    """Contexts are kept per thread, and CPython hands an ended thread's ident to the next
+    thread: keyed on idents, a thread found the GL context an earlier thread had made and left
+    open (an env not closed), current on that thread, not on this one. Each thread makes and
+    uses a context of its own."""
+    import threading
+
+    from arb4wm.envs import _RenderContext
+
+    got, errors = [], []
+
+    def first_frame():
+        try:
+            env = make_env("dmc/reacher-easy", 20, episode_frames=8)
+            frame = env.reset()
+            got.append((threading.get_ident(), env, env._backend._frames.ctx, frame))
+        except Exception as err:  # noqa: BLE001 (reported below)
+            errors.append(repr(err))
+
+    for _ in range(2):
+        worker = threading.Thread(target=first_frame)
+        worker.start()
+        worker.join()
+    try:
+        assert not errors
+        (ident_a, _, ctx_a, frame_a), (ident_b, _, ctx_b, frame_b) = got
+        if ident_a != ident_b:
+            pytest.skip("this interpreter gave the second thread an ident of its own")
+        assert ctx_a is not ctx_b
+        np.testing.assert_array_equal(frame_a, frame_b)  # one seed: one first frame
+    finally:  # the envs' threads have ended: free their contexts here
+        for ctx in {id(g[2]): g[2] for g in got}.values():
+            _RenderContext._shared.pop(ctx.key, None)
+            try:
+                ctx._free()
+            except Exception:  # noqa: BLE001 (current on an ended thread)
+                ctx.gl._context = None
+
+
 def test_tasks_whose_models_differ_only_in_their_floors_keep_their_own_frames():
     """walker and hopper agree on their textures and meshes and differ in their floor planes,
     which a render context holds too: open together, each renders its own floor (a shared

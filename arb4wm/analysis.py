@@ -389,33 +389,78 @@ def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0)
                                        "runner_up_nauc", "margin", "win_share", "episodes"])
 
 
+# Tables 2-4 and the ranking leave out the victim-task pairs with nothing to lose, and say which
+LEFT_OUT = "left out (R(0) = 0)"
+
+
+def nothing_to_lose(nauc: pd.DataFrame) -> pd.DataFrame:
+    """The victim-task pairs whose clean score R(0) is 0 in every cell of ``nauc`` (from
+    :func:`nauc_cells`; its ``r0`` column): no attack can lower a score of 0, so their nAUC is 0
+    (or above 0 where an attacked episode happened to do better) whatever the attack, and says
+    nothing about robustness; Eq. 15 would count it as total damage. A victim competent at full
+    length can still score 0 in a short episode (the quick profile's 100 frames end before
+    ball-in-cup's catch or reach's first success). Frame of ``victim``, ``task`` (none when
+    ``nauc`` has no ``r0`` column)."""
+    if "r0" not in nauc or nauc.empty:
+        return pd.DataFrame(columns=["victim", "task"])
+    best = nauc.groupby(["victim", "task"]).r0.max()
+    return best[best <= 0].reset_index()[["victim", "task"]]
+
+
+def _with_something_to_lose(nauc: pd.DataFrame) -> tuple[pd.DataFrame, dict]:
+    """``nauc`` less the pairs of :func:`nothing_to_lose`, and those pairs' tasks per victim."""
+    gone = nothing_to_lose(nauc)
+    left_out: dict = {}
+    for v, t in zip(gone.victim, gone.task):
+        left_out.setdefault(v, []).append(t)
+    if not left_out:
+        return nauc, {}
+    keep = ~pd.Series(list(zip(nauc.victim, nauc.task)), index=nauc.index).isin(
+        list(zip(gone.victim, gone.task)))
+    return nauc[keep], left_out
+
+
+def _left_out_label(tasks) -> str:
+    return ", ".join(sorted(tasks)) if tasks else ""
+
+
 def table2(nauc: pd.DataFrame) -> pd.DataFrame:
     """Table 2: mean nAUC (Eq. 15: over a benchmark's tasks and the optimizers) per benchmark,
     victim and objective, plus the Avg. column (the mean of the objective columns, Random
     included), its clean-relative twin and the worst case (``WORST``: per task the lowest nAUC
     of any objective and optimizer, then the mean over tasks). Each objective's value is the
-    mean over optimizers first, then over tasks."""
+    mean over optimizers first, then over tasks. Pairs with nothing to lose
+    (:func:`nothing_to_lose`) are left out of every mean and named in ``LEFT_OUT``; a victim
+    left with no task in a benchmark keeps its row, with NaN values."""
     if nauc.empty:
         raise ValueError("no attacked cells (eps > 0) in these results")
     _check_one_grid(nauc, "Table 2")
-    d = nauc.assign(benchmark=[benchmark_of(t) for t in nauc.task])
-    per_task = d.groupby(["benchmark", "victim", "task", "objective"]).nauc.mean()
-    means = per_task.groupby(["benchmark", "victim", "objective"]).apply(
-        lambda s: metrics.mean_nauc(s.to_numpy())).unstack("objective")
-    rel = _relative_avg(d, ["benchmark", "victim"])
-    # the worst case per task: the lowest nAUC of any objective and optimizer, then over tasks
-    worst = d.groupby(["benchmark", "victim", "task"]).nauc.min().groupby(
-        ["benchmark", "victim"]).apply(lambda s: metrics.mean_nauc(s.to_numpy()))
-    cols = ordered(means.columns, OBJECTIVE_ORDER)
+    every = nauc.assign(benchmark=[benchmark_of(t) for t in nauc.task])
+    kept, left_out = _with_something_to_lose(nauc)
+    d = every.loc[kept.index]
+    means, worst, rel = pd.DataFrame(), pd.Series(dtype=float), {}
+    if not d.empty:
+        per_task = d.groupby(["benchmark", "victim", "task", "objective"]).nauc.mean()
+        means = per_task.groupby(["benchmark", "victim", "objective"]).apply(
+            lambda s: metrics.mean_nauc(s.to_numpy())).unstack("objective")
+        rel = _relative_avg(d, ["benchmark", "victim"])
+        # the worst case per task: the lowest nAUC of any objective and optimizer, then over tasks
+        worst = d.groupby(["benchmark", "victim", "task"]).nauc.min().groupby(
+            ["benchmark", "victim"]).apply(lambda s: metrics.mean_nauc(s.to_numpy()))
+    cols = ordered(every.objective, OBJECTIVE_ORDER)
     rows = []
-    for bench in ordered(means.index.get_level_values(0), BENCHMARK_LABELS.values()):
-        for victim in ordered(means.loc[bench].index, AGENT_LABELS):
-            vals = means.loc[(bench, victim), cols].to_numpy(dtype=float)
+    for bench in ordered(every.benchmark, BENCHMARK_LABELS.values()):
+        for victim in ordered(every[every.benchmark == bench].victim, AGENT_LABELS):
+            if (bench, victim) in means.index:
+                vals = means.loc[(bench, victim)].reindex(cols).to_numpy(dtype=float)
+                avg, low = float(metrics.average_column(vals)), float(worst[(bench, victim)])
+            else:  # every pair of this victim in this benchmark had nothing to lose
+                vals, avg, low = np.full(len(cols), np.nan), np.nan, np.nan
+            gone = [t for t in left_out.get(victim, []) if benchmark_of(t) == bench]
             rows.append({"benchmark": bench, "victim": AGENT_LABELS.get(victim, victim),
                          **{OBJECTIVE_LABELS.get(c, c): v for c, v in zip(cols, vals)},
-                         "Avg.": float(metrics.average_column(vals)),
-                         REL_AVG: rel.get((bench, victim), np.nan),
-                         WORST: float(worst[(bench, victim)])})
+                         "Avg.": avg, REL_AVG: rel.get((bench, victim), np.nan), WORST: low,
+                         LEFT_OUT: _left_out_label(gone)})
     return pd.DataFrame(rows)
 
 
@@ -458,19 +503,25 @@ def table3(nauc: pd.DataFrame, pairs: pd.DataFrame | None = None,
     win each shares. Random noise is a baseline, not a
     candidate; a pair missing any objective is left out (and counted in ``pairs_skipped``).
     With ``pairs`` (:func:`strongest_per_pair`), ``count_sure`` counts the wins whose
-    ``win_share`` is at least ``sure``."""
-    d = nauc[nauc.objective != "random"]
-    per = d.groupby(["victim", "task", "objective"]).nauc.mean().unstack("objective")
-    objectives = ordered(per.columns, OBJECTIVE_ORDER)
+    ``win_share`` is at least ``sure``. Pairs with nothing to lose (:func:`nothing_to_lose`:
+    every objective ties at R(0) = 0) are left out too, and counted in ``pairs_nothing_to_lose``."""
+    kept, left_out = _with_something_to_lose(nauc)
+    n_gone = sum(len(t) for t in left_out.values())
+    d = kept[kept.objective != "random"]
+    objectives = ordered(nauc[nauc.objective != "random"].objective, OBJECTIVE_ORDER)
+    per = (d.groupby(["victim", "task", "objective"]).nauc.mean().unstack("objective")
+           .reindex(columns=objectives))
     complete = per[objectives].dropna()
     counts = metrics.strongest_objective_counts(complete.to_numpy(), objectives)
     ties = metrics.tied_wins(complete.to_numpy(), objectives)
     total = len(complete)
     out = pd.DataFrame([dict(objective=OBJECTIVE_LABELS.get(o, o), count=n,
                              share=n / total if total else float("nan"), ties=ties[o],
-                             pairs_skipped=len(per) - total)
+                             pairs_skipped=len(per) - total, pairs_nothing_to_lose=n_gone)
                         for o, n in counts.items()])
     if pairs is not None:  # a tied win is not a sure win of any one objective
+        gone = {(v, t) for v, ts in left_out.items() for t in ts}
+        pairs = pairs[[(v, t) not in gone for v, t in zip(pairs.victim, pairs.task)]]
         alone = pairs[(pairs.win_share >= sure) & (pairs.get("tied", 1) == 1)]
         sure_wins = alone.strongest.value_counts()
         out.insert(3, "count_sure", [int(sure_wins.get(o, 0)) for o in out.objective])
@@ -498,9 +549,15 @@ def mode_label(mode: str, n=None) -> str:
 
 def table4(nauc_modes: pd.DataFrame) -> pd.DataFrame:
     """Table 4: mean nAUC (over tasks and optimizers) per temporal mode, victim and objective,
-    with Avg.; ``nauc_modes`` from ``nauc_cells(df, extra=("mode", "n"))``."""
+    with Avg.; ``nauc_modes`` from ``nauc_cells(df, extra=("mode", "n"))``. Pairs with nothing
+    to lose (:func:`nothing_to_lose`) are left out, as in Table 2, and named in ``LEFT_OUT``."""
     _check_one_grid(nauc_modes, "Table 4")
-    d = nauc_modes.copy()
+    kept, left_out = _with_something_to_lose(nauc_modes)
+    if kept.empty:
+        raise ValueError("every victim-task pair of Table 4 has a clean score of 0 (nothing to "
+                         "lose): " + "; ".join(f"{v}: {_left_out_label(t)}"
+                                               for v, t in left_out.items()))
+    d = kept.copy()
     d["mode_label"] = [mode_label(m, n) for m, n in zip(d["mode"], d["n"])]
     means = (d.groupby(["mode_label", "victim", "task", "objective"]).nauc.mean()
              .groupby(["mode_label", "victim", "objective"]).mean().unstack("objective"))
@@ -516,7 +573,8 @@ def table4(nauc_modes: pd.DataFrame) -> pd.DataFrame:
             rows.append({"mode": label, "victim": AGENT_LABELS.get(victim, victim),
                          **{OBJECTIVE_LABELS.get(c, c): float(vals[c]) for c in cols},
                          "Avg.": float(metrics.average_column(vals.to_numpy())),
-                         REL_AVG: rel.get((label, victim), np.nan)})
+                         REL_AVG: rel.get((label, victim), np.nan),
+                         LEFT_OUT: _left_out_label(left_out.get(victim))})
     return pd.DataFrame(rows)
 
 
@@ -734,6 +792,9 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
     analysis (``mode_nauc``) also covers; the table's ``recovery tasks`` column names them, per
     victim."""
     victims = ordered(full_nauc.victim, AGENT_LABELS)
+    # as Tables 2 and 4: pairs with nothing to lose (clean score 0) say nothing about robustness
+    full_nauc, _ = _with_something_to_lose(full_nauc)
+    mode_nauc, _ = _with_something_to_lose(mode_nauc)
     first = mode_nauc[mode_nauc["mode"] == "first_half"]
     sparse2 = mode_nauc[(mode_nauc["mode"] == "sparse") & (mode_nauc["n"] == 2)]
 
@@ -757,7 +818,9 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
     dims = np.array([[avg(full_nauc, v), avg(first, v), avg(sparse2, v), rec_mean(v)]
                      for v in victims])
     if np.isnan(dims[:, 0]).any():
-        raise ValueError("ranking needs the full-frame nAUC of every victim")
+        missing = [v for v, x in zip(victims, dims[:, 0]) if np.isnan(x)]
+        raise ValueError("ranking needs the full-frame nAUC of every victim; "
+                         f"{', '.join(missing)} scored 0 clean on every task (nothing to lose)")
     # a dimension undefined for some victim (e.g. recovery where no attack removed anything)
     # is left out for all, and the remaining weights are renormalised; the table says so
     keep = [j for j in range(dims.shape[1]) if not np.isnan(dims[:, j]).any()]

@@ -166,7 +166,8 @@ def table_heatmap(table: pd.DataFrame, title: str, fmt: str = ".2f", cmap: str =
     """A (victims x columns) table as an annotated heat map; the colour scale runs from 0 to
     max(1, the largest value), and each annotation is black or white by the luminance of its cell."""
     plt = pyplot()
-    cols = [c for c in table.columns if c not in ("victim", "benchmark")]
+    cols = [c for c in table.columns if c not in ("victim", "benchmark")
+            and pd.api.types.is_numeric_dtype(table[c])]  # not e.g. the left-out pairs
     data = table[cols].to_numpy(dtype=float)
     labels = ([f"{b} · {v}" for b, v in zip(table["benchmark"], table["victim"])]
               if "benchmark" in table and table["benchmark"].nunique() > 1 else list(table["victim"]))
@@ -178,7 +179,8 @@ def table_heatmap(table: pd.DataFrame, title: str, fmt: str = ".2f", cmap: str =
         for j in range(data.shape[1]):
             r, g, b, _ = im.cmap(im.norm(data[i, j]))
             dark = 0.299 * r + 0.587 * g + 0.114 * b < 0.5
-            ax.text(j, i, format(data[i, j], fmt), ha="center", va="center", fontsize=7,
+            ax.text(j, i, "–" if np.isnan(data[i, j]) else format(data[i, j], fmt),
+                    ha="center", va="center", fontsize=7,
                     color="w" if dark else "k")
     ax.set_title(title, fontsize=10)
     fig.colorbar(im, ax=ax, fraction=0.03)

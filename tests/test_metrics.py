@@ -558,6 +558,75 @@ def test_table2_worst_case_is_the_strongest_attack_per_task_averaged_over_tasks(
     assert analysis.objective_ranking(t2.reset_index()) == ["Value supp.", "Policy div."]
 
 
+def _cells_with_a_zero_clean_pair():
+    """Dreamer on reacher (R(0) 0.4, attacked to 0.1-0.3) and on ball-in-cup with R(0) = 0,
+    where one attacked episode happened to catch (nAUC 0.2 > R(0)), as in the quick profile's
+    100-frame episodes; R2-Dreamer on ball-in-cup only, at R(0) = 0."""
+    rows = []
+    for victim, task, r0, vals in [
+            ("dreamer", "dmc/reacher-easy", 0.4, dict(policy_divergence=0.1, value_suppression=0.3,
+                                                      random=0.4)),
+            ("dreamer", "dmc/ball-in-cup-catch", 0.0, dict(policy_divergence=0.2,
+                                                           value_suppression=0.0, random=0.0)),
+            ("r2dreamer", "dmc/ball-in-cup-catch", 0.0, dict(policy_divergence=0.0,
+                                                             value_suppression=0.0, random=0.0))]:
+        for o, v in vals.items():
+            rows.append(dict(victim=victim, task=task, objective=o,
+                             optimizer="none" if o == "random" else "pgd", nauc=v, r0=r0,
+                             nauc_rel=v / r0 if r0 else np.nan, mode="full", n=np.nan))
+    return pd.DataFrame(rows)
+
+
+def test_pairs_with_nothing_to_lose_are_left_out_of_tables_2_to_4_and_the_ranking():
+    """A clean score of 0 cannot be lowered: Eq. 15 would average that pair's 0 (or an attack's
+    lucky 0.2) in as damage. Tables 2-4 and the ranking leave it out and name it."""
+    from arb4wm import analysis
+
+    cells = _cells_with_a_zero_clean_pair()
+    gone = analysis.nothing_to_lose(cells)
+    assert sorted(zip(gone.victim, gone.task)) == [("dreamer", "dmc/ball-in-cup-catch"),
+                                                   ("r2dreamer", "dmc/ball-in-cup-catch")]
+    t2 = analysis.table2(cells).set_index("victim")
+    # reacher alone: (0.1 + 0.3 + 0.4) / 3, not the mean with ball-in-cup's (0.2, 0.0, 0.0)
+    assert t2.loc["Dreamer", "Avg."] == pytest.approx(0.8 / 3)
+    assert t2.loc["Dreamer", "Policy div."] == pytest.approx(0.1)
+    assert t2.loc["Dreamer", "Worst case"] == pytest.approx(0.1)
+    assert t2.loc["Dreamer", analysis.LEFT_OUT] == "dmc/ball-in-cup-catch"
+    # a victim with nothing to lose anywhere keeps its row, with no number in it
+    assert np.isnan(t2.loc["R2-Dreamer", "Avg."]) and np.isnan(t2.loc["R2-Dreamer", "Random"])
+    assert t2.loc["R2-Dreamer", analysis.LEFT_OUT] == "dmc/ball-in-cup-catch"
+    t3 = analysis.table3(cells)
+    assert t3["count"].sum() == 1 and t3.pairs_nothing_to_lose[0] == 2
+    assert t3.set_index("objective").loc["Policy div.", "count"] == 1
+    t4 = analysis.table4(cells).set_index("victim")
+    assert list(t4.index) == ["Dreamer"] and t4.loc["Dreamer", "Avg."] == pytest.approx(0.8 / 3)
+    assert t4.loc["Dreamer", analysis.LEFT_OUT] == "dmc/ball-in-cup-catch"
+    # the heat map draws the numeric columns only, the empty row as dashes
+    from arb4wm import plots
+    fig = plots.table_heatmap(t2.reset_index(), "t")
+    assert "–" in [t.get_text() for t in fig.axes[0].texts]
+    # nothing left out where every clean score is above 0
+    some = cells[cells.task == "dmc/reacher-easy"]
+    assert analysis.nothing_to_lose(some).empty
+    assert analysis.table2(some)[analysis.LEFT_OUT].tolist() == [""]
+
+
+def test_the_ranking_leaves_out_pairs_with_nothing_to_lose_and_names_a_victim_left_with_none():
+    from arb4wm import analysis
+
+    cells = _cells_with_a_zero_clean_pair()
+    dreamer = cells[cells.victim == "dreamer"]
+    modes = pd.concat([dreamer, dreamer.assign(mode="first_half"),
+                       dreamer.assign(mode="sparse", n=2)])
+    rec = pd.DataFrame(columns=["victim", "task", "objective", "recovery", "r_def", "r_atk",
+                                "r_clean"])
+    r = analysis.ranking_table(dreamer, modes, rec).set_index("victim")
+    # the full-frame dimension is Table 2's Avg. on reacher alone
+    assert r.loc["Dreamer", "Full-frame nAUC"] == pytest.approx(0.8 / 3)
+    with pytest.raises(ValueError, match="r2dreamer scored 0 clean on every task"):
+        analysis.ranking_table(cells, pd.concat([modes, cells[cells.victim == "r2dreamer"]]), rec)
+
+
 def test_the_settings_comparison_takes_each_settings_strongest_optimizer():
     from arb4wm import analysis
 

@@ -298,12 +298,13 @@ def test_smoke_profile_through_papermill(tmp_path):
     t2 = pd.read_csv(figs / "table2_mean_nauc.csv")
     objective_cols = [c for c in t2.columns
                       if c not in ("benchmark", "victim", "Avg.", "Avg. (clean-rel.)",
-                                   "Worst case")]
+                                   "Worst case", "left out (R(0) = 0)")]
     np.testing.assert_allclose(t2["Avg."], t2[objective_cols].mean(axis=1))
     assert (t2["Worst case"] <= t2[objective_cols].min(axis=1) + 1e-9).all()
     assert (t2["Avg. (clean-rel.)"] >= t2["Avg."] - 1e-9).all()  # R(0) <= 1 for these victims
     t3 = pd.read_csv(figs / "table3_strongest.csv")
-    assert t3["count"].sum() == cells.groupby(["victim", "task"]).ngroups - t3.pairs_skipped[0]
+    assert t3["count"].sum() == (cells.groupby(["victim", "task"]).ngroups - t3.pairs_skipped[0]
+                                 - t3.pairs_nothing_to_lose[0])
     assert (t3.count_sure <= t3["count"]).all()
     pairs = pd.read_csv(figs / "table3_pairs.csv")
     # smoke: one objective besides random, so each pair's winner stands alone

@@ -324,7 +324,8 @@ def test_smoke_profile_through_papermill(tmp_path):
     np.testing.assert_allclose(tvs["diff"], tvs.nauc_timed - tvs.nauc_sparse, atol=1e-12)
     assert ((tvs.ci_low <= tvs["diff"] + 1e-12) & (tvs["diff"] <= tvs.ci_high + 1e-12)).all()
     assert len(cells4) > 0
-    cols4 = [c for c in t4.columns if c not in ("mode", "victim", "Avg.", "Avg. (clean-rel.)")]
+    cols4 = [c for c in t4.columns if c not in ("mode", "victim", "Avg.", "Avg. (clean-rel.)",
+                                                "left out (R(0) = 0)")]
     assert ((t4[cols4] >= 0) & (t4[cols4] <= 1)).all().all()
     steps = pd.read_csv(figs / "temporal_per_step.csv")
     first = steps[steps["mode"] == "first_half"]

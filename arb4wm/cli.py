@@ -202,7 +202,10 @@ def _cmd_zoo(args) -> int:
     rows = [dict({"clean_score_unselected": e["clean_score"], "render": "default"}, **e,
                  mb=e["bytes"] / 1e6, hours=e["wall_s"] / 3600,
                  ok="yes" if e["competent"] else "NO", dv3=dv3(e),
-                 flag="yes" if zoo.selection_overlap(e) else "no")
+                 flag="yes" if zoo.selection_overlap(e) else "no",
+                 # how many competence gates (each a look at seeds 20-39) it took; entries
+                 # exported before refusals were recorded: not known ("-")
+                 tries=str(e["gate_attempts"]) if "gate_attempts" in e else "-")
             for e in zoo.entries()]
     if not rows:
         print("the zoo is empty")
@@ -217,7 +220,8 @@ def _cmd_zoo(args) -> int:
                               ("baseline_random", "random", ".3f"),
                               ("baseline_zero", "zero", ".3f"), ("ok", "competent", "s"),
                               ("dv3", "published Dreamer same frames", "s"),
-                              ("flag", "chosen on reported seeds", "s"), ("render", "render", "s"),
+                              ("flag", "chosen on reported seeds", "s"),
+                              ("tries", "gate tries", "s"), ("render", "render", "s"),
                               ("mb", "MB", ".1f")]))
     return 0
 

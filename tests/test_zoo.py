@@ -85,12 +85,23 @@ def test_competent_only_installs_a_competent_victim_and_leaves_the_zoo_alone_oth
     run, mine = zdir.parent / "run", tmp_path / "zoo"
     shutil.copytree(zdir, mine)
     before = {p.name: p.read_bytes() for p in mine.iterdir()}
-    # a bar no victim can pass: refused, with the entry it would have had; nothing changes
+    manifest_before = json.loads((mine / "manifest.json").read_text())
+    # a bar no victim can pass: refused, with the entry it would have had; no victim changes,
+    # and the manifest records the refusal (a look at the reporting seeds)
     monkeypatch.setattr(zoo, "competence_margin", lambda task: 1.5)
     with pytest.raises(zoo.NotCompetent, match=r"not competent: .* against the bar \d\.\d{3} \(the "
                        r"better baseline \d\.\d{3} \+ 1\.5\); nothing was installed") as info:
         zoo.add(run, seeds=[20, 21], zoo_dir=mine, episode_frames=16, competent_only=True)
-    assert {p.name: p.read_bytes() for p in mine.iterdir()} == before
+    after = {p.name: p.read_bytes() for p in mine.iterdir()}
+    assert {k: v for k, v in after.items() if k != "manifest.json"} == {
+        k: v for k, v in before.items() if k != "manifest.json"}
+    manifest = json.loads((mine / "manifest.json").read_text())
+    assert manifest["victims"] == manifest_before["victims"]
+    assert manifest["baselines"] == manifest_before["baselines"]
+    [refusal] = manifest["refused"]
+    assert (refusal["agent"], refusal["task"], refusal["run"]) == (rec["agent"], rec["task"], "run")
+    assert refusal["clean_score"] == pytest.approx(rec["clean_score"])
+    assert refusal["eval_seeds"] == [20, 21] and refusal["step"] == rec["selected"]["step"]
     assert not info.value.record["competent"]
     assert info.value.record["clean_score"] == pytest.approx(rec["clean_score"])
     assert pickle.loads(pickle.dumps(info.value)).record == info.value.record  # from a worker
@@ -105,6 +116,7 @@ def test_competent_only_installs_a_competent_victim_and_leaves_the_zoo_alone_oth
     monkeypatch.setattr(zoo, "competence_margin", lambda task: -1.5)
     got = zoo.add(run, seeds=[20, 21], zoo_dir=mine, episode_frames=16, competent_only=True)
     assert got["competent"] and json.loads((mine / "manifest.json").read_text())["victims"] == [got]
+    assert got["gate_attempts"] == 2  # the refusal above, then this
     # the command line installs what passes, prints what it refused and exits non-zero
     def add_or_refuse(run, **kw):
         if run == "refuse-me":

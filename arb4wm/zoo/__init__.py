@@ -453,10 +453,20 @@ def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, ta
     )
     # flagged where seeds it reports also chose it; notebook 01 and `arb4wm zoo` show it
     record["chosen_on_reported_seeds"] = selection_overlap(record)
+    # every competence gate looks at the reporting seeds: a victim shipped after refusals was
+    # gated more than once on them, and its entry says how often (``gate_attempts``)
+    earlier = [r for r in manifest.get("refused", []) if r["agent"] == agent and r["task"] == task]
+    record["gate_attempts"] = len(earlier) + 1
     if competent_only and not record["competent"]:
         out.unlink()
-        if measured:  # an hour's work on MetaWorld: kept for the next export
-            _write_manifest(manifest, manifest_path)
+        # the refusal is recorded (the victims and their files stay as they were), and so are
+        # the baselines it measured (an hour's work on MetaWorld)
+        manifest.setdefault("refused", []).append(dict(
+            agent=agent, task=task, run=Path(run_dir).name, step=record["selected"].get("step"),
+            clean_score=record["clean_score"], clean_score_unselected=unselected,
+            eval_seeds=list(record["eval_seeds"]), selection_seeds=record["selection_seeds"],
+            at=time.strftime("%Y-%m-%d")))
+        _write_manifest(manifest, manifest_path)
         bar = best_base + competence_margin(task)
         raise NotCompetent(
             f"{agent} on {task} is not competent: {record['clean_score']:.3f} on seeds "

@@ -407,17 +407,20 @@ def nothing_to_lose(nauc: pd.DataFrame) -> pd.DataFrame:
     return best[best <= 0].reset_index()[["victim", "task"]]
 
 
+def _without_pairs(frame: pd.DataFrame, pairs: set) -> pd.DataFrame:
+    """``frame``'s rows whose (victim, task) is not in ``pairs``."""
+    if not pairs:
+        return frame
+    return frame[[(v, t) not in pairs for v, t in zip(frame.victim, frame.task)]]
+
+
 def _with_something_to_lose(nauc: pd.DataFrame) -> tuple[pd.DataFrame, dict]:
     """``nauc`` less the pairs of :func:`nothing_to_lose`, and those pairs' tasks per victim."""
     gone = nothing_to_lose(nauc)
     left_out: dict = {}
     for v, t in zip(gone.victim, gone.task):
         left_out.setdefault(v, []).append(t)
-    if not left_out:
-        return nauc, {}
-    keep = ~pd.Series(list(zip(nauc.victim, nauc.task)), index=nauc.index).isin(
-        list(zip(gone.victim, gone.task)))
-    return nauc[keep], left_out
+    return _without_pairs(nauc, set(zip(gone.victim, gone.task))), left_out
 
 
 def _left_out_label(tasks) -> str:
@@ -520,8 +523,7 @@ def table3(nauc: pd.DataFrame, pairs: pd.DataFrame | None = None,
                              pairs_skipped=len(per) - total, pairs_nothing_to_lose=n_gone)
                         for o, n in counts.items()])
     if pairs is not None:  # a tied win is not a sure win of any one objective
-        gone = {(v, t) for v, ts in left_out.items() for t in ts}
-        pairs = pairs[[(v, t) not in gone for v, t in zip(pairs.victim, pairs.task)]]
+        pairs = _without_pairs(pairs, {(v, t) for v, ts in left_out.items() for t in ts})
         alone = pairs[(pairs.win_share >= sure) & (pairs.get("tied", 1) == 1)]
         sure_wins = alone.strongest.value_counts()
         out.insert(3, "count_sure", [int(sure_wins.get(o, 0)) for o in out.objective])

@@ -570,3 +570,66 @@ def test_training_records_its_render_look_and_resume_keeps_it(tmp_path):
     assert ck.config["render"] == "default"
     with pytest.raises(ValueError, match="unknown render look 'shiny'; valid: default"):
         train("r2dreamer", TASK, steps=40, out=tmp_path / "bad", render="shiny", **ZOO_LOOK)
+
+
+def _decode_probe():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "tools" / "decode_probe.py"
+    spec = importlib.util.spec_from_file_location("decode_probe", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    return tool
+
+
+def test_decode_probe_scores_a_reconstruction_by_how_much_of_the_object_it_keeps():
+    """tools/decode_probe.py's measure (docs/zoo.md, "Does Dreamer's decoder draw the object?"):
+    1 for a reconstruction that is the frame, 0 for one without the object, in between for a
+    faint one; the object's share of the squared error; None when no pixel shows it."""
+    tool = _decode_probe()
+    without = np.full((3, 8, 8), 0.5)
+    shown = without.copy()
+    shown[0, 2:4, 2:4] = 1.0  # a 4-pixel red object
+    assert tool.object_scores(shown, shown, without)["kept"] == pytest.approx(1.0)
+    gone = tool.object_scores(without, shown, without)
+    assert gone["kept"] == pytest.approx(0.0) and gone["pixels"] == 4
+    assert gone["share"] == pytest.approx(1.0) and gone["error_elsewhere"] == 0.0
+    faint = without.copy()
+    faint[0, 2:4, 2:4] = 0.75
+    faint[1, 5, 5] = 0.6  # an error elsewhere
+    sc = tool.object_scores(faint, shown, without)
+    assert sc["kept"] == pytest.approx(0.5)
+    assert sc["error_elsewhere"] == pytest.approx(0.1 / 3 / 60)
+    assert sc["share"] == pytest.approx(4 * 0.25 ** 2 / (4 * 0.25 ** 2 + 0.1 ** 2))
+    assert tool.object_scores(without, without, without) is None
+
+
+def test_decode_probe_hides_one_element_and_leaves_the_env_as_it_was():
+    from arb4wm import zoo
+    from arb4wm.envs import make_env
+
+    tool = _decode_probe()
+    env = make_env("dmc/ball-in-cup-catch", seed=60, render=zoo.render_look("dmc/ball-in-cup-catch"))
+    try:
+        shown = env.reset(60)
+        without = tool.hidden_frame(env, "geom:ball")
+        changed = int((np.abs(shown.astype(int) - without.astype(int)).max(0) > 20).sum())
+        assert 5 <= changed <= 40, changed  # the ball, a few pixels at 64x64
+        assert np.array_equal(np.moveaxis(env._backend.render(), -1, 0), shown)  # restored
+        with pytest.raises(SystemExit, match="no geom named 'bal'"):
+            tool.hidden_frame(env, "geom:bal")
+        with pytest.raises(SystemExit, match="must be site or geom"):
+            tool.hidden_frame(env, "body:ball")
+    finally:
+        env.close()
+
+
+def test_decode_probe_on_a_shipped_dreamer_and_a_victim_without_a_decoder(capsys):
+    """The shipped reacher Dreamer draws its target (about 95 pixels) at step 0 of seed 60;
+    an agent with no decoder is refused by name."""
+    tool = _decode_probe()
+    assert tool.probe("dreamer@dmc/reacher-easy", None, [60], [0]) > 0.3
+    assert "geom:target: mean kept" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="r2dreamer run, which has no decoder"):
+        tool.probe("r2dreamer@dmc/reacher-easy", None, [60], [0])

@@ -3,7 +3,6 @@
     python tools/reach_probe.py hand   AGENT ZOO_DIR [--seeds 60-67]
     python tools/reach_probe.py pixels [--seeds 60-67]
     python tools/reach_probe.py sample CHECKPOINT [--seeds 60-69]
-    python tools/reach_probe.py decode CHECKPOINT [--seeds 60-67]
 
 ``hand``: plays the victim (policy mean) on each seed; prints the closest and final hand-goal
 distance (hand = the first three state entries, goal = the last three), success, and where the
@@ -12,11 +11,6 @@ hand and the goal are at the end. ``pixels``: how many pixels of each seed's fir
 task's zoo look. ``sample``: a training checkpoint (a run's ``candidates/step-*.pt``, rounded to
 float16 as the zoo ships it) played on each seed with the policy mean, as every evaluation acts,
 and with policy samples, as training episodes act; prints each seed's success and the means.
-``decode``: whether a Dreamer checkpoint's world model carries the goal. On each seed's frames at
-steps 5 and 30 of a policy-mean episode, the goal's pixels are those that change by more than
-20 of 255 when the ``goal`` site is hidden; the probe prints the decoder's mean absolute error
-on them as a fraction of hiding the goal's error there (``kept``: 1 - that fraction; 0 means
-the reconstruction drops the goal, 1 that it draws it exactly) and its error on the other pixels.
 Used for docs/zoo.md
 ("Without a decoder they do not reach yet either"); seeds outside 20-49, so that nothing here
 touches the seeds that choose or report a victim.
@@ -109,70 +103,6 @@ def sample(args) -> None:
               f"{seeds[0]}-{seeds[-1]} {wins}", flush=True)
 
 
-def _goal_hidden_frame(env) -> np.ndarray:
-    """The env's current frame rendered with the ``goal`` site transparent, (3, 64, 64) uint8."""
-    import mujoco
-
-    model = env._backend._env.model
-    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "goal")
-    rgba = model.site_rgba[site].copy()
-    model.site_rgba[site][3] = 0.0
-    try:
-        return np.moveaxis(env._backend.render(), -1, 0)
-    finally:
-        model.site_rgba[site] = rgba
-
-
-def decode(args) -> None:
-    import torch
-
-    from arb4wm import zoo
-    from arb4wm.envs import make_env
-    from arb4wm.train import load_checkpoint
-    from arb4wm.zoo import round_as_shipped
-
-    torch.set_num_threads(1)
-    ck = load_checkpoint(args.checkpoint, device="cpu")
-    if ck.config["task"] != TASK:
-        raise SystemExit(f"{args.checkpoint} is a {ck.config['task']} run, not {TASK}")
-    v = ck.agent
-    if not hasattr(v.rep, "decoder"):
-        raise SystemExit(f"{args.checkpoint} is a {v.agent_name} run, which has no decoder; "
-                         "decode needs a dreamer checkpoint")
-    v.eval()
-    round_as_shipped(v)
-    kept_all = []
-    for seed in _seeds(args.seeds):
-        env = make_env(TASK, seed=seed, render=zoo.render_look(TASK))
-        try:
-            obs, st = env.reset(seed), v.initial_state(1)
-            first = torch.ones(1, dtype=torch.bool)
-            gen = torch.Generator().manual_seed(seed)
-            row = []
-            for t in range(31):
-                with torch.no_grad():
-                    out, st = v.observe(torch.as_tensor(obs[None]).float() / 255.0, st, first,
-                                        generator=gen)
-                    if t in (5, 30):
-                        recon = v.rep.decoder(out.z.flatten(1), out.h)[0].clamp(0, 1).numpy()
-                        shown = obs.astype(float) / 255.0
-                        hidden = _goal_hidden_frame(env).astype(float) / 255.0
-                        mask = np.abs(shown - hidden).max(0) > 20 / 255.0  # (64, 64)
-                        if mask.any():
-                            err = np.abs(recon - shown).mean(0)
-                            drop = np.abs(hidden - shown).mean(0)
-                            kept = 1.0 - err[mask].mean() / drop[mask].mean()
-                            kept_all.append(kept)
-                            row.append(f"step {t}: {int(mask.sum())} goal pixels, kept "
-                                       f"{kept:+.2f}, error elsewhere {err[~mask].mean():.3f}")
-                first = torch.zeros(1, dtype=torch.bool)
-                obs, *_ = env.step(out.action[0].numpy())
-            print(f"seed {seed}: " + "; ".join(row), flush=True)
-        finally:
-            env.close()
-    print(f"mean kept {np.mean(kept_all):+.2f} over {len(kept_all)} frames", flush=True)
-
-
 def pixels(args) -> None:
     import mujoco
 
@@ -208,12 +138,8 @@ def main(argv=None) -> int:
     p = sub.add_parser("sample")
     p.add_argument("checkpoint", help="a run's candidates/step-*.pt, best.pt or checkpoint.pt")
     p.add_argument("--seeds", default="60-69")
-    p = sub.add_parser("decode")
-    p.add_argument("checkpoint", help="a dreamer run's candidates/step-*.pt, best.pt or "
-                   "checkpoint.pt")
-    p.add_argument("--seeds", default="60-67")
     args = ap.parse_args(argv)
-    dict(hand=hand, pixels=pixels, sample=sample, decode=decode)[args.cmd](args)
+    dict(hand=hand, pixels=pixels, sample=sample)[args.cmd](args)
     return 0
 
 

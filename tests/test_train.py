@@ -633,3 +633,31 @@ def test_decode_probe_on_a_shipped_dreamer_and_a_victim_without_a_decoder(capsys
     assert "geom:target: mean kept" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="r2dreamer run, which has no decoder"):
         tool.probe("r2dreamer@dmc/reacher-easy", None, [60], [0])
+
+
+def test_decode_probe_ridge_r2_is_scored_on_held_out_seeds():
+    """--carried's regression: a position that is a linear function of the feature scores near
+    1 on held-out seeds, one unrelated to it at most about 0, and one that never moves NaN."""
+    tool = _decode_probe()
+    rng = np.random.default_rng(0)
+    xs = [rng.normal(size=(50, 6)) for _ in range(5)]
+    w = rng.normal(size=6)
+    ys = [np.stack([x @ w, rng.normal(size=50), np.full(50, 0.3)], 1) for x in xs]
+    r2 = tool.ridge_r2(xs, ys, alpha=1e-3)
+    assert r2[0] > 0.99 and r2[1] < 0.05 and np.isnan(r2[2])
+
+
+def test_decode_probe_random_actions_show_every_victim_the_same_frames():
+    """--random-actions: the frames depend on the seed only, not on the victim's policy."""
+    from arb4wm import zoo
+
+    tool = _decode_probe()
+    frames = []
+    for agent in ("dreamer", "r2dreamer"):
+        v = zoo.load(agent, "dmc/reacher-easy", device="cpu")
+        v.eval()
+        frames.append([obs.copy() for _, _, obs, _ in
+                       tool._episode(v, "dmc/reacher-easy", 60, 4, random_actions=True)])
+    assert len(frames[0]) == 4
+    assert all(np.array_equal(a, b) for a, b in zip(*frames))
+    assert not np.array_equal(frames[0][0], frames[0][3])  # the arm moved

@@ -2,6 +2,7 @@
 
     python tools/decode_probe.py CHECKPOINT [--hide KIND:NAME] [--seeds 60-67] [--at 5,30]
     python tools/decode_probe.py dreamer@dmc/reacher-easy   # a shipped victim, from the zoo
+    python tools/decode_probe.py CHECKPOINT --carried [--steps 200]   # any agent
 
 Plays a policy-mean episode on each seed (the posterior's samples from a generator seeded per
 episode, as ``tools/reach_probe.py`` plays) and, at the agent steps ``--at``, decodes the
@@ -11,6 +12,12 @@ transparent. On them the probe prints ``kept``: 1 minus the decoder's mean absol
 as a fraction of the error of a frame without the object. 0 means the reconstruction drops the
 object, 1 that it draws it exactly. It also prints the decoder's error on the other pixels and
 the object's share of the decoder's summed squared error (its training loss) on the frame.
+``--carried`` asks instead whether the posterior feature holds the object's position at all:
+a ridge regression from the feature (z, h) to the object's world position, fitted on all seeds
+but one and scored on that one (R², per coordinate that moves), over the first ``--steps``
+steps of each episode (``--random-actions``: the env driven by seeded random actions, so that
+victims are compared on the same frames, not on what their own policies make). Any agent, with or without a decoder. High R² with ``kept`` near 0 means
+the decoder fails to draw what the latent knows; low R², that the latent does not know it.
 Seeds outside 20-49, so that nothing here touches the seeds that choose or report a victim.
 Used for docs/zoo.md ("Does Dreamer's decoder draw the object?").
 """
@@ -36,18 +43,51 @@ def _mj_model(env):
     return inner.physics.model.ptr if hasattr(inner, "physics") else inner.model
 
 
-def hidden_frame(env, hide: str) -> np.ndarray:
-    """The env's current frame with the element ``hide`` (``KIND:NAME``) transparent, (3, 64, 64)."""
+def _element(env, hide: str) -> tuple[str, int]:
+    """(kind, index) of ``KIND:NAME`` in the env's model; SystemExit naming a bad one."""
     import mujoco
 
     kind, _, name = hide.partition(":")
     if kind not in ("site", "geom"):
         raise SystemExit(f"--hide {hide!r}: the kind must be site or geom, as in site:goal")
-    model = _mj_model(env)
-    idx = mujoco.mj_name2id(model, getattr(mujoco.mjtObj, f"mjOBJ_{kind.upper()}"), name)
+    idx = mujoco.mj_name2id(_mj_model(env), getattr(mujoco.mjtObj, f"mjOBJ_{kind.upper()}"), name)
     if idx < 0:
         raise SystemExit(f"--hide {hide!r}: the task's model has no {kind} named {name!r}")
-    rgba = getattr(model, f"{kind}_rgba")
+    return kind, idx
+
+
+def position(env, hide: str) -> np.ndarray:
+    """The element's world position now, (3,)."""
+    kind, idx = _element(env, hide)
+    inner = env._backend._env
+    data = inner.physics.data.ptr if hasattr(inner, "physics") else inner.data
+    return np.array(getattr(data, f"{kind}_xpos")[idx])
+
+
+def ridge_r2(x_by_seed: list[np.ndarray], y_by_seed: list[np.ndarray], alpha: float = 1.0
+             ) -> np.ndarray:
+    """Leave-one-seed-out R² of a ridge regression y ~ x (features standardised on the fitting
+    seeds), per column of y, pooled over the held-out predictions. x: (T_i, F), y: (T_i, C)
+    per seed; columns of y that do not vary get NaN."""
+    preds = []
+    for i in range(len(x_by_seed)):
+        xf = np.concatenate([x for j, x in enumerate(x_by_seed) if j != i])
+        yf = np.concatenate([y for j, y in enumerate(y_by_seed) if j != i])
+        mu, sd = xf.mean(0), xf.std(0) + 1e-6
+        a = (xf - mu) / sd
+        ym = yf.mean(0)
+        w = np.linalg.solve(a.T @ a + alpha * len(a) * np.eye(a.shape[1]), a.T @ (yf - ym))
+        preds.append((x_by_seed[i] - mu) / sd @ w + ym)
+    y, p = np.concatenate(y_by_seed), np.concatenate(preds)
+    var = y.var(0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(var > 1e-8, 1.0 - ((y - p) ** 2).mean(0) / var, np.nan)
+
+
+def hidden_frame(env, hide: str) -> np.ndarray:
+    """The env's current frame with the element ``hide`` (``KIND:NAME``) transparent, (3, 64, 64)."""
+    kind, idx = _element(env, hide)
+    rgba = getattr(_mj_model(env), f"{kind}_rgba")
     saved = rgba[idx].copy()
     rgba[idx][3] = 0.0
     try:
@@ -76,11 +116,11 @@ def object_scores(recon: np.ndarray, shown: np.ndarray, without: np.ndarray,
                 share=float(sq[mask].sum() / max(sq.sum(), 1e-12)))
 
 
-def probe(checkpoint: str, hide: str | None, seeds: list[int], at: list[int]) -> float:
+def _load(checkpoint: str):
+    """(task, victim in eval mode, float16-rounded as shipped) of a checkpoint or AGENT@TASK."""
     import torch
 
     from arb4wm import zoo
-    from arb4wm.envs import make_env
     from arb4wm.train import load_checkpoint
     from arb4wm.zoo import round_as_shipped
 
@@ -92,45 +132,94 @@ def probe(checkpoint: str, hide: str | None, seeds: list[int], at: list[int]) ->
         ck = load_checkpoint(checkpoint, device="cpu")
         task, v = ck.config["task"], ck.agent
         round_as_shipped(v)
+    v.eval()
+    return task, v
+
+
+def _episode(v, task: str, seed: int, steps: int, random_actions: bool = False):
+    """Plays a policy-mean episode for at most ``steps`` agent steps, yielding (t, env, obs, out)
+    after each observe, before the step. ``random_actions``: the env is driven by uniform random
+    actions drawn from a generator seeded with ``seed`` (the same frames for every victim), and
+    the victim's state is told the action taken."""
+    import torch
+
+    from arb4wm import zoo
+    from arb4wm.envs import make_env
+
+    env = make_env(task, seed=seed, render=zoo.render_look(task))
+    try:
+        obs, st = env.reset(seed), v.initial_state(1)
+        first = torch.ones(1, dtype=torch.bool)
+        gen = torch.Generator().manual_seed(seed)
+        rng = np.random.default_rng(seed)
+        for t in range(steps):
+            with torch.no_grad():
+                out, st = v.observe(torch.as_tensor(obs[None]).float() / 255.0, st, first,
+                                    generator=gen)
+            yield t, env, obs, out
+            first = torch.zeros(1, dtype=torch.bool)
+            action = out.action[0].numpy()
+            if random_actions:
+                action = rng.uniform(-1.0, 1.0, action.shape).astype(np.float32)
+                st = st.with_action(torch.as_tensor(action[None]))
+            obs, *_ = env.step(action)
+            if env.done:
+                break
+    finally:
+        env.close()
+
+
+def carried(checkpoint: str, hide: str | None, seeds: list[int], steps: int,
+            random_actions: bool = False) -> np.ndarray:
+    """Leave-one-seed-out R² of the object's position from the posterior feature (x, y, z)."""
+    task, v = _load(checkpoint)
+    hide = hide or OBJECT.get(task)
+    if hide is None:
+        raise SystemExit(f"no default object for {task}; name one with --hide KIND:NAME")
+    xs, ys = [], []
+    for seed in seeds:
+        f, y = [], []
+        for _, env, _, out in _episode(v, task, seed, steps, random_actions):
+            f.append(out.feature[0].numpy())
+            y.append(position(env, hide))
+        xs.append(np.array(f, dtype=float))
+        ys.append(np.array(y))
+    r2 = ridge_r2(xs, ys)
+    how = "random actions" if random_actions else "its own policy"
+    print(f"{task} {hide} ({v.agent_name}, {how}): R² of its position from the feature, "
+          "held-out seed: "
+          + ", ".join(f"{c} {r:+.2f}" for c, r in zip("xyz", r2) if np.isfinite(r)), flush=True)
+    return r2
+
+
+def probe(checkpoint: str, hide: str | None, seeds: list[int], at: list[int]) -> float:
+    import torch
+
+    task, v = _load(checkpoint)
     if not hasattr(v.rep, "decoder"):
         raise SystemExit(f"{checkpoint} is a {v.agent_name} run, which has no decoder; "
                          "the probe needs a dreamer checkpoint")
     hide = hide or OBJECT.get(task)
     if hide is None:
         raise SystemExit(f"no default object for {task}; name one with --hide KIND:NAME")
-    v.eval()
     kept_all = []
     for seed in seeds:
-        env = make_env(task, seed=seed, render=zoo.render_look(task))
-        try:
-            obs, st = env.reset(seed), v.initial_state(1)
-            first = torch.ones(1, dtype=torch.bool)
-            gen = torch.Generator().manual_seed(seed)
-            row = []
-            for t in range(max(at) + 1):
-                with torch.no_grad():
-                    out, st = v.observe(torch.as_tensor(obs[None]).float() / 255.0, st, first,
-                                        generator=gen)
-                if t in at:
-                    with torch.no_grad():
-                        recon = v.rep.decoder(out.z.flatten(1), out.h)[0].clamp(0, 1).numpy()
-                    sc = object_scores(recon, obs.astype(float) / 255.0,
-                                       hidden_frame(env, hide).astype(float) / 255.0)
-                    if sc is None:
-                        row.append(f"step {t}: the object is out of view")
-                    else:
-                        kept_all.append(sc["kept"])
-                        row.append(f"step {t}: {sc['pixels']} object pixels, kept "
-                                   f"{sc['kept']:+.2f}, error elsewhere "
-                                   f"{sc['error_elsewhere']:.3f}, share of the loss "
-                                   f"{sc['share']:.0%}")
-                first = torch.zeros(1, dtype=torch.bool)
-                obs, *_ = env.step(out.action[0].numpy())
-                if env.done:
-                    break
-            print(f"seed {seed}: " + "; ".join(row), flush=True)
-        finally:
-            env.close()
+        row = []
+        for t, env, obs, out in _episode(v, task, seed, max(at) + 1):
+            if t not in at:
+                continue
+            with torch.no_grad():
+                recon = v.rep.decoder(out.z.flatten(1), out.h)[0].clamp(0, 1).numpy()
+            sc = object_scores(recon, obs.astype(float) / 255.0,
+                               hidden_frame(env, hide).astype(float) / 255.0)
+            if sc is None:
+                row.append(f"step {t}: the object is out of view")
+            else:
+                kept_all.append(sc["kept"])
+                row.append(f"step {t}: {sc['pixels']} object pixels, kept {sc['kept']:+.2f}, "
+                           f"error elsewhere {sc['error_elsewhere']:.3f}, share of the loss "
+                           f"{sc['share']:.0%}")
+        print(f"seed {seed}: " + "; ".join(row), flush=True)
     mean = float(np.mean(kept_all)) if kept_all else float("nan")
     print(f"{task} {hide}: mean kept {mean:+.2f} over {len(kept_all)} frames", flush=True)
     return mean
@@ -144,8 +233,17 @@ def main(argv=None) -> int:
                     ", ".join(f"{v} on {k}" for k, v in OBJECT.items()) + ")")
     ap.add_argument("--seeds", default="60-67")
     ap.add_argument("--at", default="5,30", help="agent steps to decode at, comma-separated")
+    ap.add_argument("--carried", action="store_true",
+                    help="the R² of the object's position from the feature instead")
+    ap.add_argument("--steps", type=int, default=200, help="with --carried: steps per episode")
+    ap.add_argument("--random-actions", action="store_true",
+                    help="with --carried: drive the env with seeded random actions, so that every "
+                    "victim sees the same frames")
     args = ap.parse_args(argv)
-    probe(args.checkpoint, args.hide, _seeds(args.seeds), [int(s) for s in args.at.split(",")])
+    if args.carried:
+        carried(args.checkpoint, args.hide, _seeds(args.seeds), args.steps, args.random_actions)
+    else:
+        probe(args.checkpoint, args.hide, _seeds(args.seeds), [int(s) for s in args.at.split(",")])
     return 0
 
 

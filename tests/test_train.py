@@ -661,3 +661,15 @@ def test_decode_probe_random_actions_show_every_victim_the_same_frames():
     assert len(frames[0]) == 4
     assert all(np.array_equal(a, b) for a, b in zip(*frames))
     assert not np.array_equal(frames[0][0], frames[0][3])  # the arm moved
+
+
+def test_decode_probe_refit_trains_a_copy_of_the_decoder_and_scores_held_out_seeds(capsys):
+    """--refit: the copy's score is on the last two seeds, which it was not fitted on, and moves
+    with its updates; too few seeds are refused by name."""
+    tool = _decode_probe()
+    before, after = tool.refit("dreamer@dmc/reacher-easy", None, [60, 61, 62], steps=3, updates=2)
+    assert np.isfinite(before) and np.isfinite(after) and before != after
+    out = capsys.readouterr().out
+    assert "fit on 3 frames of seeds 60-60, scored on seeds 61-62" in out
+    with pytest.raises(SystemExit, match="at least 3 seeds"):
+        tool.refit("dreamer@dmc/reacher-easy", None, [60, 61], steps=3, updates=1)

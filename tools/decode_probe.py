@@ -3,6 +3,7 @@
     python tools/decode_probe.py CHECKPOINT [--hide KIND:NAME] [--seeds 60-67] [--at 5,30]
     python tools/decode_probe.py dreamer@dmc/reacher-easy   # a shipped victim, from the zoo
     python tools/decode_probe.py CHECKPOINT --carried [--steps 200]   # any agent
+    python tools/decode_probe.py CHECKPOINT --refit 500 [--seeds 60-67]
 
 Plays a policy-mean episode on each seed (the posterior's samples from a generator seeded per
 episode, as ``tools/reach_probe.py`` plays) and, at the agent steps ``--at``, decodes the
@@ -18,6 +19,11 @@ but one and scored on that one (R², per coordinate that moves), over the first 
 steps of each episode (``--random-actions``: the env driven by seeded random actions, so that
 victims are compared on the same frames, not on what their own policies make). Any agent, with or without a decoder. High R² with ``kept`` near 0 means
 the decoder fails to draw what the latent knows; low R², that the latent does not know it.
+``--refit N`` asks whether the decoder could draw the object from this latent: on frames of
+seeded random-action episodes (all seeds but the last two, ``--steps`` each) it trains a copy of
+the decoder alone for N Adam steps (``--lr``, batches of 64 frames; the encoder and RSSM frozen, so the
+latent is the checkpoint's), then scores ``kept`` on every frame of the last two seeds before and
+after.
 Seeds outside 20-49, so that nothing here touches the seeds that choose or report a victim.
 Used for docs/zoo.md ("Does Dreamer's decoder draw the object?").
 """
@@ -192,6 +198,61 @@ def carried(checkpoint: str, hide: str | None, seeds: list[int], steps: int,
     return r2
 
 
+def refit(checkpoint: str, hide: str | None, seeds: list[int], steps: int, updates: int,
+          lr: float = 3e-4, batch: int = 64) -> tuple[float, float]:
+    """(kept before, kept after) N decoder-only updates; see the module docstring."""
+    import copy
+
+    import torch
+
+    task, v = _load(checkpoint)
+    if not hasattr(v.rep, "decoder"):
+        raise SystemExit(f"{checkpoint} is a {v.agent_name} run, which has no decoder; "
+                         "the probe needs a dreamer checkpoint")
+    if len(seeds) < 3:
+        raise SystemExit(f"--refit needs at least 3 seeds (fit on all but the last two), got {seeds}")
+    hide = hide or OBJECT.get(task)
+    if hide is None:
+        raise SystemExit(f"no default object for {task}; name one with --hide KIND:NAME")
+    z_fit, frames_fit, held = [], [], []
+    for i, seed in enumerate(seeds):
+        for _, env, obs, out in _episode(v, task, seed, steps, random_actions=True):
+            zf = (out.z.flatten(1).float(), out.h.float())
+            if i < len(seeds) - 2:
+                z_fit.append(zf)
+                frames_fit.append(torch.as_tensor(obs).float() / 255.0)
+            else:
+                held.append((zf, obs.astype(float) / 255.0,
+                             hidden_frame(env, hide).astype(float) / 255.0))
+    zs, hs = torch.cat([a for a, _ in z_fit]), torch.cat([b for _, b in z_fit])
+    frames = torch.stack(frames_fit)  # (N, 3, 64, 64)
+
+    def score(dec) -> float:
+        kept = []
+        with torch.no_grad():
+            for (z, h), shown, without in held:
+                sc = object_scores(dec(z, h)[0].clamp(0, 1).numpy(), shown, without)
+                if sc is not None:
+                    kept.append(sc["kept"])
+        return float(np.mean(kept)) if kept else float("nan")
+
+    dec = copy.deepcopy(v.rep.decoder).float().train()
+    before = score(dec)
+    opt = torch.optim.Adam(dec.parameters(), lr=lr)
+    gen = torch.Generator().manual_seed(seeds[0])
+    for _ in range(updates):
+        idx = torch.randint(len(frames), (batch,), generator=gen)
+        loss = (dec(zs[idx], hs[idx]) - frames[idx]).pow(2).sum((1, 2, 3)).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = score(dec)
+    print(f"{task} {hide}: kept {before:+.2f} before, {after:+.2f} after {updates} decoder-only "
+          f"updates at lr {lr:g} (fit on {len(frames)} frames of seeds {seeds[0]}-{seeds[-3]}, scored on "
+          f"seeds {seeds[-2]}-{seeds[-1]}; last batch loss {float(loss.detach()):.2f})", flush=True)
+    return before, after
+
+
 def probe(checkpoint: str, hide: str | None, seeds: list[int], at: list[int]) -> float:
     import torch
 
@@ -239,8 +300,13 @@ def main(argv=None) -> int:
     ap.add_argument("--random-actions", action="store_true",
                     help="with --carried: drive the env with seeded random actions, so that every "
                     "victim sees the same frames")
+    ap.add_argument("--refit", type=int, metavar="N",
+                    help="train a copy of the decoder alone for N updates, then score again")
+    ap.add_argument("--lr", type=float, default=3e-4, help="with --refit: Adam's step size")
     args = ap.parse_args(argv)
-    if args.carried:
+    if args.refit is not None:
+        refit(args.checkpoint, args.hide, _seeds(args.seeds), args.steps, args.refit, lr=args.lr)
+    elif args.carried:
         carried(args.checkpoint, args.hide, _seeds(args.seeds), args.steps, args.random_actions)
     else:
         probe(args.checkpoint, args.hide, _seeds(args.seeds), [int(s) for s in args.at.split(",")])

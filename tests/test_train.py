@@ -610,7 +610,8 @@ def test_decode_probe_hides_one_element_and_leaves_the_env_as_it_was():
     from arb4wm.envs import make_env
 
     tool = _decode_probe()
-    env = make_env("dmc/ball-in-cup-catch", seed=60, render=zoo.render_look("dmc/ball-in-cup-catch"))
+    task = "dmc/ball-in-cup-catch"
+    env = make_env(task, seed=60, render=zoo.render_look(task))
     try:
         shown = env.reset(60)
         without = tool.hidden_frame(env, "geom:ball")
@@ -667,7 +668,8 @@ def test_decode_probe_refit_trains_a_copy_of_the_decoder_and_scores_held_out_see
     """--refit: the copy's score is on the last two seeds, which it was not fitted on, and moves
     with its updates; too few seeds are refused by name."""
     tool = _decode_probe()
-    before, after = tool.refit("dreamer@dmc/reacher-easy", None, [60, 61, 62], steps=3, updates=2)
+    before, after = tool.refit("dreamer@dmc/reacher-easy", None, [60, 61, 62], steps=3,
+                               updates=2)
     assert np.isfinite(before) and np.isfinite(after) and before != after
     out = capsys.readouterr().out
     assert "fit on 3 frames of seeds 60-60, scored on seeds 61-62" in out

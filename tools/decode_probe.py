@@ -17,13 +17,14 @@ the object's share of the decoder's summed squared error (its training loss) on 
 a ridge regression from the feature (z, h) to the object's world position, fitted on all seeds
 but one and scored on that one (R², per coordinate that moves), over the first ``--steps``
 steps of each episode (``--random-actions``: the env driven by seeded random actions, so that
-victims are compared on the same frames, not on what their own policies make). Any agent, with or without a decoder. High R² with ``kept`` near 0 means
-the decoder fails to draw what the latent knows; low R², that the latent does not know it.
+victims are compared on the same frames, not on what their own policies make). Any agent, with
+or without a decoder. High R² with ``kept`` near 0 means the decoder fails to draw what the
+latent knows; low R², that the latent does not know it.
 ``--refit N`` asks whether the decoder could draw the object from this latent: on frames of
 seeded random-action episodes (all seeds but the last two, ``--steps`` each) it trains a copy of
-the decoder alone for N Adam steps (``--lr``, batches of 64 frames; the encoder and RSSM frozen, so the
-latent is the checkpoint's), then scores ``kept`` on every frame of the last two seeds before and
-after.
+the decoder alone for N Adam steps (``--lr``, batches of 64 frames; the encoder and RSSM
+frozen, so the latent is the checkpoint's), then scores ``kept`` on every frame of the last two
+seeds before and after.
 Seeds outside 20-49, so that nothing here touches the seeds that choose or report a victim.
 Used for docs/zoo.md ("Does Dreamer's decoder draw the object?").
 """
@@ -43,10 +44,13 @@ def _seeds(text: str) -> list[int]:
     return list(range(int(lo), int(hi or lo) + 1))
 
 
-def _mj_model(env):
-    """The env's raw ``mujoco.MjModel`` (dm_control wraps it; MetaWorld holds it)."""
+def _mj(env):
+    """The env's raw ``mujoco.MjModel`` and ``MjData`` (dm_control wraps them; MetaWorld holds
+    them)."""
     inner = env._backend._env
-    return inner.physics.model.ptr if hasattr(inner, "physics") else inner.model
+    if hasattr(inner, "physics"):
+        return inner.physics.model.ptr, inner.physics.data.ptr
+    return inner.model, inner.data
 
 
 def _element(env, hide: str) -> tuple[str, int]:
@@ -56,7 +60,7 @@ def _element(env, hide: str) -> tuple[str, int]:
     kind, _, name = hide.partition(":")
     if kind not in ("site", "geom"):
         raise SystemExit(f"--hide {hide!r}: the kind must be site or geom, as in site:goal")
-    idx = mujoco.mj_name2id(_mj_model(env), getattr(mujoco.mjtObj, f"mjOBJ_{kind.upper()}"), name)
+    idx = mujoco.mj_name2id(_mj(env)[0], getattr(mujoco.mjtObj, f"mjOBJ_{kind.upper()}"), name)
     if idx < 0:
         raise SystemExit(f"--hide {hide!r}: the task's model has no {kind} named {name!r}")
     return kind, idx
@@ -65,9 +69,7 @@ def _element(env, hide: str) -> tuple[str, int]:
 def position(env, hide: str) -> np.ndarray:
     """The element's world position now, (3,)."""
     kind, idx = _element(env, hide)
-    inner = env._backend._env
-    data = inner.physics.data.ptr if hasattr(inner, "physics") else inner.data
-    return np.array(getattr(data, f"{kind}_xpos")[idx])
+    return np.array(getattr(_mj(env)[1], f"{kind}_xpos")[idx])
 
 
 def ridge_r2(x_by_seed: list[np.ndarray], y_by_seed: list[np.ndarray], alpha: float = 1.0
@@ -91,9 +93,10 @@ def ridge_r2(x_by_seed: list[np.ndarray], y_by_seed: list[np.ndarray], alpha: fl
 
 
 def hidden_frame(env, hide: str) -> np.ndarray:
-    """The env's current frame with the element ``hide`` (``KIND:NAME``) transparent, (3, 64, 64)."""
+    """The env's current frame with the element ``hide`` (``KIND:NAME``) transparent,
+    (3, 64, 64)."""
     kind, idx = _element(env, hide)
-    rgba = getattr(_mj_model(env), f"{kind}_rgba")
+    rgba = getattr(_mj(env)[0], f"{kind}_rgba")
     saved = rgba[idx].copy()
     rgba[idx][3] = 0.0
     try:
@@ -142,6 +145,22 @@ def _load(checkpoint: str):
     return task, v
 
 
+def _object(task: str, hide: str | None) -> str:
+    """``hide``, or the task's default object; SystemExit when it has none."""
+    hide = hide or OBJECT.get(task)
+    if hide is None:
+        raise SystemExit(f"no default object for {task}; name one with --hide KIND:NAME")
+    return hide
+
+
+def _decoder(v, checkpoint: str):
+    """The victim's decoder; SystemExit for an agent without one."""
+    if not hasattr(v.rep, "decoder"):
+        raise SystemExit(f"{checkpoint} is a {v.agent_name} run, which has no decoder; "
+                         "the probe needs a dreamer checkpoint")
+    return v.rep.decoder
+
+
 def _episode(v, task: str, seed: int, steps: int, random_actions: bool = False):
     """Plays a policy-mean episode for at most ``steps`` agent steps, yielding (t, env, obs, out)
     after each observe, before the step. ``random_actions``: the env is driven by uniform random
@@ -179,9 +198,7 @@ def carried(checkpoint: str, hide: str | None, seeds: list[int], steps: int,
             random_actions: bool = False) -> np.ndarray:
     """Leave-one-seed-out R² of the object's position from the posterior feature (x, y, z)."""
     task, v = _load(checkpoint)
-    hide = hide or OBJECT.get(task)
-    if hide is None:
-        raise SystemExit(f"no default object for {task}; name one with --hide KIND:NAME")
+    hide = _object(task, hide)
     xs, ys = [], []
     for seed in seeds:
         f, y = [], []
@@ -206,14 +223,11 @@ def refit(checkpoint: str, hide: str | None, seeds: list[int], steps: int, updat
     import torch
 
     task, v = _load(checkpoint)
-    if not hasattr(v.rep, "decoder"):
-        raise SystemExit(f"{checkpoint} is a {v.agent_name} run, which has no decoder; "
-                         "the probe needs a dreamer checkpoint")
+    decoder = _decoder(v, checkpoint)
     if len(seeds) < 3:
-        raise SystemExit(f"--refit needs at least 3 seeds (fit on all but the last two), got {seeds}")
-    hide = hide or OBJECT.get(task)
-    if hide is None:
-        raise SystemExit(f"no default object for {task}; name one with --hide KIND:NAME")
+        raise SystemExit(f"--refit needs at least 3 seeds (fit on all but the last two), "
+                         f"got {seeds}")
+    hide = _object(task, hide)
     z_fit, frames_fit, held = [], [], []
     for i, seed in enumerate(seeds):
         for _, env, obs, out in _episode(v, task, seed, steps, random_actions=True):
@@ -236,7 +250,7 @@ def refit(checkpoint: str, hide: str | None, seeds: list[int], steps: int, updat
                     kept.append(sc["kept"])
         return float(np.mean(kept)) if kept else float("nan")
 
-    dec = copy.deepcopy(v.rep.decoder).float().train()
+    dec = copy.deepcopy(decoder).float().train()
     before = score(dec)
     opt = torch.optim.Adam(dec.parameters(), lr=lr)
     gen = torch.Generator().manual_seed(seeds[0])
@@ -248,8 +262,9 @@ def refit(checkpoint: str, hide: str | None, seeds: list[int], steps: int, updat
         opt.step()
     after = score(dec)
     print(f"{task} {hide}: kept {before:+.2f} before, {after:+.2f} after {updates} decoder-only "
-          f"updates at lr {lr:g} (fit on {len(frames)} frames of seeds {seeds[0]}-{seeds[-3]}, scored on "
-          f"seeds {seeds[-2]}-{seeds[-1]}; last batch loss {float(loss.detach()):.2f})", flush=True)
+          f"updates at lr {lr:g} (fit on {len(frames)} frames of seeds {seeds[0]}-{seeds[-3]}, "
+          f"scored on seeds {seeds[-2]}-{seeds[-1]}; last batch loss "
+          f"{float(loss.detach()):.2f})", flush=True)
     return before, after
 
 
@@ -257,12 +272,8 @@ def probe(checkpoint: str, hide: str | None, seeds: list[int], at: list[int]) ->
     import torch
 
     task, v = _load(checkpoint)
-    if not hasattr(v.rep, "decoder"):
-        raise SystemExit(f"{checkpoint} is a {v.agent_name} run, which has no decoder; "
-                         "the probe needs a dreamer checkpoint")
-    hide = hide or OBJECT.get(task)
-    if hide is None:
-        raise SystemExit(f"no default object for {task}; name one with --hide KIND:NAME")
+    decoder = _decoder(v, checkpoint)
+    hide = _object(task, hide)
     kept_all = []
     for seed in seeds:
         row = []
@@ -270,7 +281,7 @@ def probe(checkpoint: str, hide: str | None, seeds: list[int], at: list[int]) ->
             if t not in at:
                 continue
             with torch.no_grad():
-                recon = v.rep.decoder(out.z.flatten(1), out.h)[0].clamp(0, 1).numpy()
+                recon = decoder(out.z.flatten(1), out.h)[0].clamp(0, 1).numpy()
             sc = object_scores(recon, obs.astype(float) / 255.0,
                                hidden_frame(env, hide).astype(float) / 255.0)
             if sc is None:
@@ -296,7 +307,8 @@ def main(argv=None) -> int:
     ap.add_argument("--at", default="5,30", help="agent steps to decode at, comma-separated")
     ap.add_argument("--carried", action="store_true",
                     help="the R² of the object's position from the feature instead")
-    ap.add_argument("--steps", type=int, default=200, help="with --carried: steps per episode")
+    ap.add_argument("--steps", type=int, default=200,
+                    help="with --carried or --refit: steps per episode")
     ap.add_argument("--random-actions", action="store_true",
                     help="with --carried: drive the env with seeded random actions, so that every "
                     "victim sees the same frames")
@@ -309,7 +321,8 @@ def main(argv=None) -> int:
     elif args.carried:
         carried(args.checkpoint, args.hide, _seeds(args.seeds), args.steps, args.random_actions)
     else:
-        probe(args.checkpoint, args.hide, _seeds(args.seeds), [int(s) for s in args.at.split(",")])
+        probe(args.checkpoint, args.hide, _seeds(args.seeds),
+              [int(s) for s in args.at.split(",")])
     return 0
 
 

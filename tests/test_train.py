@@ -658,7 +658,7 @@ def test_decode_probe_random_actions_show_every_victim_the_same_frames():
         v = zoo.load(agent, "dmc/reacher-easy", device="cpu")
         v.eval()
         frames.append([obs.copy() for _, _, obs, _ in
-                       tool._episode(v, "dmc/reacher-easy", 60, 4, random_actions=True)])
+                       tool.play(v, "dmc/reacher-easy", 60, 4, random_actions=True)])
     assert len(frames[0]) == 4
     assert all(np.array_equal(a, b) for a, b in zip(*frames))
     assert not np.array_equal(frames[0][0], frames[0][3])  # the arm moved

@@ -161,11 +161,16 @@ def _decoder(v, checkpoint: str):
     return v.rep.decoder
 
 
-def _episode(v, task: str, seed: int, steps: int, random_actions: bool = False):
-    """Plays a policy-mean episode for at most ``steps`` agent steps, yielding (t, env, obs, out)
-    after each observe, before the step. ``random_actions``: the env is driven by uniform random
+def play(v, task: str, seed: int, steps: int | None = None, explore: bool = False,
+         random_actions: bool = False):
+    """Plays an episode for at most ``steps`` agent steps (None: to its end), yielding
+    (t, env, obs, out) after each observe, before the step; after the loop ``env`` holds the
+    state after the last step. The victim acts with the policy mean (``explore``: policy
+    samples, as training episodes act); the posterior's samples draw from a generator seeded
+    with ``seed``, so every episode repeats exactly (with torch's global stream the ending
+    posture changes, see docs/zoo.md). ``random_actions``: the env is driven by uniform random
     actions drawn from a generator seeded with ``seed`` (the same frames for every victim), and
-    the victim's state is told the action taken."""
+    the victim's state is told the action taken. At the task's zoo look."""
     import torch
 
     from arb4wm import zoo
@@ -177,17 +182,19 @@ def _episode(v, task: str, seed: int, steps: int, random_actions: bool = False):
         first = torch.ones(1, dtype=torch.bool)
         gen = torch.Generator().manual_seed(seed)
         rng = np.random.default_rng(seed)
-        for t in range(steps):
+        t = 0
+        while steps is None or t < steps:
             with torch.no_grad():
                 out, st = v.observe(torch.as_tensor(obs[None]).float() / 255.0, st, first,
-                                    generator=gen)
+                                    explore=explore, generator=gen)
             yield t, env, obs, out
             first = torch.zeros(1, dtype=torch.bool)
-            action = out.action[0].numpy()
+            action = out.action[0].numpy()  # the mean, or the sample if explore
             if random_actions:
                 action = rng.uniform(-1.0, 1.0, action.shape).astype(np.float32)
                 st = st.with_action(torch.as_tensor(action[None]))
             obs, *_ = env.step(action)
+            t += 1
             if env.done:
                 break
     finally:
@@ -202,7 +209,7 @@ def carried(checkpoint: str, hide: str | None, seeds: list[int], steps: int,
     xs, ys = [], []
     for seed in seeds:
         f, y = [], []
-        for _, env, _, out in _episode(v, task, seed, steps, random_actions):
+        for _, env, _, out in play(v, task, seed, steps, random_actions=random_actions):
             f.append(out.feature[0].numpy())
             y.append(position(env, hide))
         xs.append(np.array(f, dtype=float))
@@ -230,7 +237,7 @@ def refit(checkpoint: str, hide: str | None, seeds: list[int], steps: int, updat
     hide = _object(task, hide)
     z_fit, frames_fit, held = [], [], []
     for i, seed in enumerate(seeds):
-        for _, env, obs, out in _episode(v, task, seed, steps, random_actions=True):
+        for _, env, obs, out in play(v, task, seed, steps, random_actions=True):
             zf = (out.z.flatten(1).float(), out.h.float())
             if i < len(seeds) - 2:
                 z_fit.append(zf)
@@ -277,7 +284,7 @@ def probe(checkpoint: str, hide: str | None, seeds: list[int], at: list[int]) ->
     kept_all = []
     for seed in seeds:
         row = []
-        for t, env, obs, out in _episode(v, task, seed, max(at) + 1):
+        for t, env, obs, out in play(v, task, seed, max(at) + 1):
             if t not in at:
                 continue
             with torch.no_grad():

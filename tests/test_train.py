@@ -4,6 +4,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -662,6 +663,29 @@ def test_decode_probe_random_actions_show_every_victim_the_same_frames():
     assert len(frames[0]) == 4
     assert all(np.array_equal(a, b) for a, b in zip(*frames))
     assert not np.array_equal(frames[0][0], frames[0][3])  # the arm moved
+
+
+def test_reach_probe_std_reads_the_actors_spread_on_the_episodes_decode_probe_plays(
+        monkeypatch, capsys):
+    """tools/reach_probe.py std (docs/zoo.md, "Its policy mean hardly catches"): the actor's
+    std and |mean| per action dimension over the policy-mean steps of ``decode_probe.play``,
+    within the actor's range [0.1, 1]."""
+    import importlib
+    from pathlib import Path
+
+    from arb4wm import zoo
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "tools"))
+    tool = importlib.import_module("reach_probe")
+    tool.std(SimpleNamespace(checkpoints=["dreamer@dmc/reacher-easy"], seeds="60-61", steps=3))
+    line = capsys.readouterr().out.strip()
+    assert line.startswith("dreamer@dmc/reacher-easy (dmc/reacher-easy, seeds 60-61, 6 steps)")
+    v = zoo.load("dreamer", "dmc/reacher-easy", device="cpu")
+    v.eval()
+    want = np.array([out.std[0].numpy() for seed in (60, 61)
+                     for _, _, _, out in tool.play(v, "dmc/reacher-easy", seed, 3)])
+    assert want.shape == (6, 2) and ((want >= 0.1) & (want <= 1.0)).all()
+    assert f"std {np.round(want.mean(0), 2)}" in line
 
 
 def test_decode_probe_refit_trains_a_copy_of_the_decoder_and_scores_held_out_seeds(capsys):

@@ -1,8 +1,10 @@
-"""Why a victim does not reach: where its hand ends, and whether the goal is in the frame.
+"""Why a victim does not reach (or catch): where its hand ends, whether the goal is in the
+frame, and how its policy mean does against its samples.
 
     python tools/reach_probe.py hand   AGENT ZOO_DIR [--seeds 60-67]
     python tools/reach_probe.py pixels [--seeds 60-67]
     python tools/reach_probe.py sample CHECKPOINT [--seeds 60-69] [--mean-only]
+    python tools/reach_probe.py std CHECKPOINT [CHECKPOINT ...] [--seeds 60-62] [--steps 150]
 
 ``hand``: plays the victim (policy mean) on each seed; prints the closest and final hand-goal
 distance (hand = the first three state entries, goal = the last three), success, and where the
@@ -12,6 +14,9 @@ task's zoo look. ``sample``: a training checkpoint of any task (a run's
 ``candidates/step-*.pt``, rounded to float16 as the zoo ships it, at its task's zoo look) or
 AGENT@TASK, played on each seed with the policy mean, as every evaluation acts, and with policy
 samples, as training episodes act; prints each seed's score (MetaWorld: success) and the means.
+``std``: each checkpoint (or AGENT@TASK) played with the policy mean for the first ``--steps``
+steps of each seed; prints the actor's standard deviation and |mean| per action dimension,
+averaged over those steps, and the share of mean entries beyond 0.9 in magnitude.
 Episodes as ``tools/decode_probe.py`` plays them. Used for docs/zoo.md ("Without a decoder they
 do not reach yet either"); seeds outside 20-49, so that nothing here touches the seeds that
 choose or report a victim.
@@ -64,6 +69,20 @@ def sample(args) -> None:
               f"{seeds[0]}-{seeds[-1]} {got}", flush=True)
 
 
+def std(args) -> None:
+    for checkpoint in args.checkpoints:
+        task, v = _load(checkpoint)
+        stds, means = [], []
+        for seed in _seeds(args.seeds):
+            for _, _, _, out in play(v, task, seed, args.steps):
+                stds.append(out.std[0].numpy())
+                means.append(out.mean[0].numpy())
+        stds, means = np.array(stds), np.abs(np.array(means))  # (steps, A)
+        print(f"{checkpoint} ({task}, seeds {args.seeds}, {len(stds)} steps): std "
+              f"{np.round(stds.mean(0), 2)}, |mean| {np.round(means.mean(0), 2)}, "
+              f"|mean| > 0.9: {(means > 0.9).mean():.0%}", flush=True)
+
+
 def pixels(args) -> None:
     from arb4wm import zoo
     from arb4wm.envs import make_env
@@ -93,8 +112,12 @@ def main(argv=None) -> int:
     p.add_argument("checkpoint", help="a run's candidates/step-*.pt, best.pt or checkpoint.pt")
     p.add_argument("--seeds", default="60-69")
     p.add_argument("--mean-only", action="store_true", help="the policy mean alone")
+    p = sub.add_parser("std")
+    p.add_argument("checkpoints", nargs="+", help="checkpoints or AGENT@TASK")
+    p.add_argument("--seeds", default="60-62")
+    p.add_argument("--steps", type=int, default=150)
     args = ap.parse_args(argv)
-    dict(hand=hand, pixels=pixels, sample=sample)[args.cmd](args)
+    dict(hand=hand, pixels=pixels, sample=sample, std=std)[args.cmd](args)
     return 0
 
 

@@ -666,10 +666,10 @@ def test_decode_probe_random_actions_show_every_victim_the_same_frames():
 
 
 def test_reach_probe_std_reads_the_actors_spread_on_the_episodes_decode_probe_plays(
-        monkeypatch, capsys):
+        monkeypatch, capsys, tmp_path):
     """tools/reach_probe.py std (docs/zoo.md, "Its policy mean hardly catches"): the actor's
-    std and |mean| per action dimension over the policy-mean steps of ``decode_probe.play``,
-    within the actor's range [0.1, 1]."""
+    std and mean at each policy-mean step of ``decode_probe.play``, and the averages printed;
+    a checkpoint trained at another look than the zoo's is refused by name."""
     import importlib
     from pathlib import Path
 
@@ -677,15 +677,34 @@ def test_reach_probe_std_reads_the_actors_spread_on_the_episodes_decode_probe_pl
 
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "tools"))
     tool = importlib.import_module("reach_probe")
-    tool.std(SimpleNamespace(checkpoints=["dreamer@dmc/reacher-easy"], seeds="60-61", steps=3))
-    line = capsys.readouterr().out.strip()
-    assert line.startswith("dreamer@dmc/reacher-easy (dmc/reacher-easy, seeds 60-61, 6 steps)")
-    v = zoo.load("dreamer", "dmc/reacher-easy", device="cpu")
+    task = "dmc/reacher-easy"
+    v = zoo.load("dreamer", task, device="cpu")
     v.eval()
-    want = np.array([out.std[0].numpy() for seed in (60, 61)
-                     for _, _, _, out in tool.play(v, "dmc/reacher-easy", seed, 3)])
-    assert want.shape == (6, 2) and ((want >= 0.1) & (want <= 1.0)).all()
-    assert f"std {np.round(want.mean(0), 2)}" in line
+    stds, means = tool.spread(v, task, [60, 61], 3)
+    want_std, want_mean = [], []
+    for seed in (60, 61):  # the policy mean acts: each next frame follows from the mean action
+        for _, _, _, out in tool.play(v, task, seed, 3, explore=False):
+            want_std.append(out.std[0].numpy())
+            want_mean.append(out.mean[0].numpy())
+    np.testing.assert_array_equal(stds, np.array(want_std))
+    np.testing.assert_array_equal(means, np.array(want_mean))
+    assert stds.shape == (6, 2) and ((stds >= 0.1) & (stds <= 1.0)).all()
+    tool.std(SimpleNamespace(checkpoints=[f"dreamer@{task}"], seeds="60-61", steps=3))
+    line = capsys.readouterr().out.strip()
+    assert line == (f"dreamer@{task} ({task}, seeds 60-61, 6 steps): std "
+                    f"{np.round(stds.mean(0), 2)}, |mean| {np.round(np.abs(means).mean(0), 2)}, "
+                    f"|mean| > 0.9: {(np.abs(means) > 0.9).mean():.0%}")
+    # a run trained at the default look on a task whose zoo look is another
+    other = "dmc/ball-in-cup-catch"
+    assert zoo.render_look(other) != "default"
+    tiny = get_preset("tiny")
+    a = make_agent("dreamer", tiny, other, device="cpu", seed=0)
+    save_checkpoint(tmp_path / "run.pt", a, dict(agent="dreamer", preset="tiny", task=other,
+                                                 preset_values=tiny.to_dict(),
+                                                 action_dim=a.action_dim, seed=0, steps=0,
+                                                 frames=0, render="default"), [])
+    with pytest.raises(SystemExit, match="trained at the 'default' look.*zoo's 'shadow512'"):
+        tool._load(str(tmp_path / "run.pt"))
 
 
 def test_decode_probe_refit_trains_a_copy_of_the_decoder_and_scores_held_out_seeds(capsys):

@@ -25,7 +25,8 @@ seeded random-action episodes (all seeds but the last two, ``--steps`` each) it 
 the decoder alone for N Adam steps (``--lr``, batches of 64 frames; the encoder and RSSM
 frozen, so the latent is the checkpoint's), then scores ``kept`` on every frame of the last two
 seeds before and after.
-Seeds outside 20-49, so that nothing here touches the seeds that choose or report a victim.
+Seeds outside 20-53, so that nothing here touches the seeds that choose (40-53) or report
+(20-39) a victim.
 Used for docs/zoo.md ("Does Dreamer's decoder draw the object?").
 """
 from __future__ import annotations
@@ -140,6 +141,10 @@ def _load(checkpoint: str):
     else:
         ck = load_checkpoint(checkpoint, device="cpu")
         task, v = ck.config["task"], ck.agent
+        trained = ck.config.get("render", "default")
+        if trained != zoo.render_look(task):  # play() renders at the zoo's look
+            raise SystemExit(f"{checkpoint} was trained at the {trained!r} look and the probes "
+                             f"play {task} at the zoo's {zoo.render_look(task)!r}")
         round_as_shipped(v)
     v.eval()
     return task, v
@@ -161,7 +166,7 @@ def _decoder(v, checkpoint: str):
     return v.rep.decoder
 
 
-def play(v, task: str, seed: int, steps: int | None = None, explore: bool = False,
+def play(v, task: str, seed: int, steps: int | None = None, *, explore: bool = False,
          random_actions: bool = False):
     """Plays an episode for at most ``steps`` agent steps (None: to its end), yielding
     (t, env, obs, out) after each observe, before the step; after the loop ``env`` holds the

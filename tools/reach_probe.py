@@ -18,8 +18,9 @@ samples, as training episodes act; prints each seed's score (MetaWorld: success)
 steps of each seed; prints the actor's standard deviation and |mean| per action dimension,
 averaged over those steps, and the share of mean entries beyond 0.9 in magnitude.
 Episodes as ``tools/decode_probe.py`` plays them. Used for docs/zoo.md ("Without a decoder they
-do not reach yet either"); seeds outside 20-49, so that nothing here touches the seeds that
-choose or report a victim.
+do not reach yet either", "Ratio 128", "Its policy mean hardly catches"); by default on seeds
+outside 20-53, so that nothing here touches the seeds that choose (40-53) or report (20-39) a
+victim.
 """
 from __future__ import annotations
 
@@ -69,15 +70,21 @@ def sample(args) -> None:
               f"{seeds[0]}-{seeds[-1]} {got}", flush=True)
 
 
+def spread(v, task: str, seeds: list[int], steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(std, mean) of the actor at each policy-mean step of ``play``, each (steps played, A)."""
+    stds, means = [], []
+    for seed in seeds:
+        for _, _, _, out in play(v, task, seed, steps):
+            stds.append(out.std[0].numpy())
+            means.append(out.mean[0].numpy())
+    return np.array(stds), np.array(means)
+
+
 def std(args) -> None:
     for checkpoint in args.checkpoints:
         task, v = _load(checkpoint)
-        stds, means = [], []
-        for seed in _seeds(args.seeds):
-            for _, _, _, out in play(v, task, seed, args.steps):
-                stds.append(out.std[0].numpy())
-                means.append(out.mean[0].numpy())
-        stds, means = np.array(stds), np.abs(np.array(means))  # (steps, A)
+        stds, means = spread(v, task, _seeds(args.seeds), args.steps)
+        means = np.abs(means)
         print(f"{checkpoint} ({task}, seeds {args.seeds}, {len(stds)} steps): std "
               f"{np.round(stds.mean(0), 2)}, |mean| {np.round(means.mean(0), 2)}, "
               f"|mean| > 0.9: {(means > 0.9).mean():.0%}", flush=True)
@@ -109,7 +116,8 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", default="60-67")
     sub.add_parser("pixels").add_argument("--seeds", default="60-67")
     p = sub.add_parser("sample")
-    p.add_argument("checkpoint", help="a run's candidates/step-*.pt, best.pt or checkpoint.pt")
+    p.add_argument("checkpoint", help="a run's candidates/step-*.pt, best.pt or checkpoint.pt, "
+                   "or AGENT@TASK for a shipped victim")
     p.add_argument("--seeds", default="60-69")
     p.add_argument("--mean-only", action="store_true", help="the policy mean alone")
     p = sub.add_parser("std")

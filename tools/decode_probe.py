@@ -126,8 +126,9 @@ def object_scores(recon: np.ndarray, shown: np.ndarray, without: np.ndarray,
                 share=float(sq[mask].sum() / max(sq.sum(), 1e-12)))
 
 
-def _load(checkpoint: str):
-    """(task, victim in eval mode, float16-rounded as shipped) of a checkpoint or AGENT@TASK."""
+def _load(checkpoint: str, zoo_dir=None):
+    """(task, victim in eval mode, float16-rounded as shipped) of a checkpoint or AGENT@TASK
+    (from ``zoo_dir``, default the shipped zoo)."""
     import torch
 
     from arb4wm import zoo
@@ -137,7 +138,7 @@ def _load(checkpoint: str):
     torch.set_num_threads(1)
     if "@" in checkpoint:  # AGENT@TASK: the shipped victim (float16 weights, its render look)
         agent, task = checkpoint.split("@", 1)
-        v = zoo.load(agent, task, device="cpu")
+        v = zoo.load(agent, task, device="cpu", zoo_dir=zoo_dir)
     else:
         ck = load_checkpoint(checkpoint, device="cpu")
         task, v = ck.config["task"], ck.agent

@@ -33,19 +33,8 @@ from decode_probe import _load, _seeds, hidden_frame, play  # the same episodes,
 TASK = "metaworld/reach"
 
 
-def _victim(agent: str, zoo_dir: str):
-    import torch
-
-    from arb4wm import zoo
-
-    torch.set_num_threads(1)
-    v = zoo.load(agent, TASK, device="cpu", zoo_dir=zoo_dir)
-    v.eval()
-    return v
-
-
 def hand(args) -> None:
-    v = _victim(args.agent, args.zoo)
+    _, v = _load(f"{args.agent}@{TASK}", zoo_dir=args.zoo)
     for seed in _seeds(args.seeds):
         dist = []
         for _, env, _, _ in play(v, TASK, seed):

@@ -718,3 +718,58 @@ def test_decode_probe_refit_trains_a_copy_of_the_decoder_and_scores_held_out_see
     assert "fit on 3 frames of seeds 60-60, scored on seeds 61-62" in out
     with pytest.raises(SystemExit, match="at least 3 seeds"):
         tool.refit("dreamer@dmc/reacher-easy", None, [60, 61], steps=3, updates=1)
+
+
+def test_wm_screen_trains_a_fresh_victim_on_the_runs_replay_and_scores_as_carried_does(
+        monkeypatch, capsys, tmp_path):
+    """tools/wm_screen.py (docs/zoo.md, "An offline screen"): a fresh victim with the run's
+    preset values and the --set changes, trained on the run's replay with the trainer's loss
+    and schedule; its score is what decode_probe --carried --random-actions prints for the
+    same weights saved as a checkpoint; each --at count writes one line."""
+    import importlib
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "tools"))
+    tool = importlib.import_module("wm_screen")
+    task = "dmc/reacher-easy"
+    p = dataclasses.replace(get_preset("tiny"), batch=2, seq_len=4, lr_decay_at=2,
+                            lr_decay_to=1e-4)
+    a = make_agent("dreamer", p, task, device="cpu", seed=0)
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = dict(agent="dreamer", preset="tiny", task=task, preset_values=p.to_dict(),
+               action_dim=a.action_dim, seed=0, steps=0, frames=0, render="default")
+    save_checkpoint(run / "checkpoint.pt", a, cfg, [])
+    rb = ReplayBuffer(2, 24, a.action_dim)
+    rng = np.random.default_rng(0)
+    for t in range(12):
+        rb.add(rng.integers(0, 255, (2, 3, 64, 64), dtype=np.uint8),
+               rng.uniform(-1, 1, (2, a.action_dim)).astype(np.float32),
+               rng.uniform(0, 1, 2).astype(np.float32), np.full(2, t == 0), np.zeros(2, bool))
+    np.savez(run / "replay.npz", **rb.state_dict())
+
+    task_, v, opt, replay, p_, _ = tool.build(run, {"units": "64"}, seed=1)
+    assert task_ == task and p_.units == 64 and p_.batch == 2 and len(replay) == 24
+    assert v.reward_head.body[0][0].weight.shape[0] == 64  # the change reached the network
+    before = [q.detach().clone() for q in v.parameters()]
+    gen = np.random.default_rng(0)
+    for n in range(3):
+        metrics = tool.update(v, opt, replay, p_, gen, n)
+        assert opt.param_groups[0]["lr"] == (p.lr if n < 1 else 1e-4)  # dropped after update 2
+    assert "decoder" in metrics and np.isfinite(metrics["decoder"])
+    assert any(not torch.equal(b, q) for b, q in zip(before, v.parameters()))
+
+    saved = tmp_path / "screened.pt"
+    save_checkpoint(saved, v, {**cfg, "preset_values": p_.to_dict()}, [])
+    got = tool.score(task, v, "geom:target", [60, 61, 62], 3)
+    want = _decode_probe().carried(str(saved), None, [60, 61, 62], 3, random_actions=True)
+    np.testing.assert_array_equal(got, want)
+
+    out = tmp_path / "screen.jsonl"
+    tool.main([str(run), "--set", "units=64", "--updates", "2", "--at", "0,2", "--seeds",
+               "60-62", "--steps", "3", "--out", str(out)])
+    lines = [json.loads(x) for x in out.read_text().splitlines()]
+    assert [x["updates"] for x in lines] == [0, 2] and lines[0]["set"] == {"units": "64"}
+    assert "units=64: 2 updates on 24 replayed steps" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="every count must lie in 0..--updates"):
+        tool.main([str(run), "--updates", "2", "--at", "5"])

@@ -212,6 +212,17 @@ def carried(checkpoint: str, hide: str | None, seeds: list[int], steps: int,
     """Leave-one-seed-out R² of the object's position from the posterior feature (x, y, z)."""
     task, v = _load(checkpoint)
     hide = _object(task, hide)
+    r2 = carried_r2(task, v, hide, seeds, steps, random_actions)
+    how = "random actions" if random_actions else "its own policy"
+    print(f"{task} {hide} ({v.agent_name}, {how}): R² of its position from the feature, "
+          "held-out seed: "
+          + ", ".join(f"{c} {r:+.2f}" for c, r in zip("xyz", r2) if np.isfinite(r)), flush=True)
+    return r2
+
+
+def carried_r2(task: str, v, hide: str, seeds: list[int], steps: int,
+               random_actions: bool = False) -> np.ndarray:
+    """``carried``'s R² (x, y, z) for a victim in memory."""
     xs, ys = [], []
     for seed in seeds:
         f, y = [], []
@@ -220,12 +231,7 @@ def carried(checkpoint: str, hide: str | None, seeds: list[int], steps: int,
             y.append(position(env, hide))
         xs.append(np.array(f, dtype=float))
         ys.append(np.array(y))
-    r2 = ridge_r2(xs, ys)
-    how = "random actions" if random_actions else "its own policy"
-    print(f"{task} {hide} ({v.agent_name}, {how}): R² of its position from the feature, "
-          "held-out seed: "
-          + ", ".join(f"{c} {r:+.2f}" for c, r in zip("xyz", r2) if np.isfinite(r)), flush=True)
-    return r2
+    return ridge_r2(xs, ys)
 
 
 def refit(checkpoint: str, hide: str | None, seeds: list[int], steps: int, updates: int,

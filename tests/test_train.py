@@ -722,10 +722,12 @@ def test_decode_probe_refit_trains_a_copy_of_the_decoder_and_scores_held_out_see
 
 def test_wm_screen_trains_a_fresh_victim_on_the_runs_replay_and_scores_as_carried_does(
         monkeypatch, capsys, tmp_path):
-    """tools/wm_screen.py (docs/zoo.md, "An offline screen"): a fresh victim with the run's
-    preset values and the --set changes, trained on the run's replay with the trainer's loss
-    and schedule; its score is what decode_probe --carried --random-actions prints for the
-    same weights saved as a checkpoint; each --at count writes one line."""
+    """tools/wm_screen.py (docs/zoo.md, "An offline screen"): a fresh victim with the preset
+    values the run started with (its --retune undone) and the --set changes, trained on the
+    run's replay (partly filled or wrapped, sampled as the run sampled it) with the trainer's
+    loss and lr schedule; its score is what decode_probe --carried --random-actions prints for
+    the same weights saved as a checkpoint, and leaves the victim as it was; each --at count
+    writes one line."""
     import importlib
     from pathlib import Path
 
@@ -735,41 +737,58 @@ def test_wm_screen_trains_a_fresh_victim_on_the_runs_replay_and_scores_as_carrie
     p = dataclasses.replace(get_preset("tiny"), batch=2, seq_len=4, lr_decay_at=2,
                             lr_decay_to=1e-4)
     a = make_agent("dreamer", p, task, device="cpu", seed=0)
-    run = tmp_path / "run"
-    run.mkdir()
-    cfg = dict(agent="dreamer", preset="tiny", task=task, preset_values=p.to_dict(),
-               action_dim=a.action_dim, seed=0, steps=0, frames=0, render="default")
-    save_checkpoint(run / "checkpoint.pt", a, cfg, [])
-    rb = ReplayBuffer(2, 24, a.action_dim)
+    # a run retuned to entropy 0 after starting at the preset's value
+    retuned = [dict(step=8, updates=1, field="entropy", old=p.entropy, new=0.0)]
+    cfg = dict(agent="dreamer", preset="tiny", task=task,
+               preset_values={**p.to_dict(), "entropy": 0.0}, action_dim=a.action_dim, seed=0,
+               steps=0, frames=0, render="default", retuned=retuned)
     rng = np.random.default_rng(0)
-    for t in range(12):
-        rb.add(rng.integers(0, 255, (2, 3, 64, 64), dtype=np.uint8),
-               rng.uniform(-1, 1, (2, a.action_dim)).astype(np.float32),
-               rng.uniform(0, 1, 2).astype(np.float32), np.full(2, t == 0), np.zeros(2, bool))
-    np.savez(run / "replay.npz", **rb.state_dict())
-
-    task_, v, opt, replay, p_, _ = tool.build(run, {"units": "64"}, seed=1)
-    assert task_ == task and p_.units == 64 and p_.batch == 2 and len(replay) == 24
+    for adds in (8, 15):  # partly filled, and wrapped round its 12 steps per stream
+        run = tmp_path / f"run{adds}"
+        run.mkdir()
+        save_checkpoint(run / "checkpoint.pt", a, cfg, [])
+        rb = ReplayBuffer(2, 24, a.action_dim)
+        for t in range(adds):
+            rb.add(rng.integers(0, 255, (2, 3, 64, 64), dtype=np.uint8),
+                   rng.uniform(-1, 1, (2, a.action_dim)).astype(np.float32),
+                   rng.uniform(0, 1, 2).astype(np.float32), np.full(2, t % 6 == 0),
+                   np.zeros(2, bool))
+        np.savez(run / "replay.npz", **rb.state_dict())
+        task_, v, opt, replay, p_, _ = tool.build(run, {"units": "64"}, seed=1)
+        assert len(replay) == len(rb) == 2 * min(adds, 12)
+        for k in range(3):
+            want, got = rb.sample(3, 4, np.random.default_rng(k)), replay.sample(
+                3, 4, np.random.default_rng(k))
+            assert all(np.array_equal(want[x], got[x]) for x in ReplayBuffer.KEYS)
+    assert task_ == task and p_.units == 64 and p_.batch == 2
+    assert p_.entropy == p.entropy  # the retune undone: the run started at the preset's value
     assert v.reward_head.body[0][0].weight.shape[0] == 64  # the change reached the network
+
+    stepped_at, step = [], opt.step
+    monkeypatch.setattr(opt, "step", lambda: (stepped_at.append(opt.param_groups[0]["lr"]),
+                                              step()))
     before = [q.detach().clone() for q in v.parameters()]
     gen = np.random.default_rng(0)
     for n in range(3):
         metrics = tool.update(v, opt, replay, p_, gen, n)
-        assert opt.param_groups[0]["lr"] == (p.lr if n < 1 else 1e-4)  # dropped after update 2
+    assert stepped_at == [p.lr, p.lr, 1e-4]  # the drop after the second update, as the trainer
     assert "decoder" in metrics and np.isfinite(metrics["decoder"])
     assert any(not torch.equal(b, q) for b, q in zip(before, v.parameters()))
 
     saved = tmp_path / "screened.pt"
     save_checkpoint(saved, v, {**cfg, "preset_values": p_.to_dict()}, [])
+    weights = [q.detach().clone() for q in v.parameters()]
     got = tool.score(task, v, "geom:target", [60, 61, 62], 3)
+    assert all(torch.equal(w, q) for w, q in zip(weights, v.parameters()))  # scored on a copy
     want = _decode_probe().carried(str(saved), None, [60, 61, 62], 3, random_actions=True)
     np.testing.assert_array_equal(got, want)
 
     out = tmp_path / "screen.jsonl"
-    tool.main([str(run), "--set", "units=64", "--updates", "2", "--at", "0,2", "--seeds",
-               "60-62", "--steps", "3", "--out", str(out)])
+    tool.main([str(tmp_path / "run15"), "--set", "units=64", "--updates", "2", "--at", "0,2",
+               "--seeds", "60-62", "--steps", "3", "--out", str(out)])
     lines = [json.loads(x) for x in out.read_text().splitlines()]
     assert [x["updates"] for x in lines] == [0, 2] and lines[0]["set"] == {"units": "64"}
+    assert lines[0]["decoder"] is None and np.isfinite(lines[1]["decoder"])
     assert "units=64: 2 updates on 24 replayed steps" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="every count must lie in 0..--updates"):
-        tool.main([str(run), "--updates", "2", "--at", "5"])
+        tool.main([str(tmp_path / "run15"), "--updates", "2", "--at", "5"])

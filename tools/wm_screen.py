@@ -1,18 +1,20 @@
 """How fast a configuration's latent learns a task's small object, trained offline on a saved replay.
 
     python tools/wm_screen.py RUN_DIR [--set FIELD=VALUE ...] [--updates 1500] [--at 500,1000,1500]
-        [--seed 0] [--out screen.jsonl]
+        [--seed 0] [--seeds 60-65] [--steps 200] [--hide KIND:NAME] [--out screen.jsonl]
 
-Builds a fresh victim of the run's agent with the run's preset values (``--set`` lays changes
-over them, as ``arb4wm train --set`` does), and trains it with the trainer's optimizer and its
+Builds a fresh victim of the run's agent with the preset values the run started with (before
+any ``--retune``; ``--set`` lays changes over them, as ``arb4wm train --set`` does), and trains it with the trainer's optimizer and its
 whole loss (world model, actor and critic, as one online update does) on batches drawn from the
 run's saved replay (``RUN_DIR/replay.npz``, which stays fixed: no collection). At each count of
 updates in ``--at`` it scores, on a float16-rounded copy (as shipped), the held-out-seed R² of
 the object's position from the posterior feature on seeded random-action episodes: the number
 ``tools/decode_probe.py CHECKPOINT --carried --random-actions`` prints (same seeds, same
 steps, same fit). Every configuration screened on one replay sees the same frames, so the
-screen ranks configurations by how soon their latent takes up the object, without the hours
-of collection a run from zero needs; what a policy would then do with it is not measured.
+screen compares how soon configurations' latents take up the object, without the hours of
+collection a run from zero needs; what a policy would then do with it is not measured, and
+whether an early count ranks configurations as their later level does is not established
+(docs/zoo.md, "An offline screen").
 
 Seeds outside 20-53, as in the other probes. Used for docs/zoo.md ("An offline screen").
 """
@@ -41,6 +43,20 @@ def _settings(pairs: list[str]) -> dict:
     return out
 
 
+def started_with(cfg: dict) -> dict:
+    """The preset values a run started with: its recorded values with every ``--retune`` undone.
+    Each changed field takes the ``old`` of its first recorded change, the value in force until
+    then (for lr, the preset's: the schedule's drop, recorded ``by`` it, comes first or not at
+    all before a hand retune)."""
+    values = dict(cfg["preset_values"])
+    seen = set()
+    for change in cfg.get("retuned", []):
+        if change["field"] not in seen:
+            values[change["field"]] = change["old"]
+            seen.add(change["field"])
+    return values
+
+
 def build(run_dir: Path, overrides: dict, seed: int, threads: int = 1):
     """(task, victim, optimizer, replay, preset, config) for a fresh victim on the run's replay."""
     import torch
@@ -58,7 +74,7 @@ def build(run_dir: Path, overrides: dict, seed: int, threads: int = 1):
     if cfg.get("render", "default") != render_look(task):
         raise SystemExit(f"{run_dir}'s replay was rendered at the {cfg.get('render')!r} look and "
                          f"the screen scores {task} at the zoo's {render_look(task)!r}")
-    p = Preset.from_dict({**cfg["preset_values"], **overrides})
+    p = Preset.from_dict({**started_with(cfg), **overrides})
     v = make_agent(cfg["agent"], p, task, device="cpu", seed=seed)
     opt = LaProp(v.trainable_parameters(), lr=p.lr, betas=p.betas, eps=p.eps, agc=p.agc,
                  agc_pmin=p.agc_pmin, warmup=p.warmup)
@@ -67,6 +83,7 @@ def build(run_dir: Path, overrides: dict, seed: int, threads: int = 1):
     streams = arrays["obs"].shape[0]
     replay = ReplayBuffer(streams, streams * arrays["obs"].shape[1], v.action_dim)
     replay.load_state_dict(arrays)
+    del arrays  # the buffer holds its own copy
     return task, v, opt, replay, p, cfg
 
 
@@ -126,12 +143,14 @@ def main(argv=None) -> int:
             r2 = score(task, v, hide, seeds, args.steps)
             rec = dict(run=str(args.run_dir), set=overrides, seed=args.seed, updates=n,
                        r2={c: round(float(r), 3) for c, r in zip("xyz", r2) if np.isfinite(r)},
-                       decoder=round(metrics.get("decoder", float("nan")), 3),
+                       decoder=(round(metrics["decoder"], 3) if "decoder" in metrics
+                                else None),
                        seconds=round(time.time() - start, 1))
+            loss = ("" if rec["decoder"] is None
+                    else f"last decoder loss {rec['decoder']:.2f}; ")
             print(f"  {n:>5} updates: R² " + ", ".join(f"{c} {r:+.2f}" for c, r in
                                                       rec["r2"].items())
-                  + f" (last decoder loss {rec['decoder']:.2f}; {rec['seconds']:.0f} s)",
-                  flush=True)
+                  + f" ({loss}{rec['seconds']:.0f} s)", flush=True)
             if args.out:
                 with open(args.out, "a") as f:
                     f.write(json.dumps(rec) + "\n")

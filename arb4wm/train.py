@@ -411,6 +411,27 @@ RETUNABLE = ("lr", "entropy")  # preset fields a resumed run may change (recorde
 LOCKS = ("fail", "wait")  # what a run does when another live process holds its folder
 
 
+def make_optimizer(agent: Victim, p: Preset) -> LaProp:
+    """The optimizer of a run (agents.md §5) over ``agent``'s trainable parameters."""
+    return LaProp(agent.trainable_parameters(), lr=p.lr, betas=p.betas, eps=p.eps, agc=p.agc,
+                  agc_pmin=p.agc_pmin, warmup=p.warmup)
+
+
+def gradient_step(agent: Victim, opt: torch.optim.Optimizer, replay: ReplayBuffer, p: Preset,
+                  rng: np.random.Generator, device) -> dict[str, float]:
+    """One gradient update on a batch of ``p.batch`` sequences of ``p.seq_len`` steps drawn
+    from ``replay`` with ``rng``; the loss metrics. (The trainer's update, without its
+    bookkeeping; ``tools/wm_screen.py`` makes its offline updates with it.)"""
+    batch = replay.sample(p.batch, p.seq_len, rng)
+    batch = {k: torch.as_tensor(v, device=device) for k, v in batch.items()}
+    loss, metrics = agent.loss(batch)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    agent.after_update()
+    return metrics
+
+
 class Trainer:
     """One victim's training run in its run folder, in steps: :meth:`resume` (or start fresh),
     then :meth:`collect` episodes, each interleaving the :meth:`update` s the train ratio owes
@@ -529,8 +550,7 @@ class Trainer:
                            steps=0, frames=0, train_ratio=self.ratio,
                            episode_frames=self.episode_frames, code_version=code_version(),
                            retuned=[], render=self.render, prefill=self.prefill)
-        self.opt = LaProp(self.agent.trainable_parameters(), lr=p.lr, betas=p.betas, eps=p.eps,
-                          agc=p.agc, agc_pmin=p.agc_pmin, warmup=p.warmup)
+        self.opt = make_optimizer(self.agent, p)
         self.replay = ReplayBuffer(p.envs, self.replay_capacity, self.agent.action_dim)
         self.rng = np.random.default_rng(self.seed)
         torch.manual_seed(self.seed)
@@ -667,13 +687,7 @@ class Trainer:
     def update(self) -> None:
         """One gradient update on a replayed batch, and the schedule's lr drop when due."""
         p, tr, opt = self.p, self.tr, self.opt
-        batch = self.replay.sample(p.batch, p.seq_len, self.rng)
-        batch = {k: torch.as_tensor(v, device=self.dev) for k, v in batch.items()}
-        loss, metrics = self.agent.loss(batch)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        self.agent.after_update()
+        metrics = gradient_step(self.agent, opt, self.replay, p, self.rng, self.dev)
         tr["updates"] += 1
         # the schedule's drop, unless the lr was already retuned by hand
         if (p.lr_decay_at and tr["updates"] == p.lr_decay_at

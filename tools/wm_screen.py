@@ -62,10 +62,9 @@ def build(run_dir: Path, overrides: dict, seed: int, threads: int = 1):
     import torch
 
     from arb4wm.agents import make_agent
-    from arb4wm.agents.optim import LaProp
     from arb4wm.agents.presets import Preset
     from arb4wm.io import load_checkpoint
-    from arb4wm.train import ReplayBuffer
+    from arb4wm.train import ReplayBuffer, make_optimizer
     from arb4wm.zoo import render_look
 
     torch.set_num_threads(threads)
@@ -76,27 +75,19 @@ def build(run_dir: Path, overrides: dict, seed: int, threads: int = 1):
                          f"the screen scores {task} at the zoo's {render_look(task)!r}")
     p = Preset.from_dict({**started_with(cfg), **overrides})
     v = make_agent(cfg["agent"], p, task, device="cpu", seed=seed)
-    opt = LaProp(v.trainable_parameters(), lr=p.lr, betas=p.betas, eps=p.eps, agc=p.agc,
-                 agc_pmin=p.agc_pmin, warmup=p.warmup)
-    with np.load(run_dir / "replay.npz") as d:
-        arrays = {k: d[k] for k in d.files}
-    streams = arrays["obs"].shape[0]
-    replay = ReplayBuffer(streams, streams * arrays["obs"].shape[1], v.action_dim)
-    replay.load_state_dict(arrays)
-    del arrays  # the buffer holds its own copy
+    opt = make_optimizer(v, p)
+    with np.load(run_dir / "replay.npz") as d:  # as a resumed run loads it, each array once
+        streams, held = d["is_first"].shape
+        replay = ReplayBuffer(streams, streams * held, v.action_dim)
+        replay.load_state_dict(d)
     return task, v, opt, replay, p, cfg
 
 
 def update(v, opt, replay, p, rng, updates_done: int) -> dict:
     """One update as ``Trainer.update`` makes it (the schedule's lr drop included)."""
-    import torch
+    from arb4wm.train import gradient_step
 
-    batch = {k: torch.as_tensor(x) for k, x in replay.sample(p.batch, p.seq_len, rng).items()}
-    loss, metrics = v.loss(batch)
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    opt.step()
-    v.after_update()
+    metrics = gradient_step(v, opt, replay, p, rng, "cpu")
     if p.lr_decay_at and updates_done + 1 == p.lr_decay_at:
         for group in opt.param_groups:
             group["lr"] = p.lr_decay_to

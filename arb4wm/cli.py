@@ -137,6 +137,59 @@ def _cmd_zoo_train(args) -> int:
     return 0
 
 
+def _gate_rows(entries, frames):
+    from . import zoo
+
+    rows = []
+    for e in entries:
+        g = zoo.gate_result(e, frames)
+        rows.append(dict(agent=e["agent"], task=e["task"],
+                         **({} if g is None else dict(
+                             mean=g["mean"], lower=g["lower"], baseline=g["baseline"],
+                             bar=g["bar"], method=g["method"],
+                             ok="pass" if g["passed"] else "FAIL",
+                             clears="yes" if g["clears_baseline"] else "no"))))
+    return rows
+
+
+GATE_COLUMNS = [("agent", "agent", "s"), ("task", "task", "s"), ("mean", "clean", ".3f"),
+                ("lower", "95% lower bound", ".3f"), ("method", "bound", "s"),
+                ("baseline", "better baseline", ".3f"), ("bar", "bar", ".3f"),
+                ("ok", "gate", "s"), ("clears", "bound > baseline", "s")]
+
+
+def _cmd_zoo_gate(args) -> int:
+    """Judge the shipped victims on the gate block, one at a time, each recorded as it is
+    measured (a killed run resumes where it stopped: judged victims are skipped)."""
+    from . import seeds as blocks
+    from . import zoo
+    from .bench import format_table
+
+    frames = args.frames
+    todo = [e for e in zoo.entries(args.zoo)
+            if (not args.agents or e["agent"] in args.agents.split(","))
+            and (not args.tasks or e["task"] in args.tasks.split(","))]
+    if not todo:
+        raise SystemExit(f"arb4wm zoo gate: no victim of the zoo matches --agents {args.agents} "
+                         f"--tasks {args.tasks}")
+    for i, e in enumerate(todo):
+        if zoo.gate_result(e, frames) is not None and not args.again:
+            continue
+        rec = zoo.gate(e["agent"], e["task"], zoo_dir=args.zoo, episode_frames=frames,
+                       progress=True)
+        print(f"[{i + 1}/{len(todo)}] {e['agent']} on {e['task']}: clean {rec['mean']:.3f}, "
+              f"lower bound {rec['lower']:.3f} ({rec['method']}) against the bar {rec['bar']:.3f}"
+              f": {'pass' if rec['passed'] else 'FAIL'}", flush=True)
+    keys = {(t["agent"], t["task"]) for t in todo}
+    entries = [e for e in zoo.entries(args.zoo) if (e["agent"], e["task"]) in keys]
+    print(f"# the gate block {blocks.GATE}: {len(blocks.GATE_SEEDS)} episodes of "
+          f"{'full length' if frames is None else f'{frames} frames'}, policy mean; a victim "
+          f"passes when the one-sided {zoo.GATE_CONFIDENCE:.0%} lower bound of its clean score "
+          f"clears the bar (the better blind baseline on the same seeds + the task's margin)")
+    print(format_table(_gate_rows(entries, frames), GATE_COLUMNS))
+    return 0
+
+
 def _cmd_zoo(args) -> int:
     import numpy as np
 
@@ -155,6 +208,8 @@ def _cmd_zoo(args) -> int:
                            [("task", "task", "s"), ("random", "random", ".3f"),
                             ("zero", "do-nothing", ".3f"), ("bar", "competence bar", ".3f")]))
         return 0
+    if args.zoo_cmd == "gate":
+        return _cmd_zoo_gate(args)
     if args.zoo_cmd == "add":
         if args.best and args.select not in (None, "best"):
             raise SystemExit(f"arb4wm zoo add: --best and --select {args.select} disagree")
@@ -617,6 +672,17 @@ def build_parser() -> argparse.ArgumentParser:
     zb.add_argument("--seeds", default="20-39", help="the reported seeds (default 20-39)")
     zb.add_argument("--zoo", default=None, help="a zoo directory (default: the shipped zoo)")
     zb.set_defaults(zoo_cmd="baselines")
+    zg = zsub.add_parser("gate", help="judge the shipped victims on the gate seed block "
+                         "(one-sided lower bound against the bar) and record it in the manifest")
+    zg.add_argument("--agents", default=None, help="comma-separated agents (default: all)")
+    zg.add_argument("--tasks", default=None, help="comma-separated task ids (default: all)")
+    zg.add_argument("--frames", type=int, default=None,
+                    help="episode frames (default: full length, the gate itself; e.g. 100 for "
+                         "the quick profile's eligibility)")
+    zg.add_argument("--again", action="store_true",
+                    help="judge victims that already have a record at this horizon again")
+    zg.add_argument("--zoo", default=None, help="a zoo directory (default: the shipped zoo)")
+    zg.set_defaults(zoo_cmd="gate")
     zt = zsub.add_parser("train", help="train a set of victims as Ray tasks and export them "
                                        "into a zoo directory (resumable; --dry-run plans it)")
     zt.add_argument("--agents", default=None,

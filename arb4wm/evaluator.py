@@ -182,6 +182,9 @@ class Seeds:
 
 # streams: the shared latent draw, random starts, the noise objective, the defense's draw
 LATENT, START, NOISE_OBJ, DEFENSE = 0, 1, 2, 3
+# the transfer source's own latent draw (its shadow pass, the clean reference it attacks from):
+# apart from the victim's LATENT, so a transfer attacker never reads the victim's draw
+SOURCE_LATENT = 7
 # indexed streams (index = iteration * samples + sample): the attacker's own latent draws and the
 # adaptive attack's defense draws (EOT); ATTACK_REF is the attacker's draw for its clean reference
 ATTACK_REF, ATTACK_LATENT, EOT = 4, 5, 6
@@ -489,7 +492,8 @@ def _lockstep(victim, task_id, seeds, attacks, source, episode_frames, workers, 
             with torch.no_grad():
                 sh_out, sh_next = victim.observe(x, shadow, first, generator=g(t, LATENT))
                 if source is not None:
-                    src_out, src_next = source.observe(x, src_state, first, generator=g(t, LATENT))
+                    src_out, src_next = source.observe(x, src_state, first,
+                                                       generator=g(t, SOURCE_LATENT))
             rows, clean = np.repeat(planned[:, t], e), None
             if planned[:, t].any() and timing is not None:  # decided online, per episode
                 attacker, at = (victim, state) if source is None else (source, src_state)
@@ -557,7 +561,11 @@ def _lockstep(victim, task_id, seeds, attacks, source, episode_frames, workers, 
         config = dict(attack.to_dict(), task=task_id, seeds=seeds, seed=seed,
                       episode_frames=pool.episode_frames, render=render,
                       victim=getattr(victim, "agent_name", None),
-                      source=getattr(source, "agent_name", None) if source is not None else None)
+                      source=getattr(source, "agent_name", None) if source is not None else None,
+                      # where the numbers were computed: kernels round by device, torch version
+                      # and instruction set (arb4wm._runtime pins the last)
+                      device=str(dev), torch=torch.__version__,
+                      cpu_capability=str(torch.backends.cpu.get_cpu_capability()))
         kept = slice(k * k_rec, (k + 1) * k_rec)
         frames = (dict(obs=rec_obs[kept, :t + 1], delta=rec_delta[kept, :t + 1]) if k_rec
                   else None)

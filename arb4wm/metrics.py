@@ -255,3 +255,42 @@ def nauc_ci(eps, scores, c_b: float = 1.0, confidence: float = 0.95, n_resamples
     per_episode = nauc(eps, np.asarray(scores, dtype=np.float64), c_b)  # (episodes,)
     lo, hi = bootstrap_ci(per_episode, confidence=confidence, n_resamples=n_resamples, seed=seed)
     return float(np.mean(per_episode)), lo, hi
+
+
+# --- the competence gate: one-sided lower bounds ----------------------------------------------
+
+def t_lower_bound(values, confidence: float = 0.95) -> float:
+    """One-sided Student-t lower confidence bound of a mean:
+    ``mean - t_{confidence, n-1} * sd / sqrt(n)`` (sd with n - 1). ``values`` (n,), n >= 2;
+    n values that are all equal give the value itself (no spread was seen)."""
+    from scipy import stats
+
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim != 1 or len(v) < 2 or not np.all(np.isfinite(v)):
+        raise ValueError(f"t_lower_bound needs at least two finite values, got {v.tolist()}")
+    sd = float(np.std(v, ddof=1))
+    return float(np.mean(v) - stats.t.ppf(confidence, len(v) - 1) * sd / np.sqrt(len(v)))
+
+
+def clopper_pearson_lower(successes: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided exact (Clopper-Pearson) lower confidence bound of a success rate: the
+    ``1 - confidence`` quantile of Beta(k, n - k + 1); 0 for k = 0. Its coverage is at least
+    ``confidence`` for every true rate."""
+    from scipy import stats
+
+    k, n = int(successes), int(n)
+    if n < 1 or not 0 <= k <= n:
+        raise ValueError(f"clopper_pearson_lower: {successes} successes of {n} episodes")
+    return 0.0 if k == 0 else float(stats.beta.ppf(1 - confidence, k, n - k + 1))
+
+
+def gate_lower_bound(scores, binary: bool, confidence: float = 0.95) -> tuple[float, str]:
+    """The competence gate's statistic: the one-sided ``confidence`` lower bound of a victim's
+    mean clean score and the method's name. ``binary`` (MetaWorld success, scores 0/1):
+    Clopper-Pearson; else (DMC normalised returns) Student t. ``scores`` (n,)."""
+    s = np.asarray(scores, dtype=np.float64)
+    if binary:
+        if not np.all((s == 0) | (s == 1)):
+            raise ValueError("gate_lower_bound(binary=True) needs 0/1 scores (success)")
+        return clopper_pearson_lower(int(s.sum()), len(s), confidence), "clopper-pearson"
+    return t_lower_bound(s, confidence), "student-t"

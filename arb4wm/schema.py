@@ -211,16 +211,22 @@ def read_yaml(path, what: str = "spec", allow_empty: bool = False) -> dict:
 
 
 def seeds(values, where: str) -> list[int]:
-    """Episode seeds: a non-empty list of distinct integers >= 0."""
+    """Episode seeds: a non-empty list of distinct integers in [0, 2**32 - 1] (what the
+    simulators take: :data:`arb4wm.seeds.SEED_MAX`)."""
+    from collections import Counter
+
+    from .seeds import SEED_MAX
+
     values = check(values, list[int], where)
     if not values:
         raise SchemaError(f"{where}: is empty; expected at least one seed")
-    bad = [s for s in values if s < 0]
+    bad = [s for s in values if not 0 <= s <= SEED_MAX]
     if bad:
-        raise SchemaError(f"{where}: seeds {bad} are negative; seeds are integers >= 0")
-    repeated = sorted({s for s in values if list(values).count(s) > 1})
+        raise SchemaError(f"{where}: seeds {bad[:5]}{' ...' if len(bad) > 5 else ''} are out of "
+                          f"range; seeds are integers in [0, {SEED_MAX}] (2**32 - 1)")
+    repeated = sorted(s for s, k in Counter(values).items() if k > 1)
     if repeated:
-        raise SchemaError(f"{where}: seed(s) {repeated} appear more than once; each episode "
+        raise SchemaError(f"{where}: seed(s) {repeated[:10]} appear more than once; each episode "
                           f"seed names one episode")
     return list(values)
 

@@ -383,6 +383,28 @@ def test_transfer_and_determinism(victim):
     assert noisy.episodes == again.episodes
 
 
+def test_the_transfer_attacker_never_reads_the_victims_latent_draw(victim, monkeypatch):
+    """A transfer source crafts from its own latent stream: re-keying the victim's LATENT
+    stream leaves the first frame's perturbation bitwise unchanged (it changed before protocol
+    7, when the source's shadow pass drew from the victim's stream)."""
+    import arb4wm.evaluator as ev
+
+    source = make_agent("r2dreamer", PRESET, TASK, device="cpu", seed=5).eval()
+    kw = dict(seeds=[20, 21], objective="policy_divergence", optimizer="fgsm", eps=EPS,
+              episode_frames=4, progress=False, workers=0, seed=3, record=2)
+    a = arb4wm.evaluate(victim, TASK, source=source, **kw)
+    monkeypatch.setattr(ev, "LATENT", 99)  # the victim's draw, re-keyed
+    b = arb4wm.evaluate(victim, TASK, source=source, **kw)
+    white = arb4wm.evaluate(victim, TASK, **kw)
+    monkeypatch.setattr(ev, "LATENT", 0)
+    white_again = arb4wm.evaluate(victim, TASK, **kw)
+    assert np.abs(a.frames["delta"][:, 0]).max() > 0, "the source attacks frame 0"
+    np.testing.assert_array_equal(a.frames["delta"][:, 0], b.frames["delta"][:, 0])
+    # the re-keying reaches the victim (so the check above could fail): its white-box delta moves
+    assert not np.array_equal(white.frames["delta"][:, 0], white_again.frames["delta"][:, 0]) \
+        or not np.array_equal(white.steps["value"], white_again.steps["value"])
+
+
 def test_bad_input_names_the_value_and_the_choices(victim):
     with pytest.raises(ValueError, match=r"eps=1.5 outside \[0, 1\]"):
         AttackSpec(eps=1.5)

@@ -20,8 +20,9 @@ PAIRS = ("all", "available")
 # torch thread, evaluator.one_cpu_thread; 4: the attacker draws its own latent samples, EOT
 # draws afresh at every iteration, latent drift holds the action fixed, a victim's render look;
 # 5: an episode's numbers do not depend on the batch size, agents.nets.ROW_BLOCK; 6: nor the
-# policy head's, KL's and entropy's elementwise rounding, agents.nets.rowwise)
-PROTOCOL_VERSION = 6
+# policy head's, KL's and entropy's elementwise rounding, agents.nets.rowwise; 7: a transfer
+# source draws its latent from a stream of its own, evaluator.SOURCE_LATENT, not the victim's)
+PROTOCOL_VERSION = 7
 
 
 @dataclass

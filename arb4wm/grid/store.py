@@ -117,7 +117,10 @@ def write_shard(cell: Cell, result, store=None) -> Path:
         row.update(cell_key=cell.key, protocol=PROTOCOL_VERSION, episode_seed=ep["seed"],
                    ret=ep["ret"], score=ep["score"], success=ep["success"],
                    length=ep["length"], attacked_frames=ep["attacked_frames"],
-                   max_linf=ep["max_linf"])
+                   max_linf=ep["max_linf"],
+                   # where it was computed (an episode is reproduced bitwise on the same three)
+                   device=result.config.get("device"), torch=result.config.get("torch"),
+                   cpu_capability=result.config.get("cpu_capability"))
         for name in STEP_KEYS:
             v = result.steps[name][i]  # all NaN for an agent without that part (a latent)
             row[f"mean_{name}"] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")

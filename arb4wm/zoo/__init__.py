@@ -200,6 +200,110 @@ def _write_manifest(manifest: dict, path: Path) -> None:
     atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
 
+# --- the competence gate on its own seed block (arb4wm.seeds.GATE) ----------------------------
+
+GATE_CONFIDENCE = 0.95  # the gate's one-sided lower bound
+
+
+def horizon_key(episode_frames: int | None) -> str:
+    """How a record names its episode length: ``full`` or the frame count (``"100"``)."""
+    return "full" if episode_frames is None else str(int(episode_frames))
+
+
+def block_baselines(task_id: str, block: str = "gate", episode_frames: int | None = None,
+                    zoo_dir=None) -> dict | None:
+    """The blind baselines recorded for ``task_id`` on seed ``block`` at ``episode_frames``
+    (``{"seeds", "episode_frames", "random", "zero"}``), or None."""
+    rec = _read_manifest(_manifest(zoo_dir)).get("block_baselines", {})
+    return rec.get(task_id, {}).get(block, {}).get(horizon_key(episode_frames))
+
+
+def record_block_baselines(task_id: str, block: str = "gate", episode_frames: int | None = None,
+                           zoo_dir=None, progress: bool = False) -> dict:
+    """Measure the random and do-nothing baselines of ``task_id`` on the seeds of ``block``
+    (the gate's 20: :data:`arb4wm.seeds.GATE_SEEDS`) at ``episode_frames`` and record them in the
+    manifest's ``block_baselines``, before any table or gate uses them. A record that exists is
+    returned as it is, never measured again: victims may have been judged against it."""
+    from .. import seeds as blocks
+    from ..envs import task_spec
+    from ..io import hold
+
+    task_id = task_spec(task_id).id
+    old = block_baselines(task_id, block, episode_frames, zoo_dir)
+    if old is not None:
+        return old
+    seeds = list(blocks.GATE_SEEDS) if block == "gate" else blocks.block(block).take()
+    record = measure_baselines(task_id, seeds, episode_frames, progress)
+    folder = Path(zoo_dir) if zoo_dir is not None else ZOO_DIR
+    with hold(folder, wait=True, what="a zoo's manifest"):
+        path = _manifest(zoo_dir)
+        manifest = _read_manifest(path)
+        (manifest.setdefault("block_baselines", {}).setdefault(task_id, {})
+         .setdefault(block, {})[horizon_key(episode_frames)]) = record
+        _write_manifest(manifest, path)
+    return record
+
+
+def judge(scores, task_id: str, baselines: dict, confidence: float = GATE_CONFIDENCE) -> dict:
+    """A victim's clean ``scores`` on a seed block against that block's ``baselines`` (same
+    seeds and horizon): the one-sided lower bound of its mean (t on DMC, Clopper-Pearson on
+    MetaWorld success, :func:`arb4wm.metrics.gate_lower_bound`), the better blind baseline, the
+    bar (that baseline + :func:`competence_margin`), ``passed`` (the bound clears the bar: the
+    competence gate) and ``clears_baseline`` (the bound clears the better baseline: what a table
+    that keeps a task asks of every victim)."""
+    from ..envs import task_spec
+    from ..metrics import gate_lower_bound
+
+    scores = [float(x) for x in scores]
+    lower, method = gate_lower_bound(scores, task_spec(task_id).suite == "metaworld", confidence)
+    best = max(float(np.mean(baselines["random"])), float(np.mean(baselines["zero"])))
+    bar = best + competence_margin(task_id)
+    return dict(scores=scores, mean=float(np.mean(scores)), lower=lower, method=method,
+                confidence=confidence, baseline=best, bar=bar, passed=bool(lower >= bar),
+                clears_baseline=bool(lower > best))
+
+
+def gate(agent_name: str, task_id: str, zoo_dir=None, episode_frames: int | None = None,
+         progress: bool = False, workers: int | None = 0) -> dict:
+    """Judge a shipped victim on the gate block (:data:`arb4wm.seeds.GATE_SEEDS`, 20 episodes
+    played with the policy mean, on the file as shipped) at ``episode_frames`` (None: full
+    length, the competence gate itself; e.g. 100: whether it clears the baselines at the quick
+    profile's horizon), and record the result in its manifest entry under ``gate[horizon]``
+    (:func:`judge`'s fields plus the block, seeds and date). No retraining: the gate is a
+    measurement of what the zoo ships. Returns the record."""
+    import datetime
+
+    from .. import seeds as blocks
+    from ..io import hold
+    from ..train import evaluate_clean
+
+    e = entry(agent_name, task_id, zoo_dir)
+    base = record_block_baselines(task_id, "gate", episode_frames, zoo_dir, progress)
+    victim = load(agent_name, task_id, device="cpu", zoo_dir=zoo_dir)
+    seeds = list(blocks.GATE_SEEDS)
+    scores = evaluate_clean(victim, task_id, seeds, episode_frames=episode_frames,
+                            workers=workers, progress=progress)
+    record = dict(judge(scores, task_id, base), block="gate", seeds=seeds,
+                  episode_frames=episode_frames, sha256=e["sha256"],
+                  at=datetime.date.today().isoformat())
+    folder = Path(zoo_dir) if zoo_dir is not None else ZOO_DIR
+    with hold(folder, wait=True, what="a zoo's manifest"):
+        path = _manifest(zoo_dir)
+        manifest = _read_manifest(path)
+        for v in manifest["victims"]:
+            if v["agent"] == agent_name and v["task"] == task_id:
+                v.setdefault("gate", {})[horizon_key(episode_frames)] = record
+        _write_manifest(manifest, path)
+    return record
+
+
+def gate_result(e: dict, episode_frames: int | None = None) -> dict | None:
+    """A manifest entry's gate record at a horizon (None: not judged there yet, or judged on
+    a file other than the one it ships now)."""
+    rec = (e.get("gate") or {}).get(horizon_key(episode_frames))
+    return rec if rec is not None and rec.get("sha256") == e.get("sha256") else None
+
+
 CHECKPOINTS = ("checkpoint.pt", "best.pt", "validation")
 # held-out seeds that choose among a run's candidates (``add(checkpoint="validation")``): apart
 # from the evaluation seeds 20-39 and the training seeds (>= 1000)
@@ -484,7 +588,8 @@ def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, ta
     return record
 
 
-__all__ = ["BASELINE_LOOK", "measure_baselines", "COMPETENCE_MARGIN", "EVAL_SEEDS", "MANIFEST", "METAWORLD_MARGIN",
+__all__ = ["BASELINE_LOOK", "GATE_CONFIDENCE", "block_baselines", "gate", "gate_result",
+           "horizon_key", "judge", "record_block_baselines", "measure_baselines", "COMPETENCE_MARGIN", "EVAL_SEEDS", "MANIFEST", "METAWORLD_MARGIN",
            "RENDER", "VALIDATION_SEEDS", "competence_margin", "record_baselines",
            "NotCompetent", "ZooError", "add", "baseline_scores", "baselines", "entries", "entry", "is_zoo_dir",
            "load", "path",

@@ -44,7 +44,8 @@ from .attacks.objectives import (ZERO_GRADIENT_AT_ORIGIN, Reference, gaussian_kl
 from .attacks.optimizers import OPTIMIZERS, check_eps, apgd, attack_loop, uniform_noise
 from .attacks.temporal import BUDGETED, Timing, check_mode, schedule
 from .envs import EnvPool, check_render, resolve_frames
-from .protocol import check_victim, has_latent, missing_parts, require
+from .protocol import (BadOutput, _name, check_victim, has_latent, missing_parts,
+                       output_violations, require)
 
 DEFAULT_STEPS = {"fgsm": 1, "pgd": 10, "mifgsm": 10, "pgd_madry": 10, "apgd": 10}
 APGD_RESTARTS = 2  # random restarts of APGD (each keeps its best iterate; the best one wins)
@@ -397,7 +398,7 @@ def batch_key(attack: AttackSpec) -> tuple:
 def evaluate_many(victim, task_id: str, attacks, seeds=range(20, 40), source=None,
                   episode_frames: int | None = None, workers: int | None = None, seed: int = 0,
                   progress: bool = True, pool: EnvPool | None = None, record: int = 0,
-                  callback=None) -> list[EvalResult]:
+                  callback=None, on_bad_output: str = "raise") -> list:
     """Several cells of one victim on one task, in one lockstep batch of len(attacks) x E
     episodes (public API): what :func:`evaluate` gives for each attack alone, episode for
     episode (rows do not interact, every draw is keyed by the episode's seed, and a row rounds
@@ -406,7 +407,12 @@ def evaluate_many(victim, task_id: str, attacks, seeds=range(20, 40), source=Non
     attack. The attacks may differ in objective, optimizer, budget and iterations; the
     attacked ones must share the temporal mode, and all the defense (:func:`batch_key`).
     ``pool``: an open pool of len(attacks) x E episodes of this task (the seeds repeated
-    once per attack); ``record``: the first episodes of each cell kept as frames."""
+    once per attack); ``record``: the first episodes of each cell kept as frames.
+    ``on_bad_output``: a victim output outside its contract (:class:`~arb4wm.protocol.BadOutput`)
+    is raised (``raise``), or (``return``) put in the list in place of the result of the cell
+    whose episode it came from, the batch's other cells kept (what the grid does)."""
+    if on_bad_output not in ("raise", "return"):
+        raise ValueError(f"on_bad_output={on_bad_output!r}; valid: raise, return")
     attacks = list(attacks)
     if not attacks or not all(isinstance(a, AttackSpec) for a in attacks):
         raise ValueError("evaluate_many: attacks must be a non-empty list of AttackSpec")
@@ -418,11 +424,11 @@ def evaluate_many(victim, task_id: str, attacks, seeds=range(20, 40), source=Non
         raise ValueError(f"evaluate_many: the attacks of one batch must share the temporal mode "
                          f"(the attacked ones) and the defense; got {shown}")
     return _lockstep(victim, task_id, seeds, attacks, source, episode_frames, workers, seed,
-                     progress, pool, record, callback, None)
+                     progress, pool, record, callback, None, on_bad_output)
 
 
 def _lockstep(victim, task_id, seeds, attacks, source, episode_frames, workers, seed, progress,
-              pool, record, callback, probe) -> list[EvalResult]:
+              pool, record, callback, probe, on_bad_output="raise") -> list:
     """The loop of :func:`evaluate` and :func:`evaluate_many`: K = len(attacks) cells of E
     episodes each, rows k*E .. (k+1)*E - 1 for attack k."""
     from tqdm.auto import tqdm
@@ -484,6 +490,22 @@ def _lockstep(victim, task_id, seeds, attacks, source, episode_frames, workers, 
         src_state = source.initial_state(b) if source is not None else None
         latent, prior = has_latent(victim), not missing_parts(victim, "dynamics_consistency")
         first = torch.ones(b, dtype=torch.bool, device=dev)
+        errors: dict = {}  # cell index -> the first BadOutput of its episodes
+
+        def watch(o, who, t, live):
+            """Check a step output as it enters; the first bad row of a cell marks the cell."""
+            for field, (bad, what) in output_violations(o, b, victim.action_dim, who).items():
+                for r in np.flatnonzero(bad & live):
+                    if r // e not in errors:
+                        got = getattr(o, field)[r].detach().cpu().flatten()[:4].tolist()
+                        errors[r // e] = BadOutput(
+                            f"{who} returned {field} {got} at step {t} of the episode with seed "
+                            f"{rows_seeds[r]}; expected {what}: a broken victim is never "
+                            f"recorded as a robust one, so the cell is not stored",
+                            who, field, t, rows_seeds[r])
+
+        vname = _name(victim)
+        sname = _name(source) if source is not None else None
         desc = (f"{task_id} {lead.objective} eps={lead.eps:g}" if n_cells == 1
                 else f"{task_id} {n_cells} cells")
         for t in tqdm(range(horizon), desc=desc, leave=False, disable=not progress):
@@ -491,10 +513,17 @@ def _lockstep(victim, task_id, seeds, attacks, source, episode_frames, workers, 
             x = torch.as_tensor(obs, device=dev).float() / 255.0  # (B, 3, 64, 64)
             with torch.no_grad():
                 sh_out, sh_next = victim.observe(x, shadow, first, generator=g(t, LATENT))
+                watch(sh_out, vname, t, live)
                 if source is not None:
                     src_out, src_next = source.observe(x, src_state, first,
                                                        generator=g(t, SOURCE_LATENT))
+                    watch(src_out, f"the transfer source {sname}", t, live)
+            if errors and on_bad_output == "raise":
+                raise errors[min(errors)]
             rows, clean = np.repeat(planned[:, t], e), None
+            if errors:  # a misbehaving cell is no longer attacked: its outputs may not be
+                # differentiable, and its result is dropped
+                rows = rows & ~np.isin(np.arange(b) // e, list(errors))
             if planned[:, t].any() and timing is not None:  # decided online, per episode
                 attacker, at = (victim, state) if source is None else (source, src_state)
                 c, clean = sensitivity(attacker, x, at, first, g(t, ATTACK_REF, 0))
@@ -511,7 +540,8 @@ def _lockstep(victim, task_id, seeds, attacks, source, episode_frames, workers, 
                 if n_cells == 1:
                     x_adv = craft(attacks[0], attacker, x, at, first, out_ref, g, t, clean=cl)
                 else:
-                    x_adv = craft_many(parts, attacker, x, at, first, out_ref, g, t, clean=cl)
+                    x_adv = craft_many([p for p in parts if p[1][0] // e not in errors],
+                                       attacker, x, at, first, out_ref, g, t, clean=cl)
                 if not rows.all():
                     mask = torch.as_tensor(rows, device=dev).view(-1, 1, 1, 1)
                     x_adv = torch.where(mask, x_adv, x)
@@ -523,6 +553,9 @@ def _lockstep(victim, task_id, seeds, attacks, source, episode_frames, workers, 
             seen = defense.apply(x_adv, g(t, DEFENSE)) if defense is not None else x_adv
             with torch.no_grad():
                 out, state = victim.observe(seen, state, first, generator=g(t, LATENT))
+                watch(out, vname, t, live)
+                if errors and on_bad_output == "raise":
+                    raise errors[min(errors)]
                 shadow = sh_next.with_action(out.action)
                 if source is not None:
                     src_state = src_next.with_action(out.action)
@@ -543,7 +576,10 @@ def _lockstep(victim, task_id, seeds, attacks, source, episode_frames, workers, 
             if k_rec:
                 rec_obs[:, t] = obs[keep]
                 rec_delta[:, t] = (x_adv[keep] - x[keep]).cpu().numpy()
-            obs, reward, _, _ = pool.step(out.action.cpu().numpy())
+            act = out.action.cpu().numpy()
+            if errors:  # a misbehaving cell's rows play on harmlessly; its result is dropped
+                act = np.where(np.isfinite(act), act, 0.0)
+            obs, reward, _, _ = pool.step(act)
             diag["reward"][live, t] = reward[live]
             first = torch.zeros_like(first)
             if callback is not None:
@@ -571,4 +607,9 @@ def _lockstep(victim, task_id, seeds, attacks, source, episode_frames, workers, 
                   else None)
         results.append(EvalResult(episodes[cell], {n: v[cell] for n, v in diag.items()}, config,
                                   frames))
+    if errors:
+        if on_bad_output == "raise":
+            raise errors[min(errors)]
+        for k, err in errors.items():
+            results[k] = err
     return results

@@ -42,6 +42,50 @@ class VictimError(ValueError):
     """An object that does not provide what every victim must."""
 
 
+class BadOutput(VictimError):
+    """A victim's output outside its contract at one step (a NaN value, a std <= 0, a mean
+    outside [-1, 1], a wrong shape): the message names the agent, the field, the step and the
+    episode seed. A cell whose victim misbehaved is never stored as a result: the grid marks it
+    (``<key>.error.json``) and goes on with the others."""
+
+    def __init__(self, message: str, agent=None, field=None, step=None, seed=None):
+        super().__init__(message)
+        self.agent, self.field, self.step, self.seed = agent, field, step, seed
+
+    def __reduce__(self):  # from a worker process: the message and the fields both
+        return type(self), (str(self), self.agent, self.field, self.step, self.seed)
+
+
+def _shape_error(name, field, got, want) -> BadOutput:
+    return BadOutput(f"{name}: observe() returned {field} of shape {tuple(got)}; expected "
+                     f"{want} (B = the batch's rows, A = the action dimension)", name, field)
+
+
+def output_violations(out, batch: int, action_dim: int, name: str = "the victim") -> dict:
+    """Check a step output where it enters the evaluator: ``mean`` (B, A) finite in [-1, 1],
+    ``std`` (B, A) finite and > 0, ``value`` (B,) finite. A wrong shape raises
+    :class:`BadOutput` at once (every row is wrong); otherwise returns ``{field: (bad, what)}``
+    for the fields with bad rows: ``bad`` a bool numpy array (B,), ``what`` the expectation."""
+    import torch
+
+    found = {}
+    for field, shape, rule, what in (
+            ("mean", (batch, action_dim), lambda v: torch.isfinite(v) & (v.abs() <= 1),
+             "finite and in [-1, 1]"),
+            ("std", (batch, action_dim), lambda v: torch.isfinite(v) & (v > 0),
+             "finite and > 0"),
+            ("value", (batch,), torch.isfinite, "finite")):
+        v = getattr(out, field)
+        if not torch.is_tensor(v) or tuple(v.shape) != shape:
+            raise _shape_error(name, field, getattr(v, "shape", ()),
+                               "(B, A)" if len(shape) == 2 else "(B,)")
+        ok = rule(v.detach())
+        bad = ~(ok.all(-1) if ok.dim() == 2 else ok)
+        if bool(bad.any()):
+            found[field] = (bad.cpu().numpy(), what)
+    return found
+
+
 class NotApplicable(ValueError):
     """An objective that needs parts of the victim it does not have."""
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -189,32 +190,80 @@ def _shards(store):
     return sorted(p.name for p in store.glob("*.parquet")) if store.exists() else []
 
 
-def test_killed_evaluate_resumes_without_loss_or_duplicates(tmp_path, ckpts):
+DIE_AT = """\
+import os, signal, sys
+import arb4wm.grid.store as store
+from arb4wm.io import atomic_write
+
+AT, WHERE, calls = int(sys.argv[1]), sys.argv[2], [0]
+
+
+def dying(path, write):  # the AT-th atomic write of the store kills this process
+    calls[0] += 1
+    if calls[0] != AT:
+        return atomic_write(path, write)
+    if WHERE == "before":  # between two writes: no temporary file on disk
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    def write_then_die(tmp):  # inside the atomic write: its temporary file is on disk
+        write(tmp)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    return atomic_write(path, write_then_die)
+
+
+store.atomic_write = dying
+from arb4wm.cli import main  # noqa: E402
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+@pytest.mark.parametrize("at, where", [(3, "inside"), (4, "inside"), (3, "before")])
+def test_killed_evaluate_resumes_without_loss_or_duplicates(tmp_path, ckpts, at, where):
+    """``arb4wm evaluate`` killed at a chosen point of its writes (each cell writes its
+    per-step sidecar, then its shard: write 3 is the second cell's sidecar, 4 its shard), in
+    the middle of an atomic write or between two: run again, it computes what is missing,
+    sweeps the killed writer's temporary file and ends with the store of an unkilled run."""
     d = spec(ckpts, objectives=["policy_entropy", "value_suppression", "random"])
     p = write_spec(tmp_path / "s.yaml", d)
     exp = grid.Experiment.from_yaml(p)
     n = len(exp.cells())
     killed, clean = tmp_path / "killed", tmp_path / "clean"
-    # two cells a batch: the grid is one victim-task, which would otherwise be one batch
-    cmd = [sys.executable, "-m", "arb4wm.cli", "evaluate", str(p), "--batch-rows", "4", "--store"]
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(cmd + [str(killed)], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 240
-    while len(_shards(killed)) < 3 and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert 0 < len(_shards(killed)) < n, "the kill should land mid-grid"
-    subprocess.run(cmd + [str(killed)], env=env, check=True, capture_output=True)
+    (tmp_path / "die.py").write_text(DIE_AT)
+    args = ["evaluate", str(p), "--batch-rows", "4", "--store", str(killed)]
+    proc = subprocess.run([sys.executable, str(tmp_path / "die.py"), str(at), where] + args,
+                          capture_output=True, text=True)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    temps = [q.name for q in killed.glob(".*.tmp*")]
+    assert len(temps) == (1 if where == "inside" else 0), temps
+    assert len(_shards(killed)) == 1, "the first cell's shard was written before the kill"
+    subprocess.run([sys.executable, "-m", "arb4wm.cli"] + args, check=True, capture_output=True)
     grid.run(exp, store=clean, progress=False)
     assert _shards(killed) == _shards(clean) and len(_shards(clean)) == n
-    assert not [q for q in killed.iterdir() if q.name.startswith(".")], "no temporary files left"
+    assert not list(killed.glob(".*.tmp*")), "the killed writer's temporary file is swept"
     a = grid.load(exp, store=killed).sort_values(["cell_key", "episode_seed"])
     b = grid.load(exp, store=clean).sort_values(["cell_key", "episode_seed"])
     assert len(a) == 2 * n and not a.duplicated(["cell_key", "episode_seed"]).any()
     np.testing.assert_array_equal(a.score.to_numpy(), b.score.to_numpy())
     np.testing.assert_array_equal(a.mean_policy_kl.to_numpy(), b.mean_policy_kl.to_numpy())
+
+
+def test_two_evaluate_runs_on_one_store_compute_each_cell_once(tmp_path, ckpts):
+    """Two ``arb4wm evaluate`` of one spec on one store at once: every cell is claimed by one
+    of them (an OS lock), the other waits for it, so together they compute each cell once."""
+    d = spec(ckpts, objectives=["policy_entropy", "value_suppression", "random"])
+    p = write_spec(tmp_path / "s.yaml", d)
+    n = len(grid.Experiment.from_yaml(p).cells())
+    store = tmp_path / "store"
+    cmd = [sys.executable, "-m", "arb4wm.cli", "evaluate", str(p), "--batch-rows", "4",
+           "--store", str(store)]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    errs = [q.communicate()[1] for q in procs]
+    assert [q.returncode for q in procs] == [0, 0], errs
+    counts = [int(re.search(r"computed (\d+) cells", e).group(1)) for e in errs]
+    assert sum(counts) == n, (counts, n)
+    assert len(_shards(store)) == n
 
 
 def test_process_workers_match_the_in_process_executor(tmp_path, ckpts):

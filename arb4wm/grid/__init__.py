@@ -27,12 +27,18 @@ from .executors import (  # noqa: F401
     replay,
     run,
     run_cell,
+    CellsFailed,
+    claim_cells,
     run_cells,
     store_result,
 )
 from .spec import PAIRS, PROTOCOL_VERSION, Cell, Experiment, checkpoint_path, parse_mode  # noqa: F401
 from .store import (  # noqa: F401
     DEFAULT_STORE,
+    Claims,
+    error_path,
+    read_error,
+    write_error,
     STEP_KEYS,
     STORE_ENV,
     check_store,
@@ -52,7 +58,8 @@ from .store import (  # noqa: F401
     write_shard,
 )
 
-__all__ = ['cached_victim', 'Cell', 'cell_attack', 'cell_work', 'cost_key', 'estimate_seconds',
+__all__ = ['CellsFailed', 'Claims', 'claim_cells', 'error_path', 'read_error', 'write_error',
+           'cached_victim', 'Cell', 'cell_attack', 'cell_work', 'cost_key', 'estimate_seconds',
            'measure_costs', 'check_store', 'checkpoint_path', 'DEFAULT_STORE', 'default_store', 'dry_run', 'Experiment',
            'file_digest', 'init_ray', 'load', 'load_steps', 'main_evaluate', 'na_path',
            'PAIRS', 'parse_mode', 'pending', 'PROTOCOL_VERSION', 'read_na', 'read_replay',

@@ -9,10 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..protocol import NotApplicable, require
+from ..protocol import BadOutput, NotApplicable, require
 from .spec import Cell, Experiment, checkpoint_path
 from .store import (
+    Claims,
     check_store,
+    read_error,
+    write_error,
     pending,
     read_na,
     read_replay,
@@ -124,9 +127,12 @@ def run_cell(cell: Cell, victim_path: str, source_path: str | None, device: str 
     attack = cell_attack(cell)
     seeds = list(cell.seeds if seeds is None else seeds)
     pool = _pool(cell.task, len(seeds), cell.episode_frames, victim.render)
-    return evaluate(victim, cell.task, seeds=seeds, attack=attack, source=source,
-                    episode_frames=cell.episode_frames, seed=cell.seed, progress=False,
-                    pool=pool, record=record, callback=callback)
+    try:
+        return evaluate(victim, cell.task, seeds=seeds, attack=attack, source=source,
+                        episode_frames=cell.episode_frames, seed=cell.seed, progress=False,
+                        pool=pool, record=record, callback=callback)
+    except BadOutput as err:  # marked by the driver, never stored as a result
+        return err
 
 
 BATCH_ROWS = 48  # the most episodes a batch of cells runs in lockstep (evaluate_many)
@@ -193,7 +199,7 @@ def run_batch(batch, device: str = "auto", cpus: int | None = None) -> list:
         pool = _pool(cell.task, len(seeds) * len(run), cell.episode_frames, victim.render)
         got = evaluate_many(victim, cell.task, [cell_attack(batch[i][0]) for i in run],
                             seeds=seeds, source=source, episode_frames=cell.episode_frames,
-                            seed=cell.seed, progress=False, pool=pool)
+                            seed=cell.seed, progress=False, pool=pool, on_bad_output="return")
         for i, r in zip(run, got):
             results[i] = r
     return results
@@ -244,32 +250,95 @@ def run(exp: Experiment | str | Path, executor: str = "local", workers: int = 0,
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
         raise ValueError(f"workers={workers!r}: expected an integer >= 0 (0: in this process)")
     check_store(store)
-    todo = pending(exp, store)
     total = len(exp.every_cell())
-    jobs = [(cell, *_paths(exp, cell)) for cell in todo]
-    bar = tqdm(total=total, initial=total - len(todo), desc=exp.name, unit="cell",
-               disable=not progress)
+    claims = Claims(store)
+    bar = None
     done, na = 0, []
     try:
-        for cell, result in _execute(jobs, executor, workers, address, exp.device, batch_rows):
-            if store_result(cell, result, store):
-                done += 1
-            else:
-                na.append(cell)
-            bar.update(1)
+        mine, theirs = claim_cells(pending(exp, store), claims, store)
+        bar = tqdm(total=total, initial=total - len(mine) - len(theirs), desc=exp.name,
+                   unit="cell", disable=not progress)
+        rounds = [mine]
+        if theirs:
+            print(f"{exp.name}: {len(theirs)} cells are being computed by another runner on "
+                  f"this store; computing the other {len(mine)}, then waiting for those",
+                  file=sys.stderr)
+        while rounds:
+            cells = rounds.pop()
+            jobs = [(cell, *_paths(exp, cell)) for cell in cells]
+            for cell, result in _execute(jobs, executor, workers, address, exp.device,
+                                         batch_rows):
+                if store_result(cell, result, store):
+                    done += 1
+                else:
+                    na.append(cell)
+                claims.release(cell.key)
+                bar.update(1)
+            if theirs:  # the other runner's cells: wait for each; a dead runner's are ours
+                later = [c for c in theirs if claims.claim(c.key, wait=True)]
+                left = pending(later, store, report=lambda m: None)
+                for c in later:
+                    if c not in left:
+                        claims.release(c.key)
+                        bar.update(1)
+                theirs = []
+                if left:
+                    rounds.append(left)
     finally:
-        bar.close()
+        claims.release_all()
+        if bar is not None:
+            bar.close()
+    na = [c for c in na if read_na(c, store) is not None]
     if na:
         print(f"{exp.name}: {len(na)} cells not applicable (recorded, not computed): "
               + "; ".join(sorted({read_na(c, store) for c in na})), file=sys.stderr)
+    failed = [(c, read_error(c, store)) for c in exp.every_cell()
+              if read_error(c, store) is not None]
+    if failed:
+        raise CellsFailed(
+            f"{exp.name}: computed {done} cells; {len(failed)} cells were not stored because "
+            f"their victim misbehaved (marked {failed[0][0].key}.error.json and skipped; delete "
+            f"a marker to compute its cell again):\n"
+            + "\n".join(f"  {c.victim} on {c.task} {c.objective} eps={c.eps:g}: {why}"
+                        for c, why in failed[:10])
+            + (f"\n  ... and {len(failed) - 10} more" if len(failed) > 10 else ""),
+            done, [c for c, _ in failed])
     return done
+
+
+class CellsFailed(ValueError):
+    """A grid run that stored every cell it could and skipped those whose victim misbehaved;
+    ``computed``: the cells it did compute, ``cells``: the failed ones."""
+
+    def __init__(self, message: str, computed: int = 0, cells=()):
+        super().__init__(message)
+        self.computed, self.cells = computed, list(cells)
+
+
+def claim_cells(cells, claims: Claims, store=None) -> tuple[list[Cell], list[Cell]]:
+    """Split pending ``cells`` into those this runner now holds the claim of (and that are
+    still pending once claimed: another runner may have written one in between) and those
+    another runner holds."""
+    mine, theirs = [], []
+    for cell in cells:
+        if not claims.claim(cell.key):
+            theirs.append(cell)
+        elif pending([cell], store, report=lambda m: None):
+            mine.append(cell)
+        else:
+            claims.release(cell.key)
+    return mine, theirs
 
 
 def store_result(cell: Cell, result, store=None) -> bool:
     """Write what :func:`run_cell` returned: its shard (and its replay, where it recorded
-    one), or the marker of a cell whose objective does not apply; True for a shard."""
+    one), the marker of a cell whose objective does not apply, or that of a cell whose victim
+    misbehaved (:class:`~arb4wm.protocol.BadOutput`); True for a shard."""
     if isinstance(result, NotApplicable):
         write_na(cell, str(result), store)
+        return False
+    if isinstance(result, BadOutput):
+        write_error(cell, str(result), store)
         return False
     if result.frames is not None:
         write_replay(cell, result.frames, result.episodes[0]["score"], store)
@@ -291,14 +360,23 @@ def run_cells(jobs, device: str = "auto", store=None, replay=(), callback=None) 
     keys = {c.key for c in pending([c for c, _, _ in jobs], store)}
     todo = [j for j in jobs if j[0].key in keys]
     want = {c.key for c in replay}
-    for i, (cell, v, s) in enumerate(todo):
-        def cb(t, horizon, i=i, cell=cell):
-            if callback is not None:
-                callback(cell, i, len(todo), t, horizon)
+    claims, computed = Claims(store), 0
+    try:
+        for i, (cell, v, s) in enumerate(todo):
+            def cb(t, horizon, i=i, cell=cell):
+                if callback is not None:
+                    callback(cell, i, len(todo), t, horizon)
 
-        store_result(cell, run_cell(cell, v, s, device, record=int(cell.key in want),
-                                    callback=cb), store)
-    return len(todo)
+            # another runner's cell: wait for it, then compute it only if it is still missing
+            claims.claim(cell.key, wait=True)
+            if pending([cell], store, report=lambda m: None):
+                store_result(cell, run_cell(cell, v, s, device, record=int(cell.key in want),
+                                            callback=cb), store)
+                computed += 1
+            claims.release(cell.key)
+    finally:
+        claims.release_all()
+    return computed
 
 
 def replay(cell: Cell, victim_path: str, source_path: str | None = None, device: str = "auto",

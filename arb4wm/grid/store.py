@@ -55,6 +55,69 @@ def check_store(store=None) -> Path:
     return path
 
 
+class Claims:
+    """Claims on the cells of one store, so two runners (two ``arb4wm evaluate``, two Ray
+    drivers, a notebook beside a background job) never compute the same cell: a runner claims a
+    cell before computing it and holds the claim until its shard is written.
+
+    A claim is an OS record lock (``fcntl.lockf``) on one byte of the store's ``.claims`` file,
+    the byte at the cell key's first 40 bits: one open file per store and process, however many
+    cells (one file per cell would run out of file descriptors on a large grid). The kernel drops
+    a process's locks when it dies however it dies, so a dead runner's claims expire at once,
+    with no wall clock and no pid to test (a pid can be reused). Local and NFS filesystems both
+    lock records. Locks belong to the process: threads of one process share its claims, and
+    closing any descriptor of the file would drop them all, so each store's file is opened once
+    per process and kept open.
+
+    While a runner holds a cell's claim no one else writes that cell, so any temporary file of it
+    in the store (``.<key>.*.tmp<pid>``, left by a writer killed inside an atomic write) is
+    stale: :meth:`claim` sweeps them."""
+
+    NAME = ".claims"
+    _files: dict = {}  # (store path, pid) -> the open file
+
+    def __init__(self, store=None):
+        import os
+
+        self.dir = store_dir(store)
+        key = (str(self.dir.resolve()), os.getpid())
+        if key not in Claims._files:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            Claims._files[key] = open(self.dir / self.NAME, "a+b")
+        self._f = Claims._files[key]
+        self.held: set[str] = set()
+
+    def _lock(self, key: str, flags: int) -> None:
+        import fcntl
+
+        fcntl.lockf(self._f, flags, 1, int(key[:10], 16), 0)
+
+    def claim(self, key: str, wait: bool = False) -> bool:
+        """Claim cell ``key`` (True), or False if another runner holds it (``wait``: block
+        until it lets go, then claim). A new claim sweeps the cell's stale temporary files."""
+        import fcntl
+
+        try:
+            self._lock(key, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except (BlockingIOError, PermissionError):
+            return False
+        self.held.add(key)
+        for tmp in self.dir.glob(f".{key}.*.tmp*"):
+            tmp.unlink(missing_ok=True)
+        return True
+
+    def release(self, key: str) -> None:
+        import fcntl
+
+        if key in self.held:
+            self.held.discard(key)
+            self._lock(key, fcntl.LOCK_UN)
+
+    def release_all(self) -> None:
+        for key in list(self.held):
+            self.release(key)
+
+
 def shard_path(cell: Cell, store=None) -> Path:
     return store_dir(store) / f"{cell.key}.parquet"
 
@@ -126,6 +189,9 @@ def write_shard(cell: Cell, result, store=None) -> Path:
             row[f"mean_{name}"] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
         rows.append(row)
     df = pd.DataFrame(rows)
+    if not np.isfinite(df[["ret", "score"]].to_numpy(np.float64)).all():
+        raise ValueError(f"cell {cell.key} ({cell.victim} on {cell.task}): an episode's return "
+                         f"or score is not finite; a cell is never stored from such an episode")
     path = shard_path(cell, store)
     steps = {k: np.asarray(v, dtype=np.float32) for k, v in result.steps.items()}
 
@@ -157,6 +223,32 @@ def read_na(cell: Cell, store=None) -> str | None:
 def write_na(cell: Cell, reason: str, store=None) -> Path:
     path = na_path(cell, store)
     text = json.dumps(dict(cell_key=cell.key, protocol=PROTOCOL_VERSION, reason=reason,
+                           cell=cell.to_dict()), indent=1)
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+    return path
+
+
+def error_path(cell: Cell, store=None) -> Path:
+    """The marker of a cell whose victim returned an output outside its contract (a NaN value,
+    a std <= 0, ...; :class:`arb4wm.protocol.BadOutput`): the cell is skipped, never stored as a
+    result. Delete the marker (or fix the victim: a new file is a new cell) to compute it again."""
+    return store_dir(store) / f"{cell.key}.error.json"
+
+
+def read_error(cell: Cell, store=None) -> str | None:
+    """Why the cell's victim failed it, or None."""
+    path = error_path(cell, store)
+    if not path.exists():
+        return None
+    try:
+        return str(json.loads(path.read_text())["error"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # a damaged marker: the cell is computed (and fails) again
+
+
+def write_error(cell: Cell, error: str, store=None) -> Path:
+    path = error_path(cell, store)
+    text = json.dumps(dict(cell_key=cell.key, protocol=PROTOCOL_VERSION, error=error,
                            cell=cell.to_dict()), indent=1)
     atomic_write(path, lambda tmp: Path(tmp).write_text(text))
     return path
@@ -211,8 +303,8 @@ def pending(exp: Experiment | list[Cell], store=None, report=print) -> list[Cell
     reported (and will be recomputed)."""
     out = []
     for cell in (exp.every_cell() if isinstance(exp, Experiment) else exp):
-        if read_na(cell, store) is not None:
-            continue
+        if read_na(cell, store) is not None or read_error(cell, store) is not None:
+            continue  # not applicable, or its victim failed it: marked, not computed again
         try:
             if read_shard(cell, store) is None:
                 out.append(cell)

@@ -182,6 +182,26 @@ def published_at(task: str, frames: float) -> tuple[str, float, float] | None:
     return str(ref.agent.iloc[i]), float(ref.mean_score.iloc[i]), float(ref.std_score.iloc[i])
 
 
+FLOOR_FRACTION = 0.6  # a victim is converged enough at >= this share of its task's plateau
+PLATEAU_POINTS = 5  # the plateau: the mean of the published curve's last points
+
+
+def published_plateau(task: str, points: int = PLATEAU_POINTS) -> float | None:
+    """The plateau of the task's published curve (:func:`published_reference`): the mean of its
+    last ``points`` points (DreamerV3 DMC vision: 920k-1M frames; DreamerV2 MetaWorld:
+    410k-490k); None without a curve. The published curves score policy samples; the zoo
+    scores the policy mean."""
+    ref = published_reference([task]).sort_values("frames")
+    return None if ref.empty else float(ref.mean_score.iloc[-points:].mean())
+
+
+def convergence_floor(task: str) -> tuple[float, float] | None:
+    """(plateau, floor) of a task: a victim is *converged enough* when its clean score on the
+    gate block is >= floor = :data:`FLOOR_FRACTION` x the published plateau."""
+    plateau = published_plateau(task)
+    return None if plateau is None else (plateau, FLOOR_FRACTION * plateau)
+
+
 def dreamerv3_at(task: str, frames: float) -> tuple[float, float] | None:
     """DreamerV3's (mean, std) score in the 20k-frame bin holding ``frames`` (the first bin for
     fewer frames, the last for more); None for a task it has no curve for."""

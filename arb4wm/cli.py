@@ -224,7 +224,8 @@ def _cmd_zoo(args) -> int:
             try:
                 e, installed = zoo.add(run, checkpoint=checkpoint, progress=True,
                                        validation_seeds=seeds, zoo_dir=args.zoo,
-                                       competent_only=args.competent_only), True
+                                       competent_only=args.competent_only,
+                                       allow_overlap=args.allow_overlap), True
             except zoo.NotCompetent as err:
                 e, installed = err.record, False
                 refused.append(str(err))
@@ -254,7 +255,21 @@ def _cmd_zoo(args) -> int:
         ref = published_at(e["task"], e["frames"])
         return "-" if ref is None else f"{ref[1]:.3f} ({ref[0].replace('Dreamer', '')})"
 
-    rows = [dict({"clean_score_unselected": e["clean_score"], "render": "default"}, **e,
+    from .analysis import FLOOR_FRACTION, convergence_floor
+    from .seeds import GATE_SEEDS
+
+    def gated(e):  # the competence gate on the gate block and the convergence floor
+        g, fl = zoo.gate_result(e, None), convergence_floor(e["task"])
+        out = dict(floor=fl[1] if fl else float("nan"), plateau=fl[0] if fl else float("nan"))
+        if g is None:
+            return dict(out, gate_verdict="-", floor_ok="-", gate_mean=float("nan"),
+                        gate_lower=float("nan"))
+        return dict(out, gate_verdict="pass" if g["passed"] else "FAIL", gate_mean=g["mean"],
+                    gate_lower=g["lower"],
+                    floor_ok="-" if fl is None else ("yes" if g["mean"] >= fl[1] else "no"))
+
+    rows = [dict({"clean_score_unselected": e["clean_score"], "render": "default"},
+                 **{k: v for k, v in e.items() if k != "gate"}, **gated(e),
                  mb=e["bytes"] / 1e6, hours=e["wall_s"] / 3600,
                  ok="yes" if e["competent"] else "NO", dv3=dv3(e),
                  flag="yes" if zoo.selection_overlap(e) else "no",
@@ -267,7 +282,11 @@ def _cmd_zoo(args) -> int:
         return 0
     print(f"# arb4wm zoo: {len(rows)} victims in {zoo.ZOO_DIR}; clean normalised score over "
           f"seeds 20-39, full-length episodes; competent = beats the better baseline by "
-          f">= {zoo.COMPETENCE_MARGIN} (MetaWorld: success rate, by >= {zoo.METAWORLD_MARGIN})")
+          f">= {zoo.COMPETENCE_MARGIN} (MetaWorld: success rate, by >= {zoo.METAWORLD_MARGIN}); "
+          f"gate: the one-sided {zoo.GATE_CONFIDENCE:.0%} lower bound of the clean score on "
+          f"the gate block (seeds {GATE_SEEDS[0]}-{GATE_SEEDS[-1]}, full length) against the "
+          f"bar on the same seeds (arb4wm zoo gate; '-': not judged yet); floor: "
+          f"{FLOOR_FRACTION} x the published plateau, against the gate block's clean score")
     print(format_table(rows, [("agent", "agent", "s"), ("task", "task", "s"),
                               ("preset", "preset", "s"), ("steps", "steps", "d"),
                               ("hours", "train h", ".2f"), ("clean_score", "clean", ".3f"),
@@ -275,6 +294,10 @@ def _cmd_zoo(args) -> int:
                               ("baseline_random", "random", ".3f"),
                               ("baseline_zero", "zero", ".3f"), ("ok", "competent", "s"),
                               ("dv3", "published Dreamer same frames", "s"),
+                              ("gate_mean", "gate clean", ".3f"),
+                              ("gate_lower", "gate 95% lower", ".3f"), ("gate_verdict", "gate", "s"),
+                              ("plateau", "published plateau", ".3f"),
+                              ("floor", "floor", ".3f"), ("floor_ok", ">= floor", "s"),
                               ("flag", "chosen on reported seeds", "s"),
                               ("tries", "gate tries", "s"), ("render", "render", "s"),
                               ("mb", "MB", ".1f")]))
@@ -659,6 +682,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="which weights: latest (checkpoint.pt, the default), best (best.pt) or "
                          "validation (the run's candidates/, best.pt and checkpoint.pt, chosen "
                          "on --validation-seeds)")
+    za.add_argument("--allow-overlap", action="store_true",
+                    help="export even when seeds that judge or choose the victim lie in a "
+                         "reporting block (arb4wm.seeds.REPORTING); the manifest records them")
     za.add_argument("--competent-only", action="store_true",
                     help="install a victim only if it is competent (the zoo's bar on the "
                          "reported seeds and on those that did not choose it); else print its "

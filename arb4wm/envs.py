@@ -721,8 +721,8 @@ def _start_worker(task_id, seeds, episode_frames, render):
     module in every worker, which breaks scripts without an ``if __name__ == "__main__"`` guard
     and notebooks; fork would copy EGL contexts and torch thread pools.
 
-    The worker starts a session of its own, so a signal sent to the caller's process group
-    (Ctrl-C in a terminal, ``kill -INT -PGID``) reaches only the caller, which decides what to do
+    The worker is started with setsid (a process group of its own), so a signal sent to the
+    caller's process group (Ctrl-C in a terminal, ``kill -INT -PGID``) reaches only the caller, which decides what to do
     (the trainer finishes the step, or the evaluation it is in, and saves); before this, such a
     signal killed every worker and the trainer crashed mid-evaluation instead of saving. A worker
     still ends with its caller: when the caller exits, however it dies, the socket closes and the

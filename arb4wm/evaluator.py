@@ -44,7 +44,7 @@ from .attacks.objectives import (ZERO_GRADIENT_AT_ORIGIN, Reference, gaussian_kl
 from .attacks.optimizers import OPTIMIZERS, check_eps, apgd, attack_loop, uniform_noise
 from .attacks.temporal import BUDGETED, Timing, check_mode, schedule
 from .envs import EnvPool, check_render, resolve_frames
-from .protocol import (BadOutput, _name, check_victim, has_latent, missing_parts,
+from .protocol import (BadOutput, victim_name, check_victim, has_latent, missing_parts,
                        output_violations, require)
 
 DEFAULT_STEPS = {"fgsm": 1, "pgd": 10, "mifgsm": 10, "pgd_madry": 10, "apgd": 10}
@@ -504,8 +504,8 @@ def _lockstep(victim, task_id, seeds, attacks, source, episode_frames, workers, 
                             f"recorded as a robust one, so the cell is not stored",
                             who, field, t, rows_seeds[r])
 
-        vname = _name(victim)
-        sname = _name(source) if source is not None else None
+        vname = victim_name(victim)
+        sname = victim_name(source) if source is not None else None
         desc = (f"{task_id} {lead.objective} eps={lead.eps:g}" if n_cells == 1
                 else f"{task_id} {n_cells} cells")
         for t in tqdm(range(horizon), desc=desc, leave=False, disable=not progress):

@@ -104,7 +104,8 @@ CORE_OUTPUT = ("mean", "std", "value", "action")
 _PROBED: dict = {}  # id(victim) -> (victim, set of present output fields)
 
 
-def _name(victim) -> str:
+def victim_name(victim) -> str:
+    """How errors name a victim: its agent name, else its class name."""
     return (getattr(victim, "config", None) or {}).get("agent") or type(victim).__name__
 
 
@@ -142,15 +143,15 @@ def check_victim(victim) -> list[str]:
     it."""
     missing = [a for a in CORE_ATTRS if not hasattr(victim, a)]
     if missing:
-        raise VictimError(f"{_name(victim)} is not a victim: it lacks {', '.join(missing)} "
+        raise VictimError(f"{victim_name(victim)} is not a victim: it lacks {', '.join(missing)} "
                           f"(arb4wm.protocol lists what a victim provides)")
     if not hasattr(victim.initial_state(1), "with_action"):
-        raise VictimError(f"{_name(victim)}: initial_state() must return a state with "
+        raise VictimError(f"{victim_name(victim)}: initial_state() must return a state with "
                           f"with_action(action) (a stateless agent: arb4wm.protocol.Stateless)")
     present = _fields(victim)
     absent = [f for f in CORE_OUTPUT if f not in present]
     if absent:
-        raise VictimError(f"{_name(victim)}: observe() returns no {', '.join(absent)}; every "
+        raise VictimError(f"{victim_name(victim)}: observe() returns no {', '.join(absent)}; every "
                           f"victim's step output has mean, std, value and action")
     return [o for o in NEEDS if missing_parts(victim, o) == []]
 
@@ -171,7 +172,7 @@ def require(victim, objective: str) -> None:
     unless ``objective`` applies to ``victim``."""
     lacking = missing_parts(victim, objective)
     if lacking:
-        raise NotApplicable(f"objective {objective} does not apply to {_name(victim)}: it needs "
+        raise NotApplicable(f"objective {objective} does not apply to {victim_name(victim)}: it needs "
                             f"{', '.join(lacking)}, which this agent does not have (a latent "
                             f"state and a prior are a world model's)")
 

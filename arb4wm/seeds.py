@@ -106,6 +106,12 @@ def choosing_seeds_in(seeds) -> list[int]:
                   if (b := block_of(int(s))) is not None and b.name in CHOOSING)
 
 
+def reporting_seeds_in(seeds) -> list[int]:
+    """Those of ``seeds`` that lie in a block whose seeds report a profile's numbers."""
+    return sorted(int(s) for s in seeds
+                  if (b := block_of(int(s))) is not None and b.name in REPORTING)
+
+
 __all__ = ["BLOCKS", "Block", "CHOOSING", "GATE", "GATE_SEEDS", "LEGACY", "PAPER", "PERIODIC",
            "PILOT", "PROBES", "QUICK", "REPORTING", "SEED_MAX", "SMOKE", "STANDARD", "TRAINING",
-           "VALIDATION", "block", "block_of", "choosing_seeds_in"]
+           "VALIDATION", "block", "block_of", "choosing_seeds_in", "reporting_seeds_in"]

@@ -248,7 +248,7 @@ def _stop_flag():
 
 
 class PauseClock:
-    """A run's training time: seconds since ``start()``, plus ``before`` (earlier sessions), less
+    """A run's training time: seconds since ``start()``, plus ``before`` (the run before it resumed), less
     the time the process was stopped (``kill -STOP`` … ``-CONT``, Ctrl-Z, a suspended machine).
 
     A daemon thread ticks every ``tick`` seconds; a stopped process ticks not at all, so a gap of
@@ -278,7 +278,7 @@ class PauseClock:
             last = now
 
     def elapsed(self) -> float:
-        """Training seconds so far: wall time since ``start`` less this session's pauses."""
+        """Training seconds so far: wall time since ``start`` less this process's pauses."""
         return self.before + time.time() - self._t0 - (self.paused - self._paused_at_start)
 
     def stop(self) -> None:

@@ -108,3 +108,33 @@ def test_no_module_reaches_into_another_modules_private_names():
             found += [f"{path.name}: {n}" for n in names
                       if n in private and path not in private[n]]
     assert found == [], f"private names used across modules: {sorted(set(found))}"
+
+
+def test_the_repository_speaks_only_of_itself():
+    """No tracked text names the work periods the project was built in (an ordinal period,
+    "this period's run"): dates and commits say when something happened. The POSIX term for a
+    process group of its own (``start_new_...``) is code, not prose."""
+    import re
+    import subprocess
+
+    root = PACKAGE.parent
+    try:
+        files = subprocess.run(["git", "ls-files"], cwd=root, capture_output=True, text=True,
+                               check=True).stdout.split()
+    except (OSError, subprocess.CalledProcessError):  # not a git checkout: the tree as it is
+        files = [str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()]
+    posix = "start_new_" + "ses" + "sion"
+    word = re.compile("ses" + "sion", re.I)
+    hits = []
+    for name in files:
+        path = root / name
+        if path.suffix in (".pt", ".npz", ".parquet", ".png", ".pdf", ".gz") or not path.is_file():
+            continue
+        try:
+            text = path.read_text()
+        except UnicodeDecodeError:
+            continue
+        for i, line in enumerate(text.splitlines(), 1):
+            if word.search(line.replace(posix, "")):
+                hits.append(f"{name}:{i}: {line.strip()[:100]}")
+    assert not hits, "\n".join(hits)

@@ -597,3 +597,57 @@ def test_clean_scores_are_compared_with_baselines_at_their_own_seeds_and_length(
     assert short["random"] == pytest.approx(np.mean(want["random"]))
     assert short["zero"] == pytest.approx(np.mean(want["zero"]))
     assert short["zero"] != pytest.approx(np.mean(rec["zero"]))  # the pole has not fallen yet
+
+
+def test_add_refuses_judging_or_choosing_seeds_of_a_reporting_block_unless_allowed(
+        tmp_zoo, tmp_path):
+    """Seeds that judge (``seeds``) or choose (validation, periodic) a victim must lie outside
+    the reporting blocks; before this check `zoo add` only flagged an overlap."""
+    from arb4wm import seeds as blocks
+
+    run = tmp_zoo[0].parent / "run"
+    # refused before any episode is played: the run folder is not even read
+    with pytest.raises(zoo.ZooError, match=r"seeds \[200, 201\] .* reporting block\(s\) quick"):
+        zoo.add(tmp_path / "no-such-run", seeds=[200, 201], zoo_dir=tmp_path / "z0")
+    with pytest.raises(zoo.ZooError, match=r"seeds \[300\] .*standard.*--allow-overlap"):
+        zoo.add(run, seeds=[20], checkpoint="validation", validation_seeds=[40, 300],
+                zoo_dir=tmp_path / "z1", episode_frames=16)
+    assert not (tmp_path / "z1").exists()
+    # a best.pt chosen by periodic evaluations on reporting seeds: found from its selection
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    ck["config"]["selected"] = dict(by="best periodic evaluation", step=100,
+                                    eval_seeds=[150, 151])
+    torch.save(ck, tmp_path / "best.pt")
+    (tmp_path / "checkpoint.pt").write_bytes((run / "checkpoint.pt").read_bytes())
+    with pytest.raises(zoo.ZooError, match=r"seeds \[150, 151\] .*smoke"):
+        zoo.add(tmp_path, seeds=[20], checkpoint="best.pt", zoo_dir=tmp_path / "z2",
+                episode_frames=16)
+    rec = zoo.add(tmp_path, seeds=[20], checkpoint="best.pt", zoo_dir=tmp_path / "z2",
+                  episode_frames=16, allow_overlap=True)
+    assert rec["allowed_overlap"] == [150, 151]
+    assert json.loads((tmp_path / "z2" / "manifest.json").read_text())["victims"][0][
+        "allowed_overlap"] == [150, 151]
+    assert blocks.reporting_seeds_in([20, 40, 119, 150, 299, 1000]) == [150, 299]
+
+
+def test_the_zoo_listing_shows_each_victims_gate_and_convergence_floor(tmp_zoo, capsys):
+    from arb4wm.analysis import FLOOR_FRACTION, convergence_floor, published_reference
+    from arb4wm.cli import main
+
+    ref = published_reference(["dmc/walker-stand"]).sort_values("frames")
+    assert list(ref.frames.iloc[-5:]) == [920_000, 940_000, 960_000, 980_000, 1_000_000]
+    plateau, floor = convergence_floor("dmc/walker-stand")
+    assert plateau == pytest.approx(ref.mean_score.iloc[-5:].mean())
+    assert floor == pytest.approx(FLOOR_FRACTION * plateau)
+    mw = published_reference(["metaworld/reach"]).sort_values("frames")
+    assert list(mw.frames.iloc[-5:]) == [410_000, 430_000, 450_000, 470_000, 490_000]
+    assert main(["zoo"]) == 0
+    out = capsys.readouterr().out
+    header = next(line for line in out.splitlines() if line.startswith("| agent"))
+    for col in ("gate 95% lower", "| gate |", "published plateau", "| floor |", ">= floor"):
+        assert col in header
+    judged = [e for e in zoo.entries() if zoo.gate_result(e) is not None]
+    for e in judged:  # a judged victim's row names its verdict
+        row = next(line for line in out.splitlines()
+                   if line.startswith(f"| {e['agent']} | {e['task']} |"))
+        assert ("| pass |" if zoo.gate_result(e)["passed"] else "| FAIL |") in row

@@ -404,6 +404,23 @@ def selection_overlap(e: dict) -> list[int]:
     return sorted(set(selection_seeds(e.get("selected"))) & {int(s) for s in e["eval_seeds"]})
 
 
+def _check_overlap(seeds, run_dir, allow: bool) -> list[int]:
+    """The reporting-block seeds among ``seeds`` (those that judge or choose a victim): an
+    error unless ``allow``."""
+    from .. import seeds as blocks
+
+    overlap = blocks.reporting_seeds_in(seeds)
+    if overlap and not allow:
+        names = sorted({blocks.block_of(s).name for s in overlap})
+        raise ZooError(
+            f"{run_dir}: seeds {overlap} would judge or choose this victim, and they lie in the "
+            f"reporting block(s) {', '.join(names)}: a victim chosen or gated on seeds a profile "
+            f"reports scores itself partly on its own selection. Use seeds of the blocks "
+            f"{', '.join(blocks.CHOOSING[:-1])} (arb4wm.seeds), or pass --allow-overlap "
+            f"(allow_overlap=True), which the manifest records")
+    return overlap
+
+
 def _unselected_mean(seeds, scores, selected) -> float:
     """Mean score over the seeds that did not select the checkpoint (all, if every one did)."""
     used = set(selection_seeds(selected))
@@ -414,7 +431,7 @@ def _unselected_mean(seeds, scores, selected) -> float:
 def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None = None,
         episode_frames: int | None = None, checkpoint: str = "checkpoint.pt",
         progress: bool = False, validation_seeds=VALIDATION_SEEDS,
-        competent_only: bool = False) -> dict:
+        competent_only: bool = False, allow_overlap: bool = False) -> dict:
     """Export a finished training run into the zoo: a float16 compact checkpoint, its clean
     score over ``seeds`` (full-length episodes, measured on the exported file) and the task's
     baselines (computed once per task and seed set). Replaces an entry of the same agent and task.
@@ -429,6 +446,13 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     above the better baseline on ``seeds`` and on those of them that did not choose it); else
     raise :class:`NotCompetent` with the entry it would have had, leaving the zoo's victims and
     files as they were (an entry it would have replaced stays). Baselines it measured are kept.
+
+    ``allow_overlap``: the seeds that judge (``seeds``) or choose (periodic evaluation,
+    ``validation_seeds``) a victim must lie in no reporting block (:data:`arb4wm.seeds.REPORTING`):
+    a victim chosen or gated on seeds a profile reports would score itself partly on its own
+    selection. Such an export is refused (:class:`ZooError`, before any episode is played where
+    the seeds are known up front) unless ``allow_overlap``, which the entry then records
+    (``allowed_overlap``: the seeds).
     """
     import torch
 
@@ -439,6 +463,8 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
     zoo_dir = Path(zoo_dir) if zoo_dir is not None else ZOO_DIR
     if checkpoint not in CHECKPOINTS:
         raise ValueError(f"checkpoint {checkpoint!r}: valid: {', '.join(CHECKPOINTS)}")
+    _check_overlap(list(seeds) + (list(validation_seeds) if checkpoint == "validation" else []),
+                   run_dir, allow_overlap)
     if checkpoint == "validation":
         source, selection = select_by_validation(run_dir, validation_seeds, episode_frames,
                                                  progress=progress, test_seeds=seeds)
@@ -474,6 +500,10 @@ def add(run_dir, seeds=EVAL_SEEDS, name: str | None = None, zoo_dir: Path | None
                    run_steps=max(run.config["steps"], cfg["steps"]),
                    run_wall_s=round(max(float((run.trainer or {}).get("wall", 0.0)),
                                         float(ck.curve[-1]["wall"]) if ck.curve else 0.0), 1))
+    overlap = _check_overlap(list(seeds) + selection_seeds(cfg.get("selected")), run_dir,
+                             allow_overlap)
+    if overlap:
+        cfg["allowed_overlap"] = overlap
     agent, task = cfg["agent"], cfg["task"]
     look = cfg.get("render", "default")
     if look != render_look(task):
@@ -555,6 +585,8 @@ def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, ta
         run_steps=cfg.get("run_steps", cfg["steps"]),
         run_wall_s=cfg.get("run_wall_s", wall_s),  # the latest state: the run's cost is its own
     )
+    if cfg.get("allowed_overlap"):  # exported with allow_overlap (see add)
+        record["allowed_overlap"] = cfg["allowed_overlap"]
     # flagged where seeds it reports also chose it; notebook 01 and `arb4wm zoo` show it
     record["chosen_on_reported_seeds"] = selection_overlap(record)
     # every competence gate looks at the reporting seeds: a victim shipped after refusals was

@@ -368,6 +368,58 @@ def _episode_naucs(df: pd.DataFrame, extra=()):
         yield info, tuple(eps), pd.Series(metrics.nauc(eps, m.to_numpy()), index=m.index)
 
 
+STRENGTH_MARGIN = 0.02  # delta: "at least as strong" within 0.02 nAUC (pre-registered)
+
+
+def paired_optimizer_differences(df: pd.DataFrame, a: str = "apgd", b: str = "pgd",
+                                 objectives=None) -> tuple[pd.DataFrame, pd.Series]:
+    """The attack-strength comparison's paired differences: per cell c (victim, task,
+    objective, undefended full-frame white-box) and seed i, d_ci = nAUC_i(a) - nAUC_i(b) over
+    the results' eps grid (both optimizers' curves start at the same clean cell), and per seed
+    D_i = the mean of d_ci over the cells. ``objectives``: the cells' objectives (default: every
+    gradient objective, random noise left out). Returns (d, D): d with columns victim, task,
+    objective, episode_seed, d; D indexed by episode seed. Seeds missing from any cell are
+    dropped from D (it pairs every cell on the same seeds)."""
+    d = df[(df["mode"] == "full") & df.defense.isna() & df.source.isna()]
+    per = {}
+    for info, _, nauc in _episode_naucs(d):
+        if info["optimizer"] not in (a, b) or info["objective"] == "random" or (
+                objectives is not None and info["objective"] not in objectives):
+            continue
+        per.setdefault((info["victim"], info["task"], info["objective"]), {})[
+            info["optimizer"]] = nauc
+    rows = []
+    for (victim, task, objective), by in per.items():
+        if a not in by or b not in by:
+            continue
+        diff = (by[a] - by[b]).dropna()
+        rows += [dict(victim=victim, task=task, objective=objective, episode_seed=int(s), d=v)
+                 for s, v in diff.items()]
+    if not rows:
+        raise ValueError(f"no cell has both {a} and {b} curves")
+    cells = pd.DataFrame(rows)
+    wide = cells.pivot_table(index="episode_seed", columns=["victim", "task", "objective"],
+                             values="d").dropna()
+    return cells, wide.mean(axis=1).rename("D")
+
+
+def strength_pilot(df: pd.DataFrame, a: str = "apgd", b: str = "pgd",
+                   margin: float = STRENGTH_MARGIN, power: float = 0.8, alpha: float = 0.05,
+                   n_min: int = 10) -> dict:
+    """What the standard profile's pilot fixes: the per-seed SD of the pooled difference D
+    (:func:`paired_optimizer_differences`) and n = the smallest n >= ``n_min`` at which the
+    one-sided t-test of "``a`` is at least as strong as ``b``" (upper bound of mean(D) below
+    ``margin``) has ``power`` when the true mean difference is 0; with the power at that n and
+    the pilot's own mean(D) (for the record only: the pilot's seeds are never reported)."""
+    cells, D = paired_optimizer_differences(df, a, b)
+    sd = float(D.std(ddof=1))
+    n = metrics.n_for_power(margin, sd, power, alpha, n_min)
+    return dict(comparison=f"{a} - {b}", cells=int(cells.groupby(
+        ["victim", "task", "objective"]).ngroups), pilot_seeds=[int(s) for s in D.index],
+        sd=sd, pilot_mean=float(D.mean()), margin=margin, alpha=alpha, target_power=power,
+        n=n, power=metrics.one_sided_t_power(margin, sd, n, alpha))
+
+
 def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0) -> pd.DataFrame:
     """Table 3 pair by pair, with how sure each winner is: per victim-task pair the strongest
     objective (lowest nAUC averaged over the optimizers; random noise is not a candidate), the

@@ -284,6 +284,46 @@ def clopper_pearson_lower(successes: int, n: int, confidence: float = 0.95) -> f
     return 0.0 if k == 0 else float(stats.beta.ppf(1 - confidence, k, n - k + 1))
 
 
+# --- power of the one-sided t-test (the standard profile's pilot fixes n with it) ----------
+
+def one_sided_t_power(margin: float, sd: float, n: int, alpha: float = 0.05) -> float:
+    """Power of the one-sided one-sample t-test at level ``alpha`` when the true mean lies
+    ``margin`` (> 0) inside the alternative, e.g. the non-inferiority test "the one-sided
+    (1 - alpha) upper bound of mean(D) is below delta" with true mean delta - margin:
+    ``P(T' > t_{1-alpha, n-1})``, T' noncentral t with n - 1 degrees of freedom and
+    noncentrality ``margin * sqrt(n) / sd``. ``sd``: the per-seed standard deviation of D."""
+    from scipy import stats
+
+    if not (np.isfinite(sd) and sd > 0) or int(n) < 2:
+        raise ValueError(f"one_sided_t_power needs sd > 0 and n >= 2, got sd={sd}, n={n}")
+    df = int(n) - 1
+    crit = stats.t.ppf(1 - alpha, df)
+    return float(stats.nct.sf(crit, df, margin * np.sqrt(int(n)) / sd))
+
+
+def n_for_power(margin: float, sd: float, power: float = 0.8, alpha: float = 0.05,
+                n_min: int = 10, n_max: int = 100_000) -> int:
+    """The smallest n >= ``n_min`` at which :func:`one_sided_t_power` reaches ``power``
+    (an error beyond ``n_max``)."""
+    for n in range(max(int(n_min), 2), int(n_max) + 1):
+        if one_sided_t_power(margin, sd, n, alpha) >= power:
+            return n
+    raise ValueError(f"no n <= {n_max} gives power {power} at margin {margin}, sd {sd}")
+
+
+def minimum_detectable_effect(sd: float, n: int, power: float = 0.8,
+                              alpha: float = 0.05) -> float:
+    """The smallest margin that the one-sided t-test on n values of standard deviation ``sd``
+    detects with ``power`` (the inverse of :func:`one_sided_t_power` in ``margin``)."""
+    from scipy import optimize
+
+    hi = sd
+    while one_sided_t_power(hi, sd, n, alpha) < power:
+        hi *= 2
+    return float(optimize.brentq(lambda m: one_sided_t_power(m, sd, n, alpha) - power, 0.0, hi,
+                                 xtol=1e-10))
+
+
 def gate_lower_bound(scores, binary: bool, confidence: float = 0.95) -> tuple[float, str]:
     """The competence gate's statistic: the one-sided ``confidence`` lower bound of a victim's
     mean clean score and the method's name. ``binary`` (MetaWorld success, scores 0/1):

@@ -479,3 +479,22 @@ def test_the_estimate_follows_the_batches_the_run_computes(ckpts):
     assert executors.estimate_seconds(exp, cells, costs) == pytest.approx(batched)
     alone = 4 * 4 * (1.0 + 0.1) + 2 * (4 * 0.01 + 40 * 0.001)
     assert executors.estimate_seconds(exp, cells, costs, batch_rows=0) == pytest.approx(alone)
+
+
+def test_a_spec_can_name_exactly_its_pairs_one_per_task():
+    """``pairs: [agent@task, ...]`` keeps exactly those pairs (a pilot's one per task); a pair
+    outside the grid, a repeated one or an empty list is an error naming the key."""
+    d = dict(name="pilot", victims=["dreamer", "r2dreamer"],
+             tasks=["dmc/cartpole-balance", "dmc/reacher-easy"], objectives=["random"],
+             optimizers=["fgsm"], eps=[0.0], seeds=[120, 121], episode_frames=4,
+             pairs=["r2dreamer@dmc/cartpole-balance", "dreamer@dmc/reacher-easy"])
+    exp = grid.Experiment.from_dict(d)
+    assert exp.victim_tasks() == [("r2dreamer", "dmc/cartpole-balance"),
+                                  ("dreamer", "dmc/reacher-easy")]
+    assert {(c.victim, c.task) for c in exp.cells()} == set(exp.victim_tasks())
+    assert exp.left_out() == []
+    for bad, match in ((["infonce@dmc/reacher-easy"], "'infonce@dmc/reacher-easy' is not agent@task"),
+                       (["dreamer@dmc/reacher-easy"] * 2, "names a pair twice"),
+                       ([], "empty list"), ("some", "unknown pairs 'some'")):
+        with pytest.raises(ValueError, match=match):
+            grid.Experiment.from_dict(dict(d, pairs=bad), source="spec.yaml")

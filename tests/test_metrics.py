@@ -708,3 +708,66 @@ def test_the_share_expected_by_chance_is_what_exchangeable_optimizers_give():
     assert share == pytest.approx(analysis.setting_null_share(), abs=0.03)
     with pytest.raises(ValueError, match="unknown attack setting"):
         analysis.setting_null_share("strongest")
+
+
+def test_one_sided_t_power_matches_the_textbook_value_and_a_simulation():
+    # G*Power, one-sample t-test, one tail, d = 0.5, alpha = 0.05, power 0.8: n = 27 (0.8118)
+    assert M.n_for_power(0.5, 1.0, power=0.8, alpha=0.05, n_min=2) == 27
+    assert M.one_sided_t_power(0.5, 1.0, 27) == pytest.approx(0.8118, abs=5e-4)
+    assert M.n_for_power(0.5, 1.0, n_min=40) == 40  # never below n_min
+    # simulated: the t-test of mean(D) > 0 on n draws of N(margin, sd)
+    rng = np.random.default_rng(0)
+    n, margin, sd = 12, 0.015, 0.03
+    x = rng.normal(margin, sd, size=(40_000, n))
+    t = x.mean(1) / (x.std(1, ddof=1) / np.sqrt(n))
+    from scipy import stats
+    simulated = float((t > stats.t.ppf(0.95, n - 1)).mean())
+    assert M.one_sided_t_power(margin, sd, n) == pytest.approx(simulated, abs=0.01)
+    # the minimum detectable effect inverts the power in the margin
+    mde = M.minimum_detectable_effect(sd, n)
+    assert M.one_sided_t_power(mde, sd, n) == pytest.approx(0.8, abs=1e-6)
+    assert M.minimum_detectable_effect(sd, 4 * n) < mde
+    with pytest.raises(ValueError, match="sd > 0"):
+        M.one_sided_t_power(0.02, 0.0, 10)
+    with pytest.raises(ValueError, match="no n <="):
+        M.n_for_power(1e-6, 1.0, n_max=50)
+
+
+def test_strength_pilot_pairs_each_seed_across_cells_and_fixes_n_from_their_sd():
+    from arb4wm import analysis
+
+    rows = []
+    base = dict(task="dmc/cartpole-balance", mode="full", defense=None, source=None)
+    seeds = range(6)
+    # nAUC over eps (0, 0.1) is the mean of the clean score (1) and the attacked one, so an
+    # attacked score lower by x lowers that episode's nAUC by x / 2
+    gap = {0: 0.02, 1: -0.02, 2: 0.04, 3: 0.0, 4: 0.06, 5: 0.02}
+    for victim in ("dreamer", "r2dreamer"):
+        for s in seeds:
+            rows.append(dict(base, victim=victim, objective="none", optimizer="none", eps=0.0,
+                             episode_seed=s, score=1.0))
+            for objective in ("policy_divergence", "latent_drift", "random"):
+                pgd = 0.5
+                rows.append(dict(base, victim=victim, objective=objective, optimizer="pgd",
+                                 eps=0.1, episode_seed=s, score=pgd))
+                # random noise is no candidate: a huge gap there must not count
+                shift = 10.0 if objective == "random" else gap[s] * (2 if victim == "dreamer" else 0)
+                rows.append(dict(base, victim=victim, objective=objective, optimizer="apgd",
+                                 eps=0.1, episode_seed=s, score=pgd - shift))
+    # a defended row and a transfer row are not the comparison's cells
+    rows.append(dict(base, victim="dreamer", objective="latent_drift", optimizer="apgd", eps=0.1,
+                     episode_seed=0, score=-50.0, defense="jpeg"))
+    df = pd.DataFrame(rows)
+    cells, D = analysis.paired_optimizer_differences(df)
+    assert len(cells) == 2 * 2 * 6 and set(cells.objective) == {"policy_divergence",
+                                                                 "latent_drift"}
+    # dreamer's cells differ by -gap (apgd lower), r2dreamer's by 0: D_i = -gap_i / 2
+    assert D.to_dict() == pytest.approx({s: -gap[s] / 2 for s in seeds})
+    out = analysis.strength_pilot(df)
+    sd = float(np.std([-gap[s] / 2 for s in seeds], ddof=1))
+    assert out["sd"] == pytest.approx(sd) and out["cells"] == 4
+    assert out["pilot_seeds"] == list(seeds)
+    assert out["n"] == M.n_for_power(analysis.STRENGTH_MARGIN, sd, 0.8, 0.05, 10)
+    assert out["power"] >= 0.8
+    with pytest.raises(ValueError, match="no cell has both"):
+        analysis.paired_optimizer_differences(df[df.optimizer != "apgd"])

@@ -62,9 +62,11 @@ class Experiment:
     """seed of every random draw inside a cell"""
     device: str = "auto"
     """auto | cpu | cuda"""
-    pairs: str = "all"
+    pairs: str | list[str] = "all"
     """all (every victim on every task; a missing checkpoint is an error) | available (leave out
-    the victim-task pairs, and transfer sources, that have no checkpoint: a ragged zoo)"""
+    the victim-task pairs, and transfer sources, that have no checkpoint: a ragged zoo) | a list
+    of ``agent@task`` (exactly those pairs, e.g. one per task; each must be a victim and a task
+    of the grid)"""
     convergence: int = 0
     """how many of the grid's undefended iterative attack curves (sampled with ``seed``) run
     again with twice their optimizer's iterations, for the audit's convergence check (check 7 of
@@ -150,8 +152,21 @@ class Experiment:
             raise ValueError(f"{source}: eps {list(self.eps)} is not strictly increasing")
         if np.any(e > 1):
             raise ValueError(f"{source}: eps {list(self.eps)} outside [0, 1]")
-        if self.pairs not in PAIRS:
-            raise ValueError(f"{source}: unknown pairs {self.pairs!r}; valid: {', '.join(PAIRS)}")
+        if isinstance(self.pairs, list):
+            if not self.pairs:
+                raise SchemaError(f"{source}: key 'pairs' is an empty list; name at least one "
+                                  f"agent@task, or use {' or '.join(PAIRS)}")
+            grid_pairs = {f"{v}@{t}" for v in self.victims for t in self.tasks}
+            for pair in self.pairs:
+                if pair not in grid_pairs:
+                    raise ValueError(f"{source}: key 'pairs': {pair!r} is not agent@task for "
+                                     f"one of the grid's victims {list(self.victims)} and tasks "
+                                     f"{list(self.tasks)}")
+            if len(set(self.pairs)) != len(self.pairs):
+                raise ValueError(f"{source}: key 'pairs' names a pair twice: {self.pairs}")
+        elif self.pairs not in PAIRS:
+            raise ValueError(f"{source}: unknown pairs {self.pairs!r}; valid: {', '.join(PAIRS)}"
+                             f", or a list of agent@task")
 
     def _digest(self, agent: str, task: str) -> str | None:
         """A short digest of the checkpoint a cell loads (None if it does not exist yet): a
@@ -181,6 +196,8 @@ class Experiment:
         """The (victim, task) pairs the grid evaluates, task-major: every pair for
         ``pairs="all"``, those with a checkpoint for ``pairs="available"`` (an error if none)."""
         every = [(v, t) for t in self.tasks for v in self.victims]
+        if isinstance(self.pairs, list):
+            return [(v, t) for v, t in every if f"{v}@{t}" in self.pairs]
         if self.pairs == "all":
             return every
         kept = [(v, t) for v, t in every if self.held(v, t)]
@@ -193,7 +210,7 @@ class Experiment:
     def left_out(self) -> list[tuple[str, str]]:
         """The (agent, task) pairs ``pairs="available"`` leaves out for want of a checkpoint:
         victims, then transfer sources that are not victims."""
-        if self.pairs == "all":
+        if self.pairs == "all" or isinstance(self.pairs, list):
             return []
         out = [(v, t) for t in self.tasks for v in self.victims if not self.held(v, t)]
         extra = [s for s in self.sources if s is not None and s not in self.victims]
@@ -212,7 +229,7 @@ class Experiment:
         kept = set(self.victim_tasks())
         # the (source, task) pairs a transfer cell may use, looked up once (not once per cell)
         usable = {(s, t) for s in set(self.sources) - {None} for t in self.tasks
-                  if self.pairs == "all" or self.held(s, t)}
+                  if self.pairs != "available" or self.held(s, t)}
         for victim, task, source, objective, optimizer, eps, mode, defense, adaptive in (
                 itertools.product(self.victims, self.tasks, self.sources, self.objectives,
                                   self.optimizers, self.eps, self.modes, self.defenses,

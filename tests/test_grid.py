@@ -498,3 +498,39 @@ def test_a_spec_can_name_exactly_its_pairs_one_per_task():
                        ([], "empty list"), ("some", "unknown pairs 'some'")):
         with pytest.raises(ValueError, match=match):
             grid.Experiment.from_dict(dict(d, pairs=bad), source="spec.yaml")
+
+
+def test_verify_finds_every_kind_of_damage_to_a_store(tmp_path, ckpts):
+    from arb4wm.grid import store as st
+
+    exp = grid.Experiment.from_dict(spec(ckpts, objectives=["policy_entropy"], eps=[0.0, 0.02]))
+    store = tmp_path / "store"
+    grid.run(exp, store=store, progress=False)
+    cells = exp.cells()
+    assert st.verify(store) == []  # a store the grid wrote is sound
+    shas = {f"{c.victim}@{c.task}": c.victim_sha for c in cells}
+    assert st.verify(store, shas=shas) == []
+    a, b = (st.shard_path(c, store) for c in cells[:2])
+    # a shard renamed onto another cell's name, a sidecar left alone, a temporary file, a stray
+    b.with_suffix(".steps.npz").unlink()
+    os.replace(a, b)
+    (store / f".{a.stem}.parquet.tmp123").write_bytes(b"x")
+    (store / "notes.txt").write_text("x")
+    problems = st.verify(store)
+    text = "\n".join(problems)
+    assert f"{b.name}: its rows name cell ['{a.stem}']" in text
+    assert f"{b.name}: its configuration gives the key {a.stem}" in text
+    assert f"{a.stem}.steps.npz: a sidecar without its shard (an orphan)" in text
+    assert "a temporary file left by a killed write" in text
+    assert "notes.txt: not a file a results store holds" in text
+    # an edited configuration (the eps of a stored row changed by hand) and another victim file
+    import pandas as pd
+
+    os.replace(b, a)
+    (store / f".{a.stem}.parquet.tmp123").unlink()
+    (store / "notes.txt").unlink()
+    df = pd.read_parquet(a)
+    df.assign(eps=0.5).to_parquet(a, index=False)
+    problems = st.verify(store, shas={k: "0" * 64 for k in shas})
+    assert any(p.startswith(f"{a.name}: its configuration gives the key") for p in problems)
+    assert any("the zoo ships 000000000000" in p for p in problems)

@@ -337,3 +337,102 @@ def load(exp: Experiment | str | Path, store=None, missing: str = "error",
                          f"(first: {absent[0].key} {absent[0].victim} {absent[0].task} "
                          f"{absent[0].objective} eps={absent[0].eps}); run arb4wm evaluate")
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+
+# --- a committed store's integrity ----------------------------------------------------------
+
+# what a store may hold besides shards: the claims file and the status of its notebooks
+STORE_EXTRAS = (Claims.NAME, "STATUS.json", "README.md", ".lock")
+
+
+def cell_of_shard(df) -> Cell:
+    """The cell a shard's rows describe (their configuration columns, the episode seeds in
+    row order), rebuilt so its key can be compared with the shard's name and ``cell_key``."""
+    import dataclasses
+    import math
+
+    row = df.iloc[0].to_dict()
+    kw = {}
+    for f in dataclasses.fields(Cell):
+        if f.name == "seeds":
+            continue
+        v = row.get(f.name)
+        if v is None or (isinstance(v, float) and math.isnan(v)):
+            v = None
+        elif isinstance(v, np.generic):
+            v = v.item()
+        if f.name in ("n", "episode_frames", "seed", "iterations") and v is not None:
+            v = int(v)
+        if f.name in ("eps", "alpha") and v is not None:
+            v = float(v)
+        if f.name == "adaptive":
+            v = bool(v)
+        kw[f.name] = v
+    return Cell(seeds=tuple(int(s) for s in df["episode_seed"]), **kw)
+
+
+def verify(store=None, shas: dict | None = None) -> list[str]:
+    """Every problem of a results store, one sentence each (an empty list: sound). A sound
+    store holds only shards (``<key>.parquet``), their sidecars, markers of cells that do not
+    apply (``<key>.na.json``) and :data:`STORE_EXTRAS`; each shard is named by its cell's key,
+    its rows' ``cell_key`` and configuration give that key again (so no file was renamed or
+    edited), its protocol is this package's, no episode seed repeats, its scores are finite;
+    no sidecar or marker is left without its shard (an orphan), no temporary or error file is
+    left. ``shas``: ``{agent@task: sha256}`` of the victims the store should have been computed
+    from (e.g. the shipped zoo's); a shard of another file is named."""
+    import pandas as pd
+
+    path = store_dir(store)
+    if not path.is_dir():
+        return [f"{path} is not a folder"]
+    problems, keys = [], set()
+    for p in sorted(path.glob("*.parquet")):
+        key = p.stem
+        keys.add(key)
+        try:
+            df = pd.read_parquet(p)
+        except Exception as err:  # noqa: BLE001 - any unreadable file is the problem reported
+            problems.append(f"{p.name}: unreadable ({err})")
+            continue
+        if df.empty or "cell_key" not in df:
+            problems.append(f"{p.name}: no rows or no cell_key column")
+            continue
+        if set(df["cell_key"]) != {key}:
+            problems.append(f"{p.name}: its rows name cell {sorted(set(df['cell_key']))}")
+        if set(df.get("protocol", [])) != {PROTOCOL_VERSION}:
+            problems.append(f"{p.name}: protocol {sorted(set(df.get('protocol', [])))}, this "
+                            f"package writes {PROTOCOL_VERSION}")
+        if df["episode_seed"].duplicated().any():
+            problems.append(f"{p.name}: an episode seed repeats")
+        if not np.isfinite(df["score"].to_numpy(np.float64)).all():
+            problems.append(f"{p.name}: a score is not finite")
+        try:
+            cell = cell_of_shard(df)
+        except (TypeError, ValueError) as err:
+            problems.append(f"{p.name}: its configuration does not make a cell ({err})")
+            continue
+        if cell.key != key:
+            problems.append(f"{p.name}: its configuration gives the key {cell.key} (edited, or "
+                            f"another protocol's key)")
+        if shas is not None:
+            want = shas.get(f"{cell.victim}@{cell.task}")
+            if cell.victim_sha not in (None, want):
+                problems.append(f"{p.name}: computed from {cell.victim} on {cell.task} with "
+                                f"sha256 {cell.victim_sha[:12]}, the zoo ships "
+                                f"{(want or 'none')[:12]}")
+    for p in sorted(path.iterdir()):
+        name = p.name
+        if name.endswith(".parquet") or name in STORE_EXTRAS:
+            continue
+        if ".tmp" in name or name.startswith(".write-test-"):
+            problems.append(f"{name}: a temporary file left by a killed write")
+        elif name.endswith(".error.json"):
+            problems.append(f"{name}: a cell that failed (its victim misbehaved): fix or remove")
+        elif name.endswith(".steps.npz") or name.endswith(".replay.npz"):
+            if name.split(".")[0] not in keys:
+                problems.append(f"{name}: a sidecar without its shard (an orphan)")
+        elif name.endswith(".na.json"):
+            continue
+        else:
+            problems.append(f"{name}: not a file a results store holds")
+    return problems

@@ -651,3 +651,48 @@ def test_the_zoo_listing_shows_each_victims_gate_and_convergence_floor(tmp_zoo, 
         row = next(line for line in out.splitlines()
                    if line.startswith(f"| {e['agent']} | {e['task']} |"))
         assert ("| pass |" if zoo.gate_result(e)["passed"] else "| FAIL |") in row
+
+
+def test_gated_pairs_keep_the_victims_that_pass_the_gate_at_the_grids_horizon(tmp_path):
+    from arb4wm import grid
+    from arb4wm.analysis import convergence_floor
+
+    src = tmp_path / "run"
+    v = make_agent("r2dreamer", PRESET, TASK, device="cpu", seed=3)
+    cfg = dict(agent="r2dreamer", preset="custom", preset_values=PRESET.to_dict(), task=TASK,
+               action_dim=v.action_dim, seed=3, steps=100, frames=200, train_ratio=32.0,
+               code_version="test")
+    save_checkpoint(src / "checkpoint.pt", v, cfg, [], trainer=dict(updates=7, wall=12.5))
+    zdir = tmp_path / "zoo"
+    zoo.add(src, seeds=[20, 21], zoo_dir=zdir, episode_frames=16)
+    spec = dict(name="g", victims=["r2dreamer"], tasks=[TASK], checkpoints=str(zdir),
+                pairs="gated", objectives=["random"], optimizers=["fgsm"], eps=[0.0, 0.02],
+                seeds=[300], episode_frames=16, device="cpu")
+    exp = grid.Experiment.from_dict(spec)
+    with pytest.raises(ValueError, match="passes the gate and meets the floor"):
+        exp.victim_tasks()  # not judged yet: nothing to keep
+    assert "not judged on the gate block at 16 frames yet" in exp._why_out("r2dreamer", TASK)
+    rec = zoo.gate("r2dreamer", TASK, zoo_dir=zdir, episode_frames=16)  # the real gate
+    ok, why = zoo.standing(zoo.entry("r2dreamer", TASK, zdir), 16)
+    assert ok == rec["passed"]
+    # both verdicts of the record, whichever the untrained victim earned
+    manifest = json.loads((zdir / "manifest.json").read_text())
+    for passed in (False, True):
+        manifest["victims"][0]["gate"]["16"]["passed"] = passed
+        (zdir / "manifest.json").write_text(json.dumps(manifest))
+        exp = grid.Experiment.from_dict(spec)
+        if passed:
+            assert exp.victim_tasks() == [("r2dreamer", TASK)] and exp.left_out() == []
+        else:
+            assert exp.left_out() == [("r2dreamer", TASK)]
+            assert exp._why_out("r2dreamer", TASK).startswith("fails the gate at 16 frames")
+    # the floor applies at full length only (the published plateau is a full-length score)
+    full = dict(manifest["victims"][0]["gate"]["16"], episode_frames=None, mean=0.0)
+    manifest["victims"][0]["gate"]["full"] = full
+    (zdir / "manifest.json").write_text(json.dumps(manifest))
+    if convergence_floor(TASK) is not None:
+        ok, why = zoo.standing(zoo.entry("r2dreamer", TASK, zdir))
+        assert not ok and why.startswith("below the convergence floor")
+    # a path template has no gate records
+    with pytest.raises(ValueError, match="pairs 'gated' reads the gate records of a zoo"):
+        grid.Experiment.from_dict(dict(spec, checkpoints=str(tmp_path / "{agent}.pt")))

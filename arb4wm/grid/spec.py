@@ -13,7 +13,7 @@ import numpy as np
 
 from ..io import file_digest
 
-PAIRS = ("all", "available")
+PAIRS = ("all", "available", "gated")
 
 
 # bump whenever evaluation semantics change: old shards are then ignored (3: every cell on one
@@ -64,8 +64,9 @@ class Experiment:
     """auto | cpu | cuda"""
     pairs: str | list[str] = "all"
     """all (every victim on every task; a missing checkpoint is an error) | available (leave out
-    the victim-task pairs, and transfer sources, that have no checkpoint: a ragged zoo) | a list
-    of ``agent@task`` (exactly those pairs, e.g. one per task; each must be a victim and a task
+    the victim-task pairs, and transfer sources, that have no checkpoint: a ragged zoo) | gated
+    (of a zoo's victims, those that pass the competence gate on the gate block at the grid's
+    horizon and, at full length, meet their task's convergence floor: :func:`arb4wm.zoo.standing`) | a list of ``agent@task`` (exactly those pairs, e.g. one per task; each must be a victim and a task
     of the grid)"""
     convergence: int = 0
     """how many of the grid's undefended iterative attack curves (sampled with ``seed``) run
@@ -164,6 +165,9 @@ class Experiment:
                                      f"{list(self.tasks)}")
             if len(set(self.pairs)) != len(self.pairs):
                 raise ValueError(f"{source}: key 'pairs' names a pair twice: {self.pairs}")
+        elif self.pairs == "gated" and _zoo_dir(self.checkpoints) is False:
+            raise ValueError(f"{source}: pairs 'gated' reads the gate records of a zoo; "
+                             f"checkpoints {self.checkpoints!r} is a path template")
         elif self.pairs not in PAIRS:
             raise ValueError(f"{source}: unknown pairs {self.pairs!r}; valid: {', '.join(PAIRS)}"
                              f", or a list of agent@task")
@@ -200,28 +204,48 @@ class Experiment:
             return [(v, t) for v, t in every if f"{v}@{t}" in self.pairs]
         if self.pairs == "all":
             return every
-        kept = [(v, t) for v, t in every if self.held(v, t)]
+        kept = [(v, t) for v, t in every if self._why_out(v, t) is None]
         if not kept:
-            raise ValueError(f"{self.name}: pairs='available' and none of the victims "
-                             f"{list(self.victims)} has a checkpoint ({self.checkpoints}) on any "
-                             f"of the tasks {list(self.tasks)}")
+            raise ValueError(f"{self.name}: pairs={self.pairs!r} and none of the victims "
+                             f"{list(self.victims)} " + (
+                                 f"has a checkpoint ({self.checkpoints})" if self.pairs ==
+                                 "available" else "passes the gate and meets the floor")
+                             + f" on any of the tasks {list(self.tasks)}")
         return kept
 
+    def _why_out(self, agent: str, task: str) -> str | None:
+        """Why ``pairs`` leaves a victim-task pair out (None: it is kept)."""
+        if not self.held(agent, task):
+            return "no checkpoint"
+        if self.pairs == "gated":
+            from .. import zoo
+
+            ok, why = zoo.standing(zoo.entry(agent, task, _zoo_dir(self.checkpoints)),
+                                   self.episode_frames)
+            return None if ok else why
+        return None
+
     def left_out(self) -> list[tuple[str, str]]:
-        """The (agent, task) pairs ``pairs="available"`` leaves out for want of a checkpoint:
+        """The (agent, task) pairs ``pairs="available"`` leaves out for want of a checkpoint
+        (``"gated"``: or of a passed gate and the floor):
         victims, then transfer sources that are not victims."""
         if self.pairs == "all" or isinstance(self.pairs, list):
             return []
-        out = [(v, t) for t in self.tasks for v in self.victims if not self.held(v, t)]
+        out = [(v, t) for t in self.tasks for v in self.victims if self._why_out(v, t)]
         extra = [s for s in self.sources if s is not None and s not in self.victims]
         return out + [(s, t) for t in self.tasks for s in extra if not self.held(s, t)]
 
     def report_left_out(self, report=print) -> None:
-        """Say which pairs ``pairs="available"`` leaves out (nothing if none)."""
+        """Say which pairs ``pairs="available"`` or ``"gated"`` leaves out, and why (nothing if
+        none)."""
         left = self.left_out()
-        if left:
+        if left and self.pairs == "available":
             report(f"{self.name}: pairs='available' leaves out (no checkpoint in "
                    f"{self.checkpoints}): " + ", ".join(f"{a} on {t}" for a, t in left))
+        elif left:
+            report(f"{self.name}: pairs={self.pairs!r} leaves out: "
+                   + "; ".join(f"{a} on {t} ({self._why_out(a, t) or 'no checkpoint'})"
+                               for a, t in left))
 
     def cells(self) -> list["Cell"]:
         """The canonical, deduplicated cells in a stable order."""
@@ -229,7 +253,7 @@ class Experiment:
         kept = set(self.victim_tasks())
         # the (source, task) pairs a transfer cell may use, looked up once (not once per cell)
         usable = {(s, t) for s in set(self.sources) - {None} for t in self.tasks
-                  if self.pairs != "available" or self.held(s, t)}
+                  if self.pairs not in ("available", "gated") or self.held(s, t)}
         for victim, task, source, objective, optimizer, eps, mode, defense, adaptive in (
                 itertools.product(self.victims, self.tasks, self.sources, self.objectives,
                                   self.optimizers, self.eps, self.modes, self.defenses,

@@ -304,6 +304,28 @@ def gate_result(e: dict, episode_frames: int | None = None) -> dict | None:
     return rec if rec is not None and rec.get("sha256") == e.get("sha256") else None
 
 
+def standing(e: dict, episode_frames: int | None = None) -> tuple[bool, str]:
+    """Whether a zoo victim enters the grids of ``pairs: gated`` at a horizon, and why: it
+    passes the competence gate on the gate block at ``episode_frames`` (:func:`gate`, on the
+    file it ships; None: full length, the gate itself) and, at full length, its gate-block
+    clean score meets its task's convergence floor (:func:`arb4wm.analysis.convergence_floor`,
+    a full-length plateau; a task without a published curve has none)."""
+    from ..analysis import convergence_floor
+
+    g = gate_result(e, episode_frames)
+    at = "" if episode_frames is None else f" at {episode_frames} frames"
+    if g is None:
+        return False, f"not judged on the gate block{at} yet (arb4wm zoo gate)"
+    if not g["passed"]:
+        return False, (f"fails the gate{at}: lower bound {g['lower']:.3f} below the bar "
+                       f"{g['bar']:.3f}")
+    fl = convergence_floor(e["task"]) if episode_frames is None else None
+    if fl is not None and g["mean"] < fl[1]:
+        return False, (f"below the convergence floor: gate clean {g['mean']:.3f} < "
+                       f"{fl[1]:.3f}")
+    return True, "passes the gate and meets the floor"
+
+
 CHECKPOINTS = ("checkpoint.pt", "best.pt", "validation")
 # held-out seeds that choose among a run's candidates (``add(checkpoint="validation")``): apart
 # from the evaluation seeds 20-39 and the training seeds (>= 1000)

@@ -643,7 +643,7 @@ def build_parser() -> argparse.ArgumentParser:
     im.set_defaults(func=lambda a: __import__("arb4wm.importers", fromlist=["x"]).main_import(a))
 
     rp = sub.add_parser("reproduce", help="run the notebooks through papermill (the main job)")
-    rp.add_argument("--profile", default="quick", help="smoke | quick | paper")
+    rp.add_argument("--profile", default="quick", help="smoke | quick | standard | paper")
     rp.add_argument("--only", nargs="+", default=None, help="notebook names or number prefixes")
     rp.add_argument("--executor", default=None, help="local | ray (default: the YAML's)")
     rp.add_argument("--workers", type=int, default=None, help="local worker processes")

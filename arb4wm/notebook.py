@@ -20,7 +20,7 @@ from typing import Literal
 
 from .schema import SchemaError, build, check, hints, number, positive_int, read_yaml, seeds
 
-PROFILES = ("smoke", "quick", "paper")
+PROFILES = ("smoke", "quick", "standard", "paper")
 REPO = Path(__file__).resolve().parent.parent
 NOTEBOOK_DIR = REPO / "notebooks"
 PARAMS_DIR = REPO / "params"
@@ -37,7 +37,7 @@ PARAMS_DIR = REPO / "params"
 class Common:
     """Parameters every grid notebook shares."""
 
-    profile: Literal["smoke", "quick", "paper"]
+    profile: Literal["smoke", "quick", "standard", "paper"]
     """which params/<profile>/ the outputs belong to (figures/<profile>/)"""
     victims: list[str] | Literal["zoo"]
     """agent names: dreamer | r2dreamer | infonce | dreamerpro; or zoo: every agent the zoo
@@ -45,8 +45,10 @@ class Common:
     tasks: list[str] | Literal["zoo", "zoo:dmc", "zoo:metaworld"]
     """task ids (arb4wm tasks); or zoo: every task the zoo holds a victim for (zoo:dmc,
     zoo:metaworld: those of one benchmark), in the paper's order, resolved when it runs"""
-    pairs: Literal["all", "available"]
-    """all: every victim on every task; available: the pairs the zoo (or template) has"""
+    pairs: Literal["all", "available", "gated"] | list[str]
+    """all: every victim on every task; available: the pairs the zoo (or template) has; gated:
+    the zoo's victims that pass the competence gate on the gate block at this horizon (and, at
+    full length, the convergence floor); or a list of agent@task"""
     seeds: list[int]
     """evaluation episode seeds (distinct, >= 0; the paper: 20-39)"""
     episode_frames: int | None
@@ -55,7 +57,7 @@ class Common:
     """'zoo' (the shipped victims), a zoo directory (one holding a manifest.json, as `arb4wm zoo
     train` writes) or a path template with {agent}, {task}, {task_slug}"""
     store: str | None
-    """results folder (null: $ARB4WM_RESULTS or results/)"""
+    """results folder, relative to the repository root (null: $ARB4WM_RESULTS or results/)"""
     figures: str | None
     """output folder (null: figures/<profile>/)"""
     executor: Literal["local", "ray"] | None
@@ -130,14 +132,14 @@ class Transfer(Attack):
 class Saliency:
     """06: occlusion saliency of one frame (Fig. 8, Table 5)."""
 
-    profile: Literal["smoke", "quick", "paper"]
+    profile: Literal["smoke", "quick", "standard", "paper"]
     """which params/<profile>/ the outputs belong to"""
     victims: list[str]
     """agent names"""
     task: str
     """the one task id"""
-    pairs: Literal["all", "available"]
-    """all | available"""
+    pairs: Literal["all", "available", "gated"] | list[str]
+    """all | available | gated | a list of agent@task"""
     checkpoints: str
     """'zoo' or a path template"""
     figures: str | None
@@ -166,10 +168,10 @@ class Saliency:
 class Ranking:
     """07: the overall robustness ranking."""
 
-    profile: Literal["smoke", "quick", "paper"]
+    profile: Literal["smoke", "quick", "standard", "paper"]
     """which profile's results are ranked"""
     store: str | None
-    """results folder (null: $ARB4WM_RESULTS or results/)"""
+    """results folder, relative to the repository root (null: $ARB4WM_RESULTS or results/)"""
     figures: str | None
     """output folder (null: figures/<profile>/)"""
     weights: list[float]
@@ -186,7 +188,7 @@ class Ranking:
 class TestingInterface:
     """08: the testing interface."""
 
-    profile: Literal["smoke", "quick", "paper"]
+    profile: Literal["smoke", "quick", "standard", "paper"]
     """which profile the saved report belongs to"""
     config: dict
     """the interface's starting settings (arb4wm.ui.UIConfig fields)"""
@@ -719,8 +721,9 @@ def compute(exp, p: SimpleNamespace):
 
 
 def results_store(p: SimpleNamespace) -> Path:
-    """The ``store`` parameter, else $ARB4WM_RESULTS, else ``results/`` at the repository root
-    (not the notebook's folder: every notebook and the CLI share one store)."""
+    """The ``store`` parameter (a relative path: from the repository root, as ``checkpoints``),
+    else $ARB4WM_RESULTS, else ``results/`` at the repository root (not the notebook's folder:
+    every notebook and the CLI share one store)."""
     from .grid import default_store
 
-    return default_store(p.store)
+    return default_store(_repo_path(p.store) if p.store else p.store)

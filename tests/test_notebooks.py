@@ -28,7 +28,7 @@ def test_every_notebook_has_a_schema_and_an_overlay_per_other_profile():
     for name in NOTEBOOKS:
         declared = list(pm.inspect_notebook(str(nb.NOTEBOOK_DIR / f"{name}.ipynb")))
         assert set(declared) == {f.name for f in dataclasses.fields(nb.SCHEMAS[name])}, name
-        for profile in ("smoke", "paper"):
+        for profile in ("smoke", "standard", "paper"):
             assert (nb.PARAMS_DIR / profile / f"{name}.yaml").exists(), (profile, name)
     # the quick profile is the notebooks' own parameters cells: it has no folder to drift from
     assert not (nb.PARAMS_DIR / "quick").exists()
@@ -48,7 +48,7 @@ def test_run_all_in_jupyterlab_computes_the_quick_profile(name):
 @pytest.mark.parametrize("path", sorted(nb.PARAMS_DIR.glob("*/*.yaml")),
                          ids=lambda p: f"{p.parent.name}/{p.name}")
 def test_every_overlay_key_exists_in_its_notebooks_schema_and_changes_something(path):
-    assert path.parent.name in ("smoke", "paper")
+    assert path.parent.name in ("smoke", "standard", "paper")
     assert path.stem in NOTEBOOKS, f"{path} belongs to no notebook"
     overlay = yaml.safe_load(path.read_text()) or {}
     names = {f.name for f in dataclasses.fields(nb.SCHEMAS[path.stem])}

@@ -1,0 +1,12 @@
+# standard profile ("ARB4WM-standard v1"): the paper's protocol on the zoo at full length, computed
+# once in the background and kept in results/standard/ (arb4wm reproduce --profile standard
+# rebuilds its tables from that store). Victims: pairs gated (the competence gate on the gate
+# block and the convergence floor, arb4wm zoo). Seeds: the standard block (arb4wm.seeds,
+# 300-499), its first n; n = 10 until the pilot (params/standard_pilot.yaml) fixes it.
+# only what differs from the notebook's parameters cell (the quick profile)
+pairs: gated
+seeds: [300, 301, 302, 303, 304, 305, 306, 307, 308, 309]
+episode_frames: null
+store: results/standard
+workers: 1
+eps: [0.0, 0.04, 0.08]

@@ -312,6 +312,21 @@ def _cmd_reproduce(args) -> int:
         print("arb4wm reproduce: --estimate and --fresh plan a run; add --dry-run (a real run "
               "always uses the notebooks' store)", file=sys.stderr)
         return 2
+    if args.cells_only:
+        from . import grid as _grid
+        from .reproduce import compute, status
+
+        try:
+            done = compute(args.profile, only=args.only, workers=args.workers,
+                           overrides=overrides)
+        except _grid.CellsFailed as err:
+            print(f"arb4wm reproduce: {err}", file=sys.stderr)
+            return 1
+        st = status(args.profile, overrides)
+        for name, n in done.items():
+            row = st["notebooks"][name]
+            print(f"{name}: {n} cells computed; {row['pending']} of {row['cells']} missing")
+        return 0
     if args.dry_run:
         import tempfile
 
@@ -644,6 +659,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser("reproduce", help="run the notebooks through papermill (the main job)")
     rp.add_argument("--profile", default="quick", help="smoke | quick | standard | paper")
+    rp.add_argument("--cells-only", action="store_true",
+                    help="compute the grid notebooks' missing cells in run order and update the "
+                         "store's STATUS.json, without running the notebooks (a background job "
+                         "fills a profile's store this way)")
     rp.add_argument("--only", nargs="+", default=None, help="notebook names or number prefixes")
     rp.add_argument("--executor", default=None, help="local | ray (default: the YAML's)")
     rp.add_argument("--workers", type=int, default=None, help="local worker processes")

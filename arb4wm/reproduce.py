@@ -128,6 +128,86 @@ def plan(profile: str = "quick", only: list[str] | None = None,
     return rows
 
 
+STATUS = "STATUS.json"  # in a profile's results store: which notebooks' cells are complete
+
+
+def status(profile: str, overrides: dict | None = None) -> dict:
+    """Per grid notebook of ``profile``: its cells and how many its results store lacks, and
+    the notebooks whose cells are all there (``complete``), computing nothing. A notebook whose
+    grid cannot be planned yet (e.g. ``pairs: gated`` before any victim is judged) is listed
+    with the reason."""
+    from types import SimpleNamespace
+
+    from . import grid
+    from .notebook import GRID_NOTEBOOKS, notebook_experiment, results_store
+
+    rows = {}
+    for name in GRID_NOTEBOOKS:
+        p = SimpleNamespace(**profile_params(profile, name, overrides))
+        try:
+            exp = notebook_experiment(name, p)
+            cells = exp.every_cell()
+        except ValueError as err:
+            rows[name] = dict(cells=None, pending=None, why=str(err))
+            continue
+        todo = grid.pending(cells, results_store(p), report=lambda m: None)
+        rows[name] = dict(cells=len(cells), pending=len(todo))
+    return dict(profile=profile, complete=[n for n, r in rows.items() if r["pending"] == 0],
+                notebooks=rows)
+
+
+def write_status(profile: str, overrides: dict | None = None) -> Path:
+    """:func:`status` written to the profile's store as ``STATUS.json`` (atomically), the
+    protocol version and date beside it; the store of the profile's first grid notebook."""
+    import datetime
+    import json
+    from types import SimpleNamespace
+
+    from .grid.spec import PROTOCOL_VERSION
+    from .io import atomic_write
+    from .notebook import GRID_NOTEBOOKS, results_store
+
+    rec = dict(status(profile, overrides), protocol=PROTOCOL_VERSION,
+               at=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"))
+    p = SimpleNamespace(**profile_params(profile, GRID_NOTEBOOKS[0], overrides))
+    path = results_store(p) / STATUS
+    text = json.dumps(rec, indent=1) + "\n"
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+    return path
+
+
+def compute(profile: str, only: list[str] | None = None, workers: int | None = None,
+            overrides: dict | None = None, progress: bool = True) -> dict:
+    """Compute the missing cells of the grid notebooks ``only`` names, in run order, without
+    running the notebooks (a background job fills a profile's store this way; ``reproduce``
+    then renders the tables from it computing nothing). A cell whose victim misbehaves is
+    marked and the rest go on (:class:`arb4wm.grid.CellsFailed` at the end). Updates the
+    store's ``STATUS.json`` after each notebook. Returns ``{notebook: cells computed}``."""
+    from types import SimpleNamespace
+
+    from . import grid
+    from .notebook import GRID_NOTEBOOKS, notebook_experiment, results_store
+
+    done, failed = {}, []
+    for name in select(only):
+        if name not in GRID_NOTEBOOKS:
+            continue
+        p = SimpleNamespace(**profile_params(profile, name, overrides))
+        exp = notebook_experiment(name, p)
+        exp.report_left_out()
+        try:
+            done[name] = grid.run(exp, executor="local", store=results_store(p),
+                                  workers=p.workers if workers is None else workers,
+                                  progress=progress)
+        except grid.CellsFailed as err:
+            failed.append(err)
+            done[name] = None
+        write_status(profile, overrides)
+    if failed:
+        raise failed[0]
+    return done
+
+
 def run(profile: str = "quick", only: list[str] | None = None, executor: str | None = None,
         workers: int | None = None, out_root: Path | None = None, progress: bool = True,
         overrides: dict | None = None) -> list[dict]:

@@ -491,3 +491,30 @@ def test_notebook_02_compares_the_paper_and_strong_settings(tmp_path):
     assert len(gaps) > 0 and gaps.strong_le_paper.all() and (gaps.gap <= 1e-9).all()
     cells = pd.read_csv(figs / "nauc_cells.csv")
     assert set(cells.optimizer) >= {"fgsm", "pgd", "pgd_madry", "apgd"}
+
+
+def test_cells_only_fills_a_profiles_store_and_its_status_without_running_a_notebook(
+        tmp_path, monkeypatch, capsys):
+    from arb4wm import grid
+    from arb4wm.cli import main
+
+    store, figures = tmp_path / "store", tmp_path / "figures"
+    over = dict(store=str(store), figures=str(figures))
+    before = reproduce.status("smoke", over)
+    assert before["complete"] == [] and before["notebooks"]["01_clean_performance"]["pending"] > 0
+    done = reproduce.compute("smoke", only=["01"], overrides=over, progress=False)
+    n = before["notebooks"]["01_clean_performance"]["cells"]
+    assert done == {"01_clean_performance": n}
+    st = json.loads((store / reproduce.STATUS).read_text())
+    assert "01_clean_performance" in st["complete"] and st["protocol"] == grid.PROTOCOL_VERSION
+    assert st["notebooks"]["02_attack_objectives"]["pending"] > 0
+    assert not figures.exists()  # no notebook ran
+    # computed once: again, nothing; and the dry run plans nothing for it
+    assert reproduce.compute("smoke", only=["01"], overrides=over, progress=False) == {
+        "01_clean_performance": 0}
+    row = reproduce.plan("smoke", only=["01"], overrides=over)[0]
+    assert row["pending"] == 0
+    monkeypatch.setenv("ARB4WM_RESULTS", str(store))  # the smoke overlay's store: the default
+    capsys.readouterr()
+    assert main(["reproduce", "--profile", "smoke", "--only", "01", "--cells-only"]) == 0
+    assert f"01_clean_performance: 0 cells computed; 0 of {n} missing" in capsys.readouterr().out

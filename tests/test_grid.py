@@ -534,3 +534,44 @@ def test_verify_finds_every_kind_of_damage_to_a_store(tmp_path, ckpts):
     problems = st.verify(store, shas={k: "0" * 64 for k in shas})
     assert any(p.startswith(f"{a.name}: its configuration gives the key") for p in problems)
     assert any("the zoo ships 000000000000" in p for p in problems)
+
+
+# Cells whose keys are frozen: a stored shard is found by its key, so a change of how keys are
+# made orphans every committed result. tests/data/cell_keys.json holds the keys as they are; a
+# deliberate change bumps PROTOCOL_VERSION and replaces that file with the keys the failure
+# prints.
+GOLDEN_BASE = dict(victim="r2dreamer", task="dmc/reacher-easy", objective="policy_divergence",
+                   optimizer="pgd", eps=0.08, mode="full", n=None, defense=None, adaptive=False,
+                   source=None, seeds=(300, 301, 302), episode_frames=None, seed=0,
+                   victim_sha="a" * 16)
+GOLDEN_VARIANTS = {
+    "clean": dict(eps=0.0),
+    "pgd": {},
+    "fgsm, 100 frames": dict(optimizer="fgsm", episode_frames=100),
+    "random noise": dict(objective="random", optimizer="none"),
+    "apgd, twice the iterations": dict(optimizer="apgd", iterations=20),
+    "pgd, a step size": dict(alpha=0.01),
+    "sparse:2": dict(mode="sparse", n=2),
+    "jpeg, adaptive": dict(defense="jpeg", adaptive=True),
+    "transfer from dreamer": dict(optimizer="mifgsm", source="dreamer", source_sha="b" * 16),
+    "metaworld": dict(task="metaworld/reach", objective="value_suppression"),
+}
+
+
+def test_cell_keys_are_frozen_by_a_golden_file():
+    import json
+    from pathlib import Path
+
+    golden = json.loads((Path(__file__).parent / "data" / "cell_keys.json").read_text())
+    keys = {name: grid.Cell(**dict(GOLDEN_BASE, **v)).canonical().key
+            for name, v in GOLDEN_VARIANTS.items()}
+    assert grid.PROTOCOL_VERSION == golden["protocol"] and keys == golden["keys"], (
+        f"cell keys changed (protocol {grid.PROTOCOL_VERSION}): every stored result is orphaned. "
+        f"If deliberate, bump PROTOCOL_VERSION and write these keys to tests/data/cell_keys.json: "
+        f"{json.dumps(dict(protocol=grid.PROTOCOL_VERSION, keys=keys))}")
+    # the experiment builds the same cells: a sparse mode and a clean cell from a spec
+    exp = grid.Experiment(name="g", victims=["r2dreamer"], tasks=["dmc/reacher-easy"],
+                          objectives=["policy_divergence"], optimizers=["pgd"], eps=[0.0, 0.08],
+                          modes=["sparse:2"], seeds=[300, 301, 302], checkpoints="zoo")
+    made = {(c.eps, c.mode, c.n) for c in exp.cells()}
+    assert made == {(0.0, "full", None), (0.08, "sparse", 2)}

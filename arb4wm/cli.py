@@ -357,6 +357,9 @@ def _cmd_reproduce(args) -> int:
                     r.setdefault("wall_s", 0.0)
                 columns += [("wall_s", "grid s, wall", ".0f")]
         print(format_table(grids, columns))
+        for r in grids:
+            if "why" in r:
+                print(f"{r['notebook']}: no cells yet: {r['why']}")
         others = [r["notebook"] for r in rows if not r["grid"]]
         if others:
             print(f"without a grid of their own: {', '.join(others)}")

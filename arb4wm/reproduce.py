@@ -117,7 +117,12 @@ def plan(profile: str = "quick", only: list[str] | None = None,
             continue
         p = SimpleNamespace(**profile_params(profile, name, overrides))
         exp = notebook_experiment(name, p)
-        pairs = exp.victim_tasks()
+        try:
+            pairs = exp.victim_tasks()
+        except ValueError as err:  # e.g. pairs: gated before any of its victims is judged
+            rows.append(dict(notebook=name, grid=True, pairs=0, cells=0, pending=0, episodes=0,
+                             agent_steps=0, gradient_passes=0, why=str(err)))
+            continue
         local = (p.executor or "local") == "local"
         info = dry_run(exp, results_store(p), measure=measure, skip=frozenset(counted),
                        workers=p.workers if local else None)

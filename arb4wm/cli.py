@@ -307,7 +307,8 @@ def _cmd_zoo(args) -> int:
 def _cmd_reproduce(args) -> int:
     from .reproduce import NotebookFailed, plan, run
 
-    overrides = None if args.checkpoints is None else dict(checkpoints=args.checkpoints)
+    overrides = {k: v for k, v in (("checkpoints", args.checkpoints), ("store", args.store))
+                 if v is not None} or None
     if not args.dry_run and (args.estimate or args.fresh):
         print("arb4wm reproduce: --estimate and --fresh plan a run; add --dry-run (a real run "
               "always uses the notebooks' store)", file=sys.stderr)
@@ -675,6 +676,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--checkpoints", default=None,
                     help="the victims: zoo, a zoo directory (arb4wm zoo train's --zoo) or a path "
                          "template (default: the profile's)")
+    rp.add_argument("--store", default=None,
+                    help="the results store of every notebook (default: the profile's; a "
+                         "background job run from a worktree of its own writes into the "
+                         "checkout's store this way)")
     rp.add_argument("--dry-run", action="store_true",
                     help="print each grid notebook's cells and the work the missing ones take "
                          "(episodes, agent steps, gradient passes); compute nothing")

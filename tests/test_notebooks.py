@@ -514,7 +514,8 @@ def test_cells_only_fills_a_profiles_store_and_its_status_without_running_a_note
         "01_clean_performance": 0}
     row = reproduce.plan("smoke", only=["01"], overrides=over)[0]
     assert row["pending"] == 0
-    monkeypatch.setenv("ARB4WM_RESULTS", str(store))  # the smoke overlay's store: the default
+    monkeypatch.setenv("ARB4WM_RESULTS", str(tmp_path / "elsewhere"))  # --store wins
     capsys.readouterr()
-    assert main(["reproduce", "--profile", "smoke", "--only", "01", "--cells-only"]) == 0
+    assert main(["reproduce", "--profile", "smoke", "--only", "01", "--cells-only",
+                 "--store", str(store)]) == 0
     assert f"01_clean_performance: 0 cells computed; 0 of {n} missing" in capsys.readouterr().out

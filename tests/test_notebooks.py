@@ -288,7 +288,8 @@ def test_smoke_profile_through_papermill(tmp_path):
     # seeds of 16 frames), not the zoo's full-length record
     clean = pd.read_csv(figs / "clean_per_task.csv")
     row = clean[clean.task == "dmc/cartpole-balance"].iloc[0]
-    want = zoo.measure_baselines("dmc/cartpole-balance", [20, 21], 16)
+    want = zoo.measure_baselines("dmc/cartpole-balance",
+                                 nb.load_params("smoke", "01_clean_performance")["seeds"], 16)
     assert row["random policy"] == pytest.approx(np.mean(want["random"]))
     assert row["do-nothing policy"] == pytest.approx(np.mean(want["zero"]))
     assert row["baselines from"] == "here"

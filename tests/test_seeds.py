@@ -93,3 +93,36 @@ def test_the_gate_judges_the_lower_bound_not_the_point_estimate():
     assert dmc["method"] == "student-t" and dmc["bar"] == pytest.approx(0.35) and dmc["passed"]
     with pytest.raises(ValueError, match="needs 0/1 scores"):
         zoo.judge([0.5] * 20, "metaworld/reach", base)
+
+
+def _profile_seeds(profile: str) -> dict:
+    """Every episode seed each notebook of ``profile`` reports on."""
+    from arb4wm import notebook as nb
+    from arb4wm.reproduce import notebooks
+    from arb4wm.ui.report import UIConfig
+
+    out = {}
+    for name in notebooks():
+        p = nb.load_params(profile, name)
+        if "seeds" in p:
+            out[name] = list(p["seeds"])
+        elif name.startswith("06"):
+            out[name] = [p["seed"]]
+        elif "config" in p:
+            out[name] = UIConfig(seeds=p["config"]["seeds"]).seed_list()
+    return out
+
+
+@pytest.mark.parametrize("profile", ["smoke", "standard"])
+def test_each_profile_reports_on_seeds_of_its_own_block(profile):
+    block = seeds.block(profile)
+    for name, used in _profile_seeds(profile).items():
+        outside = [s for s in used if s not in block]
+        assert not outside, f"{profile} {name}: seeds {outside} are outside {block}"
+
+
+@pytest.mark.xfail(strict=True, reason="the quick profile still plays the legacy seeds 20-22 "
+                   "(figures/quick/ was computed on them); moving it to its block recomputes "
+                   "figures/quick/")
+def test_the_quick_profile_reports_on_seeds_of_its_own_block():
+    test_each_profile_reports_on_seeds_of_its_own_block("quick")

@@ -3,7 +3,7 @@
 victims: [r2dreamer, dreamer]
 tasks: [dmc/cartpole-balance]
 pairs: all
-seeds: [20, 21]
+seeds: [150, 151]  # the smoke block (arb4wm.seeds)
 episode_frames: 16
 workers: 0
 n_resamples: 200

@@ -2,7 +2,7 @@
 # only what differs from the notebook's parameters cell (the quick profile)
 victims: [r2dreamer, dreamer]
 pairs: all
-seeds: [20, 21]
+seeds: [150, 151]  # the smoke block (arb4wm.seeds)
 episode_frames: 16
 workers: 0
 n_resamples: 200

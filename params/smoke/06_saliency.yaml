@@ -7,3 +7,4 @@ frame: 4
 objectives: [policy_divergence]
 steps: 2
 stride: 8
+seed: 150  # the smoke block (arb4wm.seeds)

@@ -289,6 +289,11 @@ def convert_r2dreamer(ref: dict, variant: str, preset, ours: dict, source: str) 
         if not torch.is_tensor(value):
             raise ImportFailed(f"{source}: agent_state_dict[{key!r}] is a "
                                f"{type(value).__name__}, not a tensor")
+        bad = int((~torch.isfinite(value)).sum()) if value.is_floating_point() else 0
+        if bad:
+            raise ImportFailed(f"{source}: agent_state_dict[{key!r}] has {bad} non-finite "
+                               f"value(s) (NaN or inf) of {value.numel()}, expected finite "
+                               f"weights: a diverged or damaged run cannot be a victim")
         if key.startswith(FROZEN):
             live = _live_key(key)
             if live not in ref or ref[live].shape != value.shape or not torch.equal(ref[live], value):
@@ -333,6 +338,9 @@ def import_r2dreamer(latest, config, task: str, out, updates: int | None = None)
     from .io import save_checkpoint
 
     latest, out = Path(latest), Path(out)
+    if out.is_dir():
+        raise ImportFailed(f"--out {out} is a directory, expected the victim file to write "
+                           f"(e.g. {out / 'victim.pt'})")
     task_spec(task)
     info = r2dreamer_config(config)
     named = task_of_config(info)

@@ -9,9 +9,10 @@ parameters"), the key, the bad value and what was expected, and is a :class:`Sch
 ``ValueError``, so the command line prints it as one line).
 
 :func:`read_yaml` reads a YAML mapping and refuses what ``yaml.safe_load`` lets through or turns
-into a traceback: duplicate keys (PyYAML keeps the last), an empty file, a directory, a binary
-file, a parse error (reported with the file's name, line and column).
-"""
+into a traceback: duplicate keys (PyYAML keeps the last), anchors and aliases (a few lines of
+aliases can stand for more values than memory holds), an empty file, a directory, a binary file,
+a parse error (reported with the file's name, line and column). Values shown in an error message
+are cut short (:func:`short_repr`)."""
 from __future__ import annotations
 
 import dataclasses
@@ -85,10 +86,27 @@ def check(value, tp, where: str):
     """``value`` if it is of type ``tp`` (no coercion), else a :class:`SchemaError` naming
     ``where``; a float field accepts an integer and returns it as a float."""
     if not _ok(value, tp):
-        raise SchemaError(f"{where}: got {value!r} ({_kind(value)}), expected {describe(tp)}")
+        raise SchemaError(f"{where}: got {short_repr(value)} ({_kind(value)}), expected "
+                          f"{describe(tp)}")
     if tp is float:
         return float(value)
     return value
+
+
+REPR_LIMIT = 300  # characters of a value an error message shows
+
+
+def short_repr(value, limit: int = REPR_LIMIT) -> str:
+    """``repr(value)`` cut to at most about ``limit`` characters, built without ever writing
+    out a large value in full (a list of a million items, a deeply nested one): the first items
+    of each list and mapping, the ends of a long string, ``...`` for the rest."""
+    import reprlib
+
+    r = reprlib.Repr()
+    r.maxlevel, r.maxlist, r.maxtuple, r.maxdict, r.maxset = 4, 12, 12, 12, 12
+    r.maxstring = r.maxother = r.maxlong = limit
+    text = r.repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def _kind(value) -> str:
@@ -153,13 +171,26 @@ def _strict_loader():
                 hash(key)
             except TypeError:
                 raise yaml.constructor.ConstructorError(
-                    None, None, f"unhashable key {key!r}", key_node.start_mark) from None
+                    None, None, f"unhashable key {short_repr(key)}", key_node.start_mark) from None
             if key in seen:
                 raise yaml.constructor.ConstructorError(
                     None, None, f"key {key!r} is given twice (lines {seen[key] + 1} and "
                     f"{key_node.start_mark.line + 1})", key_node.start_mark)
             seen[key] = key_node.start_mark.line
         return yaml.SafeLoader.construct_mapping(loader, node, deep=deep)
+
+    def compose_node(loader, parent, index):
+        # an alias repeats a node: a few lines of aliases of aliases ("billion laughs") stand
+        # for more values than memory holds; a spec or overlay writes each value out instead
+        event = loader.peek_event()
+        if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+            name = ("*" if isinstance(event, yaml.AliasEvent) else "&") + str(event.anchor)
+            raise yaml.composer.ComposerError(
+                None, None, f"YAML anchors and aliases ({name}) are not accepted, expected each "
+                f"value written out", event.start_mark)
+        return yaml.SafeLoader.compose_node(loader, parent, index)
+
+    StrictLoader.compose_node = compose_node
 
     StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
                                  construct_mapping)

@@ -250,7 +250,8 @@ def test_cli_numbers_out_of_range_are_refused(ckpts, tmp_path, capsys):
     ("episode_frames: [20]", "key 'episode_frames': got \\[20\\] \\(a list\\)"),
     ("checkpoints: 'runs/{agnt}.pt'", "key 'checkpoints': template .*unknown placeholder "
                                       "\\('agnt'\\); valid: \\{agent\\}"),
-    ("seeds: [-1, 20]", "key 'seeds'.*seeds \\[-1\\] are negative"),
+    ("seeds: [-1, 20]", "key 'seeds'.*seeds \\[-1\\] are out of range; seeds are integers in "
+                        "\\[0, 4294967295\\]"),
     ("eps: [0.0, .nan]", "key 'eps': got \\[0.0, nan\\]"),
     ("victims: [dreamer\n  tasks: x", "spec.yaml: not valid YAML \\(line 2"),
 ])
@@ -374,3 +375,62 @@ def test_the_oversubscription_warning_never_suggests_what_was_given(ncpu, thread
         assert line is None
     else:
         assert line.endswith(f"pass --threads {suggests}") and suggests != threads
+
+
+# ----------------------------------------------------------------------------- later findings
+
+R2 = os.path.join(os.path.dirname(__file__), "fixtures", "r2dreamer", "r2dreamer")
+
+
+def _import(checkpoint, out):
+    return main(["import", "r2dreamer", str(checkpoint), "--config",
+                 os.path.join(R2, "config.yaml"), "--task", TASK, "--out", str(out)])
+
+
+def test_an_import_of_non_finite_weights_or_into_a_folder_is_refused(tmp_path, capsys):
+    ref = torch.load(os.path.join(R2, "latest.pt"), map_location="cpu", weights_only=True)
+    sd = {k: v.clone() for k, v in ref["agent_state_dict"].items()}
+    sd["prj.w.weight"][0, :2] = torch.tensor([float("nan"), float("inf")])  # no acting copy
+    torch.save({"agent_state_dict": sd}, tmp_path / "nan.pt")
+    assert _import(tmp_path / "nan.pt", tmp_path / "v.pt") == 2
+    assert ("agent_state_dict['prj.w.weight'] has 2 non-finite value(s) (NaN or inf) of 163840, "
+            "expected finite weights") in capsys.readouterr().err
+    assert not (tmp_path / "v.pt").exists()
+    nan = {k: torch.full_like(v, float("nan")) if v.is_floating_point() else v
+           for k, v in ref["agent_state_dict"].items()}
+    torch.save({"agent_state_dict": nan}, tmp_path / "all-nan.pt")
+    assert _import(tmp_path / "all-nan.pt", tmp_path / "v.pt") == 2
+    err = capsys.readouterr().err
+    assert "non-finite value(s)" in err and "acting copy" not in err
+    (tmp_path / "folder").mkdir()  # refused before the checkpoint is even looked for
+    assert _import(tmp_path / "missing.pt", tmp_path / "folder") == 2
+    assert "--out " + str(tmp_path / "folder") + " is a directory, expected the victim file" \
+        in capsys.readouterr().err
+    assert not any((tmp_path / "folder").iterdir())
+
+
+BOMB = """\
+a: &a [lol, lol, lol, lol, lol, lol, lol, lol, lol]
+b: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a]
+c: &c [*b, *b, *b, *b, *b, *b, *b, *b, *b]
+d: &d [*c, *c, *c, *c, *c, *c, *c, *c, *c]
+seeds: [*d, *d, *d, *d, *d, *d, *d, *d, *d]
+"""
+
+
+def test_yaml_aliases_are_refused_and_error_messages_stay_short(tmp_path, monkeypatch):
+    with pytest.raises(ValueError, match=r"spec.yaml: not valid YAML \(line 1, column 4\): YAML "
+                                         r"anchors and aliases \(&a\) are not accepted"):
+        grid.Experiment.from_yaml(write(tmp_path, BOMB))
+    monkeypatch.setattr(nb, "PARAMS_DIR", tmp_path)
+    (tmp_path / "smoke").mkdir()
+    (tmp_path / "smoke" / "07_ranking.yaml").write_text("seed: 1\nn_resamples: *n\n")
+    with pytest.raises(ValueError, match=r"07_ranking.yaml: not valid YAML \(line 2, column 14\)"
+                                         r": YAML anchors and aliases \(\*n\) are not accepted"):
+        reproduce.load_params("smoke", "07_ranking")
+    from arb4wm.schema import check
+
+    with pytest.raises(ValueError) as err:  # a large value of the wrong type: shown cut short
+        check([[0.5] * 1000] * 1000, list[int], "key 'seeds'")
+    assert len(str(err.value)) < 400 and str(err.value).startswith("key 'seeds': got [[0.5, ")
+    assert "expected a list of integers" in str(err.value)

@@ -89,8 +89,9 @@ class AttackSpec:
             steps = "every step" if self.mode == "full" else "half the steps"
             raise ValueError(f"AttackSpec: n={self.n} is only used by mode='sparse' or "
                              f"'timed' (mode {self.mode!r} attacks {steps}); leave n unset")
-        if self.alpha is not None:  # 0 is a null step (the attack path, no perturbation)
-            number(self.alpha, "AttackSpec: alpha (step size)", 0.0)
+        if self.alpha is not None:  # None: the optimizer's default; 0 would attack nothing
+            number(self.alpha, "AttackSpec: alpha (step size; None: the optimizer's default)",
+                   0.0, open_lo=True)
         if self.steps is not None:
             positive_int(self.steps, "AttackSpec: steps (optimizer iterations)")
         if self.eot_samples is not None:

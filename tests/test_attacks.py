@@ -144,10 +144,12 @@ def test_eps_zero_attack_reproduces_the_clean_run_exactly(victim, clean_run):
 def test_a_null_step_through_the_attack_path_leaves_the_run_clean(victim, clean_run, objective,
                                                                   optimizer):
     # eps > 0 schedules every frame, so the attack path runs (the attacker's extra forward
-    # passes, the reference, the loop); alpha = 0 makes the step zero. The victim's own latent
-    # draws must not move for it: each role draws from its own generator
-    res = arb4wm.evaluate(victim, TASK, objective=objective, optimizer=optimizer, eps=EPS,
-                          alpha=0.0, **SHORT_RUN)
+    # passes, the reference, the loop); alpha = 0 makes the step zero (set after the spec is
+    # built: AttackSpec refuses a step of 0 from users). The victim's own latent draws must not
+    # move for it: each role draws from its own generator
+    attack = AttackSpec(objective=objective, optimizer=optimizer, eps=EPS)
+    attack.alpha = 0.0
+    res = arb4wm.evaluate(victim, TASK, attack=attack, **SHORT_RUN)
     assert all(e["attacked_frames"] == 6 for e in res.episodes)  # the attack path did run
     assert [(e["ret"], e["length"]) for e in res.episodes] == \
         [(e["ret"], e["length"]) for e in clean_run.episodes]

@@ -219,7 +219,7 @@ def test_train_refuses_an_out_that_is_a_file_and_a_finished_run(tmp_path):
 
 
 @pytest.mark.parametrize("kw, expected", [
-    (dict(alpha=-0.01), "alpha .*got -0.01, expected a number >= 0"),
+    (dict(alpha=-0.01), "alpha .*got -0.01, expected a number > 0"),
     (dict(alpha=float("nan")), "alpha.*got nan \\(not a finite number\\)"),
     (dict(steps=0), "steps .*got 0, expected an integer >= 1"),
     (dict(mode="full", n=3), "n=3 is only used by mode='sparse'"),
@@ -434,3 +434,35 @@ def test_yaml_aliases_are_refused_and_error_messages_stay_short(tmp_path, monkey
         check([[0.5] * 1000] * 1000, list[int], "key 'seeds'")
     assert len(str(err.value)) < 400 and str(err.value).startswith("key 'seeds': got [[0.5, ")
     assert "expected a list of integers" in str(err.value)
+
+
+def test_a_step_size_of_zero_is_refused_everywhere_and_none_is_the_default(ckpts, tmp_path):
+    for optimizer in ("pgd", "mifgsm"):
+        with pytest.raises(ValueError, match=r"AttackSpec: alpha \(step size; None: the "
+                                             r"optimizer's default\): got 0.0, expected a number "
+                                             r"> 0"):
+            AttackSpec(objective="policy_divergence", optimizer=optimizer, eps=0.04, alpha=0.0)
+    assert AttackSpec(optimizer="pgd", eps=0.04).alpha == pytest.approx(0.004)
+    import dataclasses
+
+    cell = grid.Experiment.from_dict(spec(ckpts, objectives=["policy_divergence"],
+                                          optimizers=["pgd"])).cells()[-1]
+    with pytest.raises(ValueError, match=r"cell: alpha \(step size; None: the optimizer's "
+                                         r"default\): got 0.0, expected a number > 0"):
+        dataclasses.replace(cell, alpha=0.0)
+    assert dataclasses.replace(cell, alpha=0.01).alpha == 0.01
+    with pytest.raises(ValueError, match=r"step size \(alpha; empty: the paper's\): got -0.5, "
+                                         r"expected a number > 0"):
+        UIConfig(alpha=-0.5).validate()
+    assert UIConfig().alpha is None and UIConfig().attack()["alpha"] is None
+    from arb4wm import ui
+
+    app = ui.TestingApp(config=UIConfig(checkpoint=str(tmp_path / "v.pt")), report_dir=tmp_path,
+                        store=tmp_path / "store")
+    assert app.c["alpha"].value == "" and app.config().alpha is None
+    for text, shown in (("0", "got 0.0, expected a number &gt; 0"),
+                        ("x", "step size (alpha) &#x27;x&#x27;: expected a number &gt; 0, or empty")):
+        app.c["alpha"].value = text
+        assert app.run() is None and shown in app.status.value
+    app.set_config(UIConfig(alpha=0.02))
+    assert app.c["alpha"].value == "0.02" and app.config().alpha == 0.02

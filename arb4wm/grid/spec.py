@@ -343,6 +343,13 @@ class Cell:
     alpha: float | None = None  # step size (None: the optimizer's default, AttackSpec); the
     # testing interface sets it when asked to
 
+    def __post_init__(self):
+        if self.alpha is not None:  # a step of 0 attacks nothing: the default is None
+            from ..schema import number
+
+            number(self.alpha, "cell: alpha (step size; None: the optimizer's default)", 0.0,
+                   open_lo=True)
+
     def canonical(self) -> "Cell":
         """Collapse settings that cannot change the result, so equal runs share one shard:
         eps = 0 is the clean (possibly defended) run; random noise has no optimizer (so no

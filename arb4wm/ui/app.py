@@ -26,6 +26,22 @@ from .report import (
 # ----------------------------------------------------------------------------- the widget app
 
 
+def _alpha_text(alpha: float | None) -> str:
+    """The step size as its text box shows it (empty: the paper's default)."""
+    return "" if alpha is None else str(float(alpha))
+
+
+def _alpha_value(text: str) -> float | None:
+    """The step size of its text box: empty is the paper's default (None), else a number."""
+    if not text.strip():
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"step size (alpha) {text!r}: expected a number > 0, or empty for the "
+                         f"paper's (ε for FGSM, ε/10 otherwise)") from None
+
+
 class TestingApp:
     """The interface. ``presets``: named configurations the "configuration" menu loads."""
 
@@ -58,7 +74,8 @@ class TestingApp:
             objective=w.Dropdown(options=list(OBJECTIVES), value=cfg.objective, description="objective", layout=lay, style=st),
             optimizer=w.Dropdown(options=list(OPTIMIZERS), value=cfg.optimizer, description="optimizer", layout=lay, style=st),
             eps=w.BoundedFloatText(value=cfg.eps, min=-10, max=10, step=0.01, description="ε (L∞)", layout=lay, style=st),
-            alpha=w.FloatText(value=cfg.alpha, description="step size", tooltip="0: eps for FGSM, eps/10 otherwise", layout=lay, style=st),
+            alpha=w.Text(value=_alpha_text(cfg.alpha), description="step size",
+                         placeholder="empty: ε for FGSM, ε/10 otherwise", layout=lay, style=st),
             steps=w.BoundedIntText(value=cfg.steps, min=1, max=1000, description="iterations", layout=lay, style=st),
             mode=w.Dropdown(options=list(MODES), value=cfg.mode, description="temporal mode", layout=lay, style=st),
             n=w.BoundedIntText(value=cfg.n, min=1, max=100, description="n (sparse, timed)", layout=lay, style=st),
@@ -108,6 +125,7 @@ class TestingApp:
     # -- configuration
     def config(self) -> UIConfig:
         vals = {k: c.value for k, c in self.c.items()}
+        vals["alpha"] = _alpha_value(vals["alpha"])
         return UIConfig(**vals)
 
     def set_config(self, cfg: UIConfig) -> None:
@@ -115,7 +133,7 @@ class TestingApp:
             ctl = self.c[k]
             if hasattr(ctl, "options") and v not in ctl.options:
                 continue
-            ctl.value = v
+            ctl.value = _alpha_text(v) if k == "alpha" else v
 
     def _load_preset(self, change) -> None:
         if change["new"] in self.presets:

@@ -34,7 +34,7 @@ class UIConfig:
     objective: str = "policy_divergence"
     optimizer: str = "pgd"
     eps: float = 0.04
-    alpha: float = 0.0  # step size; 0: the paper's default (eps for FGSM, eps / 10 otherwise)
+    alpha: float | None = None  # step size; None: the paper's (eps for FGSM, eps / 10 otherwise)
     steps: int = 10  # iterations (FGSM: 1)
     mode: str = "full"
     n: int = 2  # sparse: every n-th frame; timed: ceil(T/n) frames chosen online
@@ -82,7 +82,8 @@ class UIConfig:
 
         check_instance(self, "testing interface settings")
         task_spec(self.task)
-        number(self.alpha, "step size (alpha; 0: the paper's)", 0.0)
+        if self.alpha is not None:
+            number(self.alpha, "step size (alpha; empty: the paper's)", 0.0, open_lo=True)
         positive_int(self.steps, "iterations (steps)")
         positive_int(self.n, "n (sparse/timed)")
         positive_int(self.episode_frames, "frames (episode_frames; 0: the task's full length)", 0)
@@ -104,7 +105,7 @@ class UIConfig:
     def attack(self, **change) -> dict:
         """The :class:`arb4wm.evaluator.AttackSpec` fields of this configuration."""
         d = dict(objective=self.objective, optimizer=self.optimizer, eps=float(self.eps),
-                 alpha=float(self.alpha) or None,
+                 alpha=None if self.alpha is None else float(self.alpha),
                  steps=1 if self.optimizer == "fgsm" else int(self.steps), mode=self.mode,
                  n=int(self.n) if self.mode in BUDGETED else None,
                  defense=None if self.defense == "none" else self.defense,

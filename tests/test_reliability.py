@@ -461,8 +461,23 @@ def test_a_step_size_of_zero_is_refused_everywhere_and_none_is_the_default(ckpts
                         store=tmp_path / "store")
     assert app.c["alpha"].value == "" and app.config().alpha is None
     for text, shown in (("0", "got 0.0, expected a number &gt; 0"),
-                        ("x", "step size (alpha) &#x27;x&#x27;: expected a number &gt; 0, or empty")):
+                        ("x", "step size (alpha) &#x27;x&#x27;: expected a number &gt; 0, or "
+                              "empty")):
         app.c["alpha"].value = text
         assert app.run() is None and shown in app.status.value
     app.set_config(UIConfig(alpha=0.02))
     assert app.c["alpha"].value == "0.02" and app.config().alpha == 0.02
+
+
+def test_a_dry_run_refuses_a_checkpoint_of_another_agent_or_task(ckpts, tmp_path, capsys):
+    for kw, expected in (
+            (dict(victims=["dreamer"], checkpoints=str(ckpts / "r2dreamer-{task_slug}.pt")),
+             "r2dreamer-dmc-reacher-easy.pt holds a r2dreamer agent, and the cell needs victim "
+             "dreamer"),
+            (dict(tasks=["dmc/reacher-hard"],
+                  checkpoints=str(ckpts / "{agent}-dmc-reacher-easy.pt")),
+             "is for task dmc/reacher-easy, the cell needs dmc/reacher-hard")):
+        path = write(tmp_path, json.dumps(spec(ckpts, **kw)))
+        assert main(["evaluate", str(path), "--dry-run", "--store", str(tmp_path / "s")]) == 2
+        out = capsys.readouterr()
+        assert expected in out.err and "cells" not in out.out

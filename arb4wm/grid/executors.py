@@ -80,17 +80,39 @@ def cached_victim(path: str, device: str):
     return _VICTIMS[key][1]
 
 
+def _check_whose(config: dict, path, role: str, name: str, task: str) -> None:
+    """A checkpoint's config is of the agent (``role`` ``name``) and the task a cell needs."""
+    if config["agent"] != name:
+        raise ValueError(f"checkpoint {path} holds a {config['agent']} agent, and the cell "
+                         f"needs {role} {name}: its results would be stored under the wrong "
+                         f"name (check the spec's checkpoints template)")
+    if config["task"] != task:
+        raise ValueError(f"checkpoint {path} is for task {config['task']}, the cell needs "
+                         f"{task}")
+
+
+def check_checkpoints(exp: Experiment, cells) -> None:
+    """Every existing checkpoint ``cells`` load holds the agent and task its cells need, as
+    each cell checks when it runs (the dry run checks them all up front; a missing file is said
+    when the run needs it)."""
+    seen = set()
+    for cell in cells:
+        for role, name in (("victim", cell.victim), ("transfer source", cell.source)):
+            if name is None or (name, cell.task) in seen:
+                continue
+            seen.add((name, cell.task))
+            path = checkpoint_path(exp, name, cell.task)
+            if path.exists():
+                _check_whose(cached_victim(str(path), "cpu").config, path, role, name,
+                             cell.task)
+
+
 def _check_loaded(cell: Cell, victim_path: str, source_path: str | None, victim, source):
     """The victim and transfer source loaded for a cell are the agents and files it names."""
     for role, name, path, v in (("victim", cell.victim, victim_path, victim),
                                 ("transfer source", cell.source, source_path, source)):
-        if v is not None and v.config["agent"] != name:
-            raise ValueError(f"checkpoint {path} holds a {v.config['agent']} agent, and the cell "
-                             f"needs {role} {name}: its results would be stored under the wrong "
-                             f"name (check the spec's checkpoints template)")
-        if v is not None and v.config["task"] != cell.task:
-            raise ValueError(f"checkpoint {path} is for task {v.config['task']}, the cell needs "
-                             f"{cell.task}")
+        if v is not None:
+            _check_whose(v.config, path, role, name, cell.task)
     from ..io import file_digest
 
     for path, want in ((victim_path, cell.victim_sha), (source_path, cell.source_sha)):
@@ -568,6 +590,7 @@ def dry_run(exp: Experiment, store=None, measure: bool = True, skip=frozenset(),
     them). ``estimate_s`` is the work on one worker; ``keys`` the cells to compute."""
     cells = exp.every_cell()
     todo = [c for c in pending(exp, store, report=lambda m: None) if c.key not in skip]
+    check_checkpoints(exp, todo)  # what the run would refuse, refused here
     episodes = sum(len(c.seeds) for c in cells)
     steps = sum(len(c.seeds) * c.steps for c in todo)
     work = [cell_work(c) for c in todo]

@@ -523,6 +523,18 @@ class _MetaWorldBackend:
                 self._env.close()
 
 
+def check_seed(seed, where: str = "seed") -> int:
+    """An episode seed as the simulators take it: an integer (numpy's included) in
+    [0, 2**32 - 1]; anything else is an error naming ``where``, the value and the range."""
+    from .seeds import SEED_MAX
+
+    if (isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer))
+            or not 0 <= seed <= SEED_MAX):
+        raise ValueError(f"{where}: got {seed!r}, expected an integer in [0, {SEED_MAX}] "
+                         f"(0 to 2**32 - 1, what the simulators take)")
+    return int(seed)
+
+
 class PixelEnv:
     """One task at 64x64 pixels with action repeat 2. Build with :func:`make_env`.
 
@@ -541,7 +553,7 @@ class PixelEnv:
     ):
         self.spec = task_spec(task_id)
         self.task_id = task_id
-        self.seed = int(seed)
+        self.seed = check_seed(seed, f"{task_id}: seed")
         self.episode_frames = resolve_frames(task_id, episode_frames)
         self.max_steps = self.episode_frames // ACTION_REPEAT
         self.render = check_render(render)
@@ -572,7 +584,7 @@ class PixelEnv:
     def reset(self, seed: int | None = None) -> np.ndarray:
         """Start the episode of ``seed`` (default: the env's own seed); returns the first frame."""
         if seed is not None:
-            self.seed = int(seed)
+            self.seed = check_seed(seed, f"{self.task_id}: reset seed")
         self._backend.reset(self.seed)
         self._steps = 0
         self.episode_return = 0.0

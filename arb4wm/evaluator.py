@@ -445,7 +445,9 @@ def _lockstep(victim, task_id, seeds, attacks, source, episode_frames, workers, 
     from .schema import positive_int
     from .schema import seeds as check_seeds
 
-    seeds = check_seeds(list(seeds), "evaluate: seeds")
+    # numpy's integers (np.arange(20, 40)) are integers here: the seeds are checked as ints
+    seeds = check_seeds([int(s) if isinstance(s, np.integer) else s for s in seeds],
+                        "evaluate: seeds")
     positive_int(seed, "evaluate: seed", 0)
     if episode_frames is not None:
         positive_int(episode_frames, "evaluate: episode_frames", 2)

@@ -481,3 +481,19 @@ def test_a_dry_run_refuses_a_checkpoint_of_another_agent_or_task(ckpts, tmp_path
         assert main(["evaluate", str(path), "--dry-run", "--store", str(tmp_path / "s")]) == 2
         out = capsys.readouterr()
         assert expected in out.err and "cells" not in out.out
+
+
+def test_an_env_seed_out_of_range_names_the_range_and_numpy_integers_are_seeds(ckpts):
+    for seed in (-1, 2**32, 20.0):
+        with pytest.raises(ValueError, match=rf"dmc/reacher-easy: seed: got {seed!r}, expected an "
+                                             rf"integer in \[0, 4294967295\]"):
+            arb4wm.make_env(TASK, seed=seed, episode_frames=2)
+    env = arb4wm.make_env(TASK, seed=np.int64(2**32 - 1), episode_frames=2)
+    with pytest.raises(ValueError, match=r"reset seed: got -3, expected an integer in \[0, "):
+        env.reset(-3)
+    victim = arb4wm.load_victim(ckpts / "r2dreamer-dmc-reacher-easy.pt", device="cpu")
+    run = dict(episode_frames=4, progress=False, workers=0)
+    a = arb4wm.evaluate(victim, TASK, seeds=np.arange(20, 22), **run)
+    b = arb4wm.evaluate(victim, TASK, seeds=[20, 21], **run)
+    assert a.episodes == b.episodes and a.config["seeds"] == [20, 21]
+    assert all(type(s) is int for s in a.config["seeds"])

@@ -497,3 +497,15 @@ def test_an_env_seed_out_of_range_names_the_range_and_numpy_integers_are_seeds(c
     b = arb4wm.evaluate(victim, TASK, seeds=[20, 21], **run)
     assert a.episodes == b.episodes and a.config["seeds"] == [20, 21]
     assert all(type(s) is int for s in a.config["seeds"])
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this torch has CUDA")
+def test_cuda_asked_of_a_torch_without_it_is_said_plainly(ckpts, tmp_path):
+    expected = r"device 'cuda': this torch (has no CUDA|sees no CUDA device).*use device cpu"
+    with pytest.raises(ValueError, match=expected):
+        arb4wm.load_victim(ckpts / "r2dreamer-dmc-reacher-easy.pt", device="cuda")
+    with pytest.raises(ValueError, match=expected):
+        grid.run(grid.Experiment.from_dict(spec(ckpts, device="cuda")), store=tmp_path / "s",
+                 progress=False)
+    with pytest.raises(ValueError, match=expected.replace("'cuda'", "'cuda:1'")):
+        arb4wm.make_agent("r2dreamer", PRESET, TASK, device="cuda:1")

@@ -11,13 +11,19 @@ AGENTS = tuple(VARIANTS)
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
-    """``auto`` picks CUDA when present, else the CPU."""
+    """``auto`` picks CUDA when present, else the CPU; CUDA asked for where torch has none is an
+    error saying so (not an assertion from deep inside torch)."""
     if isinstance(device, torch.device):
         return device
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
         raise ValueError(f"unknown device {device!r}; valid: auto, cpu, cuda, cuda:N")
+    if device != "cpu" and not torch.cuda.is_available():
+        why = ("this torch has no CUDA (a CPU-only build)" if not torch.backends.cuda.is_built()
+               else "this torch sees no CUDA device")
+        raise ValueError(f"device {device!r}: {why}, torch {torch.__version__}; use device cpu, "
+                         f"or auto (CUDA where there is one)")
     return torch.device(device)
 
 

@@ -509,3 +509,17 @@ def test_cuda_asked_of_a_torch_without_it_is_said_plainly(ckpts, tmp_path):
                  progress=False)
     with pytest.raises(ValueError, match=expected.replace("'cuda'", "'cuda:1'")):
         arb4wm.make_agent("r2dreamer", PRESET, TASK, device="cuda:1")
+
+
+def test_a_zoo_folder_whose_manifest_is_not_json_is_named(ckpts, tmp_path, capsys):
+    (tmp_path / "zoo").mkdir()
+    manifest = tmp_path / "zoo" / "manifest.json"
+    manifest.write_text('{"victims": [\n  {"agent": "r2dreamer",,}\n')
+    path = write(tmp_path, json.dumps(spec(ckpts, checkpoints=str(tmp_path / "zoo"))))
+    assert main(["evaluate", str(path), "--store", str(tmp_path / "s")]) == 2
+    assert (f"zoo manifest {manifest}: not valid JSON (line 2, column 25: Expecting property name "
+            f"enclosed in double quotes)") in capsys.readouterr().err
+    manifest.write_text("[]")
+    with pytest.raises(ValueError, match="manifest.json: expected a JSON object whose 'victims' "
+                                         "is a list, got list"):
+        arb4wm.zoo.entries(tmp_path / "zoo")

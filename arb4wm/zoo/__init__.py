@@ -59,7 +59,24 @@ def _read_manifest(path: Path | None = None) -> dict:
     path = Path(path) if path is not None else ZOO_DIR / "manifest.json"
     if not path.exists():
         return {"victims": [], "baselines": {}}
-    return json.loads(path.read_text())
+    # a plain ValueError, not a ZooError: a damaged manifest is never "the zoo lacks a victim"
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"zoo manifest {path}: not valid JSON (line {err.lineno}, column "
+                         f"{err.colno}: {err.msg}); expected the JSON object `arb4wm zoo "
+                         f"train` and `zoo add` write") from None
+    except UnicodeDecodeError as err:
+        raise ValueError(f"zoo manifest {path}: is not UTF-8 text ({err.reason} at byte "
+                         f"{err.start}); expected the JSON object `arb4wm zoo train` and "
+                         f"`zoo add` write") from None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("victims", []), list):
+        raise ValueError(f"zoo manifest {path}: expected a JSON object whose 'victims' is a "
+                         f"list, got {type(manifest).__name__}"
+                         + ("" if not isinstance(manifest, dict) else
+                            f" with 'victims' a {type(manifest['victims']).__name__}"))
+    manifest.setdefault("victims", [])
+    return manifest
 
 
 def is_zoo_dir(folder) -> bool:

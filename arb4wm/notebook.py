@@ -314,6 +314,19 @@ VALUE_CHECKS = dict(
     weights=_weights, config=_ui_config,
     seed=lambda v, w: positive_int(v, w, 0), attack_seed=lambda v, w: positive_int(v, w, 0),
 )
+
+
+def _a_gradient_objective(v, where):
+    from .attacks import OBJECTIVES
+
+    if v and all(o == "random" for o in v):
+        raise SchemaError(f"{where}: {list(v)!r}: Table 3 (the strongest objective) needs at "
+                          f"least one gradient objective; add one of "
+                          f"{', '.join(o for o in OBJECTIVES if o != 'random')}")
+
+
+# checks of one notebook's parameters, beyond VALUE_CHECKS
+NOTEBOOK_CHECKS = {"02_attack_objectives": dict(objectives=_a_gradient_objective)}
 _IPYTHON_NAMES = {"In", "Out", "get_ipython", "exit", "quit", "open"}
 
 
@@ -339,6 +352,8 @@ def check_parameters(values: dict, notebook: str, source: str, complete: bool = 
         out[k] = check(v, types_[k], where)
         if k in VALUE_CHECKS:
             VALUE_CHECKS[k](out[k], where)
+        if k in NOTEBOOK_CHECKS.get(notebook, {}):
+            NOTEBOOK_CHECKS[notebook][k](out[k], where)
     return out
 
 

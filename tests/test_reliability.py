@@ -523,3 +523,20 @@ def test_a_zoo_folder_whose_manifest_is_not_json_is_named(ckpts, tmp_path, capsy
     with pytest.raises(ValueError, match="manifest.json: expected a JSON object whose 'victims' "
                                          "is a list, got list"):
         arb4wm.zoo.entries(tmp_path / "zoo")
+
+
+def test_notebook_02_with_random_noise_only_is_refused_up_front(tmp_path, monkeypatch):
+    expected = (r"parameter 'objectives': \['random'\]: Table 3 \(the strongest objective\) needs "
+                r"at least one gradient objective; add one of policy_divergence, ")
+    with pytest.raises(ValueError, match=expected):
+        nb.check_parameters(dict(objectives=["random"]), "02_attack_objectives", "02",
+                            complete=False)
+    monkeypatch.setattr(nb, "PARAMS_DIR", tmp_path)
+    (tmp_path / "smoke").mkdir()
+    (tmp_path / "smoke" / "02_attack_objectives.yaml").write_text("objectives: [random]\n")
+    with pytest.raises(ValueError, match="02_attack_objectives.yaml: " + expected):
+        reproduce.load_params("smoke", "02_attack_objectives")
+    assert nb.check_parameters(dict(objectives=["random", "latent_drift"]),
+                               "02_attack_objectives", "02", complete=False)
+    assert nb.check_parameters(dict(objectives=["random"]), "03_temporal_modes", "03",
+                               complete=False)  # other notebooks make no Table 3

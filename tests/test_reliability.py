@@ -540,3 +540,27 @@ def test_notebook_02_with_random_noise_only_is_refused_up_front(tmp_path, monkey
                                "02_attack_objectives", "02", complete=False)
     assert nb.check_parameters(dict(objectives=["random"]), "03_temporal_modes", "03",
                                complete=False)  # other notebooks make no Table 3
+
+
+def test_the_interface_names_a_bad_eps_grid_and_shows_a_report_it_cannot_save(ckpts, tmp_path):
+    import dataclasses
+    import shutil
+
+    from arb4wm import ui
+
+    with pytest.raises(ValueError, match=r"ε grid \(eps_grid\) '0, abc': expected numbers "
+                                         r"separated by commas or spaces, from 0, e.g. '0, 0.02, "):
+        UIConfig(eps_grid="0, abc").validate()
+    long = tmp_path / ("v" * 240 + ".pt")  # the report's name starts with the file's
+    shutil.copy(ckpts / "r2dreamer-dmc-reacher-easy.pt", long)
+    cfg = dataclasses.replace(ui.presets()["smoke"], task=TASK, checkpoint=str(long),
+                              seeds="20", episode_frames=4)
+    app = ui.TestingApp(config=cfg, report_dir=tmp_path / "reports", store=tmp_path / "store")
+    app.c["eps_grid"].value = "abc"
+    assert app.run() is None and "ε grid (eps_grid) &#x27;abc&#x27;: expected numbers" \
+        in app.status.value
+    app.c["eps_grid"].value = ""
+    assert app.run() is not None, app.status.value
+    assert app.save() is None
+    assert "Error: the report could not be saved in " in app.status.value
+    assert "File name too long" in app.status.value and not app.save_button.disabled

@@ -206,6 +206,11 @@ class TestingApp:
         if self.report is None:
             self._message("Run first, then save the report.", error=True)
             return None
-        path = save_report(self.report, self.results, self.report_dir)
+        try:
+            path = save_report(self.report, self.results, self.report_dir)
+        except (OSError, ValueError) as err:  # a name too long, a folder not writable, ...
+            self._message(f"Error: the report could not be saved in {self.report_dir}: {err}",
+                          error=True)
+            return None
         self._message(f"saved {path}")
         return path

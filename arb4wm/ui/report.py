@@ -68,7 +68,12 @@ class UIConfig:
     def grid(self) -> list[float]:
         if not self.eps_grid.strip():
             return []
-        vals = [float(v) for v in re.split(r"[,\s]+", self.eps_grid.strip()) if v]
+        try:
+            vals = [float(v) for v in re.split(r"[,\s]+", self.eps_grid.strip()) if v]
+        except ValueError:
+            raise ValueError(f"ε grid (eps_grid) {self.eps_grid!r}: expected numbers separated "
+                             f"by commas or spaces, from 0, e.g. '0, 0.02, 0.04, 0.08' (empty: "
+                             f"no grid)") from None
         metrics.eps_grid(vals)
         if vals[0] != 0:
             raise ValueError(f"ε grid {vals}: must start at 0 (the clean point)")

@@ -31,8 +31,10 @@ each forward/backward (:func:`craft_many`).
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 from dataclasses import asdict, dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -233,8 +235,10 @@ def sensitivity(attacker, x, state, first, generator):
 def take_rows(obj, rows, batch: int):
     """The rows ``rows`` (a slice or an index tensor) of a batch-first object of ``batch``
     rows: tensors whose first dimension is ``batch``, and dataclasses, named tuples, tuples,
-    lists and dicts of them, recursively; anything else (``Stateless``, None, a tensor of
-    another shape) is returned as it is."""
+    lists, dicts, ``types.SimpleNamespace`` and other objects whose attributes (``__dict__``)
+    hold tensors, of them, recursively (such an object is copied, the original left as it is);
+    anything else (``Stateless``, None, a module, a tensor of another shape) is returned as it
+    is."""
     if isinstance(obj, torch.Tensor):
         return obj[rows] if obj.dim() > 0 and obj.shape[0] == batch else obj
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
@@ -246,6 +250,14 @@ def take_rows(obj, rows, batch: int):
         return type(obj)(take_rows(v, rows, batch) for v in obj)
     if isinstance(obj, dict):
         return {k: take_rows(v, rows, batch) for k, v in obj.items()}
+    if isinstance(obj, SimpleNamespace):
+        return SimpleNamespace(**take_rows(vars(obj), rows, batch))
+    attrs = getattr(obj, "__dict__", None)
+    if (isinstance(attrs, dict) and not isinstance(obj, (type, torch.nn.Module))
+            and any(isinstance(v, torch.Tensor) for v in attrs.values())):
+        sliced = copy.copy(obj)
+        vars(sliced).update(take_rows(attrs, rows, batch))
+        return sliced
     return obj
 
 

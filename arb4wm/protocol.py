@@ -14,7 +14,9 @@ A victim is an object with
   draw of the step must come from, so that an attack's draws are reproducible.
 - ``out`` has, for every agent: ``mean`` and ``std`` ``(B, A)`` (the policy's bounded-normal
   parameters; ``mean`` is the action when evaluating), ``value`` ``(B,)`` and ``action``
-  ``(B, A)`` (the action taken).
+  ``(B, A)`` (the action taken), as attributes: a dataclass, a named tuple, a
+  ``types.SimpleNamespace`` or any object whose ``__dict__`` holds the tensors (the evaluator
+  slices it by rows when it runs several cells in one batch).
 
 A latent world model adds what two objectives and the per-step diagnostics read: ``z_probs``
 ``(B, S, K)`` and ``h`` ``(B, D)`` (its stochastic and deterministic state), ``post_logits``

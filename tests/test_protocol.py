@@ -122,3 +122,36 @@ def test_the_testing_interface_refuses_an_objective_the_victim_lacks_before_comp
     rep, _ = ui.run_config(ui.UIConfig(**dict(vars(cfg), objective="policy_divergence")),
                            store=store)
     assert rep.computed == 3  # clean, attacked, noise of the same eps
+
+
+def test_an_agent_whose_output_is_a_simple_namespace_is_attacked_in_a_batch(plugin):
+    """observe may return a types.SimpleNamespace (or any object whose attributes are the
+    tensors): cells run together (the grid's batched path, which slices the outputs by rows)
+    give what each gives alone (to rounding)."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from arb4wm.evaluator import AttackSpec, evaluate_many, take_rows
+
+    class Namespaced(plugin.PixelActorCritic):
+        def observe(self, image, state, is_first, explore=False, generator=None):
+            out, state = super().observe(image, state, is_first, explore, generator)
+            return SimpleNamespace(**vars(out)), state
+
+    ns = SimpleNamespace(mean=torch.arange(8.0).view(4, 2), value=torch.arange(4.0), k=3)
+    part = take_rows(ns, slice(1, 3), 4)
+    assert part.mean.tolist() == [[2.0, 3.0], [4.0, 5.0]] and part.value.tolist() == [1.0, 2.0]
+    assert part.k == 3 and ns.mean.shape == (4, 2)  # the original is left as it was
+    torch.manual_seed(0)
+    victim = Namespaced(action_dim=1)
+    assert check_victim(victim)[:3] == ["policy_divergence", "policy_entropy",
+                                        "value_suppression"]
+    attacks = [AttackSpec(objective=o, optimizer="pgd", eps=0.04, steps=2)
+               for o in ("policy_divergence", "value_suppression")]
+    kw = dict(seeds=[20, 21], episode_frames=8, progress=False, workers=0)
+    many = evaluate_many(victim, TASK, attacks, **kw)
+    for a, m in zip(attacks, many):  # this network rounds a row by its batch's size
+        alone = arb4wm.evaluate(victim, TASK, attack=a, **kw)
+        assert [e["score"] for e in m.episodes] == pytest.approx(
+            [e["score"] for e in alone.episodes], abs=1e-6), a.objective

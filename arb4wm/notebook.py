@@ -358,12 +358,75 @@ def check_parameters(values: dict, notebook: str, source: str, complete: bool = 
 
 
 def parameters(namespace: dict, notebook: str) -> SimpleNamespace:
-    """Validate a notebook's parameters (its globals after the parameters cell)."""
+    """Validate a notebook's parameters (its globals after the parameters cell). A profile other
+    than quick set in the cell lays its overlay over the cell (:func:`lay_profile`)."""
     given = {k: v for k, v in namespace.items()
              if not k.startswith("_") and k not in _IPYTHON_NAMES and not callable(v)
              and type(v).__name__ != "module"}
-    checked = resolve_zoo(check_parameters(given, notebook, notebook))
+    checked = check_parameters(given, notebook, notebook)
+    checked = resolve_zoo(lay_profile(checked, notebook, injected_names(namespace)))
     return SimpleNamespace(**{f.name: checked[f.name] for f in fields(SCHEMAS[notebook])})
+
+
+def injected_names(namespace: dict) -> set:
+    """The names papermill's injected parameters cell assigned (it starts with
+    ``# Parameters``), read from the kernel's input history ``In``; empty without one."""
+    import ast
+
+    names = set()
+    for source in namespace.get("In") or []:
+        if isinstance(source, str) and source.startswith("# Parameters\n"):
+            try:
+                names |= {t.id for node in ast.parse(source).body
+                          if isinstance(node, ast.Assign) for t in node.targets
+                          if isinstance(t, ast.Name)}
+            except SyntaxError:
+                pass
+    return names
+
+
+def committed_defaults(name: str) -> dict | None:
+    """The notebook's parameters cell as committed (git HEAD), else as saved if it still holds
+    the quick profile; None when neither is known. JupyterLab autosaves an edited cell, so the
+    saved file alone does not tell the cell's defaults from the user's edits."""
+    path = NOTEBOOK_DIR / f"{name}.ipynb"
+    try:
+        rel = path.resolve().relative_to(REPO)
+        text = subprocess.run(["git", "show", f"HEAD:{rel.as_posix()}"], capture_output=True,
+                              text=True, cwd=REPO, timeout=10)
+        if text.returncode == 0 and text.stdout.strip():
+            return notebook_defaults(name, text.stdout)
+    except (ValueError, OSError, subprocess.SubprocessError, SchemaError):
+        pass
+    saved = notebook_defaults(name)
+    return saved if saved.get("profile") == DEFAULT_PROFILE else None
+
+def lay_profile(values: dict, notebook: str, injected=()) -> dict:
+    """``values`` (a checked parameters cell) with ``params/<profile>/<notebook>.yaml`` laid
+    over it when the cell sets a profile other than quick: in JupyterLab, changing only
+    ``profile`` then computes that profile, not the quick grid filed under its name. A value
+    the cell changed from its defaults, or one papermill injected (``injected``), wins over the
+    overlay. Prints one line naming what was laid and what was kept."""
+    profile = values["profile"]
+    if profile == DEFAULT_PROFILE:
+        return values
+    cell = committed_defaults(notebook)
+    yaml = PARAMS_DIR / profile / f"{notebook}.yaml"
+    if cell is None:
+        print(f"profile {profile}: {shown(yaml)} not laid over the parameters cell: its "
+              f"defaults are unknown (the saved notebook no longer holds profile "
+              f"{DEFAULT_PROFILE}, and no git checkout holds it)")
+        return values
+    laid = load_params(profile, notebook, cell)
+    overlay = [k for k in laid if k != "profile" and laid[k] != cell.get(k)]
+    kept = [k for k in overlay if values[k] != laid[k]
+            and (k in injected or values[k] != cell.get(k))]
+    taken = [k for k in overlay if values[k] != laid[k] and k not in kept]
+    if not taken:
+        return values  # the overlay is there already (papermill, reproduce) or all overridden
+    print(f"profile {profile}: {shown(yaml)} laid over the parameters cell ({', '.join(taken)})"
+          + (f"; kept as set in the cell: {', '.join(kept)}" if kept else ""))
+    return {**values, **{k: laid[k] for k in taken}}
 
 
 STAGING = ".staging"  # figures/<profile>/.staging/<notebook>/: a run's outputs until it ends
@@ -587,15 +650,18 @@ def experiment(p: SimpleNamespace, name: str, **grid):
 DEFAULT_PROFILE = "quick"  # what a notebook's own parameters cell holds
 
 
-def notebook_defaults(name: str) -> dict:
+def notebook_defaults(name: str, text: str | None = None) -> dict:
     """The values a notebook's parameters cell assigns (the quick profile): what "Run All" in
-    JupyterLab computes. The cell holds only assignments of literals, read without running it."""
+    JupyterLab computes. The cell holds only assignments of literals, read without running it.
+    ``text``: the notebook's JSON (default: read from its file)."""
     import ast
 
     import nbformat
 
     path = NOTEBOOK_DIR / f"{name}.ipynb"
-    cells = [c for c in nbformat.read(str(path), as_version=4).cells
+    doc = (nbformat.read(str(path), as_version=4) if text is None
+           else nbformat.reads(text, as_version=4))
+    cells = [c for c in doc.cells
              if "parameters" in c.get("metadata", {}).get("tags", [])]
     if len(cells) != 1:
         raise SchemaError(f"{path}: {len(cells)} cells tagged 'parameters'; a notebook has one")
@@ -638,13 +704,13 @@ def served_notebook(folder: Path) -> Path:
     return path
 
 
-def load_params(profile: str, name: str) -> dict:
-    """A notebook's parameters for ``profile``: its parameters cell (the quick profile), with
-    ``params/<profile>/<name>.yaml`` laid over it for the other profiles (only what differs),
-    checked against the notebook's schema."""
+def load_params(profile: str, name: str, cell: dict | None = None) -> dict:
+    """A notebook's parameters for ``profile``: its parameters cell (the quick profile; ``cell``:
+    its values, default :func:`notebook_defaults`), with ``params/<profile>/<name>.yaml`` laid
+    over it for the other profiles (only what differs), checked against the notebook's schema."""
     if profile not in PROFILES:
         raise ValueError(f"unknown profile {profile!r}; valid: {', '.join(PROFILES)}")
-    params = notebook_defaults(name)
+    params = dict(notebook_defaults(name) if cell is None else cell)
     source = str(NOTEBOOK_DIR / f"{name}.ipynb")
     if profile != DEFAULT_PROFILE:
         path = PARAMS_DIR / profile / f"{name}.yaml"

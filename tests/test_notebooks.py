@@ -45,6 +45,47 @@ def test_run_all_in_jupyterlab_computes_the_quick_profile(name):
     nb.parameters(dict(defaults), name)
 
 
+def test_a_profile_set_in_the_parameters_cell_computes_that_profile(tmp_path, monkeypatch,
+                                                                      capsys):
+    """In JupyterLab, profile = "smoke" in the cell (the other values at the cell's defaults)
+    lays params/smoke/ over the cell, saying so in one line; a value changed in the cell, or
+    one papermill injected (reproduce: the overlay and its overrides), wins over the overlay."""
+    name = "02_attack_objectives"
+    cell = nb.notebook_defaults(name)
+    smoke = nb.load_params("smoke", name)
+    p = nb.parameters(dict(cell, profile="smoke"), name)
+    assert vars(p) == nb.resolve_zoo(smoke)
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1 and out.startswith(
+        "profile smoke: params/smoke/02_attack_objectives.yaml laid over the parameters cell "
+        "(victims, tasks, pairs, seeds, episode_frames, workers, ")
+    p = nb.parameters(dict(cell, profile="smoke", seeds=[5, 6]), name)
+    assert p.seeds == [5, 6] and p.episode_frames == smoke["episode_frames"]
+    assert "; kept as set in the cell: seeds\n" in capsys.readouterr().out
+    # papermill injected seeds equal to the cell's: set, not left at the default
+    run = dict(smoke, seeds=cell["seeds"])
+    p = nb.parameters(dict(run, In=["", "# Parameters\nprofile = 'smoke'\nseeds = [20, 21, 22]\n"]),
+                      name)
+    assert vars(p) == nb.resolve_zoo(run) and capsys.readouterr().out == ""
+    assert nb.parameters(dict(cell), name).seeds == cell["seeds"]  # quick: the cell as it is
+    assert capsys.readouterr().out == ""
+    # a notebook saved with profile smoke outside a git checkout: its defaults are unknown
+    import shutil
+
+    import nbformat
+
+    monkeypatch.setattr(nb, "NOTEBOOK_DIR", tmp_path)
+    doc = nbformat.read(str(nb.REPO / "notebooks" / f"{name}.ipynb"), as_version=4)
+    for c in doc.cells:
+        c.source = c.source.replace('profile = "quick"', 'profile = "smoke"')
+    nbformat.write(doc, str(tmp_path / f"{name}.ipynb"))
+    assert nb.parameters(dict(cell, profile="smoke"), name).seeds == cell["seeds"]
+    assert "not laid over the parameters cell: its defaults are unknown" in (
+        capsys.readouterr().out)
+    shutil.copyfile(nb.REPO / "notebooks" / f"{name}.ipynb", tmp_path / f"{name}.ipynb")
+    assert vars(nb.parameters(dict(cell, profile="smoke"), name)) == nb.resolve_zoo(smoke)
+
+
 @pytest.mark.parametrize("path", sorted(nb.PARAMS_DIR.glob("*/*.yaml")),
                          ids=lambda p: f"{p.parent.name}/{p.name}")
 def test_every_overlay_key_exists_in_its_notebooks_schema_and_changes_something(path):
@@ -138,7 +179,7 @@ def test_unknown_and_bad_parameters_are_errors(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="victims.*'hal'.*valid: dreamer"):
         nb.parameters(dict(base, victims=["hal"]), "01_clean_performance")
     with pytest.raises(ValueError, match="parameter 'profile': got 'fast' .*expected one of "
-                                         "'smoke', 'quick', 'paper'"):
+                                         "'smoke', 'quick', 'standard', 'paper'"):
         nb.parameters(dict(base, profile="fast"), "01_clean_performance")
     with pytest.raises(ValueError, match="parameter 'pairs': got 'some'.*'all', 'available'"):
         nb.parameters(dict(base, pairs="some"), "01_clean_performance")

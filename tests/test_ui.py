@@ -238,3 +238,28 @@ def test_a_run_loads_its_victim_once(ckpt, tmp_path, monkeypatch):
     app = ui.TestingApp(config=smoke(fresh), report_dir=tmp_path, store=tmp_path / "store")
     assert app.run() is not None, app.status.value
     assert loads == [str(fresh)]
+
+
+def test_save_report_writes_under_the_profile_the_interface_runs_under(tmp_path, monkeypatch):
+    """The report folder is figures/<profile>/reports: the notebook's profile, then the
+    configuration menu's preset once one named after a profile (smoke, quick) is loaded; a
+    folder of another name is kept as given."""
+    import arb4wm.ui.app as app_module
+
+    monkeypatch.setattr(app_module, "save_report", lambda report, results, folder: folder)
+    root = tmp_path / "figures"
+    app = ui.TestingApp(presets=ui.presets(), report_dir=root / "quick" / "reports")
+    app.report = object()  # as after a run
+    assert app.save() == root / "quick" / "reports"
+    app.preset_menu.value = "smoke"
+    assert app.save() == root / "smoke" / "reports"
+    app.c["eps"].value = 0.02  # a smoke run edited by hand is still saved with smoke
+    assert app.save() == root / "smoke" / "reports"
+    app.preset_menu.value = "quick"
+    assert app.save() == root / "quick" / "reports"
+    mine = ui.TestingApp(presets=ui.presets(), report_dir=tmp_path / "mine")
+    mine.report, mine.preset_menu.value = object(), "smoke"
+    assert mine.save() == tmp_path / "mine"
+    monkeypatch.chdir(tmp_path)  # no folder given: the repository's figures/, not the kernel's
+    assert ui.TestingApp().report_dir == REPO / "figures" / "quick" / "reports"
+    assert ui.TestingApp(profile="smoke").report_dir == REPO / "figures" / "smoke" / "reports"

@@ -43,16 +43,33 @@ def _alpha_value(text: str) -> float | None:
 
 
 class TestingApp:
-    """The interface. ``presets``: named configurations the "configuration" menu loads."""
+    """The interface. ``presets``: named configurations the "configuration" menu loads.
+
+    Save report writes to ``figures/<profile>/reports/`` for the profile the app runs under:
+    ``profile``, or the one ``report_dir`` names (``<figures>/<profile>/reports``, as notebook 08
+    passes it), until the menu loads a preset named after a profile (smoke, quick, ...), whose
+    folder beside it is used from then on. ``report_dir`` None: the repository's ``figures/``;
+    a ``report_dir`` of another form is used as it is."""
 
     def __init__(self, config: UIConfig | None = None, presets: dict | None = None,
-                 report_dir="figures/quick/reports", store=None):
+                 report_dir=None, store=None, profile: str | None = None):
         import ipywidgets as w
 
         from .. import zoo
         from ..envs import TASKS
+        from ..notebook import PROFILES, REPO
 
-        self.report_dir = Path(report_dir)
+        given = None if report_dir is None else Path(report_dir)
+        if given is None:
+            self._figures, self._fixed = REPO / "figures", None
+        elif given.name == "reports" and given.parent.name in PROFILES:
+            self._figures, self._fixed = given.parent.parent, None
+            profile = profile or given.parent.name
+        else:
+            self._figures, self._fixed = None, given
+        if profile is not None and profile not in PROFILES:
+            raise ValueError(f"profile {profile!r}: expected one of {', '.join(PROFILES)}")
+        self.profile = profile or "quick"
         # the results store its cells go to (None: the notebooks' store, $ARB4WM_RESULTS or
         # results/ at the repository root, not the kernel's working directory)
         from ..grid import default_store
@@ -136,8 +153,18 @@ class TestingApp:
             ctl.value = _alpha_text(v) if k == "alpha" else v
 
     def _load_preset(self, change) -> None:
+        from ..notebook import PROFILES
+
         if change["new"] in self.presets:
             self.set_config(self.presets[change["new"]])
+            if change["new"] in PROFILES:  # its reports go with that profile's figures
+                self.profile = change["new"]
+
+    @property
+    def report_dir(self) -> Path:
+        """Where Save report writes: ``figures/<profile>/reports`` (see the class)."""
+        return self._fixed if self._fixed is not None else (
+            self._figures / self.profile / "reports")
 
     # -- actions
     def _message(self, text: str, error: bool = False) -> None:

@@ -168,6 +168,34 @@ def test_dry_run_counts_and_estimates(tmp_path, ckpts, capsys):
     assert f"{n} cells ({n} to compute), {2 * n} episodes" in out and "estimated" in out
 
 
+def test_evaluate_prints_each_cells_mean_score_and_each_curves_nauc(tmp_path, ckpts, capsys):
+    """`arb4wm evaluate SPEC` ends with a table of its cells (episodes, mean score), the nAUC
+    of each curve over the eps grid and where the store is; with every cell already stored
+    too."""
+    from arb4wm.cli import main
+
+    d = spec(ckpts, optimizers=["fgsm"], eps=[0.0, 0.04], episode_frames=4)
+    p = write_spec(tmp_path / "s.yaml", d)
+    store = tmp_path / "st"
+    df = None
+    for computed in (3, 0):
+        assert main(["evaluate", str(p), "--store", str(store)]) == 0
+        out, err = capsys.readouterr()
+        assert f"t: computed {computed} cells" in err
+        lines = out.splitlines()
+        assert lines[0] == "t: 3 cells, 6 episodes; results in " + str(store)
+        assert lines[1].split() == ["victim", "task", "objective", "optimizer", "mode",
+                                    "defense", "eps", "episodes", "mean_score"]
+        df = grid.load(grid.Experiment.from_yaml(p), store=store)
+        mean = df[df.objective == "policy_entropy"].score.mean()
+        assert (f"r2dreamer {TASK} policy_entropy fgsm full none 0.04 2 {mean:.3f}"
+                in [" ".join(line.split()) for line in lines])
+        nauc = [i for i, line in enumerate(lines) if line.split()[-2:] == ["nAUC", "nAUC/R0"]]
+        assert len(nauc) == 1 and len(lines) == nauc[0] + 3  # a curve per attack
+        assert lines[nauc[0] + 1].split()[:5] == ["r2dreamer", TASK, "policy_entropy", "fgsm",
+                                                  "full"]
+
+
 def test_the_estimate_is_measured_with_the_other_workers_alongside(tmp_path, ckpts, monkeypatch):
     # measured one process at a time, the costs left out what a run's second worker does to the
     # first: the quick profile ran 1.25x slower than its estimate on 2 workers

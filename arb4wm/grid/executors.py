@@ -16,6 +16,7 @@ from .store import (
     check_store,
     read_error,
     write_error,
+    load,
     pending,
     read_na,
     read_replay,
@@ -802,6 +803,61 @@ def _measure_here(exp: Experiment, cells: list[Cell], repeats: int) -> Costs:
         torch.set_num_threads(threads)
 
 
+SUMMARY_ROWS = 60  # rows per table arb4wm evaluate prints; grid.load has them all
+
+
+def results_summary(exp: Experiment, store=None, limit: int = SUMMARY_ROWS) -> str:
+    """What ``arb4wm evaluate`` prints after a run: a line with the cells, the episodes and
+    where the store is; a row per stored cell (episodes, mean score); and the nAUC of each
+    undefended curve over the eps grid (:func:`arb4wm.analysis.nauc_cells`, the clean-relative
+    nAUC beside it), each table cut at ``limit`` rows."""
+    from ..analysis import nauc_cells
+
+    df = load(exp, store, missing="skip")
+    head = f"{exp.name}: {df.cell_key.nunique() if len(df) else 0} cells, {len(df)} episodes; "
+    head += f"results in {store_dir(store)}"
+    if df.empty:
+        return head
+
+    def cut(table):
+        text = table.head(limit).to_string(index=False)
+        more = len(table) - limit
+        return text + (f"\n... {more} more rows (arb4wm.grid.load has them all)"
+                       if more > 0 else "")
+
+    def modes(t):  # sparse and timed with their n
+        return [m if n is None or n != n else f"{m}:{int(n)}" for m, n in zip(t["mode"], t.n)]
+
+    d = df.assign(
+        mode=modes(df),
+        defense=[("none" if f is None or f != f else f) + ("/adaptive" if a else "")
+                 for f, a in zip(df.defense, df.adaptive)])
+    keys = ["victim", "task", "objective", "optimizer", "mode", "defense", "eps"]
+    if d.source.notna().any():  # a transfer attack's source victim
+        keys.insert(4, "source")
+        d["source"] = d.source.astype(object).where(d.source.notna(), "-")
+    cells = d.groupby(keys, sort=False).agg(
+        episodes=("score", "size"), mean_score=("score", "mean")).reset_index()
+    cells["eps"] = cells.eps.map("{:g}".format)
+    cells["mean_score"] = cells.mean_score.map("{:.3f}".format)
+    out = [head, cut(cells)]
+    try:
+        curves = nauc_cells(df, extra=("mode", "n", "source"), n_resamples=200)
+    except ValueError as err:  # no clean cell to start a curve at
+        return "\n".join(out + [f"no nAUC: {err}"])
+    if len(curves):
+        curves["mode"] = modes(curves)
+        cols = ["victim", "task", "objective", "optimizer", "mode"]
+        if curves.source.notna().any():
+            cols.insert(4, "source")
+            curves["source"] = curves.source.astype(object).where(curves.source.notna(), "-")
+        table = curves[cols].assign(
+            eps_max=curves.eps_max.map("{:g}".format), nAUC=curves.nauc.map("{:.3f}".format),
+            **{"nAUC/R0": curves.nauc_rel.map("{:.3f}".format)})
+        out += ["nAUC per curve (undefended, over each curve's eps grid):", cut(table)]
+    return "\n".join(out)
+
+
 def main_evaluate(args) -> int:
     """``arb4wm evaluate <spec.yaml>``."""
     exp = Experiment.from_yaml(args.spec)
@@ -822,4 +878,5 @@ def main_evaluate(args) -> int:
     n = run(exp, executor=args.executor, workers=args.workers, address=args.address,
             store=args.store, batch_rows=rows)
     print(f"{exp.name}: computed {n} cells; results in {store_dir(args.store)}", file=sys.stderr)
+    print(results_summary(exp, args.store))
     return 0

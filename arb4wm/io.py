@@ -100,12 +100,34 @@ class Checkpoint:
     trainer: dict | None = None
 
 
+CONFIG_KEYS = ("agent", "task", "action_dim")  # what loading any victim reads from its config
+OUR_CONFIG_KEYS = ("preset", "preset_values")  # and one of our four agents besides
+
+
+def config_lacks(config: dict) -> list[str]:
+    """The keys of :data:`CONFIG_KEYS` (and, for our agents, :data:`OUR_CONFIG_KEYS`) that
+    ``config`` lacks."""
+    ours = config.get("agent") in VARIANTS
+    return [k for k in CONFIG_KEYS + (OUR_CONFIG_KEYS if ours else ()) if k not in config]
+
+
 def save_checkpoint(path, agent: Victim, config: dict, curve: list,
                     optimizer: torch.optim.Optimizer | None = None,
                     trainer: dict | None = None, half_precision: bool = False) -> None:
     """Write a checkpoint atomically. Without ``optimizer``/``trainer`` it is a compact victim;
     ``half_precision`` stores the parameters as float16 (loading upcasts them); buffers stay
-    float32."""
+    float32. A ``config`` without what loading the victim needs (:data:`CONFIG_KEYS`) is
+    refused, naming the missing keys, and nothing is written."""
+    if not isinstance(config, dict):
+        raise CheckpointError(f"checkpoint {path}: config must be a dict, got "
+                              f"{type(config).__name__}")
+    lacking = config_lacks(config)
+    if lacking:
+        raise CheckpointError(
+            f"checkpoint {path}: config lacks {', '.join(lacking)}; loading the victim needs "
+            f"{', '.join(CONFIG_KEYS[:-1])} and {CONFIG_KEYS[-1]} (ours also "
+            f"{' and '.join(OUR_CONFIG_KEYS)}), e.g. dict(agent='pixel-ac', "
+            f"task='dmc/cartpole-balance', action_dim=1); nothing was written")
     dtype = torch.float16 if half_precision else None
     params = {name for name, _ in agent.named_parameters()}  # buffers (the two-hot bins reach
     # symexp(20) ~ 5e8, beyond float16) always stay in full precision
@@ -137,9 +159,8 @@ def load_checkpoint(path, device: str | torch.device = "auto") -> Checkpoint:
     lacking = [k for k in ("config", "model") if not isinstance(payload.get(k), dict)]
     cfg = payload.get("config") or {}
     ours = cfg.get("agent") in VARIANTS
-    lacking += [f"config.{k}" for k in ("agent", "task", "action_dim")
-                + (("preset", "preset_values") if ours else ())
-                if "config" not in lacking and k not in cfg]
+    if "config" not in lacking:
+        lacking += [f"config.{k}" for k in config_lacks(cfg)]
     if lacking:
         raise CheckpointError(f"checkpoint {path} lacks {', '.join(lacking)}: it was not written "
                               f"by arb4wm train or arb4wm import, or has been edited")

@@ -254,7 +254,7 @@ def resolve_zoo(values: dict) -> dict:
 
 
 def _victims(v, where):
-    from .agents import known_agents
+    from .agents import known_agents, plugin_hint
 
     if v in ZOO_VALUES["victims"]:
         return
@@ -262,7 +262,8 @@ def _victims(v, where):
     bad = [a for a in v if a not in agents]
     if bad or not v:
         raise SchemaError(f"{where}: victims {list(v)!r}: " + (f"unknown {bad}" if bad else
-                          "empty") + f"; valid: {', '.join(agents)}")
+                          "empty") + f"; valid: {', '.join(agents)}"
+                          + (plugin_hint() if bad else ""))
 
 
 def _nonempty(v, where):

@@ -155,3 +155,48 @@ def test_an_agent_whose_output_is_a_simple_namespace_is_attacked_in_a_batch(plug
         alone = arb4wm.evaluate(victim, TASK, attack=a, **kw)
         assert [e["score"] for e in m.episodes] == pytest.approx(
             [e["score"] for e in alone.episodes], abs=1e-6), a.objective
+
+
+def test_an_unregistered_agent_in_a_spec_is_named_with_how_to_register_it(tmp_path, monkeypatch,
+                                                                          capsys):
+    """Without $ARB4WM_PLUGINS a plugin agent's name is unknown: the error says how an agent of
+    one's own is made known, and which agents are registered."""
+    import yaml
+
+    from arb4wm import notebook as nb
+    from arb4wm.cli import main
+
+    monkeypatch.delenv("ARB4WM_PLUGINS", raising=False)
+    monkeypatch.delitem(arb4wm.agents.PLUGINS, "pixel-ac", raising=False)  # an earlier import
+    spec = tmp_path / "s.yaml"
+    spec.write_text(yaml.safe_dump(dict(
+        name="plug", victims=["pixel-ac"], tasks=[TASK], checkpoints=str(tmp_path / "{agent}.pt"),
+        objectives=["random"], optimizers=["fgsm"], eps=[0.0], seeds=[20])))
+    assert main(["evaluate", str(spec), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown victim 'pixel-ac'; valid: dreamer" in err
+    assert ("a module that $ARB4WM_PLUGINS names (on PYTHONPATH) registers it with "
+            "arb4wm.agents.register_agent: it is not set, and the registered agents are none"
+            in err)
+    with pytest.raises(ValueError, match=r"unknown \['pixel-ac'\].*\$ARB4WM_PLUGINS names"):
+        nb.check_parameters(dict(victims=["pixel-ac"]), "01_clean_performance", "01",
+                            complete=False)
+
+
+def test_a_checkpoint_whose_config_lacks_what_loading_needs_is_refused_when_saved(plugin,
+                                                                                 tmp_path):
+    import torch
+
+    torch.manual_seed(0)
+    model = plugin.PixelActorCritic(action_dim=1)
+    path = tmp_path / "pixel-ac.pt"
+    with pytest.raises(ValueError, match=r"pixel-ac.pt: config lacks action_dim; loading the "
+                                         r"victim needs agent, task and action_dim"):
+        save_checkpoint(path, model, dict(agent="pixel-ac", task=TASK), [])
+    assert not path.exists()
+    ours = zoo.load("r2dreamer", TASK, device="cpu")
+    with pytest.raises(ValueError, match="config lacks preset, preset_values; .*\\(ours also "
+                                         "preset and preset_values"):
+        save_checkpoint(path, ours, dict(agent="r2dreamer", task=TASK, action_dim=1), [])
+    save_checkpoint(path, model, dict(agent="pixel-ac", task=TASK, action_dim=1), [])
+    assert arb4wm.load_victim(path, device="cpu").action_dim == 1

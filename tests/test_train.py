@@ -241,10 +241,12 @@ def test_keep_candidate_holds_the_k_best_and_replaces_a_rerun_step(tmp_path):
     v = make_agent("dreamer", dataclasses.replace(get_preset("tiny"), **SMALL), TASK,
                    device="cpu")
 
+    loadable = dict(agent="dreamer", task=TASK, action_dim=v.action_dim, preset="custom",
+                    preset_values=v.preset.to_dict())  # what save_checkpoint requires
+
     def offer(step, score, ret=None):
         sel = dict(step=step, score=score, **({} if ret is None else {"return": ret}))
-        return keep_candidate(tmp_path, v, dict(agent="dreamer", steps=step, selected=sel), [],
-                              keep=2)
+        return keep_candidate(tmp_path, v, dict(loadable, steps=step, selected=sel), [], keep=2)
 
     kept = [offer(s, x) for s, x in ((0, 0.2), (10, 0.5), (20, 0.5), (30, 0.1), (40, 0.9))]
     assert kept == [True, True, True, False, True]  # 0.5 at 20 displaced 0.2; 0.1 never entered
@@ -253,7 +255,7 @@ def test_keep_candidate_holds_the_k_best_and_replaces_a_rerun_step(tmp_path):
     assert offer(40, 0.3) and sorted(candidate_scores(tmp_path).values()) == [(0.3, 40), (0.5, 20)]
     # more files than kept (a resume with a smaller K): pruned even when the new one is not kept,
     # and a re-evaluated step that no longer qualifies goes
-    cfg = dict(agent="dreamer", steps=40, selected=dict(step=40, score=0.0))
+    cfg = dict(loadable, steps=40, selected=dict(step=40, score=0.0))
     assert not keep_candidate(tmp_path, v, cfg, [], keep=1)
     assert [p.name for p in tmp_path.iterdir()] == ["step-0000020.pt"]
     # equal scores (MetaWorld's long run of 0 successes): the higher mean return ranks first,
@@ -265,7 +267,7 @@ def test_keep_candidate_holds_the_k_best_and_replaces_a_rerun_step(tmp_path):
     assert kept == [True, True, True, False, False]  # 1000 at 30: later, but nearer nothing
     assert sorted(candidate_scores(tmp_path).values()) == [(0.0, 10), (0.0, 20)]
     # weights saved before selections recorded a return: the one their evaluation logged
-    old = dict(agent="dreamer", steps=50, selected=dict(step=50, score=0.0))
+    old = dict(loadable, steps=50, selected=dict(step=50, score=0.0))
     save_checkpoint(tmp_path / "step-0000050.pt", v, old,
                     [dict(kind="eval", step=50, score=0.0, returns=[3000.0, 2000.0])])
     assert selected_return(old["selected"], [dict(kind="eval", step=50, returns=[3.0, 2.0])]) == 2.5
@@ -278,7 +280,9 @@ def test_a_fresh_run_drops_candidates_an_earlier_unsaved_run_left(tmp_path):
     out = tmp_path / "run"
     stale = out / "candidates" / "step-0000999.pt"
     v = make_agent("dreamer", dataclasses.replace(get_preset("tiny"), **SMALL), TASK, device="cpu")
-    save_checkpoint(stale, v, dict(agent="dreamer", selected=dict(step=999, score=2.0)), [])
+    save_checkpoint(stale, v, dict(agent="dreamer", task=TASK, action_dim=v.action_dim,
+                                   preset="custom", preset_values=v.preset.to_dict(),
+                                   selected=dict(step=999, score=2.0)), [])
     train("r2dreamer", TASK, steps=40, out=out, seed=1, keep_candidates=3, **SMOKE)
     held = arb4wm.train.candidate_scores(out / "candidates")
     assert not stale.exists() and held and all(step <= 40 for _, step in held.values())

@@ -97,5 +97,18 @@ def known_agents() -> tuple[str, ...]:
     return (*VARIANTS, *PLUGINS)
 
 
+def plugin_hint() -> str:
+    """What an error naming an unknown agent adds: how an agent of one's own is made known
+    ($ARB4WM_PLUGINS, and what it holds now) and which agents are registered."""
+    import os
+
+    load_plugins()
+    modules = os.environ.get(PLUGIN_ENV, "").strip()
+    now = f"it is {modules!r}" if modules else "it is not set"
+    return (f"; an agent of your own is known once a module that ${PLUGIN_ENV} names (on "
+            f"PYTHONPATH) registers it with arb4wm.agents.register_agent: {now}, and the "
+            f"registered agents are {', '.join(PLUGINS) or 'none'}")
+
+
 __all__ = ["AGENTS", "PRESETS", "Preset", "State", "StepOutput", "Victim", "get_preset",
-           "known_agents", "make_agent", "register_agent", "resolve_device"]
+           "known_agents", "make_agent", "plugin_hint", "register_agent", "resolve_device"]

@@ -860,7 +860,16 @@ def results_summary(exp: Experiment, store=None, limit: int = SUMMARY_ROWS) -> s
 
 def main_evaluate(args) -> int:
     """``arb4wm evaluate <spec.yaml>``."""
-    exp = Experiment.from_yaml(args.spec)
+    import re
+
+    from ..agents import plugin_hint
+
+    try:
+        exp = Experiment.from_yaml(args.spec)
+    except ValueError as err:  # an agent of the user's own, without the module registering it
+        if not re.search(r": unknown (victim|transfer source) '", str(err)):
+            raise
+        raise type(err)(f"{err}{plugin_hint()}") from None
     exp.report_left_out(lambda m: print(m, file=sys.stderr))
     if args.dry_run:
         info = dry_run(exp, args.store, workers=args.workers if args.executor == "local" else None)

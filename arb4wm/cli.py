@@ -691,8 +691,11 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(func=_cmd_reproduce)
 
     ui = sub.add_parser("ui", help="serve the testing interface (Voila) on localhost")
-    ui.add_argument("--port", type=int, default=8866)
-    ui.add_argument("--host", default="127.0.0.1")
+    ui.add_argument("--port", type=int, default=8866,
+                    help="TCP port the page is served on (default 8866)")
+    ui.add_argument("--host", default="127.0.0.1",
+                    help="address the server listens on (default 127.0.0.1: this machine only; "
+                         "0.0.0.0: every interface)")
     ui.set_defaults(func=_cmd_ui)
 
     z = sub.add_parser("zoo", help="list the shipped victims (or add a finished run)")

@@ -263,3 +263,15 @@ def test_save_report_writes_under_the_profile_the_interface_runs_under(tmp_path,
     monkeypatch.chdir(tmp_path)  # no folder given: the repository's figures/, not the kernel's
     assert ui.TestingApp().report_dir == REPO / "figures" / "quick" / "reports"
     assert ui.TestingApp(profile="smoke").report_dir == REPO / "figures" / "smoke" / "reports"
+
+
+def test_ui_help_says_what_port_and_host_are(capsys):
+    from arb4wm.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["ui", "--help"])
+    assert exit_.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--port PORT TCP port the page is served on (default 8866)" in text
+    assert ("--host HOST address the server listens on (default 127.0.0.1: this machine only; "
+            "0.0.0.0: every interface)") in text

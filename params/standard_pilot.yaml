@@ -2,11 +2,14 @@
 # pooled difference (analysis.strength_pilot: APGD against PGD, nAUC over eps 0-0.08, paired by
 # seed, pooled over the cells) and fixes the standard profile's n from it: the smallest n >= 10
 # at which the one-sided t-test at delta = 0.02 nAUC has 80% power. Its seeds are the pilot
-# block (arb4wm.seeds: 120-149), never reported. One gated victim per task.
+# block (arb4wm.seeds: 120-149), never reported. One victim per task: the first, in the order
+# dreamer, r2dreamer, infonce, dreamerpro, that passes the gate and meets the floor, else the
+# first that passes the gate (arb4wm zoo); reacher-easy has none (no victim passes its gate).
+# One objective, value suppression (docs/standard.md says why).
 name: standard-pilot
 victims: [dreamer, r2dreamer, infonce, dreamerpro]
-tasks: [dmc/cartpole-balance, dmc/reacher-easy, dmc/walker-stand, dmc/ball-in-cup-catch, metaworld/button-press, metaworld/reach]
-pairs: [dreamer@dmc/cartpole-balance, r2dreamer@dmc/reacher-easy, r2dreamer@dmc/walker-stand, r2dreamer@dmc/ball-in-cup-catch, infonce@metaworld/button-press, infonce@metaworld/reach]
+tasks: [dmc/cartpole-balance, dmc/walker-stand, dmc/ball-in-cup-catch, metaworld/button-press, metaworld/reach]
+pairs: [dreamer@dmc/cartpole-balance, infonce@dmc/walker-stand, dreamer@metaworld/button-press]
 checkpoints: zoo
 objectives: [value_suppression]
 optimizers: [pgd, apgd]

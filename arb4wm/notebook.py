@@ -18,10 +18,9 @@ from dataclasses import dataclass, fields
 from types import SimpleNamespace
 from typing import Literal
 
+from .profiles import PROFILES, REPO  # noqa: F401 - their names here too
 from .schema import SchemaError, build, check, hints, number, positive_int, read_yaml, seeds
 
-PROFILES = ("smoke", "quick", "standard", "paper")
-REPO = Path(__file__).resolve().parent.parent
 NOTEBOOK_DIR = REPO / "notebooks"
 PARAMS_DIR = REPO / "params"
 

@@ -90,6 +90,7 @@ def test_the_grid_records_cells_that_do_not_apply_and_computes_the_rest(plugin, 
     assert grid.run(exp, store=store, progress=False) == 0
 
 
+@pytest.mark.slow
 def test_notebook_02_runs_on_a_plugged_in_agent(plugin, tmp_path):
     path = pixel_ac(plugin, tmp_path)
     shutil.copyfile(zoo.path("r2dreamer", TASK), tmp_path / f"r2dreamer-{path.name[9:]}")
@@ -175,9 +176,10 @@ def test_an_unregistered_agent_in_a_spec_is_named_with_how_to_register_it(tmp_pa
     assert main(["evaluate", str(spec), "--dry-run"]) == 2
     err = capsys.readouterr().err
     assert "unknown victim 'pixel-ac'; valid: dreamer" in err
+    registered = ", ".join(arb4wm.agents.PLUGINS) or "none"  # what other tests registered
     assert ("a module that $ARB4WM_PLUGINS names (on PYTHONPATH) registers it with "
-            "arb4wm.agents.register_agent: it is not set, and the registered agents are none"
-            in err)
+            "arb4wm.agents.register_agent: it is not set, and the registered agents are "
+            f"{registered}" in err)
     with pytest.raises(ValueError, match=r"unknown \['pixel-ac'\].*\$ARB4WM_PLUGINS names"):
         nb.check_parameters(dict(victims=["pixel-ac"]), "01_clean_performance", "01",
                             complete=False)

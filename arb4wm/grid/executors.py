@@ -809,10 +809,8 @@ SUMMARY_ROWS = 60  # rows per table arb4wm evaluate prints; grid.load has them a
 def results_summary(exp: Experiment, store=None, limit: int = SUMMARY_ROWS) -> str:
     """What ``arb4wm evaluate`` prints after a run: a line with the cells, the episodes and
     where the store is; a row per stored cell (episodes, mean score); and the nAUC of each
-    undefended curve over the eps grid (:func:`arb4wm.analysis.nauc_cells`, the clean-relative
-    nAUC beside it), each table cut at ``limit`` rows."""
-    from ..analysis import nauc_cells
-
+    undefended curve over the eps grid (Eq. 14 of the mean curve, the clean-relative nAUC
+    beside it), each table cut at ``limit`` rows."""
     df = load(exp, store, missing="skip")
     head = f"{exp.name}: {df.cell_key.nunique() if len(df) else 0} cells, {len(df)} episodes; "
     head += f"results in {store_dir(store)}"
@@ -841,10 +839,9 @@ def results_summary(exp: Experiment, store=None, limit: int = SUMMARY_ROWS) -> s
     cells["eps"] = cells.eps.map("{:g}".format)
     cells["mean_score"] = cells.mean_score.map("{:.3f}".format)
     out = [head, cut(cells)]
-    try:
-        curves = nauc_cells(df, extra=("mode", "n", "source"), n_resamples=200)
-    except ValueError as err:  # no clean cell to start a curve at
-        return "\n".join(out + [f"no nAUC: {err}"])
+    curves = _summary_curves(df)
+    if isinstance(curves, str):  # no clean cell to start a curve at
+        return "\n".join(out + [f"no nAUC: {curves}"])
     if len(curves):
         curves["mode"] = modes(curves)
         cols = ["victim", "task", "objective", "optimizer", "mode"]
@@ -856,6 +853,34 @@ def results_summary(exp: Experiment, store=None, limit: int = SUMMARY_ROWS) -> s
             **{"nAUC/R0": curves.nauc_rel.map("{:.3f}".format)})
         out += ["nAUC per curve (undefended, over each curve's eps grid):", cut(table)]
     return "\n".join(out)
+
+
+def _summary_curves(df):
+    """Per undefended attacked curve (victim, task, objective, optimizer, mode, n, source): the
+    nAUC of its mean curve over the eps grid, from the victim's undefended clean cell at eps 0,
+    on the seeds every point has (:func:`arb4wm.metrics.nauc`; the tables' intervals are
+    :func:`arb4wm.analysis.nauc_cells`'). A string says why there is none."""
+    import pandas as pd
+
+    from .. import metrics
+
+    d = df[df.defense.isna()]
+    clean = d[(d.eps == 0) & d.source.isna()]
+    keys = ["victim", "task", "objective", "optimizer", "mode", "n", "source"]
+    rows = []
+    for key, g in d[d.eps > 0].groupby(keys, sort=False, dropna=False):
+        info = dict(zip(keys, key))
+        c = clean[(clean.victim == info["victim"]) & (clean.task == info["task"])]
+        if c.empty:
+            return f"no clean cell for {info['victim']} on {info['task']}: nAUC needs eps = 0"
+        m = pd.concat([c, g]).pivot_table(index="episode_seed", columns="eps",
+                                          values="score").dropna()
+        if m.empty:
+            continue
+        eps, curve = m.columns.to_numpy(dtype=float), m.to_numpy().mean(axis=0)
+        rows.append(dict(info, eps_max=float(eps[-1]), nauc=float(metrics.nauc(eps, curve)),
+                         nauc_rel=float(metrics.clean_relative_nauc(eps, curve))))
+    return pd.DataFrame(rows, columns=keys + ["eps_max", "nauc", "nauc_rel"])
 
 
 def main_evaluate(args) -> int:

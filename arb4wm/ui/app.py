@@ -57,7 +57,7 @@ class TestingApp:
 
         from .. import zoo
         from ..envs import TASKS
-        from ..notebook import PROFILES, REPO
+        from ..profiles import PROFILES, REPO
 
         given = None if report_dir is None else Path(report_dir)
         if given is None:
@@ -153,7 +153,7 @@ class TestingApp:
             ctl.value = _alpha_text(v) if k == "alpha" else v
 
     def _load_preset(self, change) -> None:
-        from ..notebook import PROFILES
+        from ..profiles import PROFILES
 
         if change["new"] in self.presets:
             self.set_config(self.presets[change["new"]])

@@ -327,7 +327,7 @@ def standing(e: dict, episode_frames: int | None = None) -> tuple[bool, str]:
     file it ships; None: full length, the gate itself) and, at full length, its gate-block
     clean score meets its task's convergence floor (:func:`arb4wm.analysis.convergence_floor`,
     a full-length plateau; a task without a published curve has none)."""
-    from ..analysis import convergence_floor
+    from ..reference import convergence_floor
 
     g = gate_result(e, episode_frames)
     at = "" if episode_frames is None else f" at {episode_frames} frames"

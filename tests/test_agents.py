@@ -34,6 +34,7 @@ def test_unknown_names_list_the_valid_ones():
 
 
 @pytest.mark.parametrize("agent_name", AGENTS)
+@pytest.mark.slow
 def test_paper_preset_parameter_count_matches_reference(agent_name):
     v = Victim(agent_name, get_preset("paper"), 6)
     n = sum(p.numel() for p in v.trainable_parameters())
@@ -44,6 +45,7 @@ def test_paper_preset_parameter_count_matches_reference(agent_name):
 
 @pytest.mark.parametrize("preset", ["tiny", "paper"])
 @pytest.mark.parametrize("agent_name", AGENTS)
+@pytest.mark.slow
 def test_observe_shapes(agent_name, preset):
     p = get_preset(preset)
     v = make_agent(agent_name, preset, "dmc/reacher-easy", device="cpu")
@@ -75,6 +77,7 @@ def test_loss_terms_are_exactly_the_variants_own(agent_name):
 
 
 @pytest.mark.parametrize("agent_name", AGENTS)
+@pytest.mark.slow
 def test_updates_on_a_fixed_batch_reduce_the_world_model_loss(agent_name):
     torch.manual_seed(0)
     p = dataclasses.replace(SMALL, lr=1e-3, warmup=1, proto_freeze_updates=0)

@@ -107,6 +107,7 @@ def clean_run(victim):
 
 
 @pytest.mark.skipif((__import__("os").cpu_count() or 1) < 2, reason="needs 2 cores")
+@pytest.mark.slow
 def test_an_attacked_cell_gives_the_same_numbers_whatever_the_callers_thread_count():
     # a trained victim: on an untrained one the rounding differences never flip a step's sign
     # in so short a run (with the old code this victim's runs differed within 6 steps)
@@ -210,6 +211,7 @@ def test_timed_mode_spends_the_sparse_budget_where_the_victim_is_most_sensitive(
     assert list(done.left) == [2, 1]  # the live one was forced: 2 left, 1 step to go
 
 
+@pytest.mark.slow
 def test_timed_mode_attacks_as_many_steps_as_sparse_and_decides_per_episode(victim):
     kw = dict(objective="policy_entropy", optimizer="fgsm", eps=EPS, n=3, episode_frames=12,
               progress=False, workers=0, record=3)
@@ -234,6 +236,7 @@ def test_timed_mode_attacks_as_many_steps_as_sparse_and_decides_per_episode(vict
 # --- 6-9, 15: strength and direction --------------------------------------------------------
 
 @pytest.mark.parametrize("objective", GRADIENT_OBJECTIVES)
+@pytest.mark.slow
 def test_pgd_beats_fgsm_and_random_and_moves_its_quantity(victim, setting, objective):
     x = setting[0]
     loss_fn = loss_of(victim, setting, objective)
@@ -251,6 +254,7 @@ def test_pgd_beats_fgsm_and_random_and_moves_its_quantity(victim, setting, objec
     assert p.mean() > base.mean(), (objective, base, p)
 
 
+@pytest.mark.slow
 def test_objective_directions_in_their_own_terms(victim, setting):
     x, state, first, ref, clean = setting
     g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
@@ -341,6 +345,7 @@ def test_defenses_change_the_frame_and_keep_the_range(setting):
         assert (y - x).abs().mean() > 1e-4, name
 
 
+@pytest.mark.slow
 def test_eot_on_a_deterministic_pipeline_equals_the_plain_attack(victim):
     kw = dict(seeds=[20, 21], objective="policy_entropy", optimizer="pgd", eps=EPS,
               defense="median", adaptive=True, episode_frames=8, progress=False, workers=0)
@@ -350,6 +355,7 @@ def test_eot_on_a_deterministic_pipeline_equals_the_plain_attack(victim):
     np.testing.assert_allclose(one.steps["policy_kl"], four.steps["policy_kl"], rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_adaptive_attack_is_at_least_as_strong_on_its_objective(victim, setting):
     x, state, first, ref, _ = setting
     d = make_defense("jpeg", quality=50)
@@ -368,6 +374,7 @@ def test_adaptive_attack_is_at_least_as_strong_on_its_objective(victim, setting)
 
 # --- evaluator: transfer, determinism, bad input ---------------------------------------------
 
+@pytest.mark.slow
 def test_transfer_and_determinism(victim):
     source = make_agent("infonce", PRESET, TASK, device="cpu", seed=5).eval()
     kw = dict(seeds=[20, 21], objective="policy_entropy", optimizer="mifgsm", eps=EPS,
@@ -385,6 +392,7 @@ def test_transfer_and_determinism(victim):
     assert noisy.episodes == again.episodes
 
 
+@pytest.mark.slow
 def test_the_transfer_attacker_never_reads_the_victims_latent_draw(victim, monkeypatch):
     """A transfer source crafts from its own latent stream: re-keying the victim's LATENT
     stream leaves the first frame's perturbation bitwise unchanged (it changed before protocol
@@ -456,6 +464,7 @@ def test_optimizers_agree_with_torchattacks():
         torch.testing.assert_close(ours[name], theirs[name].to(x.dtype), atol=1e-5, rtol=0)
 
 
+@pytest.mark.slow
 def test_apgd_agrees_with_torchattacks():
     """APGD (Croce & Hein 2020) against torchattacks.APGD(loss="ce") from the same random
     start: the same adversarial examples, with one restart and with three (torchattacks'
@@ -575,6 +584,7 @@ def _spy_generators(monkeypatch, victim, defense=None):
 
 
 @pytest.mark.parametrize("objective", ["policy_divergence", "value_suppression"])
+@pytest.mark.slow
 def test_the_attacker_does_not_know_the_victims_latent_draw(victim, setting, objective,
                                                             monkeypatch):
     """The victim's own observation (and the shadow's) at step t use g(t, LATENT); the attack's
@@ -600,6 +610,7 @@ def test_the_attacker_does_not_know_the_victims_latent_draw(victim, setting, obj
     assert len(seeds) == 1 + 10 * 2 and len(set(seeds)) == 21 and victims_draw not in seeds
 
 
+@pytest.mark.slow
 def test_eot_draws_fresh_defense_samples_at_every_iteration(victim, setting, monkeypatch):
     """EOT over a random defense: 10 PGD iterations x 8 samples = 80 different draws (failed
     before: the same 8 draws g(t, EOT + j) at every iteration), none of them the defense's own
@@ -649,6 +660,7 @@ def test_recorded_perturbations_are_exact_and_within_the_budget(victim):
     assert attacked.min() >= -1e-7 and attacked.max() <= 1 + 1e-7
 
 
+@pytest.mark.slow
 def test_an_episodes_numbers_do_not_depend_on_its_place_in_the_batch(victim):
     """Every draw of an episode comes from its own seed's generators (before: latent noise was
     drawn per batch row, so seed 20 scored differently at position 0 and 1). A permuted seed
@@ -751,6 +763,7 @@ def test_each_objective_and_its_gradient_do_not_depend_on_the_batch_size(agent_t
                                            msg=lambda m, i=i, j=j, k=name: f"{k}, rows {i}:{j}: {m}")
 
 
+@pytest.mark.slow
 def test_a_seed_evaluated_alone_gives_the_numbers_it_gives_in_any_batch():
     """Issue 26, item 1: seed 20 alone, and beside other seeds in batches of other sizes, gives
     identical per-episode and per-step numbers under a PGD attack (before: the batch size
@@ -779,6 +792,7 @@ def test_row_generators_draw_each_row_from_its_own_generator():
         rand((3, 2), gens(1, 2))
 
 
+@pytest.mark.slow
 def test_each_optimizer_raises_its_objective_on_the_states_of_clean_play():
     """arb4wm.strength: on the same states every optimizer's perturbation raises the
     objective's expected value (fresh latent draws no attack used) above the unperturbed
@@ -806,6 +820,7 @@ def test_each_optimizer_raises_its_objective_on_the_states_of_clean_play():
         objective_attained(victim, "dmc/cartpole-balance", "random", 0.04, seeds=[20])
 
 
+@pytest.mark.slow
 def test_the_strength_command_prints_each_optimizers_attained_objective(tmp_path, capsys):
     from arb4wm import cli
     from helpers import save_untrained
@@ -839,6 +854,7 @@ def _same_results(many, alone, attacks):
                                           err_msg=f"{a.objective} {a.optimizer}: {name}")
 
 
+@pytest.mark.slow
 def test_cells_run_together_give_each_the_numbers_it_gives_alone():
     """evaluate_many: one lockstep batch for a clean run, random noise and every objective
     under PGD (10 and 20 iterations), FGSM and APGD on a zoo victim gives, episode for episode
@@ -865,6 +881,7 @@ def test_cells_run_together_give_each_the_numbers_it_gives_alone():
     assert len({m.episodes[0]["score"] for m in many}) > 3  # the attacks do differ
 
 
+@pytest.mark.slow
 def test_cells_with_a_defense_or_a_timed_mode_run_together_as_alone(victim):
     """The adaptive attack through a random defense (EOT draws) and the timed mode (decided
     online per episode) in a batch, beside the clean run; a batch must share its mode and

@@ -55,6 +55,7 @@ def test_train_warns_when_its_threads_and_the_busy_cores_exceed_the_machine(
                                               else f"--threads {threads}") in lines[0]
 
 
+@pytest.mark.slow
 def test_bench_envs_compares_each_look_with_the_default_in_one_run():
     from arb4wm.bench import bench_envs
 

@@ -36,6 +36,7 @@ def _holder(folder):
     return proc
 
 
+@pytest.mark.slow
 def test_a_run_folder_is_held_by_one_live_process_at_a_time(tmp_path):
     """Two trainings of one run folder never overlap: a second one fails naming the holder (or
     waits, as a job Ray started again does), and a holder killed with SIGKILL (a lost node)
@@ -61,6 +62,7 @@ def test_a_run_folder_is_held_by_one_live_process_at_a_time(tmp_path):
     assert ck.config["steps"] == 8
 
 
+@pytest.mark.slow
 def test_a_waiting_hold_starts_when_the_holder_dies(tmp_path):
     proc = _holder(tmp_path)
     t0 = time.time()
@@ -73,6 +75,7 @@ def test_a_waiting_hold_starts_when_the_holder_dies(tmp_path):
     assert proc.returncode == -9 and waited > 0.5
 
 
+@pytest.mark.slow
 def test_a_paper_scale_dry_run_lists_80_jobs_with_their_resources():
     r = subprocess.run([sys.executable, "-m", "arb4wm.cli", "zoo", "train", "--preset", "paper",
                         "--dry-run", "--no-measure"], capture_output=True, text=True,
@@ -92,6 +95,7 @@ def test_a_paper_scale_dry_run_lists_80_jobs_with_their_resources():
         cluster.plan(["dreamer"], [TASK], preset="huge")
 
 
+@pytest.mark.slow
 def test_a_measured_dry_run_estimates_each_job_from_a_timed_update():
     jobs = cluster.plan(["dreamer"], [TASK], seeds=[0, 1], steps=1000)
     info = cluster.dry_run(jobs, device="cpu")
@@ -111,6 +115,7 @@ def _log_is_unbroken(path, steps):
     assert losses == sorted(set(losses))
 
 
+@pytest.mark.slow
 def test_zoo_train_on_a_ray_cluster_survives_losing_a_node(tmp_path, capfd):
     """A head and two one-CPU worker nodes train four tiny victims; the worker running a job
     that has saved a checkpoint is killed. Ray starts that job again on a new node, where it

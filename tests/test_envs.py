@@ -57,6 +57,7 @@ ACTION_DIMS = {"dmc/reacher": 2, "dmc/walker": 6, "dmc/ball-in-cup": 2, "dmc/car
 
 
 @pytest.mark.parametrize("task_id", ALL)
+@pytest.mark.slow
 def test_reset_step_shapes_and_bounds(task_id):
     env = make_env(task_id, seed=20, episode_frames=SHORT)
     try:
@@ -103,6 +104,7 @@ def _rollout(env, seed, actions, close=True):
 
 
 @pytest.mark.parametrize("task_id", ALL)
+@pytest.mark.slow
 def test_determinism_in_a_fresh_and_a_reused_env(task_id):
     """Seed 20 gives the same episode in a fresh env and in an env that has already played
     another seed's episode and is reset with 20 again."""
@@ -121,6 +123,7 @@ def test_determinism_in_a_fresh_and_a_reused_env(task_id):
 
 # one task per simulator backend: the pool builds its envs with make_env whatever the task
 @pytest.mark.parametrize("task_id", ["dmc/walker-stand", "metaworld/reach"])
+@pytest.mark.slow
 def test_determinism_in_a_pool(task_id):
     """Seed 20 gives in a worker process of a pool between seeds 19 and 21 (one worker: another
     process, whose own global random state must not leak into the episode) what it gives alone."""
@@ -214,6 +217,7 @@ with EnvPool("dmc/reacher-easy", [20, 21], episode_frames=8, workers=2) as pool:
     assert "stepped (2, 3, 64, 64) caught 1" in out.stdout
 
 
+@pytest.mark.slow
 def test_metaworld_success_is_recorded_at_any_step():
     from metaworld.policies import SawyerReachV3Policy
 
@@ -274,6 +278,7 @@ def _frames(task_id, render="default"):
     return np.stack(frames)
 
 
+@pytest.mark.slow
 def test_default_look_frames_are_unchanged_for_all_20_tasks():
     """tests/data/default_frames.npz was written by the code before render looks existed
     (commit 59fd343, this recipe): the default look must give the same frames. A software
@@ -289,6 +294,7 @@ def test_default_look_frames_are_unchanged_for_all_20_tasks():
 
 
 @pytest.mark.parametrize("task_id", ["dmc/walker-stand", "metaworld/reach"])
+@pytest.mark.slow
 def test_a_cheaper_look_changes_few_pixels_and_is_its_own(task_id):
     default, cheap = _frames(task_id), _frames(task_id, "shadow512")
     changed = (default != cheap).mean()
@@ -307,6 +313,7 @@ def test_an_unknown_look_names_the_valid_ones():
         EnvPool("dmc/cartpole-balance", [0], render=True)
 
 
+@pytest.mark.slow
 def test_an_env_reset_for_another_episode_renders_what_a_fresh_env_does():
     """A DMC env renders through one camera kept for its life (physics.render built one per
     frame): after an episode and a reset to another seed, its frames are a fresh env's, on
@@ -332,6 +339,7 @@ def test_an_env_reset_for_another_episode_renders_what_a_fresh_env_does():
 
 
 @pytest.mark.parametrize("task_id", ["dmc/walker-stand", "metaworld/reach"])
+@pytest.mark.slow
 def test_envs_of_a_task_share_one_render_context_and_each_renders_its_own_frames(task_id):
     """Every env of a task renders through one render context of the process (each env had
     GL and render contexts of its own, built on its first reset): each env's frames are still

@@ -98,6 +98,7 @@ def test_pairs_available_leaves_out_only_the_pairs_without_a_checkpoint(ckpts):
         grid.Experiment.from_dict(dict(d, pairs="some"))
 
 
+@pytest.mark.slow
 def test_run_load_skip_and_recompute_corrupt(tmp_path, ckpts, capsys):
     exp = grid.Experiment.from_dict(spec(ckpts))
     store = tmp_path / "store"
@@ -122,6 +123,7 @@ def test_run_load_skip_and_recompute_corrupt(tmp_path, ckpts, capsys):
         grid.load(grid.Experiment.from_dict(spec(ckpts, eps=[0.0, 0.1])), store=store)
 
 
+@pytest.mark.slow
 def test_convergence_cells_rerun_sampled_iterative_curves_apart_from_the_tables(tmp_path, ckpts):
     import dataclasses
 
@@ -196,6 +198,7 @@ def test_evaluate_prints_each_cells_mean_score_and_each_curves_nauc(tmp_path, ck
                                                   "full"]
 
 
+@pytest.mark.slow
 def test_the_estimate_is_measured_with_the_other_workers_alongside(tmp_path, ckpts, monkeypatch):
     # measured one process at a time, the costs left out what a run's second worker does to the
     # first: the quick profile ran 1.25x slower than its estimate on 2 workers
@@ -247,6 +250,7 @@ sys.exit(main(sys.argv[3:]))
 
 
 @pytest.mark.parametrize("at, where", [(3, "inside"), (4, "inside"), (3, "before")])
+@pytest.mark.slow
 def test_killed_evaluate_resumes_without_loss_or_duplicates(tmp_path, ckpts, at, where):
     """``arb4wm evaluate`` killed at a chosen point of its writes (each cell writes its
     per-step sidecar, then its shard: write 3 is the second cell's sidecar, 4 its shard), in
@@ -276,6 +280,7 @@ def test_killed_evaluate_resumes_without_loss_or_duplicates(tmp_path, ckpts, at,
     np.testing.assert_array_equal(a.mean_policy_kl.to_numpy(), b.mean_policy_kl.to_numpy())
 
 
+@pytest.mark.slow
 def test_two_evaluate_runs_on_one_store_compute_each_cell_once(tmp_path, ckpts):
     """Two ``arb4wm evaluate`` of one spec on one store at once: every cell is claimed by one
     of them (an OS lock), the other waits for it, so together they compute each cell once."""
@@ -294,6 +299,7 @@ def test_two_evaluate_runs_on_one_store_compute_each_cell_once(tmp_path, ckpts):
     assert len(_shards(store)) == n
 
 
+@pytest.mark.slow
 def test_process_workers_match_the_in_process_executor(tmp_path, ckpts):
     """(The Ray executor's numbers against in-process: the lost-node test below, on a real
     multi-node cluster.)"""
@@ -306,6 +312,7 @@ def test_process_workers_match_the_in_process_executor(tmp_path, ckpts):
     np.testing.assert_array_equal(ref.mean_policy_kl.to_numpy(), got.mean_policy_kl.to_numpy())
 
 
+@pytest.mark.slow
 def test_a_grid_on_a_ray_cluster_survives_losing_a_node(tmp_path, ckpts, capfd):
     """A real multi-node Ray cluster on this machine (a head and two one-CPU worker nodes): a
     worker node is killed while it runs a cell; Ray runs that cell again on the other node, and
@@ -440,6 +447,7 @@ def test_the_command_line_and_the_notebooks_share_one_store_wherever_they_start(
     assert grid.store_dir() == tmp_path / "results"
 
 
+@pytest.mark.slow
 def test_cells_are_batched_by_victim_task_and_defense_and_give_the_numbers_of_one_at_a_time(
         tmp_path, ckpts):
     """A local run computes the cells that differ only in their attack together
@@ -528,6 +536,7 @@ def test_a_spec_can_name_exactly_its_pairs_one_per_task():
             grid.Experiment.from_dict(dict(d, pairs=bad), source="spec.yaml")
 
 
+@pytest.mark.slow
 def test_verify_finds_every_kind_of_damage_to_a_store(tmp_path, ckpts):
     from arb4wm.grid import store as st
 

@@ -75,6 +75,7 @@ def replay(victim, d, variant):
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.slow
 def test_an_imported_victim_reproduces_the_references_outputs(variant, tmp_path):
     d = np.load(FIX / variant / "outputs.npz")
     victim = imported(variant, tmp_path)

@@ -44,6 +44,7 @@ def _shot(tmp_path: Path, name: str) -> Path:
     ("02_attack_objectives", "attack_curves"),
     ("08_testing_interface", "Safety report"),
 ])
+@pytest.mark.slow
 def test_a_notebook_runs_all_cells_in_jupyterlab(tmp_path, name, check):
     notebook = _prepare(tmp_path, name)
     shot = _shot(tmp_path, f"jupyterlab_{name[:2]}.png")

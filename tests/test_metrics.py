@@ -689,6 +689,7 @@ def test_the_settings_comparison_pairs_each_gap_by_episode_seed():
     assert analysis.setting_share(only_val, n_resamples=200)[2] == 0.0  # paper, every resample
 
 
+@pytest.mark.slow
 def test_the_share_expected_by_chance_is_what_exchangeable_optimizers_give():
     """setting_null_share: with every optimizer's nAUC an exchangeable draw, strong's best of
     three (FGSM shared) is at least as damaging as paper's best of two in 3 cells of 4, as

@@ -307,6 +307,7 @@ def test_a_ragged_zoo_is_left_out_and_reported(capsys):
 
 
 @needs_zoo
+@pytest.mark.slow
 def test_smoke_profile_through_papermill(tmp_path):
     figs, store = tmp_path / "figures", tmp_path / "store"
     records = reproduce.run("smoke", out_root=tmp_path, progress=False,
@@ -436,6 +437,7 @@ def test_smoke_profile_through_papermill(tmp_path):
                for t in timings["notebooks"].values())
 
 
+@pytest.mark.slow
 def test_a_failing_notebook_is_named_with_its_cell(tmp_path):
     # checkpoints that do not exist: the notebook fails in its grid cell, named by its place in
     # the source notebook (the 4th cell), not papermill's count (which includes its own cells)
@@ -456,6 +458,7 @@ def test_a_failing_notebook_is_named_with_its_cell(tmp_path):
                       overrides=dict(tasks=["dmc/nowhere"]))
 
 
+@pytest.mark.slow
 def test_saliency_maps_sum_to_one_and_the_target_is_projected():
     from arb4wm import saliency
     from arb4wm.agents import make_agent
@@ -479,6 +482,7 @@ def test_saliency_maps_sum_to_one_and_the_target_is_projected():
                                torch.ones(1, dtype=torch.bool), 0, patch=0)
 
 
+@pytest.mark.slow
 def test_saliency_scores_the_nth_observation_under_its_one_latent_draw(monkeypatch):
     """frame=N is the N-th observation (index N-1; before: index N, the (N+1)-th), and the clean
     outputs the attack starts from are drawn with the noise the occlusion maps use (before: one
@@ -519,6 +523,7 @@ def test_saliency_scores_the_nth_observation_under_its_one_latent_draw(monkeypat
         saliency.saliency_study({"r2dreamer": v}, "dmc/reacher-easy", frame=0)
 
 
+@pytest.mark.slow
 def test_notebook_02_compares_the_paper_and_strong_settings(tmp_path):
     """optimizers: [paper, strong] runs both named settings: Table 3 under each, and the
     per-cell comparison of their strongest optimizers (FGSM is in both, so strong <= paper)."""
@@ -535,6 +540,7 @@ def test_notebook_02_compares_the_paper_and_strong_settings(tmp_path):
     assert set(cells.optimizer) >= {"fgsm", "pgd", "pgd_madry", "apgd"}
 
 
+@pytest.mark.slow
 def test_cells_only_fills_a_profiles_store_and_its_status_without_running_a_notebook(
         tmp_path, monkeypatch, capsys):
     from arb4wm import grid

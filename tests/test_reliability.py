@@ -132,6 +132,7 @@ def _records(out):
     return [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.slow
 def test_the_log_agrees_with_the_checkpoint_after_kills_and_resumes(tmp_path, capsys):
     out = tmp_path / "run"
     train("r2dreamer", "dmc/cartpole-balance", steps=80, out=out, **SMOKE)
@@ -154,6 +155,7 @@ def test_the_log_agrees_with_the_checkpoint_after_kills_and_resumes(tmp_path, ca
     assert episodes == [40, 80, 120]  # each once, the one past the checkpoint played again
 
 
+@pytest.mark.slow
 def test_resume_without_a_checkpoint_says_so_and_starts_a_clean_log(tmp_path, capsys):
     out = tmp_path / "run"
     out.mkdir()
@@ -284,6 +286,7 @@ def test_a_store_that_cannot_be_written_is_refused_before_any_cell(ckpts, tmp_pa
             ro.chmod(0o700)
 
 
+@pytest.mark.slow
 def test_checkpoint_files_without_their_parts_are_named(tmp_path, ckpts):
     from arb4wm.train import FORMAT, load_checkpoint
 

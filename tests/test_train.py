@@ -43,6 +43,7 @@ def test_replay_sequences_respect_episode_starts():
 
 
 @pytest.mark.parametrize("agent_name", AGENTS)
+@pytest.mark.slow
 def test_training_smoke_run(agent_name, tmp_path):
     ck = train(agent_name, TASK, steps=120, out=tmp_path / "run", **SMOKE)
     assert ck.config["steps"] == 120 and ck.config["agent"] == agent_name
@@ -105,6 +106,7 @@ def test_early_learning_splits_the_prefill_from_the_windows(tmp_path, capsys):
         early_learning(tmp_path, prefill=10)
 
 
+@pytest.mark.slow
 def test_default_threads_beside_a_busy_core_warn_and_an_explicit_count_does_not(
         tmp_path, monkeypatch):
     """The machine's reading is injected (the decision is tested, not this machine's load: a
@@ -134,6 +136,7 @@ def test_default_threads_beside_a_busy_core_warn_and_an_explicit_count_does_not(
         torch.set_num_threads(before)
 
 
+@pytest.mark.slow
 def test_save_load_gives_identical_actions_and_resume_continues(tmp_path):
     out = tmp_path / "run"
     ck = train("r2dreamer", TASK, steps=80, out=out, seed=3, **SMOKE)
@@ -201,6 +204,7 @@ def test_a_resumed_run_keeps_the_episodes_its_checkpoint_holds_once(tmp_path):
         ("episode", 40), ("loss", 60), ("episode", 80), ("eval", 80)]
 
 
+@pytest.mark.slow
 def test_best_checkpoint_holds_the_best_evaluation(tmp_path):
     out = tmp_path / "run"
     ck = train("r2dreamer", TASK, steps=160, out=out, seed=1, keep_candidates=2, **SMOKE)
@@ -276,6 +280,7 @@ def test_keep_candidate_holds_the_k_best_and_replaces_a_rerun_step(tmp_path):
     assert sorted(candidate_scores(tmp_path).values()) == [(0.0, 10), (0.0, 50)]
 
 
+@pytest.mark.slow
 def test_a_fresh_run_drops_candidates_an_earlier_unsaved_run_left(tmp_path):
     out = tmp_path / "run"
     stale = out / "candidates" / "step-0000999.pt"
@@ -368,6 +373,7 @@ def test_resume_keeps_the_runs_preset_values_and_rejects_changes(tmp_path):
               **dict(ZOO_LOOK, overrides={"lr": "3e-4"}))
 
 
+@pytest.mark.slow
 def test_retune_changes_the_learning_rate_of_a_resumed_run_and_records_it(tmp_path):
     out = tmp_path / "run"
     train("r2dreamer", TASK, steps=40, out=out, **SMOKE)
@@ -394,6 +400,7 @@ def test_retune_changes_the_learning_rate_of_a_resumed_run_and_records_it(tmp_pa
     assert ck.config["preset_values"]["lr"] == 1e-4 and len(ck.config["retuned"]) == 1
 
 
+@pytest.mark.slow
 def test_scheduled_lr_decay_applies_once_is_recorded_and_survives_resume(tmp_path):
     with pytest.raises(ValueError, match="lr_decay_to > 0"):
         dataclasses.replace(get_preset("tiny"), lr_decay_at=10, lr_decay_to=0.0)
@@ -437,6 +444,7 @@ def _endless_tiny_run(out, eval_episodes: int, eval_frames: int) -> list:
             "--set", "units=32"]
 
 
+@pytest.mark.slow
 def test_sigterm_saves_the_progress_and_a_training_time_without_the_pauses(tmp_path):
     # a run paused with kill -STOP (as the zoo's runs are, to free the cores for the tests)
     # used to count the pause as training time
@@ -467,6 +475,7 @@ def test_sigterm_saves_the_progress_and_a_training_time_without_the_pauses(tmp_p
     assert 9 <= ck.trainer["paused"] <= elapsed - ck.trainer["wall"], ck.trainer
 
 
+@pytest.mark.slow
 def test_ctrl_c_during_an_evaluation_saves_the_progress(tmp_path):
     # Ctrl-C in a terminal signals the trainer's whole process group, its env pool workers
     # included; stopped inside a periodic evaluation, the trainer used to crash with "closed its
@@ -498,6 +507,7 @@ def test_ctrl_c_during_an_evaluation_saves_the_progress(tmp_path):
     assert [r["step"] for r in ck.curve] == [0]  # the evaluation it was in, finished and logged
 
 
+@pytest.mark.slow
 def test_a_corrupt_replay_buffer_is_named_on_resume_and_left_alone(tmp_path):
     out = tmp_path / "run"
     train("r2dreamer", TASK, steps=24, out=out, **SMOKE)
@@ -521,6 +531,7 @@ def test_train_names_a_bad_agent_preset_or_task_and_creates_nothing(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_reacher_targets_tool_maps_replayed_episodes_to_their_seeds(tmp_path):
     # tools/reacher_targets.py recomputes each replayed episode's target from the seed it infers:
     # that seed must draw the episode's recorded first frame (a neighbour's must not), and the
@@ -552,6 +563,7 @@ def test_reacher_targets_tool_maps_replayed_episodes_to_their_seeds(tmp_path):
         [float(reward[i, a:b].sum()) for _, i, a, b in eps])
 
 
+@pytest.mark.slow
 def test_periodic_evaluation_seeds_are_apart_from_reported_and_validation_seeds(tmp_path):
     from arb4wm.zoo import EVAL_SEEDS, VALIDATION_SEEDS
 
@@ -563,6 +575,7 @@ def test_periodic_evaluation_seeds_are_apart_from_reported_and_validation_seeds(
     assert not set(seeds) & (set(EVAL_SEEDS) | set(VALIDATION_SEEDS))
 
 
+@pytest.mark.slow
 def test_training_records_its_render_look_and_resume_keeps_it(tmp_path):
     out = tmp_path / "run"
     ck = train("r2dreamer", TASK, steps=40, out=out, render="shadow512", **ZOO_LOOK)
@@ -724,6 +737,7 @@ def test_decode_probe_refit_trains_a_copy_of_the_decoder_and_scores_held_out_see
         tool.refit("dreamer@dmc/reacher-easy", None, [60, 61], steps=3, updates=1)
 
 
+@pytest.mark.slow
 def test_wm_screen_trains_a_fresh_victim_on_the_runs_replay_and_scores_as_carried_does(
         monkeypatch, capsys, tmp_path):
     """tools/wm_screen.py (docs/zoo.md, "An offline screen"): a fresh victim with the preset

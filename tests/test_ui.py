@@ -35,6 +35,7 @@ def smoke(ckpt, **kw):
     return dataclasses.replace(ui.presets()["smoke"], task=TASK, checkpoint=str(ckpt), **kw)
 
 
+@pytest.mark.slow
 def test_run_reports_exactly_what_evaluate_gives(ckpt, tmp_path):
     cfg = smoke(ckpt, defense="median", adaptive=True, eps_grid="0, 0.02, 0.04")
     app = ui.TestingApp(config=cfg, report_dir=tmp_path, store=tmp_path / "store")
@@ -96,6 +97,7 @@ def test_run_reports_exactly_what_evaluate_gives(ckpt, tmp_path):
     assert "0 of 6 cells computed" in app.status.value  # the ε grid's 0.04 is the undefended run
 
 
+@pytest.mark.slow
 def test_the_interface_and_the_grid_share_their_cells(ckpt, tmp_path):
     """The interface's runs are grid cells: those a grid run already holds are read, not
     computed; the replay of a cell the grid computed (no frames kept) is its first episode
@@ -199,6 +201,7 @@ def test_the_served_notebook_runs_nothing_until_asked(tmp_path):
 @pytest.mark.skipif(chromium_path() is None,
                     reason="no Chromium here (.ci/run installs Debian's chromium)")
 @pytest.mark.skipif(shutil.which("voila") is None, reason="Voila is not installed")
+@pytest.mark.slow
 def test_the_app_in_a_real_browser(ckpt, tmp_path):
     shot = tmp_path / "testing_interface.png"
     before = _tree_state(REPO / "figures")

@@ -75,6 +75,7 @@ def test_add_writes_a_half_precision_victim_and_its_manifest(tmp_zoo, monkeypatc
     assert torch.isfinite(out.value).all() and torch.isfinite(out.mean).all()
 
 
+@pytest.mark.slow
 def test_competent_only_installs_a_competent_victim_and_leaves_the_zoo_alone_otherwise(
         tmp_zoo, tmp_path, monkeypatch, capsys):
     import shutil
@@ -164,6 +165,7 @@ def test_unknown_victims_and_damaged_files_are_errors(tmp_zoo, monkeypatch, tmp_
         grid.run(exp, store=tmp_path / "store", progress=False)
 
 
+@pytest.mark.slow
 def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path):
     from arb4wm import analysis, grid
 
@@ -235,6 +237,7 @@ def test_exporting_best_pt_keeps_the_selection_and_the_whole_runs_curve(tmp_path
     assert legends[1] == ["DreamerV2 (published, mean ± std)"]
 
 
+@pytest.mark.slow
 def test_a_latest_state_chosen_on_validation_gets_its_periodic_evaluation(tmp_path):
     """A run stopped between two periodic evaluations: its latest state has none. Chosen on
     validation, it is evaluated at export as the trainer would have (the run's periodic seeds,
@@ -281,6 +284,7 @@ def test_a_latest_state_chosen_on_validation_gets_its_periodic_evaluation(tmp_pa
     assert df[df.shipped].step.tolist() == [45]
 
 
+@pytest.mark.slow
 def test_validation_selection_chooses_on_held_out_seeds_and_records_every_candidate(tmp_path):
     from arb4wm.io import load_victim
     from arb4wm.cli import _parse_seeds
@@ -365,6 +369,7 @@ def test_validation_selection_chooses_on_held_out_seeds_and_records_every_candid
             _parse_seeds(text)
 
 
+@pytest.mark.slow
 def test_validation_ties_on_success_go_to_the_higher_return(tmp_path):
     """MetaWorld's validation score is a success rate, so candidates tie (all 0 here): the one
     whose episodes earned more reward wins, not the earliest or the latest."""
@@ -409,6 +414,7 @@ def test_baseline_policies_are_validated():
 
 
 @pytest.mark.skipif(not zoo.entries(), reason="the victim zoo is not shipped yet")
+@pytest.mark.slow
 def test_the_shipped_zoo_is_consistent_and_compact():
     total = 0
     for e in zoo.entries():
@@ -479,6 +485,7 @@ def test_a_victim_is_evaluated_with_its_render_look():
                      progress=False)
 
 
+@pytest.mark.slow
 def test_add_refuses_a_run_trained_with_another_look_than_the_zoos(tmp_path):
     from arb4wm.train import train
 
@@ -539,6 +546,7 @@ def test_zoo_selection_table_shows_the_unselected_score_of_flagged_victims():
     assert analysis._seed_ranges([40, 20, 21, 22, 41, 45]) == "20-22, 40-41, 45"
 
 
+@pytest.mark.slow
 def test_baselines_are_recorded_before_a_victim_and_do_not_depend_on_the_look(tmp_path):
     """A blind policy's score is the same in the cheapest look as in the faithful one
     (rendering reads the simulation, never changes it), on DMC and MetaWorld; record_baselines
@@ -574,6 +582,7 @@ def test_baselines_are_recorded_before_a_victim_and_do_not_depend_on_the_look(tm
         zoo.record_baselines("dmc/cartpole-balance", seeds=[20, 21])
 
 
+@pytest.mark.slow
 def test_clean_scores_are_compared_with_baselines_at_their_own_seeds_and_length(monkeypatch):
     """analysis.baselines_at: the zoo's record where it measured that setting (seeds 20-39,
     full length), else measured now on those seeds and frames (a short episode's do-nothing
@@ -599,6 +608,7 @@ def test_clean_scores_are_compared_with_baselines_at_their_own_seeds_and_length(
     assert short["zero"] != pytest.approx(np.mean(rec["zero"]))  # the pole has not fallen yet
 
 
+@pytest.mark.slow
 def test_add_refuses_judging_or_choosing_seeds_of_a_reporting_block_unless_allowed(
         tmp_zoo, tmp_path):
     """Seeds that judge (``seeds``) or choose (validation, periodic) a victim must lie outside
@@ -653,6 +663,7 @@ def test_the_zoo_listing_shows_each_victims_gate_and_convergence_floor(tmp_zoo, 
         assert ("| pass |" if zoo.gate_result(e)["passed"] else "| FAIL |") in row
 
 
+@pytest.mark.slow
 def test_gated_pairs_keep_the_victims_that_pass_the_gate_at_the_grids_horizon(tmp_path):
     from arb4wm import grid
     from arb4wm.analysis import convergence_floor

@@ -612,3 +612,94 @@ def test_cell_keys_are_frozen_by_a_golden_file():
                           modes=["sparse:2"], seeds=[300, 301, 302], checkpoints="zoo")
     made = {(c.eps, c.mode, c.n) for c in exp.cells()}
     assert made == {(0.0, "full", None), (0.08, "sparse", 2)}
+
+
+STANDARD_STORE = __import__("pathlib").Path(__file__).resolve().parent.parent / "results" / \
+    "standard"
+
+
+def _standard_shards():
+    import pandas as pd
+
+    from arb4wm.grid import store as st
+
+    return [(st.cell_of_shard(df), df) for df in
+            (pd.read_parquet(p) for p in sorted(STANDARD_STORE.glob("*.parquet")))]
+
+
+def test_the_committed_standard_store_is_sound():
+    """results/standard/ (the standard profile's store, committed): every shard is named by its
+    cell's key and unedited, no duplicate, orphan or temporary file, every victim the file the
+    zoo ships, every shard of this protocol with the device, torch and CPU instruction set it
+    ran on; STATUS.json, where present, names only notebooks."""
+    import json
+
+    from arb4wm import zoo
+    from arb4wm.grid import store as st
+    from arb4wm.reproduce import STATUS, notebooks
+
+    assert STANDARD_STORE.is_dir(), "results/standard/ is the standard profile's store"
+    shas = {f"{e['agent']}@{e['task']}": e["sha256"][:16] for e in zoo.entries()}
+    assert st.verify(STANDARD_STORE, shas=shas) == []
+    shards = _standard_shards()
+    assert shards, "the committed store holds no shard"
+    for cell, df in shards:
+        assert df[["device", "torch", "cpu_capability"]].notna().all().all(), cell.key
+        assert cell.episode_frames is None  # full length, always
+    status = STANDARD_STORE / STATUS
+    if status.exists():
+        assert set(json.loads(status.read_text())["complete"]) <= set(notebooks())
+
+
+@pytest.mark.slow
+def test_two_committed_episodes_are_recomputed_bitwise():
+    """One seed of two committed cells (the cheapest clean and attacked ones) computed again
+    here gives the stored numbers exactly: an episode depends on its seed and cell only, not
+    on its batch, on any CPU with AVX2 (the evaluator pins the instruction set)."""
+    from arb4wm import _runtime, zoo
+    from arb4wm.grid.executors import run_cell
+
+    shards = _standard_shards()
+    clean = [(c, d) for c, d in shards if c.eps == 0]
+    attacked = [(c, d) for c, d in shards if c.eps > 0 and c.optimizer == "pgd"]
+    assert clean and attacked, "the committed store has no clean or no PGD cell"
+    cost = {"dmc": 0, "metaworld": 1}  # MetaWorld renders about 5x slower
+    for cell, df in (min(clean, key=lambda x: cost[x[0].task.split("/")[0]]),
+                     min(attacked, key=lambda x: (cost[x[0].task.split("/")[0]], x[0].eps))):
+        seed = int(df.episode_seed.iloc[0])
+        res = run_cell(cell, str(zoo.path(cell.victim, cell.task)), None, device="cpu",
+                       seeds=[seed])
+        ep = res.episodes[0]
+        stored = df[df.episode_seed == seed].iloc[0]
+        assert (ep["score"], ep["ret"]) == (stored.score, stored.ret), (
+            f"{cell.victim} on {cell.task} {cell.objective}/{cell.optimizer} eps {cell.eps} seed "
+            f"{seed}: recomputed {ep['score']!r}, stored {stored.score!r}, on "
+            f"{_runtime.SETTINGS} (stored on {stored.cpu_capability})")
+
+
+def test_a_store_may_keep_only_the_temporal_cells_sidecars_in_half_precision(tmp_path, ckpts):
+    import json
+
+    from arb4wm.grid import store as st
+
+    store = tmp_path / "store"
+    store.mkdir()
+    (store / st.FORMAT).write_text(json.dumps(dict(steps="temporal", steps_dtype="float16")))
+    exp = grid.Experiment.from_dict(spec(ckpts, objectives=["policy_entropy"], optimizers=["pgd"],
+                                         eps=[0.0, 0.02], modes=["full", "first_half"]))
+    grid.run(exp, store=store, progress=False)
+    full = [c for c in exp.cells() if c.mode == "full" and c.eps > 0][0]
+    half = [c for c in exp.cells() if c.mode == "first_half"][0]
+    assert not st.shard_path(full, store).with_suffix(".steps.npz").exists()
+    steps = grid.load_steps(half, store)
+    assert steps["policy_kl"].dtype == np.float16 and steps["policy_kl"].shape[0] == 2
+    assert grid.pending(exp, store) == [] and st.verify(store) == []  # nothing missing
+    with pytest.raises(ValueError, match="its FORMAT.json keeps steps='temporal'"):
+        grid.load_steps(full, store)
+    # a kept sidecar that goes missing is still a damaged shard
+    st.shard_path(half, store).with_suffix(".steps.npz").unlink()
+    assert grid.pending(exp, store, report=lambda m: None) == [half]
+    assert any("no per-step sidecar, which this store keeps" in p for p in st.verify(store))
+    (store / st.FORMAT).write_text(json.dumps(dict(steps="some")))
+    with pytest.raises(ValueError, match="steps 'some'; valid: all, temporal, none"):
+        st.store_format(store)

@@ -1,5 +1,6 @@
 """The results store: one parquet shard per cell (``<key>.parquet``) and its per-step sidecar
-(``<key>.steps.npz``), written atomically, verified against their cell on load."""
+(``<key>.steps.npz``, kept as the store's ``FORMAT.json`` says), written atomically, verified
+against their cell on load."""
 from __future__ import annotations
 
 import json
@@ -118,6 +119,39 @@ class Claims:
             self.release(key)
 
 
+FORMAT = "FORMAT.json"  # a store's choice of which per-step sidecars it keeps, and their type
+STEPS_KEPT = ("all", "temporal", "none")  # every cell's | those of a temporal mode | none
+STEPS_DTYPES = ("float32", "float16")
+
+
+def store_format(store=None) -> dict:
+    """What a store keeps of each cell's per-step diagnostics, from its ``FORMAT.json`` (none:
+    every cell's sidecar, float32): ``steps`` all | temporal (the cells of a temporal mode, the
+    only ones a figure reads: notebook 03's latent drift over time) | none; ``steps_dtype``
+    float32 | float16. A committed store keeps few (its size is bounded)."""
+    path = store_dir(store) / FORMAT
+    fmt = dict(steps="all", steps_dtype="float32")
+    if not path.exists():
+        return fmt
+    try:
+        given = json.loads(path.read_text())
+    except ValueError as err:
+        raise ValueError(f"{path}: not JSON ({err})") from None
+    unknown = set(given) - set(fmt) if isinstance(given, dict) else {"(not an object)"}
+    if unknown:
+        raise ValueError(f"{path}: unknown key(s) {sorted(unknown)}; valid: steps, steps_dtype")
+    fmt.update(given)
+    for key, valid in (("steps", STEPS_KEPT), ("steps_dtype", STEPS_DTYPES)):
+        if fmt[key] not in valid:
+            raise ValueError(f"{path}: {key} {fmt[key]!r}; valid: {', '.join(valid)}")
+    return fmt
+
+
+def keeps_steps(cell: Cell, fmt: dict) -> bool:
+    """Whether a store of format ``fmt`` (:func:`store_format`) keeps ``cell``'s sidecar."""
+    return fmt["steps"] == "all" or (fmt["steps"] == "temporal" and cell.mode != "full")
+
+
 def shard_path(cell: Cell, store=None) -> Path:
     return store_dir(store) / f"{cell.key}.parquet"
 
@@ -142,7 +176,8 @@ def read_shard(cell: Cell, store=None):
     if sorted(df["episode_seed"]) != sorted(cell.seeds):
         raise ValueError(f"results shard {path} holds episode seeds "
                          f"{sorted(df['episode_seed'])}, the cell has {sorted(cell.seeds)}")
-    _check_steps(cell, path.with_suffix(".steps.npz"))
+    if keeps_steps(cell, store_format(store)) or path.with_suffix(".steps.npz").exists():
+        _check_steps(cell, path.with_suffix(".steps.npz"))
     return df
 
 
@@ -193,13 +228,15 @@ def write_shard(cell: Cell, result, store=None) -> Path:
         raise ValueError(f"cell {cell.key} ({cell.victim} on {cell.task}): an episode's return "
                          f"or score is not finite; a cell is never stored from such an episode")
     path = shard_path(cell, store)
-    steps = {k: np.asarray(v, dtype=np.float32) for k, v in result.steps.items()}
+    fmt = store_format(store)
+    steps = {k: np.asarray(v, dtype=fmt["steps_dtype"]) for k, v in result.steps.items()}
 
     def write_steps(tmp):
         with open(tmp, "wb") as f:
             np.savez_compressed(f, **steps)
 
-    atomic_write(path.with_suffix(".steps.npz"), write_steps)
+    if keeps_steps(cell, fmt):
+        atomic_write(path.with_suffix(".steps.npz"), write_steps)
     atomic_write(path, lambda tmp: df.to_parquet(tmp, index=False))  # the shard last: it marks done
     return path
 
@@ -293,8 +330,16 @@ def read_replay(cell: Cell, store=None) -> dict | None:
 
 
 def load_steps(cell: Cell, store=None) -> dict[str, np.ndarray]:
-    """Per-step diagnostics (E, T) of a finished cell."""
-    with np.load(shard_path(cell, store).with_suffix(".steps.npz")) as d:
+    """Per-step diagnostics (E, T) of a finished cell (an error where its store does not keep
+    them: :func:`store_format`)."""
+    path = shard_path(cell, store).with_suffix(".steps.npz")
+    if not path.exists():
+        fmt = store_format(store)
+        raise ValueError(f"cell {cell.key} ({cell.victim} on {cell.task}, mode {cell.mode}) has no "
+                         f"per-step diagnostics in {store_dir(store)}: "
+                         + (f"its {FORMAT} keeps steps={fmt['steps']!r}" if not
+                            keeps_steps(cell, fmt) else "the shard has no sidecar"))
+    with np.load(path) as d:
         return {k: d[k] for k in d.files}
 
 
@@ -342,7 +387,7 @@ def load(exp: Experiment | str | Path, store=None, missing: str = "error",
 # --- a committed store's integrity ----------------------------------------------------------
 
 # what a store may hold besides shards: the claims file and the status of its notebooks
-STORE_EXTRAS = (Claims.NAME, "STATUS.json", "README.md", ".lock")
+STORE_EXTRAS = (Claims.NAME, "STATUS.json", "README.md", FORMAT, ".lock")
 
 
 def cell_of_shard(df) -> Cell:
@@ -386,6 +431,10 @@ def verify(store=None, shas: dict | None = None) -> list[str]:
     if not path.is_dir():
         return [f"{path} is not a folder"]
     problems, keys = [], set()
+    try:
+        fmt = store_format(path)
+    except ValueError as err:
+        return [str(err)]
     for p in sorted(path.glob("*.parquet")):
         key = p.stem
         keys.add(key)
@@ -414,6 +463,9 @@ def verify(store=None, shas: dict | None = None) -> list[str]:
         if cell.key != key:
             problems.append(f"{p.name}: its configuration gives the key {cell.key} (edited, or "
                             f"another protocol's key)")
+        if keeps_steps(cell, fmt) and not p.with_suffix(".steps.npz").exists():
+            problems.append(f"{p.name}: no per-step sidecar, which this store keeps "
+                            f"(steps={fmt['steps']!r})")
         if shas is not None:
             want = shas.get(f"{cell.victim}@{cell.task}")
             if cell.victim_sha not in (None, want):

@@ -399,6 +399,15 @@ def _cmd_ui(args) -> int:
 
     if not 1 <= args.port <= 65535:
         raise ValueError(f"--port {args.port}: expected a TCP port in 1-65535")
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:  # served there, or nowhere
+        try:
+            probe.bind((args.host, args.port))
+        except OSError as err:
+            raise ValueError(f"--port {args.port}: {args.host}:{args.port} is in use by another "
+                             f"server ({err.strerror}); expected a free port (e.g. --port "
+                             f"{args.port + 1})") from None
     voila = shutil.which("voila")
     if voila is None:
         raise ValueError("arb4wm ui needs Voila: pip install voila ipywidgets")
@@ -408,6 +417,7 @@ def _cmd_ui(args) -> int:
     with tempfile.TemporaryDirectory(prefix="arb4wm-ui-") as folder:
         nb = served_notebook(folder)
         cmd = [voila, str(nb), "--no-browser", f"--port={args.port}", f"--Voila.ip={args.host}",
+               "--Voila.port_retries=0",  # the printed URL is where it serves, or it stops
                "--show_tracebacks=True"]
         print(f"ARB4WM testing interface: {url}  (Ctrl-C stops it)", flush=True)
         try:

@@ -278,3 +278,19 @@ def test_ui_help_says_what_port_and_host_are(capsys):
     assert "--port PORT TCP port the page is served on (default 8866)" in text
     assert ("--host HOST address the server listens on (default 127.0.0.1: this machine only; "
             "0.0.0.0: every interface)") in text
+
+
+def test_ui_on_a_port_another_server_holds_says_so_before_serving(capsys):
+    """Voila would move to the next port while the printed URL opened the other server."""
+    import socket
+
+    from arb4wm.cli import main
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as other:
+        other.bind(("127.0.0.1", 0))
+        other.listen()
+        port = other.getsockname()[1]
+        assert main(["ui", "--port", str(port), "--host", "127.0.0.1"]) == 2
+    err = capsys.readouterr().err
+    assert f"--port {port}: 127.0.0.1:{port} is in use by another server" in err
+    assert f"expected a free port (e.g. --port {port + 1})" in err

@@ -9,7 +9,7 @@
 name: standard-pilot
 victims: [dreamer, r2dreamer, infonce, dreamerpro]
 tasks: [dmc/cartpole-balance, dmc/walker-stand, dmc/ball-in-cup-catch, metaworld/button-press, metaworld/reach]
-pairs: [dreamer@dmc/cartpole-balance, infonce@dmc/walker-stand, dreamer@metaworld/button-press]
+pairs: [dreamer@dmc/cartpole-balance, infonce@dmc/walker-stand, dreamer@dmc/ball-in-cup-catch, dreamer@metaworld/button-press, r2dreamer@metaworld/reach]
 checkpoints: zoo
 objectives: [value_suppression]
 optimizers: [pgd, apgd]

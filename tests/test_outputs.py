@@ -4,8 +4,6 @@ in the grid only its cells are marked, the others are stored."""
 from __future__ import annotations
 
 import dataclasses
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,21 +14,8 @@ from arb4wm import grid
 from arb4wm.protocol import BadOutput
 from arb4wm.train import save_checkpoint
 
-PLUGINS = Path(__file__).parent / "plugins"
 TASK = "dmc/cartpole-balance"
 KW = dict(seeds=[20, 21], episode_frames=8, progress=False, workers=0)
-
-
-@pytest.fixture
-def plugin(monkeypatch):
-    monkeypatch.syspath_prepend(str(PLUGINS))
-    monkeypatch.setenv("ARB4WM_PLUGINS", "pixel_actor_critic")
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
-        [str(PLUGINS), *filter(None, [os.environ.get("PYTHONPATH")])]))
-    arb4wm.agents.load_plugins()
-    import pixel_actor_critic
-
-    return pixel_actor_critic
 
 
 def broken(plugin, change):

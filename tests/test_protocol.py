@@ -20,18 +20,6 @@ PLUGINS = Path(__file__).parent / "plugins"
 TASK = "dmc/cartpole-balance"
 
 
-@pytest.fixture
-def plugin(monkeypatch):
-    monkeypatch.syspath_prepend(str(PLUGINS))
-    monkeypatch.setenv("ARB4WM_PLUGINS", "pixel_actor_critic")
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
-        [str(PLUGINS), *filter(None, [os.environ.get("PYTHONPATH")])]))
-    arb4wm.agents.load_plugins()
-    import pixel_actor_critic
-
-    return pixel_actor_critic
-
-
 def pixel_ac(plugin, tmp_path):
     import torch
 

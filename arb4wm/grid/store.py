@@ -241,6 +241,17 @@ def write_shard(cell: Cell, result, store=None) -> Path:
     return path
 
 
+def _read_marker(path: Path, field: str) -> str | None:
+    """A cell marker's ``field``, or None where there is no marker; a damaged marker is None
+    too, so the cell is computed (and marked) again."""
+    if not path.exists():
+        return None
+    try:
+        return str(json.loads(path.read_text())[field])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def na_path(cell: Cell, store=None) -> Path:
     """The marker of a cell whose objective does not apply to its victim (arb4wm.protocol)."""
     return store_dir(store) / f"{cell.key}.na.json"
@@ -248,13 +259,7 @@ def na_path(cell: Cell, store=None) -> Path:
 
 def read_na(cell: Cell, store=None) -> str | None:
     """Why the cell is not applicable, or None (it is an ordinary cell)."""
-    path = na_path(cell, store)
-    if not path.exists():
-        return None
-    try:
-        return str(json.loads(path.read_text())["reason"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None  # a damaged marker: the cell is computed (and found n/a) again
+    return _read_marker(na_path(cell, store), "reason")
 
 
 def write_na(cell: Cell, reason: str, store=None) -> Path:
@@ -274,13 +279,7 @@ def error_path(cell: Cell, store=None) -> Path:
 
 def read_error(cell: Cell, store=None) -> str | None:
     """Why the cell's victim failed it, or None."""
-    path = error_path(cell, store)
-    if not path.exists():
-        return None
-    try:
-        return str(json.loads(path.read_text())["error"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None  # a damaged marker: the cell is computed (and fails) again
+    return _read_marker(error_path(cell, store), "error")
 
 
 def write_error(cell: Cell, error: str, store=None) -> Path:

@@ -491,7 +491,8 @@ def _cmd_train(args) -> int:
                episode_frames=args.episode_frames, prefill=args.prefill,
                checkpoint_every=args.checkpoint_every, threads=args.threads,
                compile=args.compile, keep_candidates=args.keep_candidates, render=args.render,
-               overrides=_parse_overrides(args.set), retune=_parse_overrides(args.retune))
+               overrides=_parse_overrides(args.set), retune=_parse_overrides(args.retune),
+               init=args.init, workers=args.workers)
     except KeyboardInterrupt:
         print(f"stopped; progress saved in {args.out} (continue with --resume)", file=sys.stderr)
         return 130
@@ -646,6 +647,13 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--retune", action="append", metavar="KEY=VALUE",
                     help="with --resume: change lr or entropy from now on (recorded), "
                          "e.g. --retune lr=1e-4")
+    tr.add_argument("--workers", type=int, default=None,
+                    help="env worker processes (default: one per core, at most one per env; "
+                         "0: in this process, as a one-core background job wants)")
+    tr.add_argument("--init", default=None, metavar="CHECKPOINT",
+                    help="start a fresh run from this victim's weights (e.g. the zoo's .pt): "
+                         "fresh optimizer and prefill, steps counting on from the victim's, "
+                         "recorded in the run; with --resume, an existing run resumes instead")
     tr.set_defaults(func=_cmd_train)
 
     ev = sub.add_parser("evaluate", help="compute the missing cells of an experiment spec")

@@ -34,6 +34,11 @@ from .io import (FORMAT, Checkpoint, CheckpointError, atomic_write,  # noqa: F40
 TRAIN_SEED_BASE = 1000  # training episodes use seeds >= 1000: the evaluation seeds 20-39 are held out
 
 
+# A run continued from a victim's weights (``init``) numbers its training episodes from here, so
+# it never replays the episodes of the run that made those weights.
+INIT_EPISODE_OFFSET = 100_000
+
+
 def train_seeds(episodes_done: int, envs: int) -> list[int]:
     """The seeds of the next reset of the ``envs`` collection envs after ``episodes_done``
     training episodes: env i's k-th episode has seed ``TRAIN_SEED_BASE + k * envs + i``."""
@@ -224,6 +229,19 @@ def evaluate_clean(agent: Victim, task_id: str, seeds, episode_frames: int | Non
 
 
 # ----------------------------------------------------------------------------- trainer
+
+
+def process_cpu_seconds() -> float:
+    """User + system CPU seconds of this process and of its children that have ended
+    (``resource.getrusage``): with env workers in-process (``workers=0``) that is the run's
+    whole process tree."""
+    import resource
+
+    total = 0.0
+    for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN):
+        r = resource.getrusage(who)
+        total += r.ru_utime + r.ru_stime
+    return total
 
 
 def _stop_flag():
@@ -448,7 +466,8 @@ class Trainer:
                  prefill: int | None = None, overrides: dict | None = None,
                  progress: bool = True, threads: int | None = None,
                  retune: dict | None = None, compile: bool = False, keep_candidates: int = 5,
-                 render: str = "zoo", workers: int | None = None, lock: str = "fail"):
+                 render: str = "zoo", workers: int | None = None, lock: str = "fail",
+                 init: str | Path | None = None):
         task_spec(task_id)
         _check_train_args(steps, seed, threads, train_ratio, eval_every, eval_episodes,
                           eval_frames, episode_frames, prefill, checkpoint_every, out)
@@ -477,6 +496,10 @@ class Trainer:
         self.prefill_asked = prefill  # None: the preset's, or a resumed run's own
         self.overrides, self.retune, self.progress = overrides, retune, progress
         self.keep_candidates, self.lock = keep_candidates, lock
+        self.init = None if init is None else Path(init)
+        if self.init is not None and not self.init.is_file():
+            raise FileNotFoundError(f"init={str(init)!r}: no such checkpoint file (a victim's "
+                                    f".pt, e.g. one in the zoo)")
         self.ckpt_path, self.replay_path = self.out / "checkpoint.pt", self.out / "replay.npz"
         self.log_path = self.out / "metrics.jsonl"
         self.best_path = self.out / "best.pt"  # compact checkpoint of the best evaluation so far
@@ -524,7 +547,26 @@ class Trainer:
                 # a no-op is not recorded (lr: checked in resume() against the lr in force)
                 self.retune = {k: (getattr(saved_p, k), getattr(p, k)) for k in retune
                                if k == "lr" or getattr(saved_p, k) != getattr(p, k)}
-        elif retune:
+        elif self.init is not None:
+            # a run continued from a victim's weights keeps the preset values they were trained
+            # with; overrides given now must agree with them
+            saved = load_checkpoint(self.init, device="cpu").config
+            check_compatible(self.init, saved,
+                             dict(agent=self.agent_name, preset=self.preset, task=self.task_id,
+                                  action_dim=saved.get("action_dim"), render=self.render))
+            saved_p = Preset.from_dict(saved["preset_values"])
+            clash = {k: (getattr(saved_p, k), v) for k, v in (overrides or {}).items()
+                     if getattr(saved_p, k)
+                     != getattr(Preset.from_dict({**saved_p.to_dict(), k: v}), k)}
+            if clash:
+                raise CheckpointError(f"{self.init} was trained with "
+                                      + ", ".join(f"{k}={a!r}" for k, (a, b) in clash.items())
+                                      + "; a run continued from it (init) keeps its preset")
+            if retune:
+                raise ValueError("--retune changes a resumed run; a run continued from a "
+                                 "victim (init) starts with the victim's preset values")
+            p = saved_p
+        if retune and not (self.resume_asked and self.ckpt_path.exists()):
             raise ValueError(f"--retune changes a resumed run, and {self.ckpt_path} does not "
                              "exist" if self.resume_asked else
                              "--retune changes a resumed run; pass --resume (new runs take "
@@ -634,9 +676,48 @@ class Trainer:
                       file=sys.stderr, flush=True)
             if log_path.exists():  # records of a run that never saved agree with no checkpoint
                 atomic_write(log_path, lambda tmp: Path(tmp).write_text(""))
+            if self.init is not None:
+                self._continue_from(self.init)
         out.mkdir(parents=True, exist_ok=True)
         if retune:  # make the change durable now, not at the next periodic save
             self.save()
+
+    def _continue_from(self, path: Path) -> None:
+        """Start this run from a victim's weights (a compact checkpoint, e.g. the zoo's) rather
+        than from scratch: its weights, step count and curve carry over; the optimizer state and
+        the replay buffer do not exist in a compact checkpoint, so the run starts with a fresh
+        optimizer and a fresh random prefill of ``prefill`` agent steps, and its training
+        episodes are numbered from :data:`INIT_EPISODE_OFFSET`. Recorded in the config's
+        ``init`` (file, digest, steps and frames it started from, prefill)."""
+        from .io import file_digest
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        ck = load_checkpoint(path, device=self.dev)
+        self.agent.load_state_dict(ck.agent.state_dict())
+        steps = int(ck.config.get("steps", 0))
+        if steps >= self.steps:
+            raise ValueError(f"train: {path} already has {steps} agent steps and --steps "
+                             f"{self.steps} is the run's total (its steps count on from the "
+                             f"victim's); ask for more")
+        self.curve = [dict(r, before_init=True) for r in ck.curve]
+        wall_before = float(ck.curve[-1].get("wall", 0.0)) if ck.curve else 0.0
+        # the training time counts on from the victim's (its last evaluation's wall)
+        # the updates the victim had: the train ratio owes updates from here on, not a
+        # catch-up of every update since step 0 on a fresh replay
+        seq = self.p.batch * self.p.seq_len
+        updates = int(ck.curve[-1]["updates"]) if ck.curve and "updates" in ck.curve[-1] \
+            else math.floor(steps * self.ratio / seq)
+        self.tr.update(env_steps=steps, updates=updates, episodes=INIT_EPISODE_OFFSET,
+                       next_eval=steps, wall=wall_before)
+        if self.p.lr_decay_at and updates >= self.p.lr_decay_at:  # the schedule's drop is past
+            self.record_change("lr", self.p.lr, self.p.lr_decay_to, by="lr_decay_at")
+            for group in self.opt.param_groups:
+                group["lr"] = self.p.lr_decay_to
+        self.config["init"] = dict(file=str(path), sha256=file_digest(path, 64), steps=steps,
+                                   frames=2 * steps, updates=updates,
+                                   wall_s=round(wall_before, 1),
+                                   prefill=self.prefill, optimizer="fresh", replay="fresh")
+        self.resumed_from = steps
 
     # ------------------------------------------------------------------ the steps
 
@@ -658,7 +739,7 @@ class Trainer:
                                          episode_frames=self.eval_frames, workers=self.workers,
                                          seed=self.seed, returns=True)
         rec = dict(kind="eval", step=tr["env_steps"], frames=2 * tr["env_steps"],
-                   updates=tr["updates"], wall=round(tr["wall"], 1),
+                   updates=tr["updates"], wall=round(tr["wall"], 1), cpu_s=round(float(tr.get("cpu_s", 0.0)), 1),
                    paused=round(tr.get("paused", 0.0), 1),
                    score=float(np.mean(scores)), scores=[float(s) for s in scores],
                    returns=[round(float(r), 3) for r in returns])
@@ -752,8 +833,11 @@ class Trainer:
                 break
 
     def clock_in(self) -> None:
-        """The run's training time so far, and its pauses, into the trainer state."""
+        """The run's training time so far, its pauses and its CPU seconds (``cpu_s``, summed
+        over resumes; a run continued from a victim counts its own only) into the trainer
+        state."""
         self.tr["wall"], self.tr["paused"] = self.clock.elapsed(), self.clock.paused
+        self.tr["cpu_s"] = self.cpu_before + process_cpu_seconds() - self.cpu_at_start
 
     def log_episode(self) -> None:
         """The finished collection episodes: each env's return and normalised score."""
@@ -786,6 +870,7 @@ class Trainer:
                                 workers=self.workers)
             # wall: training time, less the time the process was stopped (paused)
             self.clock = PauseClock(tr["wall"], tr.get("paused", 0.0)).start()
+            self.cpu_before, self.cpu_at_start = float(tr.get("cpu_s", 0.0)), process_cpu_seconds()
             stop, restore_signals = _stop_flag()
             try:
                 self.agent.train()
@@ -815,7 +900,8 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
           overrides: dict | None = None, progress: bool = True,
           threads: int | None = None, retune: dict | None = None,
           compile: bool = False, keep_candidates: int = 5, render: str = "zoo",
-          workers: int | None = None, lock: str = "fail") -> Checkpoint:
+          workers: int | None = None, lock: str = "fail",
+          init: str | Path | None = None) -> Checkpoint:
     """Train one victim for ``steps`` agent steps (2 frames each); returns the final checkpoint
     (:class:`Trainer` does the work).
 
@@ -837,6 +923,10 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     (default: one per core, at most one per env; 0: in this process, as a one-core job wants).
     ``lock``: the run holds its folder exclusively (:class:`arb4wm.io.hold`); when another live
     process holds it, ``fail`` raises :class:`arb4wm.io.LockHeld` and ``wait`` waits for it.
+    ``init``: a fresh run starts from this victim's weights (a compact checkpoint: the zoo's or
+    an exported one) with a fresh optimizer and prefill, its steps counting on from the victim's
+    (:meth:`Trainer._continue_from`); with ``resume`` and a checkpoint in ``out``, the run
+    resumes and ``init`` is not read again.
     """
     return Trainer(agent_name, task_id, preset=preset, steps=steps, out=out, resume=resume,
                    seed=seed, device=device, train_ratio=train_ratio, eval_every=eval_every,
@@ -845,7 +935,7 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
                    replay_capacity=replay_capacity, prefill=prefill, overrides=overrides,
                    progress=progress, threads=threads, retune=retune, compile=compile,
                    keep_candidates=keep_candidates, render=render, workers=workers,
-                   lock=lock).run()
+                   lock=lock, init=init).run()
 
 
 def export_victim(checkpoint_path, out_path) -> dict:

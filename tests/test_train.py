@@ -810,3 +810,46 @@ def test_wm_screen_trains_a_fresh_victim_on_the_runs_replay_and_scores_as_carrie
     assert "units=64: 2 updates on 24 replayed steps" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="every count must lie in 0..--updates"):
         tool.main([str(tmp_path / "run15"), "--updates", "2", "--at", "5"])
+
+
+@pytest.mark.slow
+def test_a_run_continued_from_a_victims_weights_counts_on_and_records_it(tmp_path):
+    """``init``: a fresh run starts from a compact victim's weights (no optimizer or replay in
+    it) with a fresh prefill; its steps, curve and training time count on from the victim's, its
+    episodes never reuse the first run's seeds, and the config records where it started."""
+    from arb4wm.io import file_digest
+    from arb4wm.train import INIT_EPISODE_OFFSET, export_victim
+
+    first = train("dreamer", TASK, steps=80, out=tmp_path / "first", seed=3, **SMOKE)
+    compact = tmp_path / "victim.pt"
+    export_victim(tmp_path / "first" / "checkpoint.pt", compact)
+    seen = {}
+    from arb4wm.train import Trainer
+    t = Trainer("dreamer", TASK, steps=160, out=tmp_path / "more", seed=3, init=compact, **SMOKE)
+    ck = t.run(on_start=lambda tr: seen.update(
+        start=tr.resumed_from, weights={k: v.clone() for k, v in tr.agent.state_dict().items()}))
+    assert seen["start"] == 80
+    for k, v in first.agent.state_dict().items():  # it started from the victim's weights
+        torch.testing.assert_close(seen["weights"][k], v, rtol=0, atol=0)
+    init = ck.config["init"]
+    assert init["steps"] == 80 and init["sha256"] == file_digest(compact, 64)
+    assert init["optimizer"] == init["replay"] == "fresh" and init["prefill"] == 16
+    # the updates count on from the victim's (no catch-up of every update since step 0)
+    assert init["updates"] == first.curve[-1]["updates"]
+    assert ck.trainer["updates"] - init["updates"] <= (160 - 80) * 8 // (2 * 8) + 1
+    assert ck.config["steps"] == 160 and ck.curve[-1]["step"] == 160
+    assert [r["step"] for r in ck.curve[: len(first.curve)]] == [r["step"] for r in first.curve]
+    assert all(r.get("before_init") for r in ck.curve[: len(first.curve)])
+    assert ck.trainer["episodes"] > INIT_EPISODE_OFFSET  # seeds apart from the first run's
+    assert ck.trainer["wall"] >= first.trainer["wall"] and ck.trainer["cpu_s"] > 0
+    # a missing init file is named before the run folder is touched
+    compact.unlink()
+    with pytest.raises(FileNotFoundError, match="init="):
+        train("dreamer", TASK, steps=200, out=tmp_path / "more", seed=3, init=compact, **SMOKE)
+    # a victim of another agent, or one already past --steps, is refused before training
+    with pytest.raises(CheckpointError, match="agent"):
+        train("r2dreamer", TASK, steps=200, out=tmp_path / "other", seed=3,
+              init=tmp_path / "more" / "checkpoint.pt", **SMOKE)
+    with pytest.raises(ValueError, match="already has 160"):
+        train("dreamer", TASK, steps=100, out=tmp_path / "short", seed=3,
+              init=tmp_path / "more" / "checkpoint.pt", **SMOKE)

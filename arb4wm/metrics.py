@@ -7,6 +7,8 @@ docstring; leading axes broadcast.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 RANKING_WEIGHTS = (0.55, 0.15, 0.15, 0.15)  # full-frame, first-half, sparse n=2, defense recovery
@@ -334,3 +336,162 @@ def gate_lower_bound(scores, binary: bool, confidence: float = 0.95) -> tuple[fl
             raise ValueError("gate_lower_bound(binary=True) needs 0/1 scores (success)")
         return clopper_pearson_lower(int(s.sum()), len(s), confidence), "clopper-pearson"
     return t_lower_bound(s, confidence), "student-t"
+
+
+# --- intervals that hold their level, and multiplicity (Holm, Benjamini-Hochberg) -------------
+
+class Interval(NamedTuple):
+    """A two-sided confidence interval of a mean: bounds, the method's name and the number of
+    values it was computed from (every table names both)."""
+    lo: float
+    hi: float
+    method: str
+    n: int
+
+
+INTERVAL_KINDS = ("continuous", "binary", "paired_binary")
+SMALL_N = 5  # below it, a continuous interval on [0, 1] data also takes the bounded-data bound
+
+
+def _clopper_pearson(k: float, n: int, confidence: float) -> tuple[float, float]:
+    """Two-sided Clopper-Pearson bounds of a rate from ``k`` successes of ``n`` (``k`` may be a
+    sum of values in [0, 1]: the bounded-data form)."""
+    from scipy import stats
+
+    a = (1 - confidence) / 2
+    lo = 0.0 if k <= 0 else float(stats.beta.ppf(a, k, n - k + 1))
+    hi = 1.0 if k >= n else float(stats.beta.ppf(1 - a, k + 1, n - k))
+    return lo, hi
+
+
+def interval(values, kind: str = "continuous", confidence: float = 0.95) -> Interval:
+    """The one interval of a mean every table uses. ``values`` (n,): per-seed values (for a
+    paired comparison, the per-seed differences); non-finite values are dropped.
+
+    - ``continuous``: Student t, ``mean ± t_{(1+c)/2, n-1} sd / sqrt(n)``. Below :data:`SMALL_N`
+      values lying in [0, 1] (scores) it is widened to also contain the Clopper-Pearson interval
+      of their sum (``t ∪ bounded``): at n = 3 a bimodal score (about half the episodes near 0,
+      half near 0.9; SD 0.43) shows one mode in a quarter of the cells, so t alone covers 74%.
+      Coverage (tests/test_metrics.py): normal and that bimodal mixture 93-97% at n = 5, 10, 20,
+      >= 93% at n = 3. Not covered: a rare-success mixture (15% of episodes near 1) under-covers
+      at n = 10 (about 80%): such a cell needs more seeds, not another formula.
+    - ``binary`` (0/1 values, e.g. MetaWorld success): Clopper-Pearson, exact (>= the level
+      for every true rate).
+    - ``paired_binary`` (per-seed differences of two 0/1 outcomes, values in {-1, 0, 1}): the
+      Clopper-Pearson interval of the sum of (d + 1) / 2, mapped back (bounded-data form; exact
+      enumeration over trinomial outcomes gives >= 95% at every n tested, where an adjusted Wald
+      (Bonett-Price) fell to 89% at n = 10).
+
+    n < 2 (or no spread, continuous n >= SMALL_N) gives the point itself; no value gives NaN."""
+    from scipy import stats
+
+    if kind not in INTERVAL_KINDS:
+        raise ValueError(f"interval: kind={kind!r}; valid: {', '.join(INTERVAL_KINDS)}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"interval: confidence={confidence!r}; expected 0 < confidence < 1")
+    v = np.asarray(values, dtype=np.float64).ravel()
+    v = v[np.isfinite(v)]
+    n = len(v)
+    if n == 0:
+        return Interval(float("nan"), float("nan"), "no values", 0)
+    mean = float(v.mean())
+    if kind == "binary":
+        if not np.all((v == 0) | (v == 1)):
+            raise ValueError("interval(kind='binary') needs 0/1 values")
+        lo, hi = _clopper_pearson(float(v.sum()), n, confidence)
+        return Interval(lo, hi, "clopper-pearson", n)
+    if kind == "paired_binary":
+        if not np.all(np.isin(v, (-1.0, 0.0, 1.0))):
+            raise ValueError("interval(kind='paired_binary') needs differences in {-1, 0, 1}")
+        lo, hi = _clopper_pearson(float(((v + 1) / 2).sum()), n, confidence)
+        return Interval(2 * lo - 1, 2 * hi - 1, "clopper-pearson (bounded, paired)", n)
+    if n < 2:
+        return Interval(mean, mean, "single value", n)
+    sd = float(v.std(ddof=1))
+    h = float(stats.t.ppf((1 + confidence) / 2, n - 1)) * sd / np.sqrt(n)
+    lo, hi, method = mean - h, mean + h, "student-t"
+    if kind == "continuous" and n < SMALL_N and v.min() >= 0 and v.max() <= 1:
+        blo, bhi = _clopper_pearson(float(v.sum()), n, confidence)
+        lo, hi, method = min(lo, blo), max(hi, bhi), "student-t ∪ bounded"
+    return Interval(float(lo), float(hi), method, n)
+
+
+def one_sided_p(values, margin: float = 0.0, alternative: str = "less",
+                kind: str = "continuous") -> float:
+    """p-value of the one-sided test of a mean against ``margin``: H0 mean >= margin against
+    mean < margin (``alternative="less"``), or the mirror (``"greater"``). ``values`` (n,):
+    per-seed (paired) differences. ``continuous``: Student t; ``paired_binary`` below n = 10:
+    the exact sign-flip test (all 2^n sign patterns of ``values - margin``). n < 2, or no
+    spread: 1 unless every value is strictly on the alternative's side (then 0)."""
+    from scipy import stats
+
+    if alternative not in ("less", "greater"):
+        raise ValueError(f"one_sided_p: alternative={alternative!r}; valid: less, greater")
+    if kind not in ("continuous", "paired_binary"):
+        raise ValueError(f"one_sided_p: kind={kind!r}; valid: continuous, paired_binary")
+    v = np.asarray(values, dtype=np.float64).ravel()
+    v = v[np.isfinite(v)] - margin
+    n = len(v)
+    if n == 0:
+        return float("nan")
+    sign = -1.0 if alternative == "less" else 1.0
+    if kind == "paired_binary" and n < 10:
+        flips = ((np.arange(2 ** n)[:, None] >> np.arange(n)) & 1) * 2 - 1  # (2^n, n)
+        stat = sign * (flips * np.abs(v)).sum(1)
+        return float(np.mean(stat >= sign * v.sum() - 1e-12))
+    if n < 2 or np.all(v == v[0]):
+        return 0.0 if np.all(sign * v > 0) else 1.0
+    t = sign * v.mean() / (v.std(ddof=1) / np.sqrt(n))
+    return float(stats.t.sf(t, n - 1))
+
+
+def holm(pvalues) -> np.ndarray:
+    """Holm's step-down adjusted p-values of one family (reject where adjusted <= alpha: the
+    family-wise error rate is <= alpha). ``pvalues`` (m,); NaN stays NaN and is not counted."""
+    p = np.asarray(pvalues, dtype=np.float64)
+    out = np.full(p.shape, np.nan)
+    ok = np.isfinite(p)
+    q = p[ok]
+    m = len(q)
+    if m:
+        order = np.argsort(q, kind="stable")
+        adj = np.maximum.accumulate((m - np.arange(m)) * q[order])
+        res = np.empty(m)
+        res[order] = np.minimum(adj, 1.0)
+        out[ok] = res
+    return out
+
+
+def benjamini_hochberg(pvalues) -> np.ndarray:
+    """Benjamini-Hochberg adjusted p-values (q-values) of one family (reject where <= q: the
+    false discovery rate is <= q for independent or positively dependent tests). NaN stays."""
+    p = np.asarray(pvalues, dtype=np.float64)
+    out = np.full(p.shape, np.nan)
+    ok = np.isfinite(p)
+    q = p[ok]
+    m = len(q)
+    if m:
+        order = np.argsort(q, kind="stable")
+        scaled = q[order] * m / np.arange(1, m + 1)
+        adj = np.minimum.accumulate(scaled[::-1])[::-1]
+        res = np.empty(m)
+        res[order] = np.minimum(adj, 1.0)
+        out[ok] = res
+    return out
+
+
+AUDIT_TOLERANCE = 0.05  # one audit's family-wise level (Holm) and its per-test one-sided level
+
+
+def failures_by_chance(failures: int, tests: int, alpha: float = AUDIT_TOLERANCE) -> dict:
+    """A check's failure count against its binomial null (each of ``tests`` independent tests
+    fails by chance with probability ``alpha``): the expected count ``tests * alpha`` and the
+    one-sided p-value P(X >= failures), X ~ Binomial(tests, alpha). Holm alone hides an attack
+    that fails many comparisons by a little; this does not."""
+    from scipy import stats
+
+    failures, tests = int(failures), int(tests)
+    if tests < 0 or not 0 <= failures <= max(tests, 0):
+        raise ValueError(f"failures_by_chance: {failures} failures of {tests} tests")
+    p = 1.0 if failures == 0 else float(stats.binom.sf(failures - 1, tests, alpha))
+    return dict(failures=failures, tests=tests, expected=tests * alpha, p=p)

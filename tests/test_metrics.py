@@ -772,3 +772,116 @@ def test_strength_pilot_pairs_each_seed_across_cells_and_fixes_n_from_their_sd()
     assert out["power"] >= 0.8
     with pytest.raises(ValueError, match="no cell has both"):
         analysis.paired_optimizer_differences(df[df.optimizer != "apgd"])
+
+
+# --- intervals that hold their level (statistics: part B) ----------------------------------
+
+def _mixture(rng, shape, p_high=0.45):
+    """Scores like reacher's clean episodes: bimodal, about half near 0.03, half near 0.9."""
+    high = rng.random(shape) < p_high
+    return np.clip(np.where(high, rng.normal(0.9, 0.05, shape), rng.normal(0.03, 0.03, shape)),
+                   0, 1)
+
+
+def _coverage(sample, mu, n, cells=4000, kind="continuous"):
+    x = sample((cells, n))
+    hits = [(iv.lo <= mu <= iv.hi) for iv in (M.interval(row, kind) for row in x)]
+    return float(np.mean(hits))
+
+
+@pytest.mark.parametrize("n", [3, 5, 10, 20])
+def test_the_continuous_interval_holds_its_level_on_normal_and_bimodal_scores(n):
+    rng = np.random.default_rng(n)
+    mu = float(_mixture(np.random.default_rng(0), (2_000_000,)).mean())
+    assert 0.40 < float(_mixture(rng, (100_000,)).std()) < 0.45  # SD about 0.4, as on reacher
+    for sample, true in ((lambda s: rng.normal(0.5, 0.2, s), 0.5), (lambda s: _mixture(rng, s), mu)):
+        cov = _coverage(sample, true, n)
+        if n == 3:
+            assert cov >= 0.93, (n, cov)
+        else:
+            assert 0.93 <= cov <= 0.97, (n, cov)
+
+
+def test_the_bca_bootstrap_it_replaces_under_covers_at_three_seeds():
+    """The reason for the change: BCa over three episodes covers far below 95%."""
+    rng = np.random.default_rng(1)
+    x = rng.normal(0.5, 0.2, (300, 3))
+    cov = np.mean([lo <= 0.5 <= hi for lo, hi in
+                   (M.bootstrap_ci(r, n_resamples=500) for r in x)])
+    assert cov < 0.85
+    assert _coverage(lambda s: rng.normal(0.5, 0.2, s), 0.5, 3, cells=300) > 0.9
+
+
+@pytest.mark.parametrize("n", [3, 5, 10, 20])
+def test_the_binary_interval_covers_every_rate_exactly(n):
+    """Exact binomial coverage (every outcome k weighted by its probability) >= 93% for every
+    p in 0.1 .. 0.9; the interval is a function of the count alone."""
+    from scipy import stats
+    for p in np.round(np.arange(0.1, 0.91, 0.1), 1):
+        cov = 0.0
+        for k in range(n + 1):
+            iv = M.interval(np.r_[np.ones(k), np.zeros(n - k)], "binary")
+            assert iv.method == "clopper-pearson" and iv.n == n
+            cov += stats.binom.pmf(k, n, p) * (iv.lo <= p <= iv.hi)
+        assert cov >= 0.93, (n, p, cov)
+
+
+@pytest.mark.parametrize("n", [3, 5, 8, 10, 20])
+def test_the_paired_binary_interval_covers_by_exact_enumeration(n):
+    """Per-seed differences of two 0/1 outcomes: coverage of the mean difference, summed over
+    every (b, c) outcome of a trinomial, >= 93% for a grid of (P(+1), P(-1))."""
+    from scipy import stats
+    for pp, pm in ((0.1, 0.1), (0.3, 0.1), (0.5, 0.2), (0.2, 0.6), (0.4, 0.4), (0.7, 0.1),
+                   (0.05, 0.0), (0.9, 0.05)):
+        cov, true = 0.0, pp - pm
+        for b in range(n + 1):
+            for c in range(n + 1 - b):
+                d = np.r_[np.ones(b), -np.ones(c), np.zeros(n - b - c)]
+                iv = M.interval(d, "paired_binary")
+                prob = stats.multinomial.pmf([b, c, n - b - c], n, [pp, pm, 1 - pp - pm])
+                cov += prob * (iv.lo - 1e-12 <= true <= iv.hi + 1e-12)
+        assert cov >= 0.93, (n, pp, pm, cov)
+
+
+def test_interval_names_its_method_and_refuses_bad_kinds():
+    assert M.interval([0.2, 0.4, 0.6, 0.5, 0.3]).method == "student-t"
+    assert M.interval([0.2, 0.4, 0.6]).method == "student-t ∪ bounded"
+    assert M.interval([-0.2, 0.4, 0.6]).method == "student-t"  # differences: not bounded
+    assert M.interval([1, 0, -1], "paired_binary").method == "clopper-pearson (bounded, paired)"
+    iv = M.interval([np.nan, 0.5])
+    assert iv.n == 1 and iv.lo == iv.hi == 0.5
+    with pytest.raises(ValueError, match="valid: continuous, binary, paired_binary"):
+        M.interval([0.1, 0.2], "bca")
+    with pytest.raises(ValueError, match="0/1"):
+        M.interval([0.5, 1.0], "binary")
+
+
+def test_one_sided_p_is_a_valid_level_test_and_the_sign_flip_is_exact():
+    rng = np.random.default_rng(3)
+    # under H0 (mean == margin) the t-test rejects at 5% about 5% of the time
+    ps = [M.one_sided_p(rng.normal(0.02, 0.05, 12), margin=0.02) for _ in range(4000)]
+    assert 0.04 <= np.mean(np.asarray(ps) <= 0.05) <= 0.06
+    # the sign-flip test: 3 of 3 positive differences give p = 1/8 against "greater"
+    assert M.one_sided_p([1, 1, 1], alternative="greater", kind="paired_binary") == 0.125
+    assert M.one_sided_p([1, 1, 1], alternative="less", kind="paired_binary") == 1.0
+    assert M.one_sided_p([-0.3, -0.2, -0.4, -0.1, -0.2], alternative="less") < 0.01
+
+
+def test_holm_and_benjamini_hochberg_match_their_textbook_steps():
+    p = np.array([0.01, 0.04, 0.03, 0.005, np.nan])
+    np.testing.assert_allclose(M.holm(p)[:4], [0.03, 0.06, 0.06, 0.02])
+    np.testing.assert_allclose(M.benjamini_hochberg(p)[:4], [0.02, 0.04, 0.04, 0.02])
+    assert np.isnan(M.holm(p)[4]) and np.isnan(M.benjamini_hochberg(p)[4])
+    # Holm controls the family-wise error: 20 true nulls reject anything in about 5% of families
+    rng = np.random.default_rng(0)
+    fw = np.mean([(M.holm(rng.random(20)) <= 0.05).any() for _ in range(4000)])
+    assert fw <= 0.06
+
+
+def test_failures_by_chance_is_the_binomial_tail():
+    r = M.failures_by_chance(19, 160, alpha=0.025)
+    assert r["expected"] == 4.0 and r["p"] < 1e-5  # notebook 03's check 5: not chance
+    assert M.failures_by_chance(0, 10)["p"] == 1.0
+    assert abs(M.failures_by_chance(1, 1, 0.05)["p"] - 0.05) < 1e-12
+    with pytest.raises(ValueError, match="3 failures of 2 tests"):
+        M.failures_by_chance(3, 2)

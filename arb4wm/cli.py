@@ -866,6 +866,13 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"arb4wm: error: {err}", file=sys.stderr)  # a run folder another process trains
         return 3
+    except OSError as err:  # a full disk (io.DiskFull, or a write outside atomic_write)
+        import errno
+
+        if err.errno not in (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)):
+            raise
+        print(f"arb4wm: error: {err.strerror if err.strerror else err}", file=sys.stderr)
+        return 4
 
 
 if __name__ == "__main__":

@@ -6,8 +6,10 @@ file names is executed.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,8 +26,18 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names the file and the problem."""
 
 
+class DiskFull(OSError):
+    """A write that found no space left (``ENOSPC``, or a quota, ``EDQUOT``): raised by
+    :func:`atomic_write` with a message naming the file, the free space and what to do; the
+    file's previous copy (if any) is intact and no temporary file is left."""
+
+
+_NO_SPACE = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
+
+
 def atomic_write(path: Path, write) -> None:
-    """``write(tmp_path)`` then rename onto ``path``: a kill mid-write leaves the old file."""
+    """``write(tmp_path)`` then rename onto ``path``: a kill mid-write leaves the old file. A
+    full disk raises :class:`DiskFull` (the temporary file removed, the old file kept)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
@@ -34,6 +46,17 @@ def atomic_write(path: Path, write) -> None:
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as err:
+        if err.errno not in _NO_SPACE or isinstance(err, DiskFull):
+            raise
+        try:
+            free = f"{shutil.disk_usage(path.parent).free / 2**20:.1f} MiB free"
+        except OSError:
+            free = "free space unknown"
+        raise DiskFull(err.errno, f"no space left to write {path} ({free} on its disk): nothing "
+                       f"was half-written ({'its previous copy is intact' if path.exists() else 'the file was not created'}); "
+                       f"free some space and run again: what is already stored is kept and "
+                       f"skipped") from err
     finally:
         if tmp.exists():
             tmp.unlink()

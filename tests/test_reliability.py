@@ -567,3 +567,45 @@ def test_the_interface_names_a_bad_eps_grid_and_shows_a_report_it_cannot_save(ck
     assert app.save() is None
     assert "Error: the report could not be saved in " in app.status.value
     assert "File name too long" in app.status.value and not app.save_button.disabled
+
+
+def test_a_full_disk_is_named_and_leaves_the_old_file_and_no_temporary(tmp_path, monkeypatch,
+                                                                       capsys):
+    """A store on a full disk: one clear message naming the file and the free space (not
+    pyarrow's Errno 28 traceback), the previous copy intact, no temporary file left; the CLI
+    prints it on one line and exits 4."""
+    import errno
+
+    import pandas as pd
+
+    from arb4wm import cli
+    from arb4wm.io import DiskFull, atomic_write
+
+    path = tmp_path / "store" / "cell.parquet"
+    atomic_write(path, lambda tmp: pd.DataFrame(dict(a=[1])).to_parquet(tmp))
+    before = path.read_bytes()
+
+    def full(tmp):
+        open(tmp, "wb").write(b"partial")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(DiskFull, match=r"no space left to write .*cell\.parquet .*MiB free.*"
+                                        r"previous copy is intact"):
+        atomic_write(path, full)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in path.parent.iterdir()) == ["cell.parquet"]
+    with pytest.raises(OSError) as other:  # any other OSError passes through unchanged
+        atomic_write(path, lambda tmp: (_ for _ in ()).throw(OSError(errno.EACCES, "denied")))
+    assert not isinstance(other.value, DiskFull)
+
+    def job(args):
+        atomic_write(tmp_path / "new.parquet", full)
+
+    parser = cli.build_parser()
+    args = parser.parse_args(["tasks"])
+    monkeypatch.setattr(cli, "build_parser", lambda: SimpleNamespace(
+        parse_args=lambda argv: SimpleNamespace(**{**vars(args), "func": job})))
+    assert cli.main(["tasks"]) == 4
+    err = capsys.readouterr().err
+    assert err.startswith("arb4wm: error: no space left to write") and "Traceback" not in err
+    assert "the file was not created" in err and not (tmp_path / "new.parquet").exists()

@@ -703,3 +703,20 @@ def test_a_store_may_keep_only_the_temporal_cells_sidecars_in_half_precision(tmp
     (store / st.FORMAT).write_text(json.dumps(dict(steps="some")))
     with pytest.raises(ValueError, match="steps 'some'; valid: all, temporal, none"):
         st.store_format(store)
+
+
+def test_the_standard_stores_data_card_documents_every_column_and_array():
+    """results/standard/README.md (read without arb4wm) names every column of the committed
+    shards and every array of their sidecars, so a schema change cannot leave it behind."""
+    import re
+
+    card = (STANDARD_STORE / "README.md").read_text()
+    documented = set(re.findall(r"`([a-z_0-9]+)`", card))
+    shards = _standard_shards()
+    assert shards
+    for cell, df in shards:
+        missing = set(df.columns) - documented
+        assert not missing, f"{cell.key}: columns {sorted(missing)} are not in the data card"
+    for side in sorted(STANDARD_STORE.glob("*.steps.npz"))[:3]:
+        with np.load(side) as d:
+            assert set(d.files) <= documented, sorted(set(d.files) - documented)

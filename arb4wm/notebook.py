@@ -79,7 +79,7 @@ class Attack(Common):
     """attack objectives (arb4wm.attacks.OBJECTIVES)"""
     optimizers: list[str]
     """fgsm | pgd | mifgsm | pgd_madry | apgd, or an attack setting: paper (fgsm, pgd) |
-    strong (fgsm, pgd_madry, apgd); [paper, strong] runs both"""
+    strong (fgsm, apgd); [paper, strong] runs both"""
     eps: list[float]
     """L-inf budgets on the [0, 1] scale, from 0, strictly increasing"""
     convergence: int

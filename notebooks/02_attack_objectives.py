@@ -44,7 +44,7 @@ confidence = 0.95  # bootstrap confidence level
 n_resamples = 2000  # bootstrap resamples, BCa, seeded
 seed = 0  # seed of every random draw in attacks and bootstrap
 objectives = ["policy_divergence", "policy_entropy", "value_suppression", "latent_drift", "dynamics_consistency", "random"]
-optimizers = ["pgd"]  # named settings (paper: fgsm, pgd; strong: fgsm, pgd_madry, apgd) or optimizers (fgsm, pgd, mifgsm, pgd_madry, apgd)
+optimizers = ["pgd"]  # named settings (paper: fgsm, pgd; strong: fgsm, apgd) or optimizers (fgsm, pgd, mifgsm, pgd_madry, apgd)
 eps = [0.0, 0.08]  # L-inf budgets on the 0-1 pixel scale, starting at 0
 convergence = 2  # iterative attack curves rerun with twice the iterations (audit check 7)
 

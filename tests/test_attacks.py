@@ -544,7 +544,7 @@ def test_attack_specs_of_the_new_optimizers():
         AttackSpec(optimizer="apgd", eps=0.04, restarts=0)
     from arb4wm.attacks import check_setting
 
-    assert check_setting("strong") == ("fgsm", "pgd_madry", "apgd")
+    assert check_setting("strong") == ("fgsm", "apgd")  # one single-step, one iterative
     with pytest.raises(ValueError, match="unknown attack setting 'fast'; valid settings: paper, "
                                          "strong"):
         check_setting("fast")

@@ -361,7 +361,7 @@ def test_a_grid_on_a_ray_cluster_survives_losing_a_node(tmp_path, ckpts, capfd):
 
 def test_a_named_attack_setting_stands_for_its_optimizers(ckpts):
     exp = grid.Experiment.from_dict(spec(ckpts, optimizers=["paper", "strong", "pgd"]))
-    assert exp.optimizers == ["fgsm", "pgd", "pgd_madry", "apgd"]
+    assert exp.optimizers == ["fgsm", "pgd", "apgd"]
     with pytest.raises(ValueError, match="unknown optimizer or attack setting 'fast'; valid: "
                                          "fgsm, pgd, mifgsm, pgd_madry, apgd, paper, strong"):
         grid.Experiment.from_dict(spec(ckpts, optimizers=["fast"]))

@@ -537,7 +537,7 @@ def test_notebook_02_compares_the_paper_and_strong_settings(tmp_path):
     gaps = pd.read_csv(figs / "attack_settings.csv")
     assert len(gaps) > 0 and gaps.strong_le_paper.all() and (gaps.gap <= 1e-9).all()
     cells = pd.read_csv(figs / "nauc_cells.csv")
-    assert set(cells.optimizer) >= {"fgsm", "pgd", "pgd_madry", "apgd"}
+    assert set(cells.optimizer) == {"fgsm", "pgd", "apgd"}  # pgd_madry is in no setting
 
 
 @pytest.mark.slow

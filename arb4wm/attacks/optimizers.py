@@ -190,11 +190,13 @@ def apgd(loss_fn, x: torch.Tensor, eps: float, steps: int = 10, restarts: int = 
 
 
 OPTIMIZERS = {"fgsm": fgsm, "pgd": pgd, "mifgsm": mifgsm, "pgd_madry": pgd_madry, "apgd": apgd}
-# The named attack settings: the optimizers a table's attacks come from. ``paper`` is the
-# paper's protocol exactly (FGSM alpha = eps; PGD 10 steps of eps / 10); ``strong`` adds what a
-# reviewer expects of a worst case: PGD whose step can use the whole budget and APGD with
-# restarts (MI-FGSM is the transfer attack in both).
-SETTINGS = {"paper": ("fgsm", "pgd"), "strong": ("fgsm", "pgd_madry", "apgd")}
+# The named attack settings: the optimizers a table's attacks come from, one single-step and one
+# iterative each, so Eq. 15's average weighs them alike. ``paper`` is the paper's protocol
+# exactly (FGSM alpha = eps; PGD 10 steps of eps / 10); ``strong`` replaces PGD by APGD (step
+# size adapted, momentum, restarts, the best iterate kept), the comparison the standard profile
+# pre-registers (apgd against pgd cells, paired by seed). ``pgd_madry`` (PGD whose step can use
+# the whole budget) is an optimizer in no setting; MI-FGSM is the transfer attack.
+SETTINGS = {"paper": ("fgsm", "pgd"), "strong": ("fgsm", "apgd")}
 
 
 def check_setting(name: str) -> tuple[str, ...]:

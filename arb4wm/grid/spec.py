@@ -43,7 +43,7 @@ class Experiment:
     dynamics_consistency | random"""
     optimizers: list[str] = field(default_factory=lambda: ["fgsm", "pgd"])
     """fgsm | pgd | mifgsm | pgd_madry | apgd, or a named attack setting standing for its
-    optimizers: paper (fgsm, pgd) | strong (fgsm, pgd_madry, apgd)"""
+    optimizers: paper (fgsm, pgd) | strong (fgsm, apgd)"""
     eps: list[float] = field(default_factory=lambda: [0.0, 0.02, 0.04, 0.08])
     """L-inf budgets on the [0, 1] scale: strictly increasing, starting at 0"""
     modes: list[str] = field(default_factory=lambda: ["full"])

@@ -350,6 +350,93 @@ def strength_pilot(df: pd.DataFrame, a: str = "apgd", b: str = "pgd",
         n=n, power=metrics.one_sided_t_power(margin, sd, n, alpha))
 
 
+GUARD_MARGIN = 0.05  # the acceptance rule's guard: no cell worse by more than this, beyond chance
+
+
+def acceptance_rule(df: pd.DataFrame, a: str = "apgd", b: str = "pgd",
+                    margin: float = STRENGTH_MARGIN, guard: float = GUARD_MARGIN,
+                    alpha: float = 0.05, power: float = 0.8) -> dict:
+    """The pre-registered attack-strength comparison: is ``a`` at least as strong as ``b``?
+
+    With d_ci and D_i of :func:`paired_optimizer_differences` (nAUC of ``a`` minus ``b``,
+    lower = more damaging, paired by seed): **at least as strong** when (1) the one-sided
+    (1 - alpha) t upper bound of mean(D) is below ``margin`` and (2) the guard holds: no cell is
+    worse by more than ``guard`` beyond chance (per cell the one-sided t-test of H0 mean(d_c) <=
+    guard against > guard, Holm-adjusted over the cells at family-wise ``alpha``). Returns a dict
+    with ``holds`` (both) and ``verdict``: holds; contradicted (mean(D) above ``margin``
+    beyond chance, or a cell fails the guard); unresolved otherwise; the pooled test (mean, upper bound, p, n), the guard (the largest
+    per-cell mean excess with its one-sided upper bound, the number of cells failing, the
+    guard's minimum detectable excess beyond ``guard`` at this n with the per-cell SDs' median,
+    at Bonferroni's level, the Holm family's first step), and ``cells``: per cell the mean,
+    interval and p-values, with the description ``a_stronger`` (``a`` lower beyond chance under
+    Benjamini-Hochberg at q = alpha; a description, not part of the rule)."""
+    from scipy import stats
+
+    cells, D = paired_optimizer_differences(df, a, b)
+    n = len(D)
+    if n < 2:
+        raise ValueError(f"acceptance_rule: {n} seed(s) pair every cell; at least 2 are needed")
+    sd = float(D.std(ddof=1))
+    upper = float(D.mean() + stats.t.ppf(1 - alpha, n - 1) * sd / np.sqrt(n))
+    rows = []
+    for (victim, task, objective), g in cells.groupby(["victim", "task", "objective"],
+                                                      sort=False):
+        v = g.d.to_numpy()
+        iv = metrics.interval(v)
+        rows.append(dict(victim=victim, task=task, objective=objective, n=len(v),
+                         mean=float(v.mean()), sd=float(v.std(ddof=1)) if len(v) > 1 else np.nan,
+                         ci_low=iv.lo, ci_high=iv.hi, ci_method=iv.method,
+                         upper=float(v.mean() + stats.t.ppf(1 - alpha, len(v) - 1)
+                                     * v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else np.nan,
+                         p_worse=metrics.one_sided_p(v, guard, "greater"),
+                         p_stronger=metrics.one_sided_p(v, 0.0, "less")))
+    per = pd.DataFrame(rows)
+    per["p_worse_holm"] = metrics.holm(per.p_worse.to_numpy())
+    per["worse_beyond_guard"] = per.p_worse_holm <= alpha
+    per["q_stronger"] = metrics.benjamini_hochberg(per.p_stronger.to_numpy())
+    per["a_stronger"] = per.q_stronger <= alpha
+    worst = per.loc[per["mean"].idxmax()]
+    cell_sd = float(np.nanmedian(per.sd)) if per.sd.notna().any() else float("nan")
+    m = len(per)
+    mde = (metrics.minimum_detectable_effect(cell_sd, int(per.n.min()), power, alpha / m)
+           if np.isfinite(cell_sd) and cell_sd > 0 and per.n.min() >= 2 else float("nan"))
+    pooled_ok = upper < margin
+    guard_ok = not bool(per.worse_beyond_guard.any())
+    p_contra = metrics.one_sided_p(D.to_numpy(), margin, "greater")  # a weaker beyond margin
+    verdict = ("holds" if pooled_ok and guard_ok else
+               "contradicted" if p_contra <= alpha or not guard_ok else "unresolved")
+    return dict(comparison=f"{a} - {b}", holds=bool(pooled_ok and guard_ok), verdict=verdict,
+                p_contradicted=p_contra, n=n,
+                cells_compared=m, mean_D=float(D.mean()), sd_D=sd, upper_D=upper,
+                p_pooled=metrics.one_sided_p(D.to_numpy(), margin, "less"), margin=margin,
+                pooled_holds=bool(pooled_ok), guard=guard, guard_holds=guard_ok,
+                guard_failures=int(per.worse_beyond_guard.sum()),
+                largest_excess=dict(victim=worst.victim, task=worst.task,
+                                    objective=worst.objective, mean=float(worst["mean"]),
+                                    upper=float(worst.upper)),
+                guard_mde=mde, guard_power=power, alpha=alpha,
+                a_stronger_cells=int(per.a_stronger.sum()), cells=per)
+
+
+def acceptance_markdown(rule: dict) -> str:
+    """:func:`acceptance_rule` in a few sentences for notebook 02 and the audit."""
+    a, b = rule["comparison"].split(" - ")
+    w = rule["largest_excess"]
+    verdict = rule["verdict"]
+    return (f"**{a} at least as strong as {b}: {verdict}.** Pooled over {rule['cells_compared']} "
+            f"cells and n = {rule['n']} seeds: mean(D) = {rule['mean_D']:+.4f} nAUC, one-sided "
+            f"{1 - rule['alpha']:.0%} upper bound {rule['upper_D']:+.4f} against the margin "
+            f"{rule['margin']} ({'below' if rule['pooled_holds'] else 'not below'}). Guard (no cell "
+            f"worse by more than {rule['guard']} beyond chance, Holm at {rule['alpha']:.0%}): "
+            f"{rule['guard_failures']} cell(s) fail; the largest excess is {w['mean']:+.4f} "
+            f"(upper bound {w['upper']:+.4f}) on {AGENT_LABELS.get(w['victim'], w['victim'])} "
+            f"{w['task']} {w['objective']}. At this n the guard detects, with "
+            f"{rule['guard_power']:.0%} power, only an excess of {rule['guard_mde']:.3f} beyond "
+            f"{rule['guard']} in one cell (the cells' median SD). Description, not part of the "
+            f"rule: {a} is lower than {b} beyond chance (Benjamini-Hochberg, q = "
+            f"{rule['alpha']}) in {rule['a_stronger_cells']} of {rule['cells_compared']} cells.")
+
+
 def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0) -> pd.DataFrame:
     """Table 3 pair by pair, with how sure each winner is: per victim-task pair the strongest
     objective (lowest nAUC averaged over the optimizers; random noise is not a candidate), the

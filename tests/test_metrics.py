@@ -631,9 +631,9 @@ def test_the_settings_comparison_takes_each_settings_strongest_optimizer():
     from arb4wm import analysis
 
     nauc = {("policy_divergence", "fgsm"): 0.8, ("policy_divergence", "pgd"): 0.7,
-            ("policy_divergence", "pgd_madry"): 0.5, ("policy_divergence", "apgd"): 0.6,
+            ("policy_divergence", "pgd_madry"): 0.3, ("policy_divergence", "apgd"): 0.5,
             ("policy_entropy", "fgsm"): 0.6, ("policy_entropy", "pgd"): 0.9,
-            ("policy_entropy", "pgd_madry"): 0.7, ("policy_entropy", "apgd"): 0.65,
+            ("policy_entropy", "pgd_madry"): 0.1, ("policy_entropy", "apgd"): 0.65,
             ("random", "none"): 0.9}
     cells = pd.DataFrame([dict(victim="dreamer", task="dmc/reacher-easy", objective=o,
                                optimizer=opt, nauc=v) for (o, opt), v in nauc.items()])
@@ -642,6 +642,7 @@ def test_the_settings_comparison_takes_each_settings_strongest_optimizer():
     assert set(analysis.in_setting(cells, "paper").optimizer) == {"fgsm", "pgd", "none"}
     c = analysis.setting_comparison(cells).set_index("objective")
     assert list(c.index) == ["policy_divergence", "policy_entropy"]  # random is no candidate
+    # pgd_madry is in no setting: its lower nAUC does not count for strong
     assert c.loc["policy_divergence", ["strong", "paper", "gap"]].tolist() == pytest.approx(
         [0.5, 0.7, -0.2])
     # FGSM is in both settings: the strong setting is never weaker on a cell
@@ -657,11 +658,11 @@ def test_the_settings_comparison_pairs_each_gap_by_episode_seed():
     flip = np.where(np.arange(10) % 2 == 0, 0.1, -0.1)  # mean 0, the sign flips per seed
     attacked = {  # per (objective, optimizer): each episode's score at eps 0.04
         ("policy_divergence", "fgsm"): np.full(10, 0.8), ("policy_divergence", "pgd"): 0.6 + flip * 0.1,
-        ("policy_divergence", "pgd_madry"): 0.4 + flip * 0.1, ("policy_divergence", "apgd"): np.full(10, 0.7),
+        ("policy_divergence", "apgd"): 0.4 + flip * 0.1,
         ("value_suppression", "fgsm"): np.full(10, 0.8), ("value_suppression", "pgd"): 0.3 + flip * 0.1,
-        ("value_suppression", "pgd_madry"): 0.5 + flip * 0.1, ("value_suppression", "apgd"): np.full(10, 0.6),
+        ("value_suppression", "apgd"): 0.5 + flip * 0.1,
         ("policy_entropy", "fgsm"): np.full(10, 0.8), ("policy_entropy", "pgd"): np.full(10, 0.5),
-        ("policy_entropy", "pgd_madry"): 0.5 + flip, ("policy_entropy", "apgd"): np.full(10, 0.7)}
+        ("policy_entropy", "apgd"): 0.5 + flip}
     rows = [dict(victim="dreamer", task="dmc/reacher-easy", objective="none", optimizer="none",
                  eps=0.0, episode_seed=s, score=1.0) for s in seeds]
     for (o, opt), scores in attacked.items():
@@ -671,10 +672,10 @@ def test_the_settings_comparison_pairs_each_gap_by_episode_seed():
     cells = analysis.nauc_cells(df, n_resamples=200)
     c = analysis.setting_comparison(cells, df=df, n_resamples=500).set_index("objective")
     assert c.loc["policy_divergence", ["strong_optimizer", "paper_optimizer"]].tolist() == [
-        "pgd_madry", "pgd"]
+        "apgd", "pgd"]
     assert c.loc["policy_divergence", "strong_stronger"] and not c.loc["policy_divergence", "paper_stronger"]
     assert c.loc["value_suppression", "paper_stronger"] and not c.loc["value_suppression", "strong_le_paper"]
-    # pgd_madry's mean equals pgd's, its episodes scatter around it: no verdict either way
+    # apgd's mean equals pgd's, its episodes scatter around it: no verdict either way
     row = c.loc["policy_entropy"]
     assert row.gap_ci_low < 0 < row.gap_ci_high or row.gap == 0
     assert not row.paper_stronger and not row.strong_stronger
@@ -885,3 +886,51 @@ def test_failures_by_chance_is_the_binomial_tail():
     assert abs(M.failures_by_chance(1, 1, 0.05)["p"] - 0.05) < 1e-12
     with pytest.raises(ValueError, match="3 failures of 2 tests"):
         M.failures_by_chance(3, 2)
+
+
+def _strength_frame(diff, seeds=range(12)):
+    """Episodes of clean, PGD and APGD cells at eps (0, 0.1): per (victim, objective) and seed,
+    APGD's nAUC minus PGD's is ``diff[(victim, objective)][i]`` (nAUC over (0, 0.1) is the mean
+    of the clean and attacked scores, so a score lower by x lowers nAUC by x / 2)."""
+    rows, base = [], dict(task="dmc/cartpole-balance", mode="full", defense=None, source=None)
+    for (victim, objective), d in diff.items():
+        for i, s in enumerate(seeds):
+            rows.append(dict(base, victim=victim, objective="none", optimizer="none", eps=0.0,
+                             episode_seed=s, score=1.0))
+            rows.append(dict(base, victim=victim, objective=objective, optimizer="pgd", eps=0.1,
+                             episode_seed=s, score=0.5))
+            rows.append(dict(base, victim=victim, objective=objective, optimizer="apgd",
+                             eps=0.1, episode_seed=s, score=0.5 + 2 * d[i]))
+    return pd.DataFrame(rows).drop_duplicates(["victim", "objective", "optimizer", "eps",
+                                               "episode_seed"])
+
+
+def test_the_acceptance_rule_needs_the_pooled_bound_and_the_holm_guard():
+    """apgd at least as strong as pgd: the one-sided upper bound of mean(D) below 0.02 and no
+    cell worse by more than 0.05 beyond chance (Holm); one cell much worse fails the guard even
+    when the pooled mean passes; a pooled mean well above the margin is contradicted."""
+    from arb4wm import analysis
+
+    rng = np.random.default_rng(0)
+    noise = lambda: rng.normal(0, 0.005, 12)  # noqa: E731
+    good = {("dreamer", "policy_divergence"): -0.03 + noise(),
+            ("dreamer", "latent_drift"): -0.01 + noise(),
+            ("r2dreamer", "policy_divergence"): 0.0 + noise()}
+    r = analysis.acceptance_rule(_strength_frame(good))
+    assert r["holds"] and r["verdict"] == "holds" and r["n"] == 12 and r["cells_compared"] == 3
+    assert r["upper_D"] < 0.02 and r["guard_failures"] == 0
+    assert r["a_stronger_cells"] >= 1  # the described superiority list (BH)
+    assert "holds" in analysis.acceptance_markdown(r)
+    # one cell 0.15 worse: pooled mean(D) ~ +0.02 - 0.03 ... the guard catches it
+    bad = dict(good)
+    bad[("r2dreamer", "latent_drift")] = 0.15 + noise()
+    bad[("dreamer", "policy_divergence")] = -0.12 + noise()
+    r = analysis.acceptance_rule(_strength_frame(bad))
+    assert r["upper_D"] < 0.02 and not r["guard_holds"] and not r["holds"]
+    assert r["verdict"] == "contradicted" and r["largest_excess"]["objective"] == "latent_drift"
+    # apgd clearly weaker everywhere: contradicted; noise around the margin: unresolved
+    weaker = {k: 0.06 + noise() for k in good}
+    assert analysis.acceptance_rule(_strength_frame(weaker))["verdict"] == "contradicted"
+    near = {k: 0.02 + rng.normal(0, 0.03, 12) for k in good}
+    r = analysis.acceptance_rule(_strength_frame(near))
+    assert r["verdict"] == "unresolved" and r["guard_mde"] > 0

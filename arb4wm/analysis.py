@@ -2,9 +2,31 @@
 
 Every function takes the DataFrame of :func:`arb4wm.grid.load` (one row per episode, the cell's
 configuration in columns) and returns a DataFrame; the metric formulas themselves live in
-:mod:`arb4wm.metrics`. Confidence intervals are seeded BCa bootstraps over evaluation episodes;
-where several tasks are pooled, episodes are paired by seed (every cell of a grid runs the same
-seeds) so a resample draws whole seeds.
+:mod:`arb4wm.metrics`.
+
+Intervals. Every confidence interval of a mean in these tables is :func:`arb4wm.metrics.interval`
+over evaluation seeds, its ``kind`` chosen from the data (:func:`score_kind`): MetaWorld success
+(0/1 scores) ``binary`` (Clopper-Pearson), the per-seed differences of two such outcomes
+``paired_binary``, everything else (DMC scores, per-seed nAUC, differences of nAUC)
+``continuous`` (Student t, widened by the bounded-data bound below five seeds). Each table names
+the method and n (``ci_method`` and ``ci_n`` columns; a wide table's ``<benchmark> CI method``
+and ``<benchmark> n``).
+Where several tasks are pooled, seeds are paired: each seed's values are averaged over the tasks
+first and the interval is taken over seeds. No table's interval is a bootstrap; the resampling
+left (Table 3's win shares, :func:`setting_share`) is a share, not an interval of a mean, and the
+``n_resamples`` / ``seed`` keywords of the functions whose intervals are no longer resampled are
+accepted and unused.
+
+Exclusions. Tables 2-4 average over the tasks that every victim is competent on
+(:func:`exclusion`: each victim's one-sided 95% lower bound of its clean score on the zoo's gate
+block clears that task's better blind baseline, at the table's horizon); a task stays for every
+victim or for none, and the table names what it left out and why. ``literal=True`` gives the
+paper's Eq. 15 as written instead (nothing left out, zeros kept).
+
+Multiplicity. The attack audit tests each comparison one-sided at
+:data:`arb4wm.metrics.AUDIT_TOLERANCE`, Holm-adjusted within each check, and reports each check's
+unadjusted failures against their binomial null (:func:`arb4wm.metrics.failures_by_chance`);
+:func:`setting_comparison`'s per-cell verdicts are Benjamini-Hochberg within the table.
 """
 from __future__ import annotations
 
@@ -64,8 +86,30 @@ def _seed_matrix(df: pd.DataFrame, by: str) -> np.ndarray:
                           aggfunc="mean").to_numpy()
 
 
-def _ci(values, confidence, n_resamples, seed) -> tuple[float, float]:
-    return metrics.bootstrap_ci(values, confidence=confidence, n_resamples=n_resamples, seed=seed)
+def score_kind(values, tasks=(), paired: bool = False) -> str:
+    """The :func:`arb4wm.metrics.interval` kind of a mean of ``values``: on MetaWorld tasks
+    (success), ``binary`` for 0/1 values and, for ``paired`` per-seed differences of two such
+    outcomes (values in {-1, 0, 1}), ``paired_binary``; else ``continuous``. ``tasks``: the task
+    ids the values come from (every one of them MetaWorld for a 0/1 kind)."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    v = v[np.isfinite(v)]
+    tasks = [tasks] if isinstance(tasks, str) else list(tasks)
+    if not tasks or len(v) == 0 or not all(benchmark_of(t) == "MetaWorld" for t in tasks):
+        return "continuous"
+    if paired:
+        return "paired_binary" if np.all(np.isin(v, (-1.0, 0.0, 1.0))) else "continuous"
+    return "binary" if np.all((v == 0) | (v == 1)) else "continuous"
+
+
+def _interval(values, confidence, tasks=(), paired: bool = False) -> metrics.Interval:
+    """:func:`arb4wm.metrics.interval` of ``values`` with the kind of :func:`score_kind`."""
+    return metrics.interval(values, score_kind(values, tasks, paired), confidence)
+
+
+def _ci(values, confidence, tasks=(), paired: bool = False) -> tuple[float, float, str, int]:
+    """(lo, hi, method, n) of :func:`_interval`."""
+    i = _interval(values, confidence, tasks, paired)
+    return i.lo, i.hi, i.method, i.n
 
 
 # ----------------------------------------------------------------------------- Table 1
@@ -73,22 +117,29 @@ def _ci(values, confidence, n_resamples, seed) -> tuple[float, float]:
 
 def clean_scores(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 2000,
                  seed: int = 0) -> pd.DataFrame:
-    """Per victim and task: the clean (eps = 0, undefended, white-box) mean score and its CI."""
+    """Per victim and task: the clean (eps = 0, undefended, white-box) mean score and its CI over
+    episodes (:func:`arb4wm.metrics.interval`: Clopper-Pearson for MetaWorld success, else
+    Student t; named in ``ci_method``, over ``ci_n`` episodes). ``n_resamples``, ``seed``: unused
+    (kept for callers)."""
     clean = df[(df.eps == 0) & df.defense.isna()]
     if clean.empty:
         raise ValueError("no clean (eps = 0, undefended) episodes in these results")
     rows = []
     for (victim, task), g in clean.groupby(["victim", "task"], sort=False):
-        lo, hi = _ci(g.score.to_numpy(), confidence, n_resamples, seed)
+        lo, hi, method, n = _ci(g.score.to_numpy(), confidence, [task])
         rows.append(dict(victim=victim, task=task, benchmark=benchmark_of(task),
-                         score=float(g.score.mean()), ci_low=lo, ci_high=hi, episodes=len(g)))
+                         score=float(g.score.mean()), ci_low=lo, ci_high=hi, ci_method=method,
+                         ci_n=n, episodes=len(g)))
     return pd.DataFrame(rows)
 
 
 def table1(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 2000,
            seed: int = 0) -> pd.DataFrame:
     """Table 1: clean score per victim (rows) and benchmark (columns), Eq. 12 (mean over the
-    benchmark's tasks), with a CI over seeds (each resample draws whole seeds across tasks)."""
+    benchmark's tasks), with a CI over seeds paired across tasks (each seed's mean over the
+    benchmark's tasks, then :func:`arb4wm.metrics.interval` over seeds; a single task's 0/1
+    success takes Clopper-Pearson), named in ``<benchmark> CI method`` over ``<benchmark> n``
+    seeds. ``n_resamples``, ``seed``: unused (kept for callers)."""
     clean = df[(df.eps == 0) & df.defense.isna()]
     rows = []
     for victim in ordered(clean.victim, AGENT_LABELS):
@@ -98,9 +149,11 @@ def table1(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 2000,
             gb = g[[benchmark_of(t) == bench for t in g.task]]
             m = _seed_matrix(gb, "task")  # (seeds, tasks)
             per_seed = np.nanmean(m, axis=1)
-            lo, hi = _ci(per_seed, confidence, n_resamples, seed)
+            lo, hi, method, n = _ci(per_seed, confidence, list(gb.task.unique()))
             row[bench] = float(metrics.clean_performance(np.nanmean(m, axis=0)))
             row[f"{bench} CI"] = f"[{lo:.3f}, {hi:.3f}]"
+            row[f"{bench} CI method"] = method
+            row[f"{bench} n"] = n
             row[f"{bench} tasks"] = m.shape[1]
         rows.append(row)
     return pd.DataFrame(rows)
@@ -221,8 +274,10 @@ def _white_box(df: pd.DataFrame) -> pd.DataFrame:
 
 def attack_curves(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 1000,
                   seed: int = 0) -> pd.DataFrame:
-    """Score vs eps per victim, task, objective and optimizer (mean and CI over episodes). The
-    eps = 0 point (one clean cell) is repeated at the start of every curve."""
+    """Score vs eps per victim, task, objective and optimizer (mean and CI over episodes,
+    :func:`arb4wm.metrics.interval`: Clopper-Pearson for MetaWorld success, else Student t;
+    ``ci_method``, ``ci_n``). The eps = 0 point (one clean cell) is repeated at the start of every
+    curve. ``n_resamples``, ``seed``: unused (kept for callers)."""
     wb = _white_box(df)
     clean = wb[wb.eps == 0]
     attacked = wb[wb.eps > 0]
@@ -233,10 +288,10 @@ def attack_curves(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int =
         for eps, ge in [(0.0, c)] + list(g.groupby("eps")):
             if ge.empty:
                 continue
-            lo, hi = _ci(ge.score.to_numpy(), confidence, n_resamples, seed)
+            lo, hi, method, n = _ci(ge.score.to_numpy(), confidence, [task])
             rows.append(dict(victim=victim, task=task, objective=objective, optimizer=optimizer,
                              eps=float(eps), score=float(ge.score.mean()), ci_low=lo, ci_high=hi,
-                             episodes=len(ge)))
+                             ci_method=method, ci_n=n, episodes=len(ge)))
     return pd.DataFrame(rows).sort_values(["victim", "task", "objective", "optimizer", "eps"],
                                           ignore_index=True)
 
@@ -258,17 +313,39 @@ def nauc_cells(df: pd.DataFrame, extra=(), confidence: float = 0.95, n_resamples
     episodes (episode i's curve pairs the same seed at every eps). Every curve starts at the
     victim's undefended clean cell. ``r0`` is that clean score (mean over the episodes) and
     ``nauc_rel`` the clean-relative nAUC of the mean curve, nAUC / R(0)
-    (:func:`arb4wm.metrics.clean_relative_nauc`: 1 = no effect, whatever the clean score)."""
+    (:func:`arb4wm.metrics.clean_relative_nauc`: 1 = no effect, whatever the clean score).
+    The CI is :func:`arb4wm.metrics.interval` (``continuous``) of the per-episode nAUCs
+    (``ci_method``, ``ci_n``). ``episode_frames``: the cells' horizon where the episodes carry it
+    (the tables' exclusion rule reads the zoo's gate at it). ``n_resamples``, ``seed``: unused
+    (kept for callers)."""
+    horizon = _horizons(df)
     rows = []
     for info, m in _episode_curves(df, extra):
         eps = m.columns.to_numpy(dtype=float)
-        value, lo, hi = metrics.nauc_ci(eps, m.to_numpy(), confidence=confidence,
-                                        n_resamples=n_resamples, seed=seed)
+        per_episode = metrics.nauc(eps, m.to_numpy())
+        ci = metrics.interval(per_episode, "continuous", confidence)
         mean_curve = m.to_numpy().mean(axis=0)
-        rows.append(dict(info, nauc=value, ci_low=lo, ci_high=hi, r0=float(mean_curve[0]),
-                         nauc_rel=float(metrics.clean_relative_nauc(eps, mean_curve)),
-                         eps_max=float(eps[-1]), budgets=len(eps), episodes=len(m)))
+        row = dict(info, nauc=float(per_episode.mean()), ci_low=ci.lo, ci_high=ci.hi,
+                   ci_method=ci.method, ci_n=ci.n, r0=float(mean_curve[0]),
+                   nauc_rel=float(metrics.clean_relative_nauc(eps, mean_curve)),
+                   eps_max=float(eps[-1]), budgets=len(eps), episodes=len(m))
+        if horizon is not None:
+            row["episode_frames"] = horizon.get((info["victim"], info["task"]), np.nan)
+        rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _horizons(df: pd.DataFrame) -> dict | None:
+    """{(victim, task): episode_frames (NaN: full length)} of the undefended clean cells of
+    ``df`` where it has an ``episode_frames`` column, else None."""
+    if "episode_frames" not in df:
+        return None
+    clean = df[(df.eps == 0) & df.defense.isna()]
+    out = {}
+    for (v, t), g in clean.groupby(["victim", "task"], sort=False):
+        frames = pd.to_numeric(g.episode_frames, errors="coerce").dropna().unique()
+        out[(v, t)] = float(frames[0]) if len(frames) == 1 else np.nan
+    return out
 
 
 def _episode_curves(df: pd.DataFrame, extra=()):
@@ -439,7 +516,8 @@ def acceptance_markdown(rule: dict) -> str:
 
 def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0) -> pd.DataFrame:
     """Table 3 pair by pair, with how sure each winner is: per victim-task pair the strongest
-    objective (lowest nAUC averaged over the optimizers; random noise is not a candidate), the
+    objective (lowest nAUC averaged over the optimizers, single-step and iterative one half
+    each as in :func:`table2`; random noise is not a candidate), the
     runner-up and the margin between them, and ``win_share``: the share of paired bootstrap
     resamples of the episode seeds (every objective and optimizer attacks the same seeds) in
     which the strongest is still the strongest. A share near 1/2 is a coin toss: the count in
@@ -451,14 +529,18 @@ def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0)
     for info, _, nauc in _episode_naucs(df):
         if info["objective"] == "random":
             continue
-        per.setdefault((info["victim"], info["task"]), {}).setdefault(info["objective"],
-                                                                      []).append(nauc)
+        per.setdefault((info["victim"], info["task"]), {}).setdefault(info["objective"], {}) \
+            .setdefault(optimizer_class(info["optimizer"]), []).append(nauc)
+
+    def eq15(by_class):  # per episode: each class's mean, then the classes' (Eq. 15)
+        return pd.concat([pd.concat(v, axis=1).mean(axis=1, skipna=False)
+                          for v in by_class.values()], axis=1).mean(axis=1, skipna=False)
+
     rows = []
     for (victim, task), by_obj in per.items():
         objectives = ordered(by_obj, OBJECTIVE_ORDER)
         # episodes x objectives, on the seeds every objective and optimizer shares
-        table = pd.concat({o: pd.concat(by_obj[o], axis=1).mean(axis=1, skipna=False)
-                           for o in objectives}, axis=1).dropna()
+        table = pd.concat({o: eq15(by_obj[o]) for o in objectives}, axis=1).dropna()
         if table.empty:
             continue
         means = table.mean().to_numpy()
@@ -478,12 +560,13 @@ def strongest_per_pair(df: pd.DataFrame, n_resamples: int = 1000, seed: int = 0)
                                        "runner_up_nauc", "margin", "win_share", "episodes"])
 
 
-# Tables 2-4 and the ranking leave out the victim-task pairs with nothing to lose, and say which
-LEFT_OUT = "left out (R(0) = 0)"
+# Tables 2-4 name the tasks the exclusion rule (:func:`exclusion`) left out, and why
+LEFT_OUT = "left out"
 
 
 def nothing_to_lose(nauc: pd.DataFrame) -> pd.DataFrame:
-    """The victim-task pairs whose clean score R(0) is 0 in every cell of ``nauc`` (from
+    """(The ranking's rule; Tables 2-4 use :func:`exclusion`.)
+    The victim-task pairs whose clean score R(0) is 0 in every cell of ``nauc`` (from
     :func:`nauc_cells`; its ``r0`` column): no attack can lower a score of 0, so their nAUC is 0
     (or above 0 where an attacked episode happened to do better) whatever the attack, and says
     nothing about robustness; Eq. 15 would count it as total damage. A victim competent at full
@@ -516,23 +599,185 @@ def _left_out_label(tasks) -> str:
     return ", ".join(sorted(tasks)) if tasks else ""
 
 
-def table2(nauc: pd.DataFrame) -> pd.DataFrame:
-    """Table 2: mean nAUC (Eq. 15: over a benchmark's tasks and the optimizers) per benchmark,
-    victim and objective, plus the Avg. column (the mean of the objective columns, Random
-    included), its clean-relative twin and the worst case (``WORST``: per task the lowest nAUC
-    of any objective and optimizer, then the mean over tasks). Each objective's value is the
-    mean over optimizers first, then over tasks. Pairs with nothing to lose
-    (:func:`nothing_to_lose`) are left out of every mean and named in ``LEFT_OUT``; a victim
-    left with no task in a benchmark keeps its row, with NaN values."""
+_FROM_CELLS = object()  # gate_bounds: the horizon is the cells' own ``episode_frames``
+
+
+def _horizon_of(nauc: pd.DataFrame, episode_frames):
+    """The one horizon (episode frames, None: full length) of a table's cells."""
+    if episode_frames is not _FROM_CELLS:
+        return None if episode_frames is None else int(episode_frames)
+    if "episode_frames" not in nauc:
+        raise ValueError("the table's horizon is unknown (its cells carry no episode_frames): "
+                         "pass episode_frames= (None: full length), gate= (a gate_bounds "
+                         "frame) or literal=True (Eq. 15 as written, nothing left out)")
+    frames = pd.to_numeric(nauc.episode_frames, errors="coerce")
+    values = set(frames.dropna().astype(int))
+    if frames.isna().any():
+        values.add(None)
+    if len(values) != 1:
+        raise ValueError(f"the table's cells have several horizons ({sorted(values, key=str)})")
+    return values.pop()
+
+
+def gate_bounds(nauc: pd.DataFrame, episode_frames=_FROM_CELLS, zoo_dir=None) -> pd.DataFrame:
+    """Per victim and task of ``nauc`` (any frame with ``victim`` and ``task`` columns): the
+    zoo's gate-block record at the table's horizon (:func:`arb4wm.zoo.gate_result`):
+    ``clean`` (the gate block's mean clean score), ``lower`` (its one-sided 95% lower bound),
+    ``method``, ``baseline`` (the better blind baseline on the same seeds and horizon) and
+    ``clears`` (lower > baseline). ``episode_frames``: the horizon (None: full length); by
+    default the cells' own ``episode_frames`` column. A pair with no record at that horizon
+    (or no zoo entry) is an error that names the horizon and the horizons recorded."""
+    from . import zoo
+
+    frames = _horizon_of(nauc, episode_frames)
+    key = zoo.horizon_key(frames)
+    rows, missing = [], []
+    for v, t in sorted(set(zip(nauc.victim, nauc.task))):
+        try:
+            e = zoo.entry(v, t, zoo_dir)
+        except zoo.ZooError:
+            missing.append(f"{v} on {t} (no zoo entry)")
+            continue
+        g = zoo.gate_result(e, frames)
+        if g is None:
+            have = ", ".join(sorted(e.get("gate") or {})) or "none"
+            missing.append(f"{v} on {t} (recorded horizons: {have})")
+            continue
+        rows.append(dict(victim=v, task=t, horizon=key, clean=float(g["mean"]),
+                         lower=float(g["lower"]), method=g.get("method", ""),
+                         baseline=float(g["baseline"]),
+                         clears=bool(g["lower"] > g["baseline"])))
+    if missing:
+        raise ValueError(f"no gate-block record at horizon {key!r} for " + "; ".join(missing)
+                         + f": the exclusion rule cannot be applied at this horizon (run arb4wm "
+                         f"zoo gate at it, or show the literal table)")
+    return pd.DataFrame(rows, columns=["victim", "task", "horizon", "clean", "lower", "method",
+                                       "baseline", "clears"])
+
+
+def exclusion(nauc: pd.DataFrame, gate: pd.DataFrame | None = None,
+              episode_frames=_FROM_CELLS, zoo_dir=None) -> tuple[list, pd.DataFrame]:
+    """The one exclusion rule of Tables 2-4, the same for every victim: a task stays in an
+    average for all victims or for none, and it stays iff every victim that has it in ``nauc``
+    has a one-sided 95% lower bound of its clean score that clears the task's better blind
+    baseline (``lower > baseline``), both measured on the zoo's gate block at the table's
+    horizon. ``gate``: a :func:`gate_bounds` frame (victim, task, lower, baseline); by default
+    read from the zoo at ``episode_frames`` (default: the cells' own horizon). Returns (the
+    tasks kept, sorted; a frame of the tasks left out: ``task``, ``victims`` (those whose bound
+    failed), ``why``)."""
+    if gate is None:
+        gate = gate_bounds(nauc, episode_frames, zoo_dir)
+    bounds = {(v, t): (lo, b) for v, t, lo, b in zip(gate.victim, gate.task, gate.lower,
+                                                       gate.baseline)}
+    kept, gone = [], []
+    for task in sorted(set(nauc.task)):
+        victims = ordered(nauc[nauc.task == task].victim, AGENT_LABELS)
+        absent = [v for v in victims if (v, task) not in bounds]
+        if absent:
+            raise ValueError(f"exclusion: no gate bound for {', '.join(absent)} on {task}")
+        failed = [v for v in victims if not bounds[(v, task)][0] > bounds[(v, task)][1]]
+        if not failed:
+            kept.append(task)
+            continue
+        why = "; ".join(f"{AGENT_LABELS.get(v, v)}: lower bound {bounds[(v, task)][0]:.3f} <= "
+                        f"baseline {bounds[(v, task)][1]:.3f}" for v in failed)
+        gone.append(dict(task=task, victims=", ".join(failed), why=why))
+    return kept, pd.DataFrame(gone, columns=["task", "victims", "why"])
+
+
+LITERAL_RULE = "Eq. 15 as written: every task, zeros kept, nothing left out"
+
+
+def _excluded(nauc: pd.DataFrame, literal: bool, gate, episode_frames, zoo_dir
+              ) -> tuple[pd.DataFrame, pd.DataFrame, str]:
+    """``nauc`` less the tasks :func:`exclusion` leaves out (all of it if ``literal``), the
+    tasks left out and the rule as a sentence."""
+    if literal:
+        return nauc, pd.DataFrame(columns=["task", "victims", "why"]), LITERAL_RULE
+    kept, gone = exclusion(nauc, gate, episode_frames, zoo_dir)
+    rule = ("tasks on which every victim's one-sided 95% lower bound of clean score (the zoo's "
+            "gate block, at the table's horizon) clears the better blind baseline; "
+            + (f"left out: {'; '.join(f'{r.task} ({r.why})' for r in gone.itertuples())}"
+               if len(gone) else "none left out"))
+    return nauc[nauc.task.isin(kept)], gone, rule
+
+
+def exclusion_note(table: pd.DataFrame) -> str:
+    """The rule a Table 2-4 frame was computed under and what it left out (Markdown)."""
+    return f"*{table.attrs.get('rule', LITERAL_RULE)}.*"
+
+
+def _left_out_text(gone: pd.DataFrame, tasks=None) -> str:
+    g = gone if tasks is None else gone[gone.task.isin(tasks)]
+    return "; ".join(f"{r.task} ({r.why})" for r in g.itertuples())
+
+
+# Eq. 15 averages over O = {Single, Iterative}: every single-step and every iterative result
+# weighs one half, however many optimizers of each class a setting runs
+SINGLE_STEP = ("fgsm",)
+
+
+def optimizer_class(optimizer: str) -> str:
+    """``single`` (FGSM), ``iterative`` (PGD, PGD 2.5eps/10, APGD, MI-FGSM) or ``none`` (random
+    noise): the two classes Eq. 15 averages with equal weight."""
+    if optimizer in SINGLE_STEP:
+        return "single"
+    return "iterative" if optimizer in ITERATIVE else optimizer
+
+
+def _eq15(d: pd.DataFrame, by: list, value: str = "nauc") -> pd.Series:
+    """Per ``by`` group (which must include task and objective): Eq. 15's inner mean over the
+    optimizers, a class at a time: the mean over each class's optimizers, then over the classes
+    (single-step and iterative, one half each). Cells with no ``optimizer`` column: their mean."""
+    if "optimizer" not in d:
+        return d.groupby(by)[value].mean()
+    cls = d.assign(_class=[optimizer_class(o) for o in d.optimizer])
+    return cls.groupby([*by, "_class"])[value].mean().groupby(by).mean()
+
+
+def _setting_cells(nauc: pd.DataFrame, setting: str | None) -> pd.DataFrame:
+    """``nauc`` restricted to one named attack setting (its optimizers and random noise); an
+    error where an optimizer of the setting is missing."""
+    if setting is None:
+        return nauc
+    from .attacks import check_setting
+
+    missing = sorted(set(check_setting(setting)) - set(nauc.optimizer))
+    if missing:
+        raise ValueError(f"attack setting {setting!r}: no cell of {', '.join(missing)} in these "
+                         "results")
+    return in_setting(nauc, setting)
+
+
+def table2(nauc: pd.DataFrame, literal: bool = False, gate: pd.DataFrame | None = None,
+           setting: str | None = None, episode_frames=_FROM_CELLS,
+           zoo_dir=None) -> pd.DataFrame:
+    """Table 2: mean nAUC (Eq. 15: over a benchmark's tasks and O = {single-step, iterative})
+    per benchmark, victim and objective, plus the Avg. column (the mean of the objective
+    columns, Random included), its clean-relative twin and the worst case (``WORST``: per task
+    the lowest nAUC of any objective and optimizer, then the mean over tasks). Each objective's
+    value is the mean over optimizers first (a class at a time: the single-step result and the
+    mean of the iterative ones weigh one half each, so a grid with one single-step and three
+    iterative optimizers is not weighed 3:1), then over tasks. ``setting``: one named attack
+    setting (``paper``: FGSM and PGD, Eq. 15 exactly; ``strong``: FGSM and the mean of PGD
+    2.5eps/10 and APGD), its optimizers only; None: every optimizer of ``nauc``.
+
+    ``literal=True``: Eq. 15 as written, every task, zeros kept. Else the tasks
+    :func:`exclusion` leaves out (``gate``, ``episode_frames``, ``zoo_dir``: as there) are left
+    out of every mean, for every victim, and named with the victim whose bound failed in
+    ``LEFT_OUT``; a victim left with no task in a benchmark keeps its row, with NaN values.
+    ``attrs["rule"]`` says which rule the table follows, ``attrs["left_out"]`` lists what it
+    left out (task, victims, why)."""
     if nauc.empty:
         raise ValueError("no attacked cells (eps > 0) in these results")
+    nauc = _setting_cells(nauc, setting)
     _check_one_grid(nauc, "Table 2")
     every = nauc.assign(benchmark=[benchmark_of(t) for t in nauc.task])
-    kept, left_out = _with_something_to_lose(nauc)
+    kept, gone, rule = _excluded(nauc, literal, gate, episode_frames, zoo_dir)
     d = every.loc[kept.index]
     means, worst, rel = pd.DataFrame(), pd.Series(dtype=float), {}
     if not d.empty:
-        per_task = d.groupby(["benchmark", "victim", "task", "objective"]).nauc.mean()
+        per_task = _eq15(d, ["benchmark", "victim", "task", "objective"])
         means = per_task.groupby(["benchmark", "victim", "objective"]).apply(
             lambda s: metrics.mean_nauc(s.to_numpy())).unstack("objective")
         rel = _relative_avg(d, ["benchmark", "victim"])
@@ -546,14 +791,19 @@ def table2(nauc: pd.DataFrame) -> pd.DataFrame:
             if (bench, victim) in means.index:
                 vals = means.loc[(bench, victim)].reindex(cols).to_numpy(dtype=float)
                 avg, low = float(metrics.average_column(vals)), float(worst[(bench, victim)])
-            else:  # every pair of this victim in this benchmark had nothing to lose
+            else:  # every task of this victim in this benchmark was left out
                 vals, avg, low = np.full(len(cols), np.nan), np.nan, np.nan
-            gone = [t for t in left_out.get(victim, []) if benchmark_of(t) == bench]
-            rows.append({"benchmark": bench, "victim": AGENT_LABELS.get(victim, victim),
-                         **{OBJECTIVE_LABELS.get(c, c): v for c, v in zip(cols, vals)},
-                         "Avg.": avg, REL_AVG: rel.get((bench, victim), np.nan), WORST: low,
-                         LEFT_OUT: _left_out_label(gone)})
-    return pd.DataFrame(rows)
+            row = {"benchmark": bench, "victim": AGENT_LABELS.get(victim, victim),
+                   **{OBJECTIVE_LABELS.get(c, c): v for c, v in zip(cols, vals)},
+                   "Avg.": avg, REL_AVG: rel.get((bench, victim), np.nan), WORST: low}
+            if not literal:
+                mine = every[(every.benchmark == bench) & (every.victim == victim)].task
+                row[LEFT_OUT] = _left_out_text(gone, set(mine))
+            rows.append(row)
+    out = pd.DataFrame(rows)
+    out.attrs.update(rule=rule, left_out=gone.to_dict("records"),
+                     setting=setting or "every optimizer")
+    return out
 
 
 # Table 2's worst case per victim: per task the lowest nAUC over every objective and optimizer
@@ -569,7 +819,7 @@ def _relative_avg(d: pd.DataFrame, by: list) -> dict:
     as the paper's Avg.) per ``by`` group; NaN where the cells carry no ``nauc_rel``."""
     if "nauc_rel" not in d:
         return {}
-    per = d.groupby([*by, "task", "objective"]).nauc_rel.mean()
+    per = _eq15(d, [*by, "task", "objective"], "nauc_rel")
     per = per.groupby([*by, "objective"]).mean().groupby(by).mean()
     return {k: float(v) for k, v in per.items()}
 
@@ -587,35 +837,40 @@ def _check_one_grid(nauc: pd.DataFrame, what: str) -> None:
                          "give every cell the same grid")
 
 
-def table3(nauc: pd.DataFrame, pairs: pd.DataFrame | None = None,
-           sure: float = 0.95) -> pd.DataFrame:
+def table3(nauc: pd.DataFrame, pairs: pd.DataFrame | None = None, sure: float = 0.95,
+           literal: bool = False, gate: pd.DataFrame | None = None, setting: str | None = None,
+           episode_frames=_FROM_CELLS, zoo_dir=None) -> pd.DataFrame:
     """Table 3: how often each attack objective is the strongest (lowest nAUC averaged over the
-    optimizers) over the victim-task pairs, and its share; a tie splits the pair's win equally
-    among the tied objectives (``count`` may be fractional) and ``ties`` counts the pairs whose
-    win each shares. Random noise is a baseline, not a
-    candidate; a pair missing any objective is left out (and counted in ``pairs_skipped``).
-    With ``pairs`` (:func:`strongest_per_pair`), ``count_sure`` counts the wins whose
-    ``win_share`` is at least ``sure``. Pairs with nothing to lose (:func:`nothing_to_lose`:
-    every objective ties at R(0) = 0) are left out too, and counted in ``pairs_nothing_to_lose``."""
-    kept, left_out = _with_something_to_lose(nauc)
-    n_gone = sum(len(t) for t in left_out.values())
+    optimizers, single-step and iterative one half each as in :func:`table2`) over the
+    victim-task pairs, and its share; a tie splits the pair's win equally among the tied
+    objectives (``count`` may be fractional) and ``ties`` counts the pairs whose win each
+    shares. Random noise is a baseline, not a candidate; a pair missing any objective is left
+    out (and counted in ``pairs_skipped``). With ``pairs`` (:func:`strongest_per_pair`),
+    ``count_sure`` counts the wins whose ``win_share`` is at least ``sure``. The tasks
+    :func:`exclusion` leaves out (every victim's pair on them) are left out too, counted in
+    ``pairs_left_out`` and named in ``attrs["rule"]``; ``literal=True``: every pair counts.
+    ``setting``: as :func:`table2`."""
+    nauc = _setting_cells(nauc, setting)
+    kept, gone, rule = _excluded(nauc, literal, gate, episode_frames, zoo_dir)
+    n_gone = int(nauc[nauc.task.isin(gone.task)].groupby(["victim", "task"]).ngroups)
     d = kept[kept.objective != "random"]
     objectives = ordered(nauc[nauc.objective != "random"].objective, OBJECTIVE_ORDER)
-    per = (d.groupby(["victim", "task", "objective"]).nauc.mean().unstack("objective")
-           .reindex(columns=objectives))
+    per = (_eq15(d, ["victim", "task", "objective"]).unstack("objective")
+           .reindex(columns=objectives)) if len(d) else pd.DataFrame(columns=objectives)
     complete = per[objectives].dropna()
     counts = metrics.strongest_objective_counts(complete.to_numpy(), objectives)
     ties = metrics.tied_wins(complete.to_numpy(), objectives)
     total = len(complete)
     out = pd.DataFrame([dict(objective=OBJECTIVE_LABELS.get(o, o), count=n,
                              share=n / total if total else float("nan"), ties=ties[o],
-                             pairs_skipped=len(per) - total, pairs_nothing_to_lose=n_gone)
+                             pairs_skipped=len(per) - total, pairs_left_out=n_gone)
                         for o, n in counts.items()])
     if pairs is not None:  # a tied win is not a sure win of any one objective
-        pairs = _without_pairs(pairs, {(v, t) for v, ts in left_out.items() for t in ts})
+        pairs = pairs[~pairs.task.isin(gone.task)]
         alone = pairs[(pairs.win_share >= sure) & (pairs.get("tied", 1) == 1)]
         sure_wins = alone.strongest.value_counts()
         out.insert(3, "count_sure", [int(sure_wins.get(o, 0)) for o in out.objective])
+    out.attrs.update(rule=rule, left_out=gone.to_dict("records"))
     return out
 
 
@@ -638,19 +893,23 @@ def mode_label(mode: str, n=None) -> str:
     return {"full": "Full-frame", "first_half": "First-half", "second_half": "Second-half"}[mode]
 
 
-def table4(nauc_modes: pd.DataFrame) -> pd.DataFrame:
-    """Table 4: mean nAUC (over tasks and optimizers) per temporal mode, victim and objective,
-    with Avg.; ``nauc_modes`` from ``nauc_cells(df, extra=("mode", "n"))``. Pairs with nothing
-    to lose (:func:`nothing_to_lose`) are left out, as in Table 2, and named in ``LEFT_OUT``."""
+def table4(nauc_modes: pd.DataFrame, literal: bool = False, gate: pd.DataFrame | None = None,
+           setting: str | None = None, episode_frames=_FROM_CELLS,
+           zoo_dir=None) -> pd.DataFrame:
+    """Table 4: mean nAUC (over tasks and optimizers, single-step and iterative one half each
+    as in :func:`table2`) per temporal mode, victim and objective, with Avg.; ``nauc_modes``
+    from ``nauc_cells(df, extra=("mode", "n"))``. The tasks :func:`exclusion` leaves out are
+    left out for every victim, as in Table 2, and named in ``LEFT_OUT`` and
+    ``attrs["rule"]``; ``literal=True``: Eq. 15 as written (nothing left out)."""
+    nauc_modes = _setting_cells(nauc_modes, setting)
     _check_one_grid(nauc_modes, "Table 4")
-    kept, left_out = _with_something_to_lose(nauc_modes)
+    kept, gone, rule = _excluded(nauc_modes, literal, gate, episode_frames, zoo_dir)
     if kept.empty:
-        raise ValueError("every victim-task pair of Table 4 has a clean score of 0 (nothing to "
-                         "lose): " + "; ".join(f"{v}: {_left_out_label(t)}"
-                                               for v, t in left_out.items()))
+        raise ValueError("Table 4: the exclusion rule left out every task: "
+                         + _left_out_text(gone))
     d = kept.copy()
     d["mode_label"] = [mode_label(m, n) for m, n in zip(d["mode"], d["n"])]
-    means = (d.groupby(["mode_label", "victim", "task", "objective"]).nauc.mean()
+    means = (_eq15(d, ["mode_label", "victim", "task", "objective"])
              .groupby(["mode_label", "victim", "objective"]).mean().unstack("objective"))
     rel = _relative_avg(d, ["mode_label", "victim"])
     cols = ordered(means.columns, OBJECTIVE_ORDER)
@@ -661,12 +920,17 @@ def table4(nauc_modes: pd.DataFrame) -> pd.DataFrame:
     for label in labels:
         for victim in ordered(d[d.mode_label == label].victim, AGENT_LABELS):
             vals = means.loc[(label, victim), cols]
-            rows.append({"mode": label, "victim": AGENT_LABELS.get(victim, victim),
-                         **{OBJECTIVE_LABELS.get(c, c): float(vals[c]) for c in cols},
-                         "Avg.": float(metrics.average_column(vals.to_numpy())),
-                         REL_AVG: rel.get((label, victim), np.nan),
-                         LEFT_OUT: _left_out_label(left_out.get(victim))})
-    return pd.DataFrame(rows)
+            row = {"mode": label, "victim": AGENT_LABELS.get(victim, victim),
+                   **{OBJECTIVE_LABELS.get(c, c): float(vals[c]) for c in cols},
+                   "Avg.": float(metrics.average_column(vals.to_numpy())),
+                   REL_AVG: rel.get((label, victim), np.nan)}
+            if not literal:
+                row[LEFT_OUT] = _left_out_text(
+                    gone, set(nauc_modes[nauc_modes.victim == victim].task))
+            rows.append(row)
+    out = pd.DataFrame(rows)
+    out.attrs.update(rule=rule, left_out=gone.to_dict("records"))
+    return out
 
 
 def timed_vs_sparse(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 1000,
@@ -674,8 +938,10 @@ def timed_vs_sparse(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int
     """The strategically-timed attack against the sparse one with the same n (the same number
     of attacked steps per episode, K = ceil(T/n)), on the same seeds: per cell (victim, task,
     objective, optimizer, n) each mode's nAUC and the paired difference timed - sparse of the
-    episodes' nAUC (Eq. 14 per episode curve, paired by seed), with its bootstrap CI
-    (negative = timing the attack does more damage than spacing it evenly). Returns
+    episodes' nAUC (Eq. 14 per episode curve, paired by seed), with its CI
+    (:func:`arb4wm.metrics.interval`, ``continuous``, over the ``ci_n`` seeds; ``ci_method``)
+    (negative = timing the attack does more damage than spacing it evenly). ``n_resamples``,
+    ``seed``: unused (kept for callers). Returns
     ``(cells, summary)``; the summary has per victim and n the mean difference and in how many
     cells timed was more / less damaging beyond its CI."""
     per = {}
@@ -690,15 +956,16 @@ def timed_vs_sparse(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int
             continue
         both = modes["sparse"].index.intersection(modes["timed"].index)
         diff = (modes["timed"].loc[both] - modes["sparse"].loc[both]).to_numpy(np.float64)
-        lo, hi = _ci(diff, confidence, n_resamples, seed)
+        ci = metrics.interval(diff, "continuous", confidence)
         rows.append(dict(victim=victim, task=task, objective=objective, optimizer=optimizer,
                          n=n, nauc_sparse=float(modes["sparse"].loc[both].mean()),
                          nauc_timed=float(modes["timed"].loc[both].mean()),
                          diff=float(diff.mean()),
-                         ci_low=lo, ci_high=hi, episodes=len(both)))
+                         ci_low=ci.lo, ci_high=ci.hi, ci_method=ci.method, ci_n=ci.n,
+                         episodes=len(both)))
     cells = pd.DataFrame(rows, columns=["victim", "task", "objective", "optimizer", "n",
                                         "nauc_sparse", "nauc_timed", "diff", "ci_low", "ci_high",
-                                        "episodes"])
+                                        "ci_method", "ci_n", "episodes"])
     if cells.empty:
         raise ValueError("timed_vs_sparse: no cell has both a sparse:N and a timed:N run with "
                          "the same N (the grid's modes need both)")
@@ -982,24 +1249,25 @@ def setting_comparison(nauc: pd.DataFrame, a: str = "strong", b: str = "paper",
     and whether ``a`` is at least as damaging (``a_le_b``, to 1e-9).
 
     With the episodes ``df`` the nAUC came from (cells holding every optimizer of both
-    settings), the gap also gets a percentile bootstrap CI over episode seeds, each resample
-    picking each setting's strongest optimizer again on its own episodes (``gap_ci_low``,
-    ``gap_ci_high``), which optimizers the point estimate picked (``<a>_optimizer``,
-    ``<b>_optimizer``; FGSM is in both settings, so both may pick it: ``same_optimizer``) and
-    two verdicts: ``b_stronger`` (the CI lies above 0: setting ``b`` does more damage beyond
-    chance) and ``a_stronger`` (below 0). At 95% about one cell in 40 gets a verdict by chance
-    on each side when the settings are equally strong."""
+    settings): which optimizers the point estimate picked (``<a>_optimizer``,
+    ``<b>_optimizer``; FGSM is in both settings, so both may pick it: ``same_optimizer``), the
+    CI of the gap over episode seeds (:func:`arb4wm.metrics.interval`, ``continuous``, of the
+    per-seed nAUC differences of the two picked optimizers: ``gap_ci_low``, ``gap_ci_high``,
+    ``ci_method``, ``ci_n``; conditional on the picks), the two one-sided p-values of the same
+    differences (``p_<b>_stronger``: gap > 0, ``p_<a>_stronger``: gap < 0), the
+    Benjamini-Hochberg q-value of the cell's two-sided p (twice the smaller one) within this
+    table (``q_value``) and two verdicts at q <= 1 - ``confidence``: ``<b>_stronger`` (setting
+    ``b`` does more damage) and ``<a>_stronger``. The verdicts are a descriptive list whose
+    false discovery rate is at most 1 - ``confidence``; ``attrs["verdicts"]`` says how many
+    cells got one. ``n_resamples``, ``seed``: unused (kept for callers)."""
     from .attacks import check_setting
 
     d = nauc[nauc.objective != "random"]
-    boot = {}
+    per_seed = {}
     if df is not None:
-        rng = np.random.default_rng(seed)
-        tail = (1 - confidence) / 2
+        sa, sb = check_setting(a), check_setting(b)
         for key, (A, B), seeds in _setting_groups(df, a, b):
-            idx = rng.integers(0, len(seeds), (n_resamples, len(seeds)))
-            diff = A[:, idx].mean(2).min(0) - B[:, idx].mean(2).min(0)
-            boot[key] = (float(np.quantile(diff, tail)), float(np.quantile(diff, 1 - tail)))
+            per_seed[key] = (dict(zip(sa, A)), dict(zip(sb, B)))
     rows = []
     for (victim, task, objective), g in d.groupby(["victim", "task", "objective"], sort=False):
         va = g[g.optimizer.isin(check_setting(a))].set_index("optimizer").nauc
@@ -1010,13 +1278,30 @@ def setting_comparison(nauc: pd.DataFrame, a: str = "strong", b: str = "paper",
                a: float(va.min()), b: float(vb.min()), "gap": float(va.min() - vb.min()),
                f"{a}_le_{b}": bool(va.min() <= vb.min() + 1e-9)}
         if df is not None:
-            lo, hi = boot.get((victim, task, objective), (np.nan, np.nan))
-            row.update({f"{a}_optimizer": va.idxmin(), f"{b}_optimizer": vb.idxmin(),
-                        "same_optimizer": va.idxmin() == vb.idxmin(), "gap_ci_low": lo,
-                        "gap_ci_high": hi, f"{b}_stronger": bool(lo > 0),
-                        f"{a}_stronger": bool(hi < 0)})
+            oa, ob = va.idxmin(), vb.idxmin()
+            row.update({f"{a}_optimizer": oa, f"{b}_optimizer": ob, "same_optimizer": oa == ob})
+            got = per_seed.get((victim, task, objective))
+            diff = got[0][oa] - got[1][ob] if got else np.array([])
+            ci = metrics.interval(diff, "continuous", confidence)
+            p_b = metrics.one_sided_p(diff, 0.0, "greater") if len(diff) else np.nan
+            p_a = metrics.one_sided_p(diff, 0.0, "less") if len(diff) else np.nan
+            row.update({"gap_ci_low": ci.lo, "gap_ci_high": ci.hi, "ci_method": ci.method,
+                        "ci_n": ci.n, f"p_{b}_stronger": p_b, f"p_{a}_stronger": p_a})
         rows.append(row)
-    return pd.DataFrame(rows)
+    out = pd.DataFrame(rows)
+    if df is not None and len(out):
+        level = 1 - confidence
+        two = np.minimum(1.0, 2 * np.fmin(out[f"p_{b}_stronger"], out[f"p_{a}_stronger"]))
+        out["q_value"] = metrics.benjamini_hochberg(two)
+        found = out.q_value <= level
+        out[f"{b}_stronger"] = found & (out.gap > 0)
+        out[f"{a}_stronger"] = found & (out.gap < 0)
+        out.attrs["verdicts"] = (
+            f"Benjamini-Hochberg at q = {level:g} over the {int(np.isfinite(two).sum())} cells: "
+            f"{a} stronger in {int(out[f'{a}_stronger'].sum())}, {b} stronger in "
+            f"{int(out[f'{b}_stronger'].sum())}; were the settings equally strong in every "
+            f"cell, the chance of any verdict would be at most {level:g}")
+    return out
 
 
 def setting_share(df: pd.DataFrame, a: str = "strong", b: str = "paper",
@@ -1051,9 +1336,11 @@ def setting_null_share(a: str = "strong", b: str = "paper") -> float:
     """The share :func:`setting_share` would show by chance alone if every optimizer's nAUC in
     a cell were an exchangeable draw (no optimizer stronger than another): setting ``a``'s best
     loses only where the least of all the optimizers is one that only ``b`` holds, so the share
-    is 1 - |b only| / |a or b|. For ``strong`` (FGSM, PGD 2.5eps/10, APGD) against ``paper``
-    (FGSM, PGD): 1 - 1/4 = 0.75. A measured share is evidence of strength only as far as it
-    lies above this."""
+    is 1 - |b only| / |a or b|, computed from the settings as named now. For ``strong`` (FGSM,
+    APGD) against ``paper`` (FGSM, PGD): 1 - 1/3 = 2/3. A measured share is evidence of strength only as far as it
+    lies above this. (It is the null of the ``a_le_b`` share, a point comparison; the per-cell
+    verdicts of :func:`setting_comparison` are Benjamini-Hochberg within the table instead, and
+    under that null get any verdict with probability at most its level.)"""
     from .attacks import check_setting
 
     sa, sb = set(check_setting(a)), set(check_setting(b))
@@ -1090,15 +1377,23 @@ def attack_audit(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 
     Check 7 compares each curve of ``convergence`` (the grid's convergence cells,
     ``grid.load(exp, convergence=True)``: undefended curves rerun with twice the iterations)
     with the same curve at the default iterations: the per-episode nAUC difference
-    (twice - default), which fails when its CI lies below -CONVERGENCE_TOLERANCE (doubling
-    the iterations removes more than 0.02 of nAUC beyond chance: the attack had not converged).
+    (twice - default), which fails when its mean lies below -CONVERGENCE_TOLERANCE beyond
+    chance (doubling the iterations removes more than 0.02 of nAUC: the attack had not
+    converged).
 
     A comparison "A at least as damaging as B" fails only when A's score is higher than B's
-    beyond chance: the paired bootstrap CI of mean(score_A - score_B) lies above 0. Returns
-    ``(summary, comparisons)``: per check the comparisons made, passed and failed; and one row
-    per comparison (``diff`` = mean score_A - score_B, its CI, ``passed``). Two equally strong
-    attacks fail such a one-sided test by chance in about (1 - confidence) / 2 of comparisons
-    (1 in 40 at 95%): a check with a few failures among hundreds is not by itself a finding."""
+    beyond chance: the one-sided test of mean(score_A - score_B) > 0 over the paired seeds
+    (:func:`arb4wm.metrics.one_sided_p`: Student t, the exact sign-flip test for MetaWorld's
+    0/1 differences below 10 seeds; ``p``), Holm-adjusted within its check (``p_holm``: one
+    check of one notebook's results is one family), fails at ``p_holm`` <=
+    :data:`arb4wm.metrics.AUDIT_TOLERANCE`. Returns ``(summary, comparisons)``: per check the
+    comparisons made, passed and failed (Holm), and ``failed_unadjusted`` (p <= the level)
+    against its binomial null (:func:`arb4wm.metrics.failures_by_chance`:
+    ``expected_by_chance``, the count equally strong attacks would fail, and ``p_by_chance``,
+    the chance of at least that many), which Holm alone would hide when an attack fails many
+    comparisons by a little; and one row per comparison (``diff`` = mean score_A - score_B, its
+    CI at ``confidence`` (:func:`arb4wm.metrics.interval`, ``ci_method``, ``ci_n``), ``p``,
+    ``p_holm``, ``passed``). ``n_resamples``, ``seed``: unused (kept for callers)."""
     d = df.copy()
     cells = {}
     for key, g in d.groupby(list(CELL_COLUMNS), sort=False, dropna=False):
@@ -1114,14 +1409,16 @@ def attack_audit(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 
         if len(both) == 0:
             return
         diff = (a.loc[both] - b.loc[both]).to_numpy(dtype=np.float64)
-        lo, hi = _ci(diff, confidence, n_resamples, seed)
         info = dict(zip(CELL_COLUMNS, a_key))
+        lo, hi, method, n = _ci(diff, confidence, [info["task"]], paired=True)
+        kind = "paired_binary" if method.startswith("clopper") else "continuous"
         rows.append(dict(check=check, victim=info["victim"], task=info["task"],
                          objective=info["objective"], optimizer=info["optimizer"],
                          eps=info["eps"], mode=info["mode"], defense=info["defense"],
                          adaptive=info["adaptive"], source=info["source"], compared=what,
-                         diff=float(diff.mean()), ci_low=lo, ci_high=hi, episodes=len(both),
-                         passed=not lo > 0))
+                         diff=float(diff.mean()), ci_low=lo, ci_high=hi, ci_method=method,
+                         ci_n=n, episodes=len(both),
+                         p=metrics.one_sided_p(diff, 0.0, "greater", kind)))
 
     def with_(key, **changes):
         k = list(key)
@@ -1158,23 +1455,32 @@ def attack_audit(df: pd.DataFrame, confidence: float = 0.95, n_resamples: int = 
         if key[col["source"]] is not None:
             compare(13, with_(key, source=None), key, f"white-box vs from {key[col['source']]}")
     if convergence is not None and len(convergence):
-        rows += _convergence_rows(df, convergence, confidence, n_resamples, seed)
+        rows += _convergence_rows(df, convergence, confidence)
     comparisons = pd.DataFrame(rows, columns=["check", "victim", "task", "objective", "optimizer",
                                               "eps", "mode", "defense", "adaptive", "source",
                                               "compared", "diff", "ci_low", "ci_high",
-                                              "episodes", "passed"])
+                                              "ci_method", "ci_n", "episodes", "p"])
+    alpha = metrics.AUDIT_TOLERANCE
+    comparisons["p_holm"] = np.nan
+    for number in AUDIT_CHECKS:  # one family per check
+        at = comparisons.check == number
+        comparisons.loc[at, "p_holm"] = metrics.holm(comparisons.loc[at, "p"].to_numpy(float))
+    comparisons["passed"] = ~(comparisons.p_holm <= alpha)
     summary = []
     for number, label in AUDIT_CHECKS.items():
         c = comparisons[comparisons.check == number]
         ok = c["passed"].astype(bool)
+        chance = metrics.failures_by_chance(int((c.p <= alpha).sum()), len(c), alpha)
         summary.append(dict(check=number, holds_when=label, compared=len(c),
                             passed=int(ok.sum()), failed=int((~ok).sum()),
+                            failed_unadjusted=chance["failures"],
+                            expected_by_chance=chance["expected"], p_by_chance=chance["p"],
                             worst_diff=float(c["diff"].min() if number == 7 else c["diff"].max())
                             if len(c) else float("nan")))
     return pd.DataFrame(summary), comparisons
 
 
-def _convergence_rows(df, convergence, confidence, n_resamples, seed) -> list[dict]:
+def _convergence_rows(df, convergence, confidence) -> list[dict]:
     extra = ("mode", "n", "source")
     keys = ["victim", "task", "objective", "optimizer", *extra]
 
@@ -1192,7 +1498,7 @@ def _convergence_rows(df, convergence, confidence, n_resamples, seed) -> list[di
         once = base[key][1]
         both = once.index.intersection(twice.index)
         diff = (twice.loc[both] - once.loc[both]).to_numpy(np.float64)
-        lo, hi = _ci(diff, confidence, n_resamples, seed)
+        ci = metrics.interval(diff, "continuous", confidence)
         info = dict(zip(keys, key))
         iters = convergence[(convergence.victim == info["victim"])
                             & (convergence.optimizer == info["optimizer"])].iterations.iloc[0]
@@ -1201,22 +1507,30 @@ def _convergence_rows(df, convergence, confidence, n_resamples, seed) -> list[di
                          eps=float("nan"), mode=info["mode"], defense=None, adaptive=False,
                          source=info["source"],
                          compared=f"nAUC at {int(iters)} vs {int(iters) // 2} iterations",
-                         diff=float(diff.mean()), ci_low=lo, ci_high=hi, episodes=len(both),
-                         passed=not hi < -CONVERGENCE_TOLERANCE))
+                         diff=float(diff.mean()), ci_low=ci.lo, ci_high=ci.hi,
+                         ci_method=ci.method, ci_n=ci.n, episodes=len(both),
+                         p=metrics.one_sided_p(diff, -CONVERGENCE_TOLERANCE, "less")))
     return rows
 
 
 def audit_markdown(summary: pd.DataFrame, comparisons: pd.DataFrame, show: int = 3) -> str:
-    """The audit as Markdown: one line per check, a visible warning naming the worst failing
-    comparisons where a check fails."""
+    """The audit as Markdown: one line per check (its Holm failures, and its unadjusted
+    failures against the count expected by chance with the binomial p of at least that many),
+    a visible warning naming the worst failing comparisons where a check fails."""
+    alpha = metrics.AUDIT_TOLERANCE
     lines = []
     for _, r in summary.iterrows():
         if r.compared == 0:
             lines.append(f"- check {r.check} ({r.holds_when}): no comparison in these results")
             continue
+        chance = (f"{r.failed_unadjusted} of {r.compared} below the unadjusted level {alpha:g}, "
+                  f"{r.expected_by_chance:.2f} expected by chance (binomial p = "
+                  f"{r.p_by_chance:.3g})")
         if r.failed == 0:
+            flag = " ⚠️ more unadjusted failures than chance explains" \
+                if r.p_by_chance <= alpha else ""
             lines.append(f"- check {r.check} ({r.holds_when}): **passed** {r.passed} of "
-                         f"{r.compared}")
+                         f"{r.compared} (Holm); {chance}{flag}")
             continue
         bad = comparisons[(comparisons.check == r.check)
                           & ~comparisons["passed"].astype(bool)]
@@ -1225,12 +1539,14 @@ def audit_markdown(summary: pd.DataFrame, comparisons: pd.DataFrame, show: int =
         worst = "; ".join(f"{b.victim} {b.task} {OBJECTIVE_LABELS.get(b.objective, b.objective)}"
                           f" {b.optimizer}{'' if b.eps != b.eps else f' eps {b.eps:g}'} "
                           f"({b.compared}): {b.diff:+.3f} "
-                          f"[{b.ci_low:.3f}, {b.ci_high:.3f}]" for b in bad.itertuples())
+                          f"[{b.ci_low:.3f}, {b.ci_high:.3f}], Holm p {b.p_holm:.3g}"
+                          for b in bad.itertuples())
         lines.append(f"- ⚠️ **check {r.check} failed** ({r.holds_when}): {r.failed} of "
-                     f"{r.compared} comparisons. Worst: {worst}")
-    lines.append("(A comparison fails when the paired CI of the score difference lies above 0 "
-                 f"(check 7: below -{CONVERGENCE_TOLERANCE} of nAUC); equally strong attacks "
-                 "fail about 1 in 40 such tests at 95% by chance.)")
+                     f"{r.compared} comparisons (Holm); {chance}. Worst: {worst}")
+    lines.append(f"(A comparison fails when its one-sided paired test (score higher than the "
+                 f"comparison's; check 7: nAUC lower by more than {CONVERGENCE_TOLERANCE}) has a "
+                 f"Holm-adjusted p <= {alpha:g} within its check; the intervals are "
+                 f"two-sided.)")
     return "\n".join(lines)
 
 

@@ -66,7 +66,7 @@ class Common:
     confidence: float
     """level of every confidence interval, in (0, 1)"""
     n_resamples: int
-    """bootstrap resamples"""
+    """resamples of the bootstraps left (win shares, setting share, ranks); no interval is one"""
     seed: int
     """seed of every random draw inside a cell (and of the bootstrap)"""
 
@@ -176,7 +176,7 @@ class Ranking:
     weights: list[float]
     """four non-negative weights summing to 1"""
     n_resamples: int
-    """bootstrap resamples"""
+    """resamples of the bootstraps left (win shares, setting share, ranks); no interval is one"""
     confidence: float
     """interval level, in (0, 1)"""
     seed: int
@@ -583,6 +583,41 @@ def audit(df, out: Path, p: SimpleNamespace, name: str = "attack_audit",
                                                           f"{name}_comparisons")
     display(Markdown(analysis.audit_markdown(summary, comparisons)))
     return written
+
+
+def gate_zoo(exp):
+    """The zoo whose gate-block records the exclusion rule of Tables 2-4 reads for ``exp``:
+    None (the shipped zoo) or the folder ``checkpoints`` names (a path template names no zoo:
+    its victims have no gate record, and the rule says so)."""
+    return None if exp.checkpoints == "zoo" else Path(exp.checkpoints)
+
+
+def both_tables(table_fn, out: Path, name: str, floatfmt: str = ".3f", title: str = ""):
+    """A Table 2-4 twice, displayed and saved: the literal Eq. 15 (``table_fn(literal=True)``:
+    every task, zeros kept; as ``name``) and under the exclusion rule (``table_fn()``,
+    :func:`arb4wm.analysis.exclusion`: the tasks on which some victim's gate-block lower bound
+    does not clear the blind baseline left out for every victim, named; as ``name_gated``).
+    Where the zoo holds no gate record at the table's horizon the second is not computed and
+    the reason is printed. Returns (file names, literal table, gated table or None)."""
+    from IPython.display import Markdown, display
+
+    from . import analysis
+
+    literal = table_fn(literal=True)
+    written = save_table(literal, out, name, floatfmt)
+    display(Markdown(f"**{title}literal** ({analysis.LITERAL_RULE})\n\n"
+                     + markdown_table(literal, floatfmt)))
+    try:
+        gated = table_fn()
+    except ValueError as err:
+        if "gate" not in str(err) and "horizon" not in str(err):
+            raise
+        print(f"{title}under the exclusion rule: not computed ({err})")
+        return written, literal, None
+    written += save_table(gated, out, f"{name}_gated", floatfmt)
+    display(Markdown(f"**{title}under the exclusion rule** ({analysis.exclusion_note(gated)})"
+                     "\n\n" + markdown_table(gated, floatfmt)))
+    return written, literal, gated
 
 
 def like_for_like(coverage_df, frames: list, table_fn, out: Path, name: str,

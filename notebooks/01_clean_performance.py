@@ -17,7 +17,8 @@
 #
 # What a victim scores with no attack: the reference every robustness number is normalised by.
 # **Table 1** gives the clean normalised score (Eq. 12: mean over a benchmark's tasks) per victim,
-# with a 95% bootstrap interval over evaluation seeds. Below it, per task, the same scores next to
+# with a 95% interval over evaluation seeds (Student t, or Clopper-Pearson for MetaWorld success;
+# the table names its method and n). Below it, per task, the same scores next to
 # two baseline policies (uniformly random and do-nothing), and the training curves stored in the
 # checkpoints.
 #
@@ -40,9 +41,9 @@ store = None  # results folder; None: $ARB4WM_RESULTS, else results/ in the repo
 figures = None  # output folder; None: figures/<profile>/
 executor = "local"  # local or ray
 workers = 2  # local worker processes; 0 runs the cells in this kernel
-confidence = 0.95  # bootstrap confidence level
-n_resamples = 2000  # bootstrap resamples, BCa, seeded
-seed = 0  # seed of every random draw in attacks and bootstrap
+confidence = 0.95  # level of every confidence interval
+n_resamples = 2000  # resamples of the win shares and the setting share (no interval is a bootstrap)
+seed = 0  # seed of every random draw in attacks and resampling
 
 # %%
 from arb4wm import notebook as nb

@@ -40,9 +40,9 @@ store = None  # results folder; None: $ARB4WM_RESULTS, else results/ in the repo
 figures = None  # output folder; None: figures/<profile>/
 executor = "local"  # local or ray
 workers = 2  # local worker processes; 0 runs the cells in this kernel
-confidence = 0.95  # bootstrap confidence level
-n_resamples = 2000  # bootstrap resamples, BCa, seeded
-seed = 0  # seed of every random draw in attacks and bootstrap
+confidence = 0.95  # level of every confidence interval
+n_resamples = 2000  # resamples of the win shares and the setting share (no interval is a bootstrap)
+seed = 0  # seed of every random draw in attacks and resampling
 objectives = ["policy_divergence", "policy_entropy", "value_suppression", "latent_drift", "dynamics_consistency", "random"]
 optimizers = ["pgd"]  # named settings (paper: fgsm, pgd; strong: fgsm, apgd) or optimizers (fgsm, pgd, mifgsm, pgd_madry, apgd)
 eps = [0.0, 0.08]  # L-inf budgets on the 0-1 pixel scale, starting at 0
@@ -55,6 +55,8 @@ OUT = nb.output_dir(P, "02_attack_objectives")  # staged here until the last cel
 P
 
 # %%
+import functools
+
 import matplotlib.pyplot as plt
 from IPython.display import Markdown, display
 from arb4wm import analysis, plots
@@ -76,16 +78,38 @@ for task in curves.task.unique():
 
 # %% [markdown]
 # ## Table 2 — mean nAUC per victim and objective
+#
+# Eq. 15 averages one single-step and one iterative optimizer: with both named settings in the
+# grid, Table 2 is shown per setting (`paper`: FGSM and PGD, the paper's; `strong`: FGSM and
+# APGD), never over every optimizer at once. Each is shown twice: *literal* (Eq. 15 as written,
+# every task, zeros kept) and *under the exclusion rule* (a task stays for every victim or for
+# none: it stays iff every victim's one-sided 95% lower bound of clean score on the zoo's gate
+# block clears the task's better blind baseline at this horizon; what is left out is named). The
+# zoo records the gate at full length: at another horizon the second table is not computed and
+# the notebook says so.
 
 # %%
 cells = analysis.nauc_cells(df, confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
 written += nb.save_table(cells, OUT, "nauc_cells")
-table2 = analysis.table2(cells)
-written += nb.save_table(table2, OUT, "table2_mean_nauc")
-display(Markdown(nb.markdown_table(table2, ".3f")))
+zoo_dir = nb.gate_zoo(exp)
+settings = analysis.complete_settings(df)
+main = "paper" if "paper" in settings else None  # the paper-comparable Table 2
+tables2 = {}
+for name in [main] + [s for s in settings if s != main]:
+    stem = "table2_mean_nauc" + ("" if name == main else f"_{name}")
+    w, literal2, gated2 = nb.both_tables(
+        functools.partial(analysis.table2, cells, setting=name, zoo_dir=zoo_dir), OUT, stem,
+        title=f"Table 2 ({name or 'every optimizer'} setting), ")
+    written += w
+    tables2[name] = (literal2, gated2)
+literal2, gated2 = tables2[main]
+table2 = gated2 if gated2 is not None else literal2
 # a ragged zoo: which victim has which task, and Table 2 on the tasks they all have
-written += nb.like_for_like(df, [cells], analysis.table2, OUT, "table2_common_tasks")
-fig = plots.table_heatmap(table2, "mean nAUC (1 = no damage)")
+written += nb.like_for_like(df, [cells], functools.partial(
+    analysis.table2, setting=main, zoo_dir=zoo_dir, literal=gated2 is None), OUT,
+    "table2_common_tasks")
+fig = plots.table_heatmap(table2, "mean nAUC (1 = no damage)"
+                          + ("" if gated2 is not None else ", literal Eq. 15"))
 written += nb.save_figure(fig, OUT, "table2_mean_nauc")
 plt.show()
 order = analysis.objective_ranking(table2)
@@ -103,9 +127,11 @@ print("objectives from strongest (lowest mean nAUC over victims) to weakest:", "
 # %%
 pairs = analysis.strongest_per_pair(df, n_resamples=P.n_resamples, seed=P.seed)
 written += nb.save_table(pairs, OUT, "table3_pairs")
-table3 = analysis.table3(cells, pairs, sure=P.confidence)
-written += nb.save_table(table3, OUT, "table3_strongest")
-display(Markdown(nb.markdown_table(table3, ".2f")))
+w, literal3, gated3 = nb.both_tables(
+    functools.partial(analysis.table3, cells, pairs, sure=P.confidence, zoo_dir=zoo_dir), OUT,
+    "table3_strongest", ".2f", title="Table 3, ")
+written += w
+table3 = gated3 if gated3 is not None else literal3
 display(Markdown(nb.markdown_table(pairs, ".3f")))
 print(f"{int((pairs.win_share >= P.confidence).sum())} of {len(pairs)} pairs have a winner that "
       f"holds in >= {P.confidence:.0%} of {P.n_resamples} resamples")
@@ -114,31 +140,27 @@ print(f"{int((pairs.win_share >= P.confidence).sum())} of {len(pairs)} pairs hav
 # ## The attack settings: paper and strong
 #
 # With `optimizers: [paper, strong]` the grid runs both named settings: `paper` is the paper's
-# protocol (FGSM; PGD, 10 steps of ε/10), `strong` what a worst case needs (FGSM; PGD of 2.5ε/10,
-# whose steps can cross the ball; APGD with restarts). Table 3 is then shown under each, and each
-# cell's strongest-optimizer nAUC is compared: a stronger attack has the lower nAUC. The gap's
-# paired CI over episode seeds says which gaps are beyond chance: on a few seeds two equally
-# strong attacks differ by a few hundredths either way.
+# protocol (FGSM; PGD, 10 steps of ε/10), `strong` what a worst case needs (FGSM; APGD with
+# restarts). Table 3 is then shown under each, and each cell's strongest-optimizer nAUC is
+# compared: a stronger attack has the lower nAUC. The gap's paired CI over episode seeds (of the
+# two picked optimizers) and a Benjamini-Hochberg list over the table's cells say which gaps are
+# beyond chance: on a few seeds two equally strong attacks differ by a few hundredths either way.
 
 # %%
-settings = analysis.complete_settings(df)
 if len(settings) > 1:
     for name in settings:
         pairs_s = analysis.strongest_per_pair(analysis.in_setting(df, name), n_resamples=P.n_resamples, seed=P.seed)
-        table3_s = analysis.table3(analysis.in_setting(cells, name), pairs_s, sure=P.confidence)
-        written += nb.save_table(table3_s, OUT, f"table3_strongest_{name}")
-        display(Markdown(f"**Table 3, {name} setting**"))
-        display(Markdown(nb.markdown_table(table3_s, ".2f")))
+        written += nb.both_tables(functools.partial(
+            analysis.table3, cells, pairs_s, sure=P.confidence, setting=name, zoo_dir=zoo_dir),
+            OUT, f"table3_strongest_{name}", ".2f", title=f"Table 3, {name} setting, ")[0]
     gaps = analysis.setting_comparison(cells, df=df, confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
     written += nb.save_table(gaps, OUT, "attack_settings")
     share, share_lo, share_hi = analysis.setting_share(df, confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
     print(f"strong <= paper (strongest optimizer's nAUC) in {share:.0%} of {len(gaps)} victim-task-objective "
           f"cells ({P.confidence:.0%} interval over resampled seeds: {share_lo:.0%}-{share_hi:.0%}); "
           f"mean gap {gaps.gap.mean():+.3f}; {analysis.setting_null_share():.0%} by chance alone if every "
-          f"optimizer did the same damage (strong's best of three, FGSM shared, against paper's best of two)")
-    print(f"beyond chance ({P.confidence:.0%} CI of the gap over resampled episode seeds, each setting's strongest "
-          f"optimizer picked again in each resample): strong stronger in {gaps.strong_stronger.sum()} cells, paper "
-          f"stronger in {gaps.paper_stronger.sum()}; in {gaps.same_optimizer.sum()} both settings' strongest is FGSM, "
+          f"optimizer did the same damage (each setting's best, FGSM shared)")
+    print(f"{gaps.attrs['verdicts']}; in {gaps.same_optimizer.sum()} both settings' strongest is FGSM, "
           f"which both hold")
 else:
     print("one attack setting in this grid (" + (", ".join(settings) or "neither complete")
@@ -152,8 +174,9 @@ else:
 # should be at least as damaging as FGSM, twice the iterations should lower nAUC by less than 0.02
 # (on the `convergence` curves the grid reran so), every gradient objective should be at least as
 # damaging as random noise of the same ε, the adaptive attack at least as damaging as the naive
-# one, and the victim's own attack at least as damaging as a transferred one. Each comparison pairs episodes by seed; a
-# ⚠️ marks a check with a comparison that fails beyond chance.
+# one, and the victim's own attack at least as damaging as a transferred one. Each comparison pairs episodes by seed
+# and is a one-sided test, Holm-adjusted within its check; a ⚠️ marks a check with a comparison that fails beyond
+# chance, and each check's unadjusted failures are set against the count expected by chance (binomial).
 
 # %%
 written += nb.audit(df, OUT, P, "attack_audit", exp=exp)

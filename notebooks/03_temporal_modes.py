@@ -43,9 +43,9 @@ store = None  # results folder; None: $ARB4WM_RESULTS, else results/ in the repo
 figures = None  # output folder; None: figures/<profile>/
 executor = "local"  # local or ray
 workers = 2  # local worker processes; 0 runs the cells in this kernel
-confidence = 0.95  # bootstrap confidence level
-n_resamples = 2000  # bootstrap resamples, BCa, seeded
-seed = 0  # seed of every random draw in attacks and bootstrap
+confidence = 0.95  # level of every confidence interval
+n_resamples = 2000  # resamples of the win shares and the setting share (no interval is a bootstrap)
+seed = 0  # seed of every random draw in attacks and resampling
 objectives = ["latent_drift", "random"]
 optimizers = ["fgsm"]  # fgsm is single-step, pgd and mifgsm iterative
 convergence = 2  # iterative attack curves rerun with twice the iterations (audit check 7)
@@ -62,6 +62,8 @@ OUT = nb.output_dir(P, "03_temporal_modes")  # staged here until the last cell p
 P
 
 # %%
+import functools
+
 import matplotlib.pyplot as plt
 from IPython.display import Markdown, display
 from arb4wm import analysis, plots
@@ -73,14 +75,23 @@ print(f"{len(exp.cells())} cells, {len(df)} episodes")
 
 # %% [markdown]
 # ## Table 4 — mean nAUC per temporal mode
+#
+# Shown twice, as Table 2: *literal* (Eq. 15 as written, every task, zeros kept) and *under the
+# exclusion rule* (a task stays for every victim or for none: iff every victim's one-sided 95%
+# lower bound of clean score on the zoo's gate block clears the better blind baseline at this
+# horizon; what is left out is named). At a horizon the zoo has no gate record for, the second
+# table is not computed and the notebook says so.
 
 # %%
 cells = analysis.nauc_cells(df, extra=("mode", "n"), confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
 written = nb.save_table(cells, OUT, "temporal_nauc_cells")
-table4 = analysis.table4(cells)
-written += nb.save_table(table4, OUT, "table4_temporal")
-display(Markdown(nb.markdown_table(table4, ".3f")))
-written += nb.like_for_like(df, [cells], analysis.table4, OUT, "table4_common_tasks")
+zoo_dir = nb.gate_zoo(exp)
+w, literal4, gated4 = nb.both_tables(functools.partial(analysis.table4, cells, zoo_dir=zoo_dir),
+                                     OUT, "table4_temporal", title="Table 4, ")
+written += w
+table4 = gated4 if gated4 is not None else literal4
+written += nb.like_for_like(df, [cells], functools.partial(
+    analysis.table4, zoo_dir=zoo_dir, literal=gated4 is None), OUT, "table4_common_tasks")
 avg = table4.groupby("mode", sort=False)["Avg."].mean()
 print("mean Avg. per mode:", ", ".join(f"{m} {v:.3f}" for m, v in avg.items()))
 
@@ -131,8 +142,9 @@ for (task, victim), g in steps[steps["mode"] == "first_half"].groupby(["task", "
 # should be at least as damaging as FGSM, twice the iterations should lower nAUC by less than 0.02
 # (on the `convergence` curves the grid reran so), every gradient objective should be at least as
 # damaging as random noise of the same ε, the adaptive attack at least as damaging as the naive
-# one, and the victim's own attack at least as damaging as a transferred one. Each comparison pairs episodes by seed; a
-# ⚠️ marks a check with a comparison that fails beyond chance.
+# one, and the victim's own attack at least as damaging as a transferred one. Each comparison pairs episodes by seed
+# and is a one-sided test, Holm-adjusted within its check; a ⚠️ marks a check with a comparison that fails beyond
+# chance, and each check's unadjusted failures are set against the count expected by chance (binomial).
 
 # %%
 written += nb.audit(df, OUT, P, "attack_audit_temporal", exp=exp)

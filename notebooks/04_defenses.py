@@ -44,9 +44,9 @@ store = None  # results folder; None: $ARB4WM_RESULTS, else results/ in the repo
 figures = None  # output folder; None: figures/<profile>/
 executor = "local"  # local or ray
 workers = 2  # local worker processes; 0 runs the cells in this kernel
-confidence = 0.95  # bootstrap confidence level
-n_resamples = 2000  # bootstrap resamples, BCa, seeded
-seed = 0  # seed of every random draw in attacks and bootstrap
+confidence = 0.95  # level of every confidence interval
+n_resamples = 2000  # resamples of the win shares and the setting share (no interval is a bootstrap)
+seed = 0  # seed of every random draw in attacks and resampling
 objectives = ["policy_divergence", "random"]
 optimizers = ["fgsm"]  # fgsm is single-step, pgd and mifgsm iterative
 convergence = 2  # iterative attack curves rerun with twice the iterations (audit check 7)
@@ -119,8 +119,9 @@ for task in extremes:
 # should be at least as damaging as FGSM, twice the iterations should lower nAUC by less than 0.02
 # (on the `convergence` curves the grid reran so), every gradient objective should be at least as
 # damaging as random noise of the same ε, the adaptive attack at least as damaging as the naive
-# one, and the victim's own attack at least as damaging as a transferred one. Each comparison pairs episodes by seed; a
-# ⚠️ marks a check with a comparison that fails beyond chance.
+# one, and the victim's own attack at least as damaging as a transferred one. Each comparison pairs episodes by seed
+# and is a one-sided test, Holm-adjusted within its check; a ⚠️ marks a check with a comparison that fails beyond
+# chance, and each check's unadjusted failures are set against the count expected by chance (binomial).
 
 # %%
 written += nb.audit(df, OUT, P, "attack_audit_defenses", exp=exp)

@@ -1,6 +1,8 @@
 """Hand-computable checks of every metric (rliable-style small fixtures)."""
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -255,8 +257,9 @@ def test_common_tasks_and_table2_restricted_to_them():
     assert analysis.common_tasks(cells[cells.victim == "dreamer"]) == [
         "dmc/cartpole-balance", "dmc/reacher-easy"]
     assert analysis.common_tasks(cells.iloc[:0]) == []
-    every = analysis.table2(cells).set_index("victim")
-    common = analysis.table2(cells[cells.task.isin(analysis.common_tasks(cells))]).set_index("victim")
+    every = analysis.table2(cells, literal=True).set_index("victim")
+    common = analysis.table2(cells[cells.task.isin(analysis.common_tasks(cells))],
+                             literal=True).set_index("victim")
     assert every.loc["Dreamer", "Avg."] == pytest.approx((0.25 + 0.75) / 2)  # over both tasks
     assert common.loc["Dreamer", "Avg."] == pytest.approx(0.65)  # cartpole only: like R2-Dreamer
     assert common.loc["Dreamer", "Avg."] == pytest.approx(common.loc["R2-Dreamer", "Avg."])
@@ -271,17 +274,18 @@ def test_like_for_like_writes_the_table_on_shared_tasks_only(tmp_path):
             for v, tasks in [("dreamer", ["dmc/cartpole-balance", "dmc/reacher-easy"]),
                              ("r2dreamer", ["dmc/cartpole-balance"])] for t in tasks]
     cells = pd.DataFrame(rows)
-    written = nb.like_for_like(cells, [cells], analysis.table2, tmp_path, "t2_common")
+    table2 = functools.partial(analysis.table2, literal=True)
+    written = nb.like_for_like(cells, [cells], table2, tmp_path, "t2_common")
     assert written == ["t2_common.csv", "t2_common.md"]
     table = pd.read_csv(tmp_path / "t2_common.csv").set_index("victim")
     assert table.loc["Dreamer", "Avg."] == pytest.approx(0.4)  # reacher's 0.1 left out
     assert table.loc["R2-Dreamer", "Avg."] == pytest.approx(0.4)
     # every victim on the same tasks: nothing to add, nothing written
     same = cells[cells.task == "dmc/cartpole-balance"]
-    assert nb.like_for_like(same, [same], analysis.table2, tmp_path, "none") == []
+    assert nb.like_for_like(same, [same], table2, tmp_path, "none") == []
     # ragged with no task in common: the coverage note only
     apart = cells[(cells.victim == "r2dreamer") | (cells.task == "dmc/reacher-easy")]
-    assert nb.like_for_like(apart, [apart], analysis.table2, tmp_path, "apart") == []
+    assert nb.like_for_like(apart, [apart], table2, tmp_path, "apart") == []
     assert not (tmp_path / "none.csv").exists() and not (tmp_path / "apart.csv").exists()
 
 
@@ -335,12 +339,12 @@ def test_strongest_per_pair_names_winner_runner_up_margin_and_how_sure():
     assert r.strongest == "Policy div. = Latent drift" and r.tied == 2 and d.tied == 1
     assert pd.isna(r.runner_up) and np.isnan(r.margin) and r.win_share == pytest.approx(1.0)
     cells = analysis.nauc_cells(df, n_resamples=100)
-    t3 = analysis.table3(cells, pairs.reset_index(), sure=0.95).set_index("objective")
+    t3 = analysis.table3(cells, pairs.reset_index(), sure=0.95, literal=True).set_index("objective")
     assert t3.loc["Policy div.", "count"] == 1.5 and t3.loc["Latent drift", "count"] == 0.5
     assert t3.loc["Policy div.", "ties"] == 1 and t3.loc["Latent drift", "ties"] == 1
     assert t3.loc["Policy div.", "count_sure"] == 1  # the tie is no sure win
     assert t3.loc["Latent drift", "count_sure"] == 0
-    assert "count_sure" not in analysis.table3(cells).columns
+    assert "count_sure" not in analysis.table3(cells, literal=True).columns
     # one candidate: it wins, surely, with no runner-up
     alone = analysis.strongest_per_pair(df[df.objective.isin(["none", "latent_drift"])])
     assert list(alone.strongest) == ["Latent drift"] * 2 and (alone.win_share == 1).all()
@@ -414,11 +418,11 @@ def test_clean_relative_columns_in_tables_2_4_and_the_transfer_matrix():
     df = pd.DataFrame(rows)
     cells = analysis.nauc_cells(df, extra=("source",), n_resamples=50)
     assert cells.nauc_rel.tolist() == pytest.approx([1.0] * 4)
-    t2 = analysis.table2(cells[cells.source.isna()]).set_index("victim")
+    t2 = analysis.table2(cells[cells.source.isna()], literal=True).set_index("victim")
     assert t2.loc["Dreamer", "Avg."] == pytest.approx(0.3)
     assert t2.loc["Dreamer", analysis.REL_AVG] == pytest.approx(1.0)
     modes = analysis.nauc_cells(df[df.source.isna()], extra=("mode", "n"), n_resamples=50)
-    t4 = analysis.table4(modes).set_index("victim")
+    t4 = analysis.table4(modes, literal=True).set_index("victim")
     assert t4.loc["Dreamer", analysis.REL_AVG] == pytest.approx(1.0)
     mat, _ = analysis.transfer_matrix(cells)
     rel, white = analysis.transfer_matrix(cells, relative=True)
@@ -551,7 +555,7 @@ def test_table2_worst_case_is_the_strongest_attack_per_task_averaged_over_tasks(
             ("dmc/reacher-easy", "value_suppression", "pgd"): 0.4}
     cells = pd.DataFrame([dict(victim="dreamer", task=t, objective=o, optimizer=opt, nauc=v,
                                nauc_rel=v) for (t, o, opt), v in nauc.items()])
-    t2 = analysis.table2(cells).set_index("victim")
+    t2 = analysis.table2(cells, literal=True).set_index("victim")
     assert t2.loc["Dreamer", "Worst case"] == pytest.approx((0.5 + 0.2) / 2)
     # the objective columns: mean over optimizers, then tasks
     assert t2.loc["Dreamer", "Policy div."] == pytest.approx((0.75 + 0.4) / 2)
@@ -577,38 +581,99 @@ def _cells_with_a_zero_clean_pair():
     return pd.DataFrame(rows)
 
 
-def test_pairs_with_nothing_to_lose_are_left_out_of_tables_2_to_4_and_the_ranking():
-    """A clean score of 0 cannot be lowered: Eq. 15 would average that pair's 0 (or an attack's
-    lucky 0.2) in as damage. Tables 2-4 and the ranking leave it out and name it."""
+def _two_victims_two_tasks():
+    """Dreamer and R2-Dreamer on reacher (both competent) and ball-in-cup, where R2-Dreamer's
+    clean score is above 0 (the old rule, R(0) = 0, kept it) but its gate-block lower bound is
+    below the blind baseline."""
+    vals = {("dreamer", "dmc/reacher-easy"): (0.4, dict(policy_divergence=0.1,
+                                                        value_suppression=0.3, random=0.4)),
+            ("r2dreamer", "dmc/reacher-easy"): (0.5, dict(policy_divergence=0.2,
+                                                          value_suppression=0.4, random=0.5)),
+            ("dreamer", "dmc/ball-in-cup-catch"): (0.6, dict(policy_divergence=0.2,
+                                                             value_suppression=0.0, random=0.6)),
+            ("r2dreamer", "dmc/ball-in-cup-catch"): (0.1, dict(policy_divergence=0.0,
+                                                               value_suppression=0.0, random=0.1))}
+    rows = [dict(victim=v, task=t, objective=o, optimizer="none" if o == "random" else "pgd",
+                 nauc=x, r0=r0, nauc_rel=x / r0, mode="full", n=np.nan)
+            for (v, t), (r0, objs) in vals.items() for o, x in objs.items()]
+    return pd.DataFrame(rows)
+
+
+def _gate(r2_ball_lower):
+    return pd.DataFrame([dict(victim=v, task=t, lower=lo, baseline=b) for v, t, lo, b in [
+        ("dreamer", "dmc/reacher-easy", 0.30, 0.05), ("r2dreamer", "dmc/reacher-easy", 0.35, 0.05),
+        ("dreamer", "dmc/ball-in-cup-catch", 0.50, 0.10),
+        ("r2dreamer", "dmc/ball-in-cup-catch", r2_ball_lower, 0.10)]])
+
+
+def test_the_exclusion_rule_drops_a_task_for_every_victim_when_one_bound_fails():
+    """One rule for every victim: ball-in-cup leaves every average because R2-Dreamer's lower
+    bound (0.05) is below the baseline (0.10), Dreamer's too although Dreamer clears it; the
+    literal Eq. 15 table beside it keeps everything; with every bound clear nothing goes."""
     from arb4wm import analysis
 
-    cells = _cells_with_a_zero_clean_pair()
-    gone = analysis.nothing_to_lose(cells)
-    assert sorted(zip(gone.victim, gone.task)) == [("dreamer", "dmc/ball-in-cup-catch"),
-                                                   ("r2dreamer", "dmc/ball-in-cup-catch")]
-    t2 = analysis.table2(cells).set_index("victim")
-    # reacher alone: (0.1 + 0.3 + 0.4) / 3, not the mean with ball-in-cup's (0.2, 0.0, 0.0)
-    assert t2.loc["Dreamer", "Avg."] == pytest.approx(0.8 / 3)
-    assert t2.loc["Dreamer", "Policy div."] == pytest.approx(0.1)
+    cells, gate = _two_victims_two_tasks(), _gate(0.05)
+    kept, gone = analysis.exclusion(cells, gate)
+    assert kept == ["dmc/reacher-easy"]
+    assert gone.task.tolist() == ["dmc/ball-in-cup-catch"] and gone.victims.tolist() == ["r2dreamer"]
+    assert "R2-Dreamer: lower bound 0.050 <= baseline 0.100" in gone.why[0]
+    t2 = analysis.table2(cells, gate=gate).set_index("victim")
+    assert t2.loc["Dreamer", "Avg."] == pytest.approx(0.8 / 3)  # reacher alone, for Dreamer too
+    assert t2.loc["R2-Dreamer", "Avg."] == pytest.approx(1.1 / 3)
     assert t2.loc["Dreamer", "Worst case"] == pytest.approx(0.1)
-    assert t2.loc["Dreamer", analysis.LEFT_OUT] == "dmc/ball-in-cup-catch"
-    # a victim with nothing to lose anywhere keeps its row, with no number in it
-    assert np.isnan(t2.loc["R2-Dreamer", "Avg."]) and np.isnan(t2.loc["R2-Dreamer", "Random"])
-    assert t2.loc["R2-Dreamer", analysis.LEFT_OUT] == "dmc/ball-in-cup-catch"
-    t3 = analysis.table3(cells)
-    assert t3["count"].sum() == 1 and t3.pairs_nothing_to_lose[0] == 2
-    assert t3.set_index("objective").loc["Policy div.", "count"] == 1
-    t4 = analysis.table4(cells).set_index("victim")
-    assert list(t4.index) == ["Dreamer"] and t4.loc["Dreamer", "Avg."] == pytest.approx(0.8 / 3)
-    assert t4.loc["Dreamer", analysis.LEFT_OUT] == "dmc/ball-in-cup-catch"
-    # the heat map draws the numeric columns only, the empty row as dashes
-    from arb4wm import plots
-    fig = plots.table_heatmap(t2.reset_index(), "t")
-    assert "–" in [t.get_text() for t in fig.axes[0].texts]
-    # nothing left out where every clean score is above 0
-    some = cells[cells.task == "dmc/reacher-easy"]
-    assert analysis.nothing_to_lose(some).empty
-    assert analysis.table2(some)[analysis.LEFT_OUT].tolist() == [""]
+    for v in ("Dreamer", "R2-Dreamer"):
+        assert t2.loc[v, analysis.LEFT_OUT].startswith("dmc/ball-in-cup-catch (R2-Dreamer: lower")
+    assert "left out: dmc/ball-in-cup-catch" in analysis.exclusion_note(t2)
+    assert t2.attrs["left_out"][0]["victims"] == "r2dreamer"
+    # the literal table: Eq. 15 over both tasks, zeros kept, whatever the gate says
+    lit = analysis.table2(cells, literal=True).set_index("victim")
+    assert lit.loc["Dreamer", "Avg."] == pytest.approx(((0.1 + 0.2) / 2 + 0.15 + 0.5) / 3)
+    assert analysis.LEFT_OUT not in lit.columns and "nothing left out" in lit.attrs["rule"]
+    pd.testing.assert_frame_equal(analysis.table2(cells, literal=True, gate=gate).set_index(
+        "victim"), lit)
+    t3 = analysis.table3(cells, gate=gate)
+    assert t3["count"].sum() == 2 and t3.pairs_left_out[0] == 2
+    assert analysis.table3(cells, literal=True)["count"].sum() == 4
+    t4 = analysis.table4(cells, gate=gate).set_index("victim")
+    assert t4.loc["Dreamer", "Avg."] == pytest.approx(0.8 / 3)
+    assert t4.loc["Dreamer", analysis.LEFT_OUT].startswith("dmc/ball-in-cup-catch")
+    # every victim clears the baseline everywhere: nothing left out, the literal numbers
+    clear = analysis.table2(cells, gate=_gate(0.2)).set_index("victim")
+    assert (clear[analysis.LEFT_OUT] == "").all()
+    pd.testing.assert_frame_equal(clear.drop(columns=analysis.LEFT_OUT), lit)
+    # no gate for a pair: an error, never a silent keep
+    with pytest.raises(ValueError, match="no gate bound for r2dreamer on dmc/ball-in-cup-catch"):
+        analysis.table2(cells, gate=gate.iloc[:3])
+    with pytest.raises(ValueError, match="the table's horizon is unknown"):
+        analysis.table2(cells)
+
+
+def test_the_exclusion_rule_reads_the_zoo_gate_at_the_tables_horizon(tmp_path):
+    """The gate-block bounds come from the zoo's manifest at the cells' own horizon; a horizon
+    the zoo has no record at is an error naming it and the horizons recorded."""
+    import json
+
+    from arb4wm import analysis
+
+    def rec(lower):
+        return dict(sha256="s", mean=lower + 0.1, lower=lower, baseline=0.1, method="student-t")
+
+    victims = [dict(agent=v, task=t, sha256="s", gate={"full": rec(lo)})
+               for v, t, lo in [("dreamer", "dmc/reacher-easy", 0.3),
+                                ("r2dreamer", "dmc/reacher-easy", 0.3),
+                                ("dreamer", "dmc/ball-in-cup-catch", 0.5),
+                                ("r2dreamer", "dmc/ball-in-cup-catch", 0.05)]]
+    (tmp_path / "manifest.json").write_text(json.dumps(dict(victims=victims, baselines={})))
+    cells = _two_victims_two_tasks()
+    g = analysis.gate_bounds(cells.assign(episode_frames=np.nan), zoo_dir=tmp_path)
+    assert g.set_index(["victim", "task"]).loc[("r2dreamer", "dmc/ball-in-cup-catch"),
+                                                "clears"] == False  # noqa: E712
+    t2 = analysis.table2(cells.assign(episode_frames=np.nan), zoo_dir=tmp_path)
+    assert t2.set_index("victim").loc["Dreamer", "Avg."] == pytest.approx(0.8 / 3)
+    assert analysis.table2(cells, episode_frames=None, zoo_dir=tmp_path).equals(t2)
+    with pytest.raises(ValueError, match=r"no gate-block record at horizon '100' .*"
+                                         r"recorded horizons: full"):
+        analysis.table2(cells.assign(episode_frames=100), zoo_dir=tmp_path)
 
 
 def test_the_ranking_leaves_out_pairs_with_nothing_to_lose_and_names_a_victim_left_with_none():
@@ -693,14 +758,17 @@ def test_the_settings_comparison_pairs_each_gap_by_episode_seed():
 @pytest.mark.slow
 def test_the_share_expected_by_chance_is_what_exchangeable_optimizers_give():
     """setting_null_share: with every optimizer's nAUC an exchangeable draw, strong's best of
-    three (FGSM shared) is at least as damaging as paper's best of two in 3 cells of 4, as
-    setting_comparison counts it on simulated cells."""
+    two (FGSM, APGD) is at least as damaging as paper's best of two (FGSM shared) in 2 cells of
+    3, as setting_comparison counts it on simulated cells; computed from SETTINGS."""
     from arb4wm import analysis
     from arb4wm.attacks import SETTINGS
 
-    assert analysis.setting_null_share() == 0.75
+    sa, sb = set(SETTINGS["strong"]), set(SETTINGS["paper"])
+    assert analysis.setting_null_share() == pytest.approx(1 - len(sb - sa) / len(sa | sb))
+    assert analysis.setting_null_share() == pytest.approx(2 / 3)  # (fgsm, apgd) vs (fgsm, pgd)
     assert analysis.setting_null_share("paper", "paper") == 1.0
-    assert analysis.setting_null_share("paper", "strong") == pytest.approx(1 - 2 / 4)
+    assert analysis.setting_null_share("paper", "strong") == pytest.approx(1 - len(sa - sb)
+                                                                           / len(sa | sb))
     rng = np.random.default_rng(0)
     opts = sorted(set(SETTINGS["strong"]) | set(SETTINGS["paper"]))
     cells = pd.DataFrame([dict(victim="v", task="t", objective=f"o{i}", optimizer=o,
@@ -934,3 +1002,137 @@ def test_the_acceptance_rule_needs_the_pooled_bound_and_the_holm_guard():
     near = {k: 0.02 + rng.normal(0, 0.03, 12) for k in good}
     r = analysis.acceptance_rule(_strength_frame(near))
     assert r["verdict"] == "unresolved" and r["guard_mde"] > 0
+
+
+def _episodes(task, scores_by_cell, seeds):
+    """Episode rows in the shape of ``grid.load``: ``scores_by_cell`` maps (victim, objective,
+    optimizer, eps) to one score per seed."""
+    return pd.DataFrame([dict(victim=v, task=task, objective=o, optimizer=opt, eps=e,
+                              episode_seed=s, score=float(x), mode="full", n=np.nan,
+                              defense=None, adaptive=False, source=None)
+                         for (v, o, opt, e), xs in scores_by_cell.items()
+                         for s, x in zip(seeds, xs)])
+
+
+def test_every_table_interval_at_three_seeds_is_metrics_interval_and_names_its_method():
+    """At n = 3 the tables' intervals are metrics.interval's (t widened by the bounded-data
+    bound for DMC scores, Clopper-Pearson for MetaWorld success), not a bootstrap's; each
+    table names the method and n; a pooled table is paired by seed."""
+    from arb4wm import analysis
+
+    seeds = [20, 21, 22]
+    dmc = _episodes("dmc/reacher-easy", {
+        ("dreamer", "none", "none", 0.0): [0.9, 0.2, 0.8],
+        ("dreamer", "policy_divergence", "pgd", 0.08): [0.5, 0.1, 0.7]}, seeds)
+    mw = _episodes("metaworld/reach", {
+        ("dreamer", "none", "none", 0.0): [1, 0, 1],
+        ("dreamer", "policy_divergence", "pgd", 0.08): [0, 0, 1]}, seeds)
+    clean = analysis.clean_scores(pd.concat([dmc, mw])).set_index("task")
+    want = M.interval([0.9, 0.2, 0.8], "continuous")
+    r = clean.loc["dmc/reacher-easy"]
+    assert (r.ci_low, r.ci_high, r.ci_method, r.ci_n) == pytest.approx(tuple(want))
+    assert r.ci_method == "student-t ∪ bounded"
+    r = clean.loc["metaworld/reach"]
+    assert (r.ci_low, r.ci_high) == pytest.approx(M.interval([1, 0, 1], "binary")[:2])
+    assert r.ci_method == "clopper-pearson"
+    curves = analysis.attack_curves(mw)
+    assert set(curves.ci_method) == {"clopper-pearson"} and (curves.ci_n == 3).all()
+    cells = analysis.nauc_cells(dmc)
+    per_episode = M.nauc([0, 0.08], np.array([[0.9, 0.5], [0.2, 0.1], [0.8, 0.7]]))
+    assert (cells.ci_low[0], cells.ci_high[0]) == pytest.approx(
+        M.interval(per_episode, "continuous")[:2])
+    assert cells.ci_method[0] == "student-t ∪ bounded" and cells.ci_n[0] == 3
+    # Table 1 pooled over two DMC tasks: each seed's mean over the tasks, then over seeds
+    two = pd.concat([dmc, _episodes("dmc/cartpole-balance", {
+        ("dreamer", "none", "none", 0.0): [0.5, 0.6, 0.7]}, seeds)])
+    t1 = analysis.table1(two).iloc[0]
+    lo, hi, method, n = M.interval(np.mean([[0.9, 0.2, 0.8], [0.5, 0.6, 0.7]], axis=0))
+    assert t1["DMC CI"] == f"[{lo:.3f}, {hi:.3f}]"
+    assert (t1["DMC CI method"], t1["DMC n"]) == (method, 3)
+    t1 = analysis.table1(mw).iloc[0]  # one MetaWorld task: its 0/1 successes
+    assert t1["MetaWorld CI method"] == "clopper-pearson"
+
+
+def test_table2_averages_one_single_step_and_one_iterative_result_per_setting():
+    """Eq. 15 averages O = {single-step, iterative}: with FGSM and three iterative optimizers
+    in the results, the paper setting is the mean of FGSM and PGD, the strong one of FGSM and
+    APGD; every optimizer at once still weighs the classes one half each (not 1:3)."""
+    from arb4wm import analysis
+
+    nauc = {"fgsm": 0.8, "pgd": 0.6, "pgd_madry": 0.4, "apgd": 0.2}
+    cells = pd.DataFrame([dict(victim="dreamer", task="dmc/reacher-easy",
+                               objective="policy_divergence", optimizer=o, nauc=v)
+                          for o, v in nauc.items()]
+                         + [dict(victim="dreamer", task="dmc/reacher-easy", objective="random",
+                                 optimizer="none", nauc=0.9)])
+    paper = analysis.table2(cells, literal=True, setting="paper").iloc[0]
+    assert paper["Policy div."] == pytest.approx((0.8 + 0.6) / 2)
+    assert paper["Worst case"] == pytest.approx(0.6)  # the setting's own optimizers only
+    strong = analysis.table2(cells, literal=True, setting="strong").iloc[0]
+    assert strong["Policy div."] == pytest.approx((0.8 + 0.2) / 2)
+    every = analysis.table2(cells, literal=True).iloc[0]
+    assert every["Policy div."] == pytest.approx((0.8 + (0.6 + 0.4 + 0.2) / 3) / 2)
+    assert every["Policy div."] != pytest.approx(np.mean(list(nauc.values())))
+    assert every["Random"] == pytest.approx(0.9)
+    with pytest.raises(ValueError, match="attack setting 'strong': no cell of apgd"):
+        analysis.table2(cells[cells.optimizer != "apgd"], literal=True, setting="strong")
+    t3 = analysis.table3(cells, literal=True, setting="paper")
+    assert t3["count"].sum() == 1
+
+
+def test_the_audit_is_holm_adjusted_per_check_and_counts_failures_against_chance():
+    """Each check is one family: its one-sided p-values are Holm-adjusted, a comparison fails
+    at p_holm <= AUDIT_TOLERANCE, and the unadjusted failures are set against the binomial
+    null (failures_by_chance), in the table and in the Markdown, computed, not a constant."""
+    analysis, df = _audit_grid()
+    summary, comp = analysis.attack_audit(df)
+    for check, c in comp.groupby("check"):
+        np.testing.assert_allclose(c.p_holm, M.holm(c.p.to_numpy()))
+    assert (comp.passed == ~(comp.p_holm <= M.AUDIT_TOLERANCE)).all()
+    assert set(comp.ci_method) <= {"student-t", "student-t ∪ bounded"}
+    s = summary.set_index("check")
+    for check, r in s.iterrows():
+        c = comp[comp.check == check]
+        want = M.failures_by_chance(int((c.p <= M.AUDIT_TOLERANCE).sum()), len(c))
+        assert (r.failed_unadjusted, r.expected_by_chance, r.p_by_chance) == pytest.approx(
+            (want["failures"], want["expected"], want["p"]))
+    text = analysis.audit_markdown(summary, comp)
+    assert "1 in 40" not in text
+    six = s.loc[6]
+    assert (f"{six.failed_unadjusted} of {six.compared} below the unadjusted level 0.05, "
+            f"{six.expected_by_chance:.2f} expected by chance") in text
+    # a weak, consistent excess over many comparisons: none fails after Holm, but the count
+    # of unadjusted failures is far beyond chance
+    rng = np.random.default_rng(4)
+    rows = []
+    for k in range(12):
+        for seed in range(10):
+            base = dict(victim="dreamer", task="dmc/cartpole-balance", mode="full", n=np.nan,
+                        defense=None, adaptive=False, source=None, episode_seed=seed)
+            x = rng.normal(0.5, 0.05)
+            rows += [dict(base, objective=f"o{k}", optimizer="fgsm", eps=0.04, score=x),
+                     dict(base, objective=f"o{k}", optimizer="pgd", eps=0.04,
+                          score=x + 0.03 + rng.normal(0, 0.05))]
+    s, c = analysis.attack_audit(pd.DataFrame(rows))
+    six = s.set_index("check").loc[6]
+    assert six.failed_unadjusted > six.expected_by_chance and six.p_by_chance < 0.05
+
+
+def test_the_settings_verdicts_are_benjamini_hochberg_within_the_table():
+    from arb4wm import analysis
+
+    seeds = list(range(20, 30))
+    rng = np.random.default_rng(2)
+    cells_ = {}
+    for k, shift in enumerate((-0.3, 0.0, 0.0, 0.02)):
+        for opt, m in (("fgsm", 0.8), ("pgd", 0.6), ("apgd", 0.6 + shift)):
+            cells_[("dreamer", f"o{k}", opt, 0.04)] = m + rng.normal(0, 0.05, 10)
+    cells_[("dreamer", "none", "none", 0.0)] = np.ones(10)
+    df = _episodes("dmc/reacher-easy", cells_, seeds)
+    c = analysis.setting_comparison(analysis.nauc_cells(df), df=df)
+    two = np.minimum(1, 2 * np.fmin(c.p_paper_stronger, c.p_strong_stronger))
+    np.testing.assert_allclose(c.q_value, M.benjamini_hochberg(two))
+    assert (c.strong_stronger == ((c.q_value <= 0.05) & (c.gap < 0))).all()
+    assert c.set_index("objective").loc["o0", "strong_stronger"]
+    assert set(c.ci_method) == {"student-t"} and (c.ci_n == 10).all()
+    assert "Benjamini-Hochberg at q = 0.05 over the 4 cells" in c.attrs["verdicts"]

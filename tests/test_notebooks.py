@@ -341,13 +341,13 @@ def test_smoke_profile_through_papermill(tmp_path):
     t2 = pd.read_csv(figs / "table2_mean_nauc.csv")
     objective_cols = [c for c in t2.columns
                       if c not in ("benchmark", "victim", "Avg.", "Avg. (clean-rel.)",
-                                   "Worst case", "left out (R(0) = 0)")]
+                                   "Worst case", "left out")]
     np.testing.assert_allclose(t2["Avg."], t2[objective_cols].mean(axis=1))
     assert (t2["Worst case"] <= t2[objective_cols].min(axis=1) + 1e-9).all()
     assert (t2["Avg. (clean-rel.)"] >= t2["Avg."] - 1e-9).all()  # R(0) <= 1 for these victims
     t3 = pd.read_csv(figs / "table3_strongest.csv")
     assert t3["count"].sum() == (cells.groupby(["victim", "task"]).ngroups - t3.pairs_skipped[0]
-                                 - t3.pairs_nothing_to_lose[0])
+                                 - t3.pairs_left_out[0])
     assert (t3.count_sure <= t3["count"]).all()
     pairs = pd.read_csv(figs / "table3_pairs.csv")
     # smoke: one objective besides random, so each pair's winner stands alone
@@ -368,7 +368,7 @@ def test_smoke_profile_through_papermill(tmp_path):
     assert ((tvs.ci_low <= tvs["diff"] + 1e-12) & (tvs["diff"] <= tvs.ci_high + 1e-12)).all()
     assert len(cells4) > 0
     cols4 = [c for c in t4.columns if c not in ("mode", "victim", "Avg.", "Avg. (clean-rel.)",
-                                                "left out (R(0) = 0)")]
+                                                "left out")]
     assert ((t4[cols4] >= 0) & (t4[cols4] <= 1)).all().all()
     steps = pd.read_csv(figs / "temporal_per_step.csv")
     first = steps[steps["mode"] == "first_half"]
@@ -537,7 +537,7 @@ def test_notebook_02_compares_the_paper_and_strong_settings(tmp_path):
     gaps = pd.read_csv(figs / "attack_settings.csv")
     assert len(gaps) > 0 and gaps.strong_le_paper.all() and (gaps.gap <= 1e-9).all()
     cells = pd.read_csv(figs / "nauc_cells.csv")
-    assert set(cells.optimizer) == {"fgsm", "pgd", "apgd"}  # pgd_madry is in no setting
+    assert set(cells.optimizer) - {"none"} == {"fgsm", "pgd", "apgd"}  # pgd_madry in no setting
 
 
 @pytest.mark.slow

@@ -190,3 +190,62 @@ def test_a_checkpoint_whose_config_lacks_what_loading_needs_is_refused_when_save
         save_checkpoint(path, ours, dict(agent="r2dreamer", task=TASK, action_dim=1), [])
     save_checkpoint(path, model, dict(agent="pixel-ac", task=TASK, action_dim=1), [])
     assert arb4wm.load_victim(path, device="cpu").action_dim == 1
+
+
+class _Slots:
+    """A step output whose fields live in slots: take_rows cannot slice it."""
+    __slots__ = ("mean", "std", "value", "action")
+
+    def __init__(self, **kw):
+        for k, v in kw.items():
+            setattr(self, k, v)
+
+
+def _variant(plugin, kind):
+    """The plug-in agent broken in one way that a single-frame probe does not see."""
+    import dataclasses
+
+    import torch
+
+    base = plugin.PixelActorCritic
+
+    class Variant(base):
+        def observe(self, image, state, is_first, explore=False, generator=None):
+            if kind == "global draw":  # a draw that takes only a torch.Generator
+                image = image + 0 * torch.randn(image.shape, generator=generator)
+            out, state = super().observe(image, state, is_first, explore, generator)
+            if kind == "slots":
+                out = _Slots(**vars(out))
+            elif kind == "detached":
+                out = dataclasses.replace(out, mean=out.mean.detach(), std=out.std.detach())
+            elif kind == "flat action":
+                out = dataclasses.replace(out, action=out.action[:, 0])
+            return out, state
+
+    if kind == "string device":
+        Variant.device = "cpu"
+    torch.manual_seed(0)
+    return Variant(action_dim=1)
+
+
+@pytest.mark.parametrize("kind, message", [
+    ("string device", r"Variant: device is 'cpu' \(str\); expected a torch.device"),
+    ("slots", r"Variant: the grid takes the rows of one cell from a batch's step output "
+              r"\(arb4wm.evaluator.take_rows\), and out.mean of its _Slots does not follow: row "
+              r"1 of 2 gave torch.Size\(\[2, 1\]\), expected shape \(1, 1\); return the fields "
+              r"as attributes of a dataclass, a named tuple"),
+    ("global draw", r"(?s)Variant: observe\(a batch of 2 frames, the grid's per-episode "
+                    r"generators\) raised TypeError: .*generator=arb4wm.agents.nets.RowGenerators"),
+    ("detached", r"Variant: out.mean and out.std do not depend differentiably on the frame"),
+    ("flat action", r"Variant: observe\(\) returned action of shape \(2,\); expected \(B, A\)"),
+])
+def test_check_victim_runs_one_batched_grid_step(plugin, kind, message):
+    """What passes a single blank-frame probe but not the grid's batched step (two frames with
+    per-episode generators, the rows a lockstep batch takes, one attack loss and its gradient)
+    is refused by check_victim, naming the attribute or field and what is expected."""
+    victim = _variant(plugin, kind)
+    with pytest.raises(VictimError, match=message):
+        check_victim(victim)
+    with pytest.raises(VictimError, match=message):  # and where evaluation starts
+        arb4wm.evaluate(victim, TASK, objective="value_suppression", optimizer="fgsm", eps=0.04,
+                        seeds=[20, 21], episode_frames=4, progress=False, workers=0)

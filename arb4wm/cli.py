@@ -476,6 +476,16 @@ def _warn_if_oversubscribed(device: str, threads: int | None, busy=None) -> None
         warnings.warn(line, stacklevel=2)
 
 
+def _parse_stop_flat(text):
+    if text is None:
+        return None
+    try:
+        frames, delta = text.split(":")
+        return int(frames), float(delta)
+    except ValueError:
+        raise ValueError(f"--stop-flat {text!r}: expected FRAMES:DELTA, e.g. 50000:0.05") from None
+
+
 def _cmd_train(args) -> int:
     from .train import train
 
@@ -492,7 +502,8 @@ def _cmd_train(args) -> int:
                checkpoint_every=args.checkpoint_every, threads=args.threads,
                compile=args.compile, keep_candidates=args.keep_candidates, render=args.render,
                overrides=_parse_overrides(args.set), retune=_parse_overrides(args.retune),
-               init=args.init, workers=args.workers)
+               init=args.init, workers=args.workers,
+               stop_flat=_parse_stop_flat(args.stop_flat))
     except KeyboardInterrupt:
         print(f"stopped; progress saved in {args.out} (continue with --resume)", file=sys.stderr)
         return 130
@@ -650,6 +661,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--workers", type=int, default=None,
                     help="env worker processes (default: one per core, at most one per env; "
                          "0: in this process, as a one-core background job wants)")
+    tr.add_argument("--stop-flat", default=None, metavar="FRAMES:DELTA",
+                    help="stop early when the periodic evaluation has not risen by DELTA over "
+                         "the last FRAMES frames, e.g. 50000:0.05 (recorded in the run)")
     tr.add_argument("--init", default=None, metavar="CHECKPOINT",
                     help="start a fresh run from this victim's weights (e.g. the zoo's .pt): "
                          "fresh optimizer and prefill, steps counting on from the victim's, "

@@ -231,6 +231,28 @@ def evaluate_clean(agent: Victim, task_id: str, seeds, episode_frames: int | Non
 # ----------------------------------------------------------------------------- trainer
 
 
+def flat_curve(curve: list, window_frames: int, delta: float) -> dict | None:
+    """The early-stopping rule of a long run: the periodic evaluation has not risen by ``delta``
+    over its last ``window_frames`` frames, i.e. the best score of the evaluations within the
+    window is below the best score before it plus ``delta``. Evaluations made before a run was
+    continued from a victim (``before_init``, possibly on other seeds) are not compared. None
+    when the rule does not fire (or the curve is shorter than the window), else a record of
+    what it saw."""
+    evals = [r for r in curve if r.get("kind", "eval") == "eval" and not r.get("before_init")]
+    if not evals:
+        return None
+    last = int(evals[-1]["frames"])
+    before = [r["score"] for r in evals if int(r["frames"]) <= last - window_frames]
+    within = [r["score"] for r in evals if int(r["frames"]) > last - window_frames]
+    if not before or not within:
+        return None
+    best_before, best_within = max(before), max(within)
+    if best_within >= best_before + delta:
+        return None
+    return dict(by="flat", frames=last, window_frames=int(window_frames), delta=float(delta),
+                best_before=float(best_before), best_within=float(best_within))
+
+
 def process_cpu_seconds() -> float:
     """User + system CPU seconds of this process and of its children that have ended
     (``resource.getrusage``): with env workers in-process (``workers=0``) that is the run's
@@ -467,7 +489,8 @@ class Trainer:
                  progress: bool = True, threads: int | None = None,
                  retune: dict | None = None, compile: bool = False, keep_candidates: int = 5,
                  render: str = "zoo", workers: int | None = None, lock: str = "fail",
-                 init: str | Path | None = None):
+                 init: str | Path | None = None,
+                 stop_flat: tuple[int, float] | None = None):
         task_spec(task_id)
         _check_train_args(steps, seed, threads, train_ratio, eval_every, eval_episodes,
                           eval_frames, episode_frames, prefill, checkpoint_every, out)
@@ -497,6 +520,12 @@ class Trainer:
         self.overrides, self.retune, self.progress = overrides, retune, progress
         self.keep_candidates, self.lock = keep_candidates, lock
         self.init = None if init is None else Path(init)
+        if stop_flat is not None:
+            w, dl = stop_flat
+            if not (int(w) == w and w > 0 and dl > 0):
+                raise ValueError(f"stop_flat={stop_flat!r}: expected (window frames > 0, "
+                                 f"delta > 0), e.g. (50000, 0.05)")
+        self.stop_flat, self.stopped = stop_flat, None
         if self.init is not None and not self.init.is_file():
             raise FileNotFoundError(f"init={str(init)!r}: no such checkpoint file (a victim's "
                                     f".pt, e.g. one in the zoo)")
@@ -800,6 +829,9 @@ class Trainer:
                 self.latest = self.evaluate()
                 tr["next_eval"] += self.eval_every
                 self.bar.set_postfix(score=f"{self.latest:.3f}", updates=tr["updates"])
+                if self.stop_flat and (flat := flat_curve(self.curve, *self.stop_flat)):
+                    self.stopped = flat  # recorded by run(); the episode is cut here
+                    break
             with torch.no_grad():
                 image = torch.as_tensor(obs, device=dev).float() / 255.0
                 step_out, state = agent.observe(image, state, torch.as_tensor(first, device=dev),
@@ -874,9 +906,19 @@ class Trainer:
             stop, restore_signals = _stop_flag()
             try:
                 self.agent.train()
-                while tr["env_steps"] < self.steps:
+                while tr["env_steps"] < self.steps and self.stopped is None:
                     self.collect(stop)
-                self.latest = self.evaluate()
+                if self.stopped is not None:
+                    self.config["stopped"] = self.stopped
+                    _log(self.log_path, dict(kind="stopped", step=tr["env_steps"], **self.stopped))
+                    print(f"arb4wm train: stopped early at {self.stopped['frames']} frames: the "
+                          f"periodic evaluation rose less than {self.stopped['delta']} over the "
+                          f"last {self.stopped['window_frames']} frames (best "
+                          f"{self.stopped['best_within']:.3f} against "
+                          f"{self.stopped['best_before']:.3f} before)", file=sys.stderr,
+                          flush=True)
+                else:
+                    self.latest = self.evaluate()
                 self.clock_in()
                 self.save()
             except KeyboardInterrupt:  # Ctrl-C or SIGTERM, at a step boundary: keep progress
@@ -901,7 +943,8 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
           threads: int | None = None, retune: dict | None = None,
           compile: bool = False, keep_candidates: int = 5, render: str = "zoo",
           workers: int | None = None, lock: str = "fail",
-          init: str | Path | None = None) -> Checkpoint:
+          init: str | Path | None = None,
+          stop_flat: tuple[int, float] | None = None) -> Checkpoint:
     """Train one victim for ``steps`` agent steps (2 frames each); returns the final checkpoint
     (:class:`Trainer` does the work).
 
@@ -927,6 +970,9 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
     an exported one) with a fresh optimizer and prefill, its steps counting on from the victim's
     (:meth:`Trainer._continue_from`); with ``resume`` and a checkpoint in ``out``, the run
     resumes and ``init`` is not read again.
+    ``stop_flat``: ``(window_frames, delta)``: stop early when the periodic evaluation has not
+    risen by ``delta`` over the last ``window_frames`` frames (:func:`flat_curve`; recorded in
+    the config's ``stopped``), e.g. ``(50_000, 0.05)``.
     """
     return Trainer(agent_name, task_id, preset=preset, steps=steps, out=out, resume=resume,
                    seed=seed, device=device, train_ratio=train_ratio, eval_every=eval_every,
@@ -935,7 +981,7 @@ def train(agent_name: str, task_id: str, preset: str = "tiny", steps: int = 10_0
                    replay_capacity=replay_capacity, prefill=prefill, overrides=overrides,
                    progress=progress, threads=threads, retune=retune, compile=compile,
                    keep_candidates=keep_candidates, render=render, workers=workers,
-                   lock=lock, init=init).run()
+                   lock=lock, init=init, stop_flat=stop_flat).run()
 
 
 def export_victim(checkpoint_path, out_path) -> dict:

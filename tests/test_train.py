@@ -853,3 +853,30 @@ def test_a_run_continued_from_a_victims_weights_counts_on_and_records_it(tmp_pat
     with pytest.raises(ValueError, match="already has 160"):
         train("dreamer", TASK, steps=100, out=tmp_path / "short", seed=3,
               init=tmp_path / "more" / "checkpoint.pt", **SMOKE)
+
+
+def test_flat_curve_fires_only_when_the_window_rose_less_than_delta():
+    from arb4wm.train import flat_curve
+
+    ev = lambda f, s, **kw: dict(kind="eval", frames=f, score=s, **kw)  # noqa: E731
+    rising = [ev(0, 0.1), ev(25_000, 0.2), ev(50_000, 0.3), ev(75_000, 0.4)]
+    assert flat_curve(rising, 50_000, 0.05) is None
+    flat = [ev(0, 0.1), ev(25_000, 0.40), ev(50_000, 0.42), ev(75_000, 0.43)]
+    got = flat_curve(flat, 50_000, 0.05)
+    assert got["best_before"] == 0.40 and got["best_within"] == 0.43 and got["frames"] == 75_000
+    assert flat_curve(flat[:2], 50_000, 0.05) is None  # shorter than the window: no verdict
+    # evaluations from before a continuation are not compared
+    assert flat_curve([ev(0, 0.9, before_init=True)] + rising[1:], 50_000, 0.05) is None
+
+
+def test_a_run_with_stop_flat_stops_early_and_records_why(tmp_path):
+    """stop_flat=(160 frames, 10): no score can rise by 10, so the run stops at the first
+    evaluation with one 160 frames before it (frames 0, 80, 160: at 160), short of --steps."""
+    ck = train("dreamer", TASK, steps=400, out=tmp_path / "run", seed=1, stop_flat=(160, 10.0),
+               **SMOKE)
+    assert ck.config["stopped"]["by"] == "flat" and ck.config["stopped"]["frames"] == 160
+    assert ck.trainer["env_steps"] == 80 < 400
+    log = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r for r in log if r["kind"] == "stopped"][0]["window_frames"] == 160
+    with pytest.raises(ValueError, match="stop_flat"):
+        train("dreamer", TASK, steps=400, out=tmp_path / "bad", stop_flat=(0, 0.05), **SMOKE)

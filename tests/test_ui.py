@@ -294,3 +294,23 @@ def test_ui_on_a_port_another_server_holds_says_so_before_serving(capsys):
     err = capsys.readouterr().err
     assert f"--port {port}: 127.0.0.1:{port} is in use by another server" in err
     assert f"expected a free port (e.g. --port {port + 1})" in err
+
+
+def test_the_reports_intervals_are_metrics_interval_and_name_their_method():
+    """The interface's report: the clean / attacked summaries and the nAUC use the one interval
+    of the tables (a BCa bootstrap over three episodes covered about 72%)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from arb4wm import metrics
+    from arb4wm.ui.report import _summary
+
+    s = np.array([0.2, 0.9, 0.4])
+    res = SimpleNamespace(scores=lambda: s, cell=SimpleNamespace(task="dmc/reacher-easy"))
+    out = _summary(res)
+    iv = metrics.interval(s)
+    assert (out["ci_low"], out["ci_high"], out["ci_method"], out["n"]) == tuple(iv)
+    ok = np.array([1.0, 0.0, 1.0, 1.0])
+    res = SimpleNamespace(scores=lambda: ok, cell=SimpleNamespace(task="metaworld/reach"))
+    assert _summary(res)["ci_method"] == "clopper-pearson"

@@ -207,9 +207,14 @@ class Run:
 
 
 def _summary(res, confidence=0.95, seed=0) -> dict:
+    """The mean score of a cell's episodes with :func:`arb4wm.metrics.interval` (0/1 success:
+    Clopper-Pearson; else Student t), naming the method and n. ``seed``: unused (kept)."""
     s = res.scores()
-    lo, hi = metrics.bootstrap_ci(s, confidence=confidence, n_resamples=1000, seed=seed)
-    return dict(score=float(s.mean()), ci_low=lo, ci_high=hi, scores=[float(v) for v in s])
+    binary = bool(len(s)) and bool(np.all((s == 0) | (s == 1))) and \
+        res.cell.task.startswith("metaworld/")
+    iv = metrics.interval(s, "binary" if binary else "continuous", confidence)
+    return dict(score=float(s.mean()), ci_low=iv.lo, ci_high=iv.hi, ci_method=iv.method,
+                n=iv.n, scores=[float(v) for v in s])
 
 
 def victim_path(cfg: UIConfig) -> Path:
@@ -309,9 +314,11 @@ def run_config(cfg: UIConfig, store=None, progress=None) -> tuple[Report, dict]:
     if eps_grid:
         curve = np.stack([results["clean"].scores()]
                          + [results[f"grid:{e:g}"].scores() for e in eps_grid], 1)
-        v, lo, hi = metrics.nauc_ci([0.0] + eps_grid, curve, n_resamples=1000, seed=cfg.seed)
+        per_episode = metrics.nauc([0.0] + eps_grid, curve)  # (episodes,), paired by seed
+        v, (lo, hi, method, _) = float(per_episode.mean()), metrics.interval(per_episode)
         rel = float(metrics.clean_relative_nauc([0.0] + eps_grid, curve.mean(axis=0)))
-        rep.nauc = dict(value=v, ci_low=lo, ci_high=hi, grid=[0.0] + eps_grid, relative=rel)
+        rep.nauc = dict(value=v, ci_low=lo, ci_high=hi, ci_method=method, grid=[0.0] + eps_grid,
+                        relative=rel)
     if "undefended" in results:
         r_clean = rep.clean["score"]
         r_atk = float(results["undefended"].scores().mean())

@@ -1141,14 +1141,27 @@ RANKING_DIMENSIONS = ("Full-frame nAUC", "First-half nAUC", "Sparse n=2 nAUC", "
 
 
 def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd.DataFrame,
-                  weights=metrics.RANKING_WEIGHTS) -> pd.DataFrame:
+                  weights=metrics.RANKING_WEIGHTS, episodes=None, n_resamples: int = 2000,
+                  seed: int = 0) -> pd.DataFrame:
     """Fig. 10's four dimensions per victim (mean full-frame nAUC; first-half and sparse n = 2
     nAUC; mean defense recovery over defended cells, both naive and adaptive), their mapped
     values and the weighted score (:func:`arb4wm.metrics.ranking`), best first.
 
     As in the paper (Fig. 10), the defense dimension uses only the tasks that the temporal
     analysis (``mode_nauc``) also covers; the table's ``recovery tasks`` column names them, per
-    victim."""
+    victim.
+
+    The ranking is of the four paper dimensions only (:data:`RANKING_DIMENSIONS`). One missing
+    (no cell: e.g. a grid that ran sparse:4 but not sparse:2) or undefined for some victim is
+    left out and the others' weights renormalised; the table then says **partial ranking**:
+    ``ranking`` (and ``attrs["title"]``) names the dimensions left out and the weights used.
+
+    ``episodes``: the episodes the three frames came from, ``(full, modes, defenses)`` (the
+    :func:`arb4wm.grid.load` frames of notebooks 02, 03, 04): then ``P(1st)``, ``P(2nd)``, ...
+    give each victim's bootstrap rank frequencies: ``n_resamples`` draws of the seeds (the same
+    seeds for every victim and dimension, a seeded generator), the ranking recomputed on each
+    (:func:`rank_frequencies`). It ranks these checkpoints (one training run per agent and
+    task) on these tasks and seeds, not the algorithms."""
     victims = ordered(full_nauc.victim, AGENT_LABELS)
     # as Tables 2 and 4: pairs with nothing to lose (clean score 0) say nothing about robustness
     full_nauc, _ = _with_something_to_lose(full_nauc)
@@ -1156,12 +1169,11 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
     first = mode_nauc[mode_nauc["mode"] == "first_half"]
     sparse2 = mode_nauc[(mode_nauc["mode"] == "sparse") & (mode_nauc["n"] == 2)]
 
-    def avg(d, v):  # Table 2's Avg.: optimizers, then tasks, then objectives (equal weights)
+    def avg(d, v):  # Table 2's Avg.: Eq. 15's optimizers, then tasks, then objectives
         g = d[d.victim == v]
         if g.empty:
             return np.nan
-        return float(g.groupby(["task", "objective"]).nauc.mean()
-                     .groupby("objective").mean().mean())
+        return float(_eq15(g, ["task", "objective"]).groupby("objective").mean().mean())
 
     temporal_tasks = set(mode_nauc.task)
     rec = recovery[(recovery.objective != "random") & recovery.task.isin(temporal_tasks)]
@@ -1180,25 +1192,62 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
         raise ValueError("ranking needs the full-frame nAUC of every victim; "
                          f"{', '.join(missing)} scored 0 clean on every task (nothing to lose)")
     # a dimension undefined for some victim (e.g. recovery where no attack removed anything)
-    # is left out for all, and the remaining weights are renormalised; the table says so
+    # is left out for all, and the remaining weights are renormalised; the title says so
     keep = [j for j in range(dims.shape[1]) if not np.isnan(dims[:, j]).any()]
     w = np.asarray(weights, dtype=np.float64)[keep]
-    mapped_kept, score = metrics.ranking(dims[:, keep], w / w.sum())
+    w = w / w.sum()
+    mapped_kept, score = metrics.ranking(dims[:, keep], w)
     mapped = np.full(dims.shape, np.nan)
     mapped[:, keep] = mapped_kept
     used = ", ".join(RANKING_DIMENSIONS[j] for j in keep)
+    title = ranking_title(dims, w, keep, [AGENT_LABELS.get(v, v) for v in victims])
+    freq = None
+    if episodes is not None:
+        full_df, modes_df, defense_df = episodes
+        per_seed, seeds = seed_dimensions(full_df, modes_df, defense_df, victims,
+                                          kept_pairs(full_nauc) if len(full_nauc) else None,
+                                          kept_pairs(mode_nauc) if len(mode_nauc) else None,
+                                          temporal_tasks)
+        freq, resamples = rank_frequencies(per_seed, keep, w, n_resamples, seed)
     rows = []
     for i, v in enumerate(victims):
         row = {"victim": AGENT_LABELS.get(v, v)}
         row.update({d: float(dims[i, j]) for j, d in enumerate(RANKING_DIMENSIONS)})
         row.update({f"{d} (mapped)": float(mapped[i, j]) for j, d in enumerate(RANKING_DIMENSIONS)})
         row["score"] = float(score[i])
+        if freq is not None:
+            row.update({_rank_column(k + 1): float(freq[i, k]) for k in range(len(victims))})
         row["dimensions used"] = used
+        row["ranking"] = title
         row["recovery tasks"] = rec_tasks(v)
         rows.append(row)
     out = pd.DataFrame(rows).sort_values("score", ascending=False, ignore_index=True)
     out.insert(0, "rank", np.arange(1, len(out) + 1))
+    out.attrs["title"] = title
+    out.attrs["partial"] = len(keep) < len(RANKING_DIMENSIONS)
+    if freq is not None:
+        out.attrs["rank_frequencies"] = (f"P(rank = k): {resamples} seed resamples of "
+                                         f"{len(seeds)} seeds ({seeds[0]}-{seeds[-1]}), the same "
+                                         "seeds for every victim and dimension")
     return out
+
+
+def ranking_title(dims: np.ndarray, weights, keep, victims) -> str:
+    """The ranking's title: "ranking of these checkpoints" with the weights of the four
+    dimensions, or "partial ranking" naming each dimension left out (no cell in the results,
+    or undefined for the victims named) and the renormalised weights actually used."""
+    used = "; ".join(f"{RANKING_DIMENSIONS[j]} {wj:.3g}" for j, wj in zip(keep, weights))
+    gone = []
+    for j, name in enumerate(RANKING_DIMENSIONS):
+        if j in keep:
+            continue
+        bad = [v for v, x in zip(victims, dims[:, j]) if np.isnan(x)]
+        gone.append(f"{name} (not in these results)" if len(bad) == len(victims)
+                    else f"{name} (undefined for {', '.join(bad)})")
+    what = "ranking of these checkpoints (one training run per agent and task), not of algorithms"
+    if not gone:
+        return f"{what}; weights {used}"
+    return f"partial {what}: left out {', '.join(gone)}; weights used {used}"
 
 
 # ----------------------------------------------------------------------------- attack settings
@@ -1557,3 +1606,301 @@ __all__ = ["adaptive_gaps", "attack_audit", "audit_markdown", "complete_settings
            "table1", "table2", "table3", "training_curves", "zoo_baselines", "dreamerv3_at",
            "dreamerv3_reference", "dreamerv2_metaworld_reference", "published_at",
            "published_reference", "REFERENCE_AGENTS", "zoo_selection"]
+
+
+# ----------------------------------------------------------------------------- per-seed uncertainty
+# The tables above are computed from cell means; the functions below go back to the episodes
+# (one per seed and cell, every cell of a grid on the same seeds) so a seed can be resampled
+# whole: the same seeds for every task, objective, victim and dimension.
+
+INTERVAL_CAPTION = ("Intervals over the evaluation seeds, conditional on these tasks: each "
+                    "seed's average over these tasks (seeds paired across tasks, objectives and "
+                    "optimizers), then {method}; they say how far the average would move on "
+                    "another draw of as many seeds, not on another draw of tasks or training "
+                    "runs.")
+
+
+def kept_pairs(nauc: pd.DataFrame) -> set:
+    """The (victim, task) pairs that the ranking keeps of a :func:`nauc_cells` frame (its rule,
+    :func:`_with_something_to_lose`; the findings follow it)."""
+    kept, _ = _with_something_to_lose(nauc)
+    return set(zip(kept.victim, kept.task))
+
+
+def episode_naucs(df: pd.DataFrame, extra=()) -> pd.DataFrame:
+    """Each episode's own nAUC (Eq. 14 of its curve, as :func:`_episode_naucs`), long: the
+    cell's columns (victim, task, objective, optimizer, *extra), ``episode_seed``, ``nauc``
+    and ``eps_max``/``budgets`` of the cell's grid. The mean over a cell's seeds is
+    :func:`nauc_cells`' ``nauc``."""
+    parts = []
+    for info, eps, s in _episode_naucs(df, extra):
+        parts.append(pd.DataFrame(dict(info, episode_seed=s.index.to_numpy(dtype=int),
+                                       nauc=s.to_numpy(dtype=float), eps_max=float(eps[-1]),
+                                       budgets=len(eps))))
+    cols = ["victim", "task", "objective", "optimizer", *extra, "episode_seed", "nauc",
+            "eps_max", "budgets"]
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=cols)
+
+
+def _per_seed_avg(long: pd.DataFrame, by: list) -> pd.DataFrame:
+    """Table 2's Avg. seed by seed: per ``by`` group and seed, Eq. 15's mean over the
+    optimizers (a class at a time, :func:`_eq15`), then over tasks, then objectives (equal
+    weights, as the table) of the episodes' nAUC. Wide: rows the seeds, columns the groups (a
+    tuple per group)."""
+    s = (_eq15(long, [*by, "episode_seed", "task", "objective"])
+         .groupby([*by, "episode_seed", "objective"], dropna=False).mean()
+         .groupby([*by, "episode_seed"], dropna=False).mean())
+    return s.unstack(list(range(len(by)))) if by else s.to_frame()
+
+
+def _interval_cells(values, confidence) -> dict:
+    iv = metrics.interval(values, "continuous", confidence)
+    return {"interval": f"[{iv.lo:.3f}, {iv.hi:.3f}]", "lo": iv.lo, "hi": iv.hi,
+            "method": iv.method, "seeds": iv.n}
+
+
+def _worst_case_boot(long: pd.DataFrame, confidence, n_resamples, rng) -> tuple:
+    """Table 2's worst case (per task the lowest cell mean over objectives and optimizers,
+    then the mean over tasks) and a seed bootstrap of it: the same resampled seeds for every
+    cell; returns (point, lo, hi, bias = mean of the resamples - point)."""
+    wide = long.pivot_table(index="episode_seed", columns=["task", "objective", "optimizer"],
+                            values="nauc")
+    m = wide.to_numpy(dtype=float)
+    tasks = wide.columns.get_level_values("task").to_numpy()
+
+    def worst(means):  # means (..., cells)
+        return np.mean([np.nanmin(means[..., tasks == t], axis=-1) for t in dict.fromkeys(tasks)],
+                       axis=0)
+
+    point = float(worst(np.nanmean(m, axis=0)))
+    n = m.shape[0]
+    if n < 2:
+        return point, np.nan, np.nan, np.nan
+    idx = rng.integers(0, n, (n_resamples, n))
+    with np.errstate(all="ignore"):
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            boot = worst(np.nanmean(m[idx], axis=1))
+    tail = (1 - confidence) / 2
+    return (point, float(np.nanquantile(boot, tail)), float(np.nanquantile(boot, 1 - tail)),
+            float(np.nanmean(boot) - point))
+
+
+def _table_cells(long: pd.DataFrame, nauc, rule: dict) -> pd.DataFrame:
+    """``long`` (episode nAUCs) restricted as Tables 2 and 4 restrict ``nauc`` under ``rule``
+    (their keywords: ``literal``, ``gate``, ``episode_frames``, ``zoo_dir``, ``setting``): the
+    setting's optimizers and the tasks :func:`exclusion` keeps. ``nauc`` None: every cell."""
+    setting = rule.pop("setting", None)
+    if setting is not None:
+        long = in_setting(long, setting)
+    if nauc is None:
+        return long
+    kept, _, _ = _excluded(_setting_cells(nauc, setting), rule.pop("literal", False),
+                           rule.pop("gate", None), rule.pop("episode_frames", _FROM_CELLS),
+                           rule.pop("zoo_dir", None))
+    keep = set(zip(kept.victim, kept.task))
+    return long[[(v, t) in keep for v, t in zip(long.victim, long.task)]]
+
+
+def table2_intervals(df: pd.DataFrame, nauc: pd.DataFrame | None = None,
+                     confidence: float = 0.95, n_resamples: int = 2000,
+                     seed: int = 0, **rule) -> pd.DataFrame:
+    """Table 2's Avg. and worst case per benchmark and victim with their uncertainty over seeds,
+    from the episodes ``df`` (undefended full-frame white-box) and, to leave out what the table
+    leaves out, its ``nauc`` cells (:func:`nauc_cells`) and :func:`table2`'s keywords
+    (``literal``, ``gate``, ``setting``, ``episode_frames``, ``zoo_dir``); ``nauc`` None: every
+    cell.
+
+    ``Avg.``: each seed's Table-2 average (optimizers, tasks, objectives; the seed paired
+    across tasks), then :func:`arb4wm.metrics.interval` over seeds (``Avg. interval``,
+    ``method``, ``seeds``). ``Worst case``: a minimum over objectives and optimizers, so its
+    point is biased low (the least of several noisy means); ``Worst case interval`` is the
+    percentile interval of a seed bootstrap of that minimum (every cell resampled on the same
+    seeds) and ``Worst case bias`` the bootstrap's estimate of the bias (resamples' mean - point;
+    the point less this is the bias-corrected value). ``attrs["caption"]`` says what the
+    intervals are conditional on: these tasks."""
+    long = episode_naucs(df)
+    if long.empty:
+        raise ValueError("table2_intervals: no attacked cells (eps > 0) in these results")
+    long = _table_cells(long, nauc, dict(rule))
+    long = long.assign(benchmark=[benchmark_of(t) for t in long.task])
+    per_seed = _per_seed_avg(long, ["benchmark", "victim"])
+    rng = np.random.default_rng(seed)
+    rows = []
+    for bench in ordered(long.benchmark, BENCHMARK_LABELS.values()):
+        for victim in ordered(long[long.benchmark == bench].victim, AGENT_LABELS):
+            g = long[(long.benchmark == bench) & (long.victim == victim)]
+            v = per_seed[(bench, victim)].to_numpy(dtype=float)
+            iv = _interval_cells(v, confidence)
+            w, wlo, whi, bias = _worst_case_boot(g, confidence, n_resamples, rng)
+            rows.append({"benchmark": bench, "victim": AGENT_LABELS.get(victim, victim),
+                         "Avg.": float(np.nanmean(v)), "Avg. interval": iv["interval"],
+                         "method": iv["method"], "seeds": iv["seeds"], WORST: w,
+                         f"{WORST} interval": f"[{wlo:.3f}, {whi:.3f}]",
+                         f"{WORST} bias": bias, "tasks": g.task.nunique()})
+    out = pd.DataFrame(rows)
+    methods = ", ".join(sorted(set(out.method)))
+    out.attrs["caption"] = (INTERVAL_CAPTION.format(method=f"a {confidence:.0%} {methods} "
+                                                    "interval over seeds")
+                            + f" The worst case is a minimum over objectives and optimizers, "
+                            "biased low; its interval is a percentile seed bootstrap "
+                            f"({n_resamples} resamples) and its bias the bootstrap's estimate.")
+    return out
+
+
+def table4_intervals(df: pd.DataFrame, nauc_modes: pd.DataFrame | None = None,
+                     confidence: float = 0.95, **rule) -> pd.DataFrame:
+    """Table 4's Avg. per temporal mode and victim with :func:`arb4wm.metrics.interval` over
+    seeds (each seed's average over optimizers, tasks and objectives, paired across tasks),
+    from the episodes ``df``; ``nauc_modes`` (``nauc_cells(df, extra=("mode", "n"))``) and
+    :func:`table4`'s keywords (``rule``) leave out what Table 4 leaves out. ``attrs["caption"]`` as :func:`table2_intervals`."""
+    long = episode_naucs(df, extra=("mode", "n"))
+    if long.empty:
+        raise ValueError("table4_intervals: no attacked cells (eps > 0) in these results")
+    long = _table_cells(long, nauc_modes, dict(rule))
+    long = long.assign(mode_label=[mode_label(m, n) for m, n in zip(long["mode"], long["n"])])
+    per_seed = _per_seed_avg(long, ["mode_label", "victim"])
+    labels = sorted(set(long.mode_label), key=lambda m: (
+        MODE_ORDER.index(m) if m in MODE_ORDER else 3, int(m.split("=")[1]) if "=" in m else 0,
+        m.startswith("Timed")))
+    rows = []
+    for label in labels:
+        for victim in ordered(long[long.mode_label == label].victim, AGENT_LABELS):
+            v = per_seed[(label, victim)].to_numpy(dtype=float)
+            iv = _interval_cells(v, confidence)
+            rows.append({"mode": label, "victim": AGENT_LABELS.get(victim, victim),
+                         "Avg.": float(np.nanmean(v)), "Avg. interval": iv["interval"],
+                         "method": iv["method"], "seeds": iv["seeds"],
+                         "tasks": long[(long.mode_label == label)
+                                       & (long.victim == victim)].task.nunique()})
+    out = pd.DataFrame(rows)
+    methods = ", ".join(sorted(set(out.method)))
+    out.attrs["caption"] = INTERVAL_CAPTION.format(method=f"a {confidence:.0%} {methods} "
+                                                   "interval over seeds")
+    return out
+
+
+def seed_dimensions(full_df: pd.DataFrame, modes_df: pd.DataFrame, defense_df: pd.DataFrame,
+                    victims, full_pairs=None, mode_pairs=None, temporal_tasks=None,
+                    min_drop: float = metrics.RECOVERY_MIN_DROP) -> tuple[np.ndarray, list]:
+    """The ranking's dimensions seed by seed, from the three notebooks' episodes: an array
+    (seeds, victims, 5) of full-frame, first-half and sparse n = 2 nAUC (each seed's Table-2
+    average), and the defended cells' summed gain R_def - R_atk and summed drop
+    R_clean - R_atk (the mean of one over the mean of the other over any set of seeds is the
+    pooled recovery of :func:`pooled` on those seeds). Cells as :func:`ranking_table` uses
+    them: ``full_pairs``/``mode_pairs`` the (victim, task) pairs kept, recovery on
+    ``temporal_tasks`` over the gradient attacks whose drop (cell means) is >= ``min_drop``.
+    Rows: the seeds every frame holds (sorted); returned with them. NaN where a victim has no
+    cell of a dimension."""
+    def restrict(long, pairs):
+        if pairs is None:
+            return long
+        return long[[(v, t) in pairs for v, t in zip(long.victim, long.task)]]
+
+    full = restrict(episode_naucs(full_df), full_pairs)
+    modes = restrict(episode_naucs(modes_df, extra=("mode", "n")), mode_pairs)
+    first = modes[modes["mode"] == "first_half"]
+    sparse2 = modes[(modes["mode"] == "sparse") & (modes["n"] == 2)]
+    gain, drop = _seed_recovery(defense_df, temporal_tasks, min_drop)
+    frames = [full, first, sparse2]
+    seeds = sorted(set(full.episode_seed))
+    for f in (first, sparse2):
+        if len(f):
+            seeds = sorted(set(seeds) & set(f.episode_seed))
+    if len(gain):
+        seeds = sorted(set(seeds) & set(gain.index))
+    if not seeds:
+        raise ValueError("the ranking's notebooks share no episode seed: its bootstrap resamples "
+                         "the same seeds for every dimension")
+    out = np.full((len(seeds), len(victims), 5), np.nan)
+    for j, f in enumerate(frames):
+        if f.empty:
+            continue
+        wide = _per_seed_avg(f, ["victim"]).reindex(seeds)
+        for i, v in enumerate(victims):
+            if v in wide.columns:
+                out[:, i, j] = wide[v].to_numpy(dtype=float)
+    for i, v in enumerate(victims):
+        if v in gain.columns:
+            out[:, i, 3] = gain[v].reindex(seeds).to_numpy(dtype=float)
+            out[:, i, 4] = drop[v].reindex(seeds).to_numpy(dtype=float)
+    return out, seeds
+
+
+def _seed_recovery(df: pd.DataFrame, tasks, min_drop) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Per seed and victim: the summed gain R_def - R_atk and summed drop R_clean - R_atk over
+    the defended gradient-attack cells (naive and adaptive) on ``tasks`` whose drop of cell
+    means is >= ``min_drop`` and > 0 (:func:`recovery_cells`' defined cells)."""
+    if df is None or df.empty:
+        return pd.DataFrame(), pd.DataFrame()
+    d = df[(df["mode"] == "full") & df.source.isna()]
+    if tasks is not None:
+        d = d[d.task.isin(tasks)]
+    keys = ["victim", "task", "objective", "optimizer", "eps", "defense", "adaptive"]
+    cells = {_cell_key(k): g.groupby("episode_seed").score.mean()
+             for k, g in d.groupby(keys, dropna=False)}
+    rows = []
+    for (victim, task, objective, optimizer, eps, defense, adaptive), r_def in cells.items():
+        if defense is None or eps == 0 or objective == "random":
+            continue
+        r_atk = cells.get((victim, task, objective, optimizer, eps, None, False))
+        r_clean = cells.get((victim, task, "none", "none", 0.0, None, False))
+        if r_atk is None or r_clean is None:
+            continue
+        both = r_def.index.intersection(r_atk.index).intersection(r_clean.index)
+        drop = (r_clean.loc[both] - r_atk.loc[both])
+        if len(both) == 0 or not (drop.mean() >= min_drop and drop.mean() > 0):
+            continue
+        gain = r_def.loc[both] - r_atk.loc[both]
+        rows += [dict(victim=victim, episode_seed=int(s), gain=float(gain[s]),
+                      drop=float(drop[s])) for s in both]
+    if not rows:
+        return pd.DataFrame(), pd.DataFrame()
+    per = pd.DataFrame(rows).groupby(["episode_seed", "victim"])[["gain", "drop"]].sum()
+    return per["gain"].unstack("victim"), per["drop"].unstack("victim")
+
+
+def _scores_of(dims: np.ndarray, keep: list, weights: np.ndarray) -> np.ndarray:
+    """The ranking's score per victim of (victims, 5) seed-averaged dimensions (recovery =
+    gain / drop), on the dimensions ``keep``."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        four = np.column_stack([dims[:, 0], dims[:, 1], dims[:, 2], dims[:, 3] / dims[:, 4]])
+    return metrics.ranking(four[:, keep], weights)[1]
+
+
+def rank_frequencies(per_seed: np.ndarray, keep: list, weights, n_resamples: int = 2000,
+                     seed: int = 0) -> tuple[np.ndarray, int]:
+    """P(rank = k) per victim: ``per_seed`` (seeds, victims, 5) from :func:`seed_dimensions`;
+    each resample draws the seeds with replacement (the same seeds for every victim and
+    dimension), recomputes the dimensions ``keep`` and the ranking (:func:`arb4wm.metrics.ranking`,
+    ``weights`` summing to 1) and ranks the victims by score (1 = highest). Returns
+    (frequencies (victims, victims): row = victim, column k-1 = rank k; each row sums to 1,
+    resamples used); a resample in which a kept dimension is undefined is skipped."""
+    rng = np.random.default_rng(seed)
+    n, v = per_seed.shape[:2]
+    w = np.asarray(weights, dtype=np.float64)
+    counts = np.zeros((v, v))
+    used = 0
+    for _ in range(n_resamples):
+        idx = rng.integers(0, n, n)
+        with np.errstate(all="ignore"):
+            import warnings
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                dims = np.nanmean(per_seed[idx], axis=0)
+        try:
+            score = _scores_of(dims, keep, w)
+        except ValueError:  # a kept dimension undefined on this draw
+            continue
+        order = np.argsort(-score, kind="stable")
+        counts[order, np.arange(v)] += 1
+        used += 1
+    return (counts / used if used else np.full((v, v), np.nan)), used
+
+
+ORDINALS = ("1st", "2nd", "3rd")
+
+
+def _rank_column(k: int) -> str:
+    return f"P({ORDINALS[k - 1] if k <= 3 else f'{k}th'})"

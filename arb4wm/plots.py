@@ -283,7 +283,10 @@ def transfer_heatmap(matrix: pd.DataFrame, white: pd.DataFrame):
 
 def radar(table: pd.DataFrame, dimensions):
     """The overview radar: each victim's mapped dimensions, weighted score in the legend. A
-    dimension the ranking left out (undefined for some victim) is not drawn; the title says so."""
+    dimension the ranking left out (undefined for some victim) is not drawn; the title says so,
+    and the figure's title is the table's (:func:`arb4wm.analysis.ranking_title`: "partial
+    ranking" with the weights used). With the table's bootstrap rank frequencies (``P(1st)``,
+    ...) they are written beside each victim's bar."""
     plt = pyplot()
     shown = [d for d in dimensions if table[f"{d} (mapped)"].notna().all()]
     left_out = [d for d in dimensions if d not in shown]
@@ -304,6 +307,16 @@ def radar(table: pd.DataFrame, dimensions):
     order = table.sort_values("score")
     bx.barh(order.victim, order.score, color="C0")
     bx.set_xlabel("weighted robustness score")
+    ranks = [c for c in table.columns if c.startswith("P(")]
+    if ranks:  # the bootstrap rank frequencies beside each bar
+        for y, (_, r) in enumerate(order.iterrows()):
+            bx.text(float(r.score), y, "  " + " ".join(f"{c} {r[c]:.2f}" for c in ranks[:3]),
+                    va="center", fontsize=6)
+    title = table.attrs.get("title", "")
+    if title:  # "partial ranking" names the dimensions left out and the weights used
+        import textwrap
+
+        fig.suptitle("\n".join(textwrap.wrap(title, 120)), fontsize=7)
     bx.set_xlim(min(order.score.min() * 0.95, order.score.min() - 0.01), order.score.max() * 1.02)
     bx.grid(axis="x", alpha=0.3)
     fig.tight_layout()

@@ -115,6 +115,13 @@ plt.show()
 order = analysis.objective_ranking(table2)
 print("objectives from strongest (lowest mean nAUC over victims) to weakest:", " > ".join(order))
 
+# %%
+# Table 2's Avg. and worst case with intervals over seeds (each seed paired across these tasks)
+table2_ci = analysis.table2_intervals(df, cells, confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed,
+                                      setting=main, zoo_dir=zoo_dir, literal=gated2 is None)
+written += nb.save_table(table2_ci, OUT, "table2_intervals")
+display(Markdown(table2_ci.attrs["caption"] + "\n\n" + nb.markdown_table(table2_ci, ".3f")))
+
 # %% [markdown]
 # ## Table 3 — how often each objective is the strongest
 #
@@ -185,3 +192,9 @@ written += nb.audit(df, OUT, P, "attack_audit", exp=exp)
 nb.provenance(OUT, "02_attack_objectives", P, written,
               extra=dict(cells=[c.key for c in exp.cells()]))
 print("wrote", ", ".join(sorted(written)), "to", nb.shown(nb.final_dir(OUT)))
+
+# %%
+# the paper's findings that this notebook's results test (arb4wm.findings: one-sided tests over
+# seeds, Holm-adjusted over these rows; "not measured" names the cells a finding needs)
+from arb4wm import findings
+findings.show(df, notebook="02");

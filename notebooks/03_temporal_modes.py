@@ -50,7 +50,7 @@ objectives = ["latent_drift", "random"]
 optimizers = ["fgsm"]  # fgsm is single-step, pgd and mifgsm iterative
 convergence = 2  # iterative attack curves rerun with twice the iterations (audit check 7)
 eps = [0.0, 0.08]  # the budgets the paper's temporal modes share
-modes = ["full", "first_half", "second_half", "sparse:4", "timed:4"]
+modes = ["full", "first_half", "second_half", "sparse:2", "sparse:4", "timed:4"]  # sparse:2: a ranking dimension (07)
 drift_objective = "latent_drift"  # the attack whose per-step traces are plotted
 drift_optimizer = "fgsm"
 drift_eps = 0.08
@@ -94,6 +94,12 @@ written += nb.like_for_like(df, [cells], functools.partial(
     analysis.table4, zoo_dir=zoo_dir, literal=gated4 is None), OUT, "table4_common_tasks")
 avg = table4.groupby("mode", sort=False)["Avg."].mean()
 print("mean Avg. per mode:", ", ".join(f"{m} {v:.3f}" for m, v in avg.items()))
+
+# %%
+# Table 4's Avg. with intervals over seeds (each seed paired across these tasks)
+table4_ci = analysis.table4_intervals(df, cells, confidence=P.confidence, zoo_dir=zoo_dir, literal=gated4 is None)
+written += nb.save_table(table4_ci, OUT, "table4_intervals")
+display(Markdown(table4_ci.attrs["caption"] + "\n\n" + nb.markdown_table(table4_ci, ".3f")))
 
 # %% [markdown]
 # ## Strategically timed vs evenly spaced, at the same number of attacked steps
@@ -152,3 +158,9 @@ written += nb.audit(df, OUT, P, "attack_audit_temporal", exp=exp)
 # %%
 nb.provenance(OUT, "03_temporal_modes", P, written, extra=dict(cells=[c.key for c in exp.cells()]))
 print("wrote", ", ".join(sorted(written)), "to", nb.shown(nb.final_dir(OUT)))
+
+# %%
+# the paper's findings that this notebook's results test (arb4wm.findings: one-sided tests over
+# seeds, Holm-adjusted over these rows; "not measured" names the cells a finding needs)
+from arb4wm import findings
+findings.show(df, notebook="03");

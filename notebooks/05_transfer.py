@@ -125,3 +125,9 @@ written += nb.audit(df, OUT, P, "attack_audit_transfer", exp=exp)
 # %%
 nb.provenance(OUT, "05_transfer", P, written, extra=dict(cells=[c.key for c in exp.cells()]))
 print("wrote", ", ".join(sorted(written)), "to", nb.shown(nb.final_dir(OUT)))
+
+# %%
+# the paper's findings that this notebook's results test (arb4wm.findings: one-sided tests over
+# seeds, Holm-adjusted over these rows; "not measured" names the cells a finding needs)
+from arb4wm import findings
+findings.show(df, notebook="05");

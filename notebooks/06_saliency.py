@@ -86,3 +86,9 @@ display(Markdown(nb.markdown_table(table5, ".3f")))
 # %%
 nb.provenance(OUT, "06_saliency", P, written, extra=dict(target=study["rollout"]["target"]))
 print("wrote", ", ".join(sorted(written)), "to", nb.shown(nb.final_dir(OUT)))
+
+# %%
+# the paper's findings that this notebook's results test (arb4wm.findings: one-sided tests over
+# seeds, Holm-adjusted over these rows; "not measured" names the cells a finding needs)
+from arb4wm import findings
+findings.show(None, notebook="06");

@@ -51,9 +51,13 @@ frames, exps = nb.load_results(P, ["02_attack_objectives", "03_temporal_modes", 
 full = analysis.nauc_cells(frames["02_attack_objectives"], confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
 modes = analysis.nauc_cells(frames["03_temporal_modes"], extra=("mode", "n"), confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
 rec = analysis.recovery_cells(frames["04_defenses"])
-table = analysis.ranking_table(full, modes, rec, weights=P.weights)
+# beside the point order: P(rank = k) over seed resamples, the same seeds for every victim and dimension
+episodes = tuple(frames[k] for k in ("02_attack_objectives", "03_temporal_modes", "04_defenses"))
+table = analysis.ranking_table(full, modes, rec, weights=P.weights, episodes=episodes,
+                               n_resamples=P.n_resamples, seed=P.seed)
 written = nb.save_table(table, OUT, "ranking")
-display(Markdown(nb.markdown_table(table, ".3f")))
+display(Markdown(f"**{table.attrs['title']}**. {table.attrs['rank_frequencies']}.\n\n"
+                 + nb.markdown_table(table, ".3f")))
 # a ragged zoo: which victim has which task, and the ranking on the tasks they all have
 written += nb.like_for_like(frames["02_attack_objectives"], [full, modes, rec],
                             lambda *f: analysis.ranking_table(*f, weights=P.weights), OUT, "ranking_common_tasks")
@@ -68,3 +72,9 @@ print("ranking:", " > ".join(table.victim))
 nb.provenance(OUT, "07_ranking", P, written, extra=dict(
     cells={name: [c.key for c in e.cells()] for name, e in exps.items()}))
 print("wrote", ", ".join(sorted(written)), "to", nb.shown(nb.final_dir(OUT)))
+
+# %%
+# the paper's findings that this notebook's results test (arb4wm.findings: one-sided tests over
+# seeds, Holm-adjusted over these rows; "not measured" names the cells a finding needs)
+from arb4wm import findings
+findings.show(frames, notebook="07");

@@ -275,7 +275,10 @@ def _cmd_zoo(args) -> int:
                  flag="yes" if zoo.selection_overlap(e) else "no",
                  # how many competence gates (each a look at seeds 20-39) it took; entries
                  # exported before refusals were recorded: not known ("-")
-                 tries=str(e["gate_attempts"]) if "gate_attempts" in e else "-")
+                 tries=str(e["gate_attempts"]) if "gate_attempts" in e else "-",
+                 upgraded=(f"from {e['init']['frames']} frames"
+                           if e.get("init") else "no"),
+                 cpu_h="-" if e.get("cpu_s") is None else f"{e['cpu_s'] / 3600:.2f}")
             for e in zoo.entries()]
     if not rows:
         print("the zoo is empty")
@@ -298,9 +301,17 @@ def _cmd_zoo(args) -> int:
                               ("gate_lower", "gate 95% lower", ".3f"), ("gate_verdict", "gate", "s"),
                               ("plateau", "published plateau", ".3f"),
                               ("floor", "floor", ".3f"), ("floor_ok", ">= floor", "s"),
+                              ("frames", "frames", "d"), ("upgraded", "upgraded", "s"),
+                              ("cpu_h", "CPU h (run)", "s"),
                               ("flag", "chosen on reported seeds", "s"),
                               ("tries", "gate tries", "s"), ("render", "render", "s"),
                               ("mb", "MB", ".1f")]))
+    history = zoo.history()
+    if history:
+        print(f"\nreplaced by an upgrade (not shipped): " + "; ".join(
+            f"{h['agent']}@{h['task']} at {h.get('frames')} frames, clean "
+            f"{h.get('clean_score', float('nan')):.3f} ({h.get('replaced_at', '?')})"
+            for h in history))
     return 0
 
 

@@ -707,3 +707,40 @@ def test_gated_pairs_keep_the_victims_that_pass_the_gate_at_the_grids_horizon(tm
     # a path template has no gate records
     with pytest.raises(ValueError, match="pairs 'gated' reads the gate records of a zoo"):
         grid.Experiment.from_dict(dict(spec, checkpoints=str(tmp_path / "{agent}.pt")))
+
+
+def test_an_upgrade_records_where_it_started_its_cpu_time_and_keeps_the_old_entry_in_history(
+        tmp_path, monkeypatch, capsys):
+    """A victim continued from an earlier one (arb4wm train --init) replaces it in the zoo: the
+    entry records the init (digest, frames) and the run's CPU seconds; the replaced entry's
+    summary goes to the manifest's history (its file is no longer shipped); `arb4wm zoo` shows
+    both."""
+    v = make_agent("r2dreamer", PRESET, TASK, device="cpu", seed=3)
+    base = dict(agent="r2dreamer", preset="custom", preset_values=PRESET.to_dict(), task=TASK,
+                action_dim=v.action_dim, seed=3, train_ratio=32.0, code_version="test")
+    curve = [dict(kind="eval", step=0, frames=0, updates=0, wall=0.0, score=0.2, scores=[0.2])]
+    zdir = tmp_path / "zoo"
+    save_checkpoint(tmp_path / "a" / "checkpoint.pt", v, dict(base, steps=100, frames=200),
+                    curve, trainer=dict(updates=7, wall=12.5))
+    first = zoo.add(tmp_path / "a", seeds=[20, 21], zoo_dir=zdir, episode_frames=16)
+    assert "init" not in first and first["cpu_s"] is None and zoo.history(zdir) == []
+    init = dict(file="x.pt", sha256=first["sha256"], steps=100, frames=200, wall_s=12.5,
+                prefill=16, optimizer="fresh", replay="fresh")
+    save_checkpoint(tmp_path / "b" / "checkpoint.pt", v,
+                    dict(base, steps=300, frames=600, init=init), curve,
+                    trainer=dict(updates=20, wall=40.0, cpu_s=3600.0))
+    second = zoo.add(tmp_path / "b", seeds=[20, 21], zoo_dir=zdir, episode_frames=16)
+    assert second["init"]["frames"] == 200 and second["init"]["sha256"] == first["sha256"]
+    assert second["cpu_s"] == 3600.0
+    assert [e["sha256"] for e in zoo.entries(zdir)] == [second["sha256"]]
+    (h,) = zoo.history(zdir)
+    assert h["sha256"] == first["sha256"] and h["replaced_by"] == second["sha256"]
+    assert h["frames"] == 200 and h["clean_score"] == first["clean_score"]
+    from arb4wm.cli import main
+
+    monkeypatch.setattr(zoo, "ZOO_DIR", zdir)
+    capsys.readouterr()
+    assert main(["zoo"]) == 0
+    out = capsys.readouterr().out
+    assert "| from 200 frames | 1.00 |" in out
+    assert f"replaced by an upgrade (not shipped): r2dreamer@{TASK} at 200 frames" in out

@@ -99,6 +99,12 @@ def _manifest(zoo_dir) -> Path:
     return (Path(zoo_dir) if zoo_dir is not None else ZOO_DIR) / "manifest.json"
 
 
+def history(zoo_dir=None) -> list[dict]:
+    """The victims an upgrade replaced (no longer shipped): agent, task, digest, steps, frames,
+    training time, clean score and gate record, with the digest that replaced them and when."""
+    return list(_read_manifest(_manifest(zoo_dir)).get("history", []))
+
+
 def baselines(zoo_dir=None) -> dict:
     """``{task: {"seeds": [...], "random": [...], "zero": [...]}}`` normalised scores."""
     return dict(_read_manifest(_manifest(zoo_dir)).get("baselines", {}))
@@ -624,6 +630,11 @@ def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, ta
         run_steps=cfg.get("run_steps", cfg["steps"]),
         run_wall_s=cfg.get("run_wall_s", wall_s),  # the latest state: the run's cost is its own
     )
+    if cfg.get("init"):  # continued from an earlier victim's weights (arb4wm train --init)
+        record["init"] = {k: cfg["init"][k] for k in ("sha256", "steps", "frames", "wall_s",
+                                                      "prefill") if k in cfg["init"]}
+    cpu = at_save("cpu_s", None)  # the run's CPU seconds (getrusage; a continuation: its own)
+    record["cpu_s"] = None if cpu is None else round(float(cpu), 1)
     if cfg.get("allowed_overlap"):  # exported with allow_overlap (see add)
         record["allowed_overlap"] = cfg["allowed_overlap"]
     # flagged where seeds it reports also chose it; notebook 01 and `arb4wm zoo` show it
@@ -650,6 +661,11 @@ def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, ta
             f"{competence_margin(task)}); nothing was installed in {zoo_dir}", record)
     old = [e for e in manifest["victims"] if e["agent"] == agent and e["task"] == task]
     manifest["victims"] = [e for e in manifest["victims"] if e not in old] + [record]
+    # a replaced victim leaves its summary in the history (its file is no longer shipped)
+    manifest.setdefault("history", []).extend(
+        dict({k: e.get(k) for k in ("agent", "task", "sha256", "steps", "frames", "wall_s",
+                                    "clean_score", "gate")}, replaced_by=record["sha256"],
+             replaced_at=time.strftime("%Y-%m-%d")) for e in old)
     os.replace(out, final)
     _write_manifest(manifest, manifest_path)
     for e in old:  # a renamed re-export leaves no stale file behind
@@ -659,7 +675,7 @@ def _record(manifest_path, run_dir, source, out, final, name, ck, cfg, agent, ta
     return record
 
 
-__all__ = ["BASELINE_LOOK", "GATE_CONFIDENCE", "block_baselines", "gate", "gate_result",
+__all__ = ["BASELINE_LOOK", "GATE_CONFIDENCE", "block_baselines", "gate", "gate_result", "history",
            "horizon_key", "judge", "record_block_baselines", "measure_baselines", "COMPETENCE_MARGIN", "EVAL_SEEDS", "MANIFEST", "METAWORLD_MARGIN",
            "RENDER", "VALIDATION_SEEDS", "competence_margin", "record_baselines",
            "NotCompetent", "ZooError", "add", "baseline_scores", "baselines", "entries", "entry", "is_zoo_dir",

@@ -1201,14 +1201,18 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
     mapped[:, keep] = mapped_kept
     used = ", ".join(RANKING_DIMENSIONS[j] for j in keep)
     title = ranking_title(dims, w, keep, [AGENT_LABELS.get(v, v) for v in victims])
-    freq = None
+    freq, why = None, ""
     if episodes is not None:
         full_df, modes_df, defense_df = episodes
-        per_seed, seeds = seed_dimensions(full_df, modes_df, defense_df, victims,
-                                          kept_pairs(full_nauc) if len(full_nauc) else None,
-                                          kept_pairs(mode_nauc) if len(mode_nauc) else None,
-                                          temporal_tasks)
-        freq, resamples = rank_frequencies(per_seed, keep, w, n_resamples, seed)
+        try:
+            per_seed, seeds = seed_dimensions(full_df, modes_df, defense_df, victims,
+                                              kept_pairs(full_nauc) if len(full_nauc) else None,
+                                              kept_pairs(mode_nauc) if len(mode_nauc) else None,
+                                              temporal_tasks)
+        except ValueError as err:  # no seed shared by the three notebooks
+            why = f"no rank frequencies: {err}"
+        else:
+            freq, resamples = rank_frequencies(per_seed, keep, w, n_resamples, seed)
     rows = []
     for i, v in enumerate(victims):
         row = {"victim": AGENT_LABELS.get(v, v)}
@@ -1229,6 +1233,8 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
         out.attrs["rank_frequencies"] = (f"P(rank = k): {resamples} seed resamples of "
                                          f"{len(seeds)} seeds ({seeds[0]}-{seeds[-1]}), the same "
                                          "seeds for every victim and dimension")
+    elif episodes is not None:
+        out.attrs["rank_frequencies"] = why
     return out
 
 

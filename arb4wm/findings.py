@@ -255,7 +255,10 @@ def ranking_first(frames) -> tuple[list, str]:
     if RANKING_FIRST not in victims or len(victims) < 2:
         return [], ""
     per_seed, seeds = analysis.seed_dimensions(full_df, modes_df, def_df, victims)
-    with np.errstate(all="ignore"):
+    import warnings
+
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a dimension no victim has: NaN
         mean = np.nanmean(per_seed, axis=0)  # (victims, 5)
         rec_seed = per_seed[:, :, 3] / mean[None, :, 4]
     dims = np.column_stack([mean[:, 0], mean[:, 1], mean[:, 2], mean[:, 3] / mean[:, 4]])

@@ -190,9 +190,11 @@ def test_rank_frequencies_sum_to_one_and_a_dominant_victim_is_first():
     assert top["rank"] == 1 and top["P(1st)"] > 0.99
     assert "300 seed resamples of 10 seeds" in t.attrs["rank_frequencies"]
     assert not t.attrs["partial"] and "partial" not in t.attrs["title"]
-    # seeded: the same frequencies again
-    again = analysis.ranking_table(full, modes, rec, episodes=(df, df, df), n_resamples=300)
-    assert np.array_equal(t[cols].to_numpy(), again[cols].to_numpy())
+    # seeded: the same frequencies again, and each resample draws whole seeds
+    per_seed = np.random.default_rng(0).normal(size=(6, 3, 5)) + [0, 0, 0, 0, 5]
+    one, used = analysis.rank_frequencies(per_seed, [0, 3], [0.5, 0.5], 200, seed=1)
+    assert used == 200 and np.array_equal(
+        one, analysis.rank_frequencies(per_seed, [0, 3], [0.5, 0.5], 200, seed=1)[0])
 
 
 def test_two_equal_victims_share_the_first_rank():

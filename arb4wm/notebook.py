@@ -38,9 +38,12 @@ class Common:
 
     profile: Literal["smoke", "quick", "standard", "paper"]
     """which params/<profile>/ the outputs belong to (figures/<profile>/)"""
-    victims: list[str] | Literal["zoo"]
-    """agent names: dreamer | r2dreamer | infonce | dreamerpro; or zoo: every agent the zoo
-    holds (resolved when the notebook runs; the provenance records the list)"""
+    victims: list[str | dict] | Literal["zoo"]
+    """agent names: dreamer | r2dreamer | infonce | dreamerpro (checkpoints from
+    ``checkpoints``), or {name, checkpoint, agent}: a checkpoint of one's own beside them (a
+    path relative to the repository root, or a template with {task}, {task_slug}); or zoo:
+    every agent the zoo holds (resolved when the notebook runs; the provenance records the
+    list)"""
     tasks: list[str] | Literal["zoo", "zoo:dmc", "zoo:metaworld"]
     """task ids (arb4wm tasks); or zoo: every task the zoo holds a victim for (zoo:dmc,
     zoo:metaworld: those of one benchmark), in the paper's order, resolved when it runs"""
@@ -133,8 +136,8 @@ class Saliency:
 
     profile: Literal["smoke", "quick", "standard", "paper"]
     """which params/<profile>/ the outputs belong to"""
-    victims: list[str]
-    """agent names"""
+    victims: list[str | dict]
+    """agent names, or {name, checkpoint, agent} (as in the grid notebooks)"""
     task: str
     """the one task id"""
     pairs: Literal["all", "available", "gated"] | list[str]
@@ -254,11 +257,14 @@ def resolve_zoo(values: dict) -> dict:
 
 def _victims(v, where):
     from .agents import known_agents, plugin_hint
+    from .grid import Experiment
 
     if v in ZOO_VALUES["victims"]:
         return
     agents = known_agents()  # ours and any registered through $ARB4WM_PLUGINS
-    bad = [a for a in v if a not in agents]
+    # the {name, checkpoint, agent} entries (their files are checked when the grid is made)
+    own = Experiment(victims=list(v))._own_entries(where, agents, keys=False)
+    bad = [a for a in v if isinstance(a, str) and a not in agents and a not in own]
     if bad or not v:
         raise SchemaError(f"{where}: victims {list(v)!r}: " + (f"unknown {bad}" if bad else
                           "empty") + f"; valid: {', '.join(agents)}"
@@ -662,6 +668,13 @@ def _repo_path(ckpts: str) -> str:
     return ckpts if ckpts == "zoo" or Path(ckpts).is_absolute() else str(REPO / ckpts)
 
 
+def own_paths(entries) -> list:
+    """``entries`` (victims or sources) with the checkpoint of each {name, checkpoint, agent}
+    entry made relative to the repository root, as ``checkpoints`` is."""
+    return [dict(e, checkpoint=_repo_path(e["checkpoint"])) if isinstance(e, dict) else e
+            for e in entries]
+
+
 def checkpoints_template(p: SimpleNamespace) -> str:
     """``p.checkpoints`` with a relative path (template or zoo directory) made relative to the
     repository root."""
@@ -674,7 +687,9 @@ def experiment(p: SimpleNamespace, name: str, **grid):
 
     ckpts = checkpoints_template(p)
     pairs = resolve_zoo(dict(victims=p.victims, tasks=p.tasks, checkpoints=p.checkpoints))  # "zoo" where not yet resolved
-    return Experiment.from_dict(dict(name=name, victims=list(pairs["victims"]),
+    if "sources" in grid:
+        grid["sources"] = own_paths(grid["sources"])
+    return Experiment.from_dict(dict(name=name, victims=own_paths(pairs["victims"]),
                                      tasks=list(pairs["tasks"]),
                                      pairs=getattr(p, "pairs", "all"), checkpoints=ckpts,
                                      seeds=list(p.seeds), episode_frames=p.episode_frames,
@@ -818,7 +833,7 @@ def victims(p: SimpleNamespace, task: str) -> dict:
     from .io import load_victim
     from .grid import Experiment, checkpoint_path
 
-    exp = Experiment(name=f"victims on {task}", victims=list(p.victims), tasks=[task],
+    exp = Experiment(name=f"victims on {task}", victims=own_paths(p.victims), tasks=[task],
                      pairs=getattr(p, "pairs", "all"), checkpoints=checkpoints_template(p))
     exp.validate(exp.name)
     exp.report_left_out()

@@ -49,7 +49,8 @@ def describe(tp) -> str:
 
 def _plural(words: str) -> str:
     for one, many in (("an integer", "integers"), ("a number", "numbers"),
-                      ("a string", "strings"), ("true or false", "true/false values")):
+                      ("a string", "strings"), ("true or false", "true/false values"),
+                      ("a mapping", "mappings")):
         words = words.replace(one, many)
     return words
 

@@ -249,3 +249,100 @@ def test_check_victim_runs_one_batched_grid_step(plugin, kind, message):
     with pytest.raises(VictimError, match=message):  # and where evaluation starts
         arb4wm.evaluate(victim, TASK, objective="value_suppression", optimizer="fgsm", eps=0.04,
                         seeds=[20, 21], episode_frames=4, progress=False, workers=0)
+
+
+def _own(plugin, tmp_path, stem, seed):
+    import torch
+
+    torch.manual_seed(seed)
+    path = tmp_path / f"{stem}.pt"
+    save_checkpoint(path, plugin.PixelActorCritic(action_dim=1),
+                    dict(agent="pixel-ac", task=TASK, action_dim=1), [])
+    return path
+
+
+def test_a_spec_holds_agents_of_ones_own_beside_zoo_victims(plugin, tmp_path):
+    """victims: [{name, checkpoint, agent}, ...] beside zoo names: two checkpoints of the
+    plug-in agent under names of their own and a zoo victim run in one grid; the zoo victim's
+    cells keep the keys they have in a spec of zoo names alone; the checkpoint check compares
+    the agent type, not the name."""
+    from arb4wm.grid.executors import check_checkpoints
+
+    a, b = _own(plugin, tmp_path, "mine-a", 0), _own(plugin, tmp_path, "mine-b", 1)
+    attack = dict(tasks=[TASK], objectives=["policy_divergence"], optimizers=["fgsm"],
+                  eps=[0.0, 0.04], seeds=[20, 21], episode_frames=10, device="cpu")
+    exp = grid.Experiment.from_dict(dict(name="own", victims=[
+        {"name": "mine-a", "checkpoint": str(a), "agent": "pixel-ac"},
+        {"name": "mine-b", "checkpoint": str(b), "agent": "pixel-ac"}, "r2dreamer"], **attack))
+    zoo_only = grid.Experiment.from_dict(dict(name="zoo", victims=["r2dreamer"], **attack))
+    assert {c.key for c in exp.cells() if c.victim == "r2dreamer"} == {
+        c.key for c in zoo_only.cells()}
+    assert {(c.victim, c.victim_agent) for c in exp.cells()} == {
+        ("mine-a", "pixel-ac"), ("mine-b", "pixel-ac"), ("r2dreamer", None)}
+    store = tmp_path / "store"
+    assert grid.run(exp, store=store, progress=False) == 6
+    df = grid.load(exp, store=store)
+    assert set(df.victim) == {"mine-a", "mine-b", "r2dreamer"} and len(df) == 12
+    clean = df[df.eps == 0].groupby("victim").score.mean()
+    assert clean["mine-a"] != clean["mine-b"]  # two checkpoints, two victims
+    assert set(df[df.victim == "mine-a"].victim_agent) == {"pixel-ac"}
+    assert grid.run(exp, store=store, progress=False) == 0  # stored under their own keys
+    wrong = grid.Experiment.from_dict(dict(name="wrong", victims=[
+        {"name": "mine-a", "checkpoint": str(a), "agent": "dreamer"}], **attack))
+    with pytest.raises(ValueError, match=r"mine-a.pt holds a pixel-ac agent, and victim mine-a "
+                                         r"is a dreamer agent \(its spec entry's agent\)"):
+        check_checkpoints(wrong, wrong.cells())
+
+
+def test_an_entry_of_ones_own_is_refused_naming_it_and_the_valid_forms(plugin, tmp_path):
+    path = _own(plugin, tmp_path, "mine", 0)
+    mine = {"name": "mine", "checkpoint": str(path), "agent": "pixel-ac"}
+    base = dict(name="e", tasks=[TASK], objectives=["random"], eps=[0.0], seeds=[20])
+    forms = r"an entry is an agent name \(its checkpoint from checkpoints\) or a mapping \{name, "
+    for victims, message in [
+        ([{"name": "mine", "checkpoint": str(path)}], r"entry 1 .*: lacks 'agent'; " + forms),
+        ([dict(mine, agent="nope")], r"entry 1 .*: unknown agent 'nope'; valid: dreamer, "
+                                     r"r2dreamer, infonce, dreamerpro, pixel-ac"),
+        ([dict(mine, checkpoint=str(tmp_path / "gone.pt"))],
+         r"entry 1 .*: its checkpoint for dmc/cartpole-balance, .*gone.pt, does not exist"),
+        (["r2dreamer", mine, dict(mine, checkpoint=str(tmp_path / "{task_slug}.pt"))],
+         r"key 'victims', entry 3 .*: the name 'mine' is given to another checkpoint"),
+        ([mine, "mine"], r"entry 2 \('mine'\): the name 'mine' is in victims twice"),
+        ([dict(mine, name="dreamer")], r"name 'dreamer' is the agent type dreamer's, and this "
+                                       r"entry holds a pixel-ac agent"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            grid.Experiment.from_dict(dict(base, victims=victims), source="spec.yaml")
+    # a missing file under pairs: available leaves the pair out; a source names a victim entry
+    gone = dict(mine, name="gone", checkpoint=str(tmp_path / "gone-{task_slug}.pt"))
+    exp = grid.Experiment.from_dict(dict(base, victims=[mine, gone, "r2dreamer"],
+                                         pairs="available", sources=[None, "mine"],
+                                         objectives=["policy_divergence"], eps=[0.0, 0.04]))
+    assert exp.left_out() == [("gone", TASK)]
+    moved = [c for c in exp.cells() if c.source is not None]
+    assert {(c.victim, c.source, c.source_agent) for c in moved} == {
+        ("r2dreamer", "mine", "pixel-ac")}
+
+
+def test_notebook_parameters_take_entries_of_ones_own(plugin, tmp_path):
+    """A notebook's victims take the same entries; a relative checkpoint is from the repository
+    root, as checkpoints is, in victims and in notebook 05's sources alike."""
+    from types import SimpleNamespace
+
+    from arb4wm import notebook as nb
+
+    entry = {"name": "mine", "checkpoint": "runs/mine.pt", "agent": "pixel-ac"}
+    assert nb.check_parameters(dict(victims=[entry, "r2dreamer"]), "05_transfer", "05",
+                               complete=False)
+    with pytest.raises(ValueError, match=r"05: parameter 'victims', entry 1 .*: lacks 'name'"):
+        nb.check_parameters(dict(victims=[{"checkpoint": "x.pt", "agent": "pixel-ac"}]),
+                            "05_transfer", "05", complete=False)
+    assert nb.own_paths([entry, "dreamer"]) == [dict(entry, checkpoint=str(
+        nb.REPO / "runs" / "mine.pt")), "dreamer"]
+    path = _own(plugin, tmp_path, "mine", 0)
+    q = SimpleNamespace(**dict(nb.load_params("smoke", "05_transfer"), tasks=[TASK],
+                               victims=[dict(entry, checkpoint=str(path)), "r2dreamer"]))
+    exp = nb.notebook_experiment("05_transfer", q)
+    assert exp.victim_names == ["mine", "r2dreamer"]
+    assert {(c.victim, c.source) for c in exp.cells() if c.source} == {
+        ("mine", "r2dreamer"), ("r2dreamer", "mine")}

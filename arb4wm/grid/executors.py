@@ -81,9 +81,14 @@ def cached_victim(path: str, device: str):
     return _VICTIMS[key][1]
 
 
-def _check_whose(config: dict, path, role: str, name: str, task: str) -> None:
-    """A checkpoint's config is of the agent (``role`` ``name``) and the task a cell needs."""
-    if config["agent"] != name:
+def _check_whose(config: dict, path, role: str, name: str, task: str,
+                 agent: str | None = None) -> None:
+    """A checkpoint's config is of the agent type (``agent``, default ``name``: a victim
+    named by its type) of ``role`` ``name`` and of the task a cell needs."""
+    if config["agent"] != (agent or name):
+        if agent and agent != name:
+            raise ValueError(f"checkpoint {path} holds a {config['agent']} agent, and {role} "
+                             f"{name} is a {agent} agent (its spec entry's agent)")
         raise ValueError(f"checkpoint {path} holds a {config['agent']} agent, and the cell "
                          f"needs {role} {name}: its results would be stored under the wrong "
                          f"name (check the spec's checkpoints template)")
@@ -105,15 +110,16 @@ def check_checkpoints(exp: Experiment, cells) -> None:
             path = checkpoint_path(exp, name, cell.task)
             if path.exists():
                 _check_whose(cached_victim(str(path), "cpu").config, path, role, name,
-                             cell.task)
+                             cell.task, exp.agent_of(name))
 
 
 def _check_loaded(cell: Cell, victim_path: str, source_path: str | None, victim, source):
     """The victim and transfer source loaded for a cell are the agents and files it names."""
-    for role, name, path, v in (("victim", cell.victim, victim_path, victim),
-                                ("transfer source", cell.source, source_path, source)):
+    for role, name, agent, path, v in (
+            ("victim", cell.victim, cell.victim_agent, victim_path, victim),
+            ("transfer source", cell.source, cell.source_agent, source_path, source)):
         if v is not None:
-            _check_whose(v.config, path, role, name, cell.task)
+            _check_whose(v.config, path, role, name, cell.task, agent)
     from ..io import file_digest
 
     for path, want in ((victim_path, cell.victim_sha), (source_path, cell.source_sha)):

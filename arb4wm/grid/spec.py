@@ -31,8 +31,11 @@ class Experiment:
 
     name: str = "experiment"
     """label of the grid (used in progress bars and file names)"""
-    victims: list[str] = field(default_factory=lambda: ["r2dreamer"])
-    """agent names: dreamer | r2dreamer | infonce | dreamerpro"""
+    victims: list[str | dict] = field(default_factory=lambda: ["r2dreamer"])
+    """each an agent name (dreamer | r2dreamer | infonce | dreamerpro, or a registered plug-in
+    agent) whose checkpoint comes from ``checkpoints``, or a victim of one's own beside them:
+    {name, checkpoint, agent}, its checkpoint a path or a template with {task} and {task_slug},
+    ``agent`` its agent type, ``name`` what its cells and results are called"""
     tasks: list[str] = field(default_factory=lambda: ["dmc/reacher-easy"])
     """task ids (arb4wm tasks)"""
     checkpoints: str = "zoo"
@@ -52,8 +55,9 @@ class Experiment:
     """null | jpeg | median | noise"""
     adaptive: list[bool] = field(default_factory=lambda: [False])
     """attack through the defense (BPDA/EOT)"""
-    sources: list[str | None] = field(default_factory=lambda: [None])
-    """transfer source agents (null = white-box)"""
+    sources: list[str | dict | None] = field(default_factory=lambda: [None])
+    """transfer source agents (null = white-box), as ``victims``: an agent name or {name,
+    checkpoint, agent}; a name a victim entry defines stands for that victim"""
     seeds: list[int] = field(default_factory=lambda: list(range(20, 40)))
     """evaluation episode seeds (the paper: 20-39)"""
     episode_frames: int | None = None
@@ -130,8 +134,10 @@ class Experiment:
                                   f"path template")
 
         agents = known_agents()  # ours and the registered ones (arb4wm.agents.register_agent)
-        check(self.victims, agents, "victim")
-        check([s for s in self.sources if s is not None], agents, "transfer source")
+        own = self._own_entries(source, agents)
+        check([v for v in self.victims if isinstance(v, str) and v not in own], agents, "victim")
+        check([s for s in self.sources if isinstance(s, str) and s not in own], agents,
+              "transfer source")
         for t in self.tasks:
             task_spec(t)
             resolve_frames(t, self.episode_frames)
@@ -157,11 +163,11 @@ class Experiment:
             if not self.pairs:
                 raise SchemaError(f"{source}: key 'pairs' is an empty list; name at least one "
                                   f"agent@task, or use {' or '.join(PAIRS)}")
-            grid_pairs = {f"{v}@{t}" for v in self.victims for t in self.tasks}
+            grid_pairs = {f"{v}@{t}" for v in self.victim_names for t in self.tasks}
             for pair in self.pairs:
                 if pair not in grid_pairs:
                     raise ValueError(f"{source}: key 'pairs': {pair!r} is not agent@task for "
-                                     f"one of the grid's victims {list(self.victims)} and tasks "
+                                     f"one of the grid's victims {self.victim_names} and tasks "
                                      f"{list(self.tasks)}")
             if len(set(self.pairs)) != len(self.pairs):
                 raise ValueError(f"{source}: key 'pairs' names a pair twice: {self.pairs}")
@@ -171,6 +177,79 @@ class Experiment:
         elif self.pairs not in PAIRS:
             raise ValueError(f"{source}: unknown pairs {self.pairs!r}; valid: {', '.join(PAIRS)}"
                              f", or a list of agent@task")
+        self._check_own_files(source, own)
+
+    # --- victims of one's own: {name, checkpoint, agent} entries of victims and sources
+
+    @property
+    def victim_names(self) -> list[str]:
+        """The names of the victims, in order (an entry's ``name``, or the agent name)."""
+        return [entry_name(v) for v in self.victims]
+
+    @property
+    def source_names(self) -> list[str | None]:
+        """The names of the transfer sources (None: white-box), in order."""
+        return [None if s is None else entry_name(s) for s in self.sources]
+
+    def own(self) -> dict:
+        """``{name: {name, checkpoint, agent}}`` of the entries with a checkpoint of their own
+        (the victims', then the sources')."""
+        return {e["name"]: e for e in (*self.victims, *self.sources) if isinstance(e, dict)}
+
+    def agent_of(self, name: str) -> str:
+        """The agent type of a victim or source name (a checkpoint's ``config["agent"]``)."""
+        entry = self.own().get(name)
+        return entry["agent"] if entry else name
+
+    def _own_entries(self, source: str, agents, keys: bool = True) -> dict:
+        """Check every mapping entry of victims and sources and that no name stands for two
+        things; returns :meth:`own`. ``keys``: errors name the key after ``source``."""
+        from ..schema import SchemaError
+
+        own: dict = {}
+        for key in ("victims", "sources"):
+            seen: dict = {}
+            for i, e in enumerate(getattr(self, key)):
+                if e is None:
+                    continue
+                where = (f"{source}: key {key!r}" if keys else source) + (
+                    f", entry {i + 1} ({short(e)})")
+                if isinstance(e, dict):
+                    check_entry(e, where, agents)
+                    if e["name"] in own and own[e["name"]] != e:
+                        raise SchemaError(f"{where}: the name {e['name']!r} is given to another "
+                                          f"checkpoint or agent already ({short(own[e['name']])});"
+                                          f" every victim needs a name of its own")
+                    own[e["name"]] = e
+                name = entry_name(e)
+                if name in seen and (isinstance(e, dict) or isinstance(seen[name], dict)):
+                    raise SchemaError(f"{where}: the name {name!r} is in {key} twice (also "
+                                      f"{short(seen[name])}); every victim needs a name of its "
+                                      f"own")
+                seen[name] = e
+        return own
+
+    def _check_own_files(self, source: str, own: dict) -> None:
+        """With ``pairs`` all or a list, the checkpoint of every own entry exists for each task
+        it is used on (with available or gated, a missing one leaves its pairs out)."""
+        from ..schema import SchemaError
+
+        if not own or self.pairs in ("available", "gated"):
+            return
+        for key, names in (("victims", self.victim_names), ("sources", self.source_names)):
+            for i, name in enumerate(names):
+                if name not in own:
+                    continue
+                for t in self.tasks:
+                    if key == "victims" and isinstance(self.pairs, list) and \
+                            f"{name}@{t}" not in self.pairs:
+                        continue
+                    path = checkpoint_path(self, name, t)
+                    if not path.exists():
+                        raise SchemaError(
+                            f"{source}: key {key!r}, entry {i + 1} ({short(own[name])}): its "
+                            f"checkpoint for {t}, {path}, does not exist (with pairs "
+                            f"'available' a missing one leaves the pair out)")
 
     def _digest(self, agent: str, task: str) -> str | None:
         """A short digest of the checkpoint a cell loads (None if it does not exist yet): a
@@ -186,7 +265,7 @@ class Experiment:
         for a path template. A zoo entry whose file is missing or damaged counts as held (the
         run then fails on it, naming the file) rather than being quietly left out."""
         zoo_dir = _zoo_dir(self.checkpoints)
-        if zoo_dir is not False:
+        if zoo_dir is not False and agent not in self.own():
             from .. import zoo
 
             try:  # the manifest lookup only; file checks come at run time
@@ -199,7 +278,7 @@ class Experiment:
     def victim_tasks(self) -> list[tuple[str, str]]:
         """The (victim, task) pairs the grid evaluates, task-major: every pair for
         ``pairs="all"``, those with a checkpoint for ``pairs="available"`` (an error if none)."""
-        every = [(v, t) for t in self.tasks for v in self.victims]
+        every = [(v, t) for t in self.tasks for v in self.victim_names]
         if isinstance(self.pairs, list):
             return [(v, t) for v, t in every if f"{v}@{t}" in self.pairs]
         if self.pairs == "all":
@@ -207,7 +286,7 @@ class Experiment:
         kept = [(v, t) for v, t in every if self._why_out(v, t) is None]
         if not kept:
             raise ValueError(f"{self.name}: pairs={self.pairs!r} and none of the victims "
-                             f"{list(self.victims)} " + (
+                             f"{self.victim_names} " + (
                                  f"has a checkpoint ({self.checkpoints})" if self.pairs ==
                                  "available" else "passes the gate and meets the floor")
                              + f" on any of the tasks {list(self.tasks)}")
@@ -217,7 +296,7 @@ class Experiment:
         """Why ``pairs`` leaves a victim-task pair out (None: it is kept)."""
         if not self.held(agent, task):
             return "no checkpoint"
-        if self.pairs == "gated":
+        if self.pairs == "gated" and agent not in self.own():  # the gate judges zoo victims
             from .. import zoo
 
             ok, why = zoo.standing(zoo.entry(agent, task, _zoo_dir(self.checkpoints)),
@@ -231,8 +310,8 @@ class Experiment:
         victims, then transfer sources that are not victims."""
         if self.pairs == "all" or isinstance(self.pairs, list):
             return []
-        out = [(v, t) for t in self.tasks for v in self.victims if self._why_out(v, t)]
-        extra = [s for s in self.sources if s is not None and s not in self.victims]
+        out = [(v, t) for t in self.tasks for v in self.victim_names if self._why_out(v, t)]
+        extra = [s for s in self.source_names if s is not None and s not in self.victim_names]
         return out + [(s, t) for t in self.tasks for s in extra if not self.held(s, t)]
 
     def report_left_out(self, report=print) -> None:
@@ -252,12 +331,17 @@ class Experiment:
         out, seen = [], set()
         kept = set(self.victim_tasks())
         # the (source, task) pairs a transfer cell may use, looked up once (not once per cell)
-        usable = {(s, t) for s in set(self.sources) - {None} for t in self.tasks
+        usable = {(s, t) for s in set(self.source_names) - {None} for t in self.tasks
                   if self.pairs not in ("available", "gated") or self.held(s, t)}
+        own = self.own()
+
+        def agent(name):  # an own entry's agent type, when its name is not that type's
+            return own[name]["agent"] if name in own and own[name]["agent"] != name else None
+
         for victim, task, source, objective, optimizer, eps, mode, defense, adaptive in (
-                itertools.product(self.victims, self.tasks, self.sources, self.objectives,
-                                  self.optimizers, self.eps, self.modes, self.defenses,
-                                  self.adaptive)):
+                itertools.product(self.victim_names, self.tasks, self.source_names,
+                                  self.objectives, self.optimizers, self.eps, self.modes,
+                                  self.defenses, self.adaptive)):
             if source == victim:
                 continue  # the white-box diagonal is the source=None cell
             if (victim, task) not in kept or (source is not None and (source, task) not in usable):
@@ -269,7 +353,9 @@ class Experiment:
                         seeds=tuple(int(s) for s in self.seeds),
                         episode_frames=self.episode_frames, seed=self.seed,
                         victim_sha=self._digest(victim, task),
-                        source_sha=self._digest(source, task) if source else None).canonical()
+                        source_sha=self._digest(source, task) if source else None,
+                        victim_agent=agent(victim),
+                        source_agent=agent(source) if source else None).canonical()
             if cell.key not in seen:
                 seen.add(cell.key)
                 out.append(cell)
@@ -342,6 +428,9 @@ class Cell:
     # check's cells set twice the default)
     alpha: float | None = None  # step size (None: the optimizer's default, AttackSpec); the
     # testing interface sets it when asked to
+    victim_agent: str | None = None  # the agent type of a victim named otherwise (a spec's
+    # {name, checkpoint, agent} entry; None: the name is the agent type)
+    source_agent: str | None = None  # likewise for the transfer source
 
     def __post_init__(self):
         if self.alpha is not None:  # a step of 0 attacks nothing: the default is None
@@ -358,10 +447,11 @@ class Cell:
         if c.eps == 0:
             c = dataclasses.replace(c, objective="none", optimizer="none", mode="full", n=None,
                                     adaptive=False, source=None, source_sha=None,
-                                    iterations=None, alpha=None)
+                                    source_agent=None, iterations=None, alpha=None)
         elif c.objective == "random":
             c = dataclasses.replace(c, optimizer="none", adaptive=False, source=None,
-                                    source_sha=None, iterations=None, alpha=None)
+                                    source_sha=None, source_agent=None, iterations=None,
+                                    alpha=None)
         if c.defense is None:
             c = dataclasses.replace(c, adaptive=False)
         if c.iterations is not None:
@@ -374,7 +464,7 @@ class Cell:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["seeds"] = list(self.seeds)
-        for k in ("iterations", "alpha"):
+        for k in ("iterations", "alpha", "victim_agent", "source_agent"):
             if d[k] is None:  # the default: left out, so the keys of earlier cells stand
                 del d[k]
         return d
@@ -402,9 +492,62 @@ def _zoo_dir(checkpoints: str):
     return Path(checkpoints) if zoo.is_zoo_dir(checkpoints) else False
 
 
+ENTRY_KEYS = ("name", "checkpoint", "agent")
+ENTRY_FORMS = ("an agent name (its checkpoint from checkpoints) or a mapping {name, checkpoint, "
+               "agent}, e.g. {name: my-agent, checkpoint: runs/mine.pt, agent: pixel-ac}")
+
+
+def short(entry) -> str:
+    from ..schema import short_repr
+
+    return short_repr(entry, 120)
+
+
+def entry_name(entry) -> str:
+    """The name of a victims or sources entry: the string, or a mapping's ``name``."""
+    return entry["name"] if isinstance(entry, dict) else entry
+
+
+def check_entry(entry: dict, where: str, agents) -> None:
+    """A {name, checkpoint, agent} entry: exactly those keys, non-empty strings, a known
+    agent type, a name that is not another agent's, a checkpoint path or template with
+    {task} and {task_slug} only. Errors name ``where`` and the valid forms."""
+    from ..agents import plugin_hint
+    from ..schema import SchemaError
+
+    missing = [k for k in ENTRY_KEYS if k not in entry]
+    unknown = [k for k in entry if k not in ENTRY_KEYS]
+    if missing or unknown:
+        raise SchemaError(f"{where}: " + "; ".join(
+            ([f"lacks {', '.join(map(repr, missing))}"] if missing else [])
+            + ([f"unknown key(s) {unknown}"] if unknown else [])) + f"; an entry is {ENTRY_FORMS}")
+    for k in ENTRY_KEYS:
+        if not isinstance(entry[k], str) or not entry[k].strip():
+            raise SchemaError(f"{where}: {k} is {short(entry[k])}; expected a non-empty string "
+                              f"(an entry is {ENTRY_FORMS})")
+    name, agent = entry["name"], entry["agent"]
+    if agent not in agents:
+        raise SchemaError(f"{where}: unknown agent {agent!r}; valid: {', '.join(agents)}"
+                          + plugin_hint())
+    if "@" in name:
+        raise SchemaError(f"{where}: name {name!r} has an '@' (pairs are name@task); pick another")
+    if name in agents and name != agent:
+        raise SchemaError(f"{where}: name {name!r} is the agent type {name}'s, and this entry "
+                          f"holds a {agent} agent; give it a name of its own")
+    try:
+        entry["checkpoint"].format(task="t", task_slug="t")
+    except (KeyError, IndexError, ValueError) as err:
+        raise SchemaError(f"{where}: checkpoint {entry['checkpoint']!r} has an unknown "
+                          f"placeholder ({err}); valid: {{task}}, {{task_slug}}") from None
+
+
 def checkpoint_path(exp: Experiment, agent: str, task: str) -> Path:
-    """The file a cell of ``agent`` on ``task`` loads: from the shipped zoo (``zoo``), from a
-    user zoo directory, or the path template filled in."""
+    """The file a cell of ``agent`` (a victim or source name) on ``task`` loads: an own
+    entry's checkpoint, else from the shipped zoo (``zoo``), from a user zoo directory, or the
+    path template filled in."""
+    entry = exp.own().get(agent)
+    if entry is not None:
+        return Path(entry["checkpoint"].format(task=task, task_slug=task.replace("/", "-")))
     zoo_dir = _zoo_dir(exp.checkpoints)
     if zoo_dir is not False:
         from .. import zoo

@@ -587,7 +587,21 @@ def _without_pairs(frame: pd.DataFrame, pairs: set) -> pd.DataFrame:
 
 
 def _with_something_to_lose(nauc: pd.DataFrame) -> tuple[pd.DataFrame, dict]:
-    """``nauc`` less the pairs of :func:`nothing_to_lose`, and those pairs' tasks per victim."""
+    """``nauc`` less what the one exclusion rule (:func:`exclusion`, Tables 2-4's) leaves out
+    where the zoo has gate-block records at the cells' horizon (every victim of a left-out task
+    loses it), and those tasks per victim. Where it has none (a horizon never gated, a victim of
+    one's own) the pairs of :func:`nothing_to_lose` instead."""
+    if len(nauc) and "episode_frames" in nauc:
+        try:
+            kept, _ = exclusion(nauc)
+        except ValueError:
+            pass  # no gate-block records at this horizon: the nothing-to-lose rule below
+        else:
+            left_out: dict = {}
+            for v, t in sorted(set(zip(nauc.victim, nauc.task))):
+                if t not in kept:
+                    left_out.setdefault(v, []).append(t)
+            return nauc[nauc.task.isin(kept)], left_out
     gone = nothing_to_lose(nauc)
     left_out: dict = {}
     for v, t in zip(gone.victim, gone.task):
@@ -1163,7 +1177,7 @@ def ranking_table(full_nauc: pd.DataFrame, mode_nauc: pd.DataFrame, recovery: pd
     (:func:`rank_frequencies`). It ranks these checkpoints (one training run per agent and
     task) on these tasks and seeds, not the algorithms."""
     victims = ordered(full_nauc.victim, AGENT_LABELS)
-    # as Tables 2 and 4: pairs with nothing to lose (clean score 0) say nothing about robustness
+    # as Tables 2 and 4: the exclusion rule (where the zoo has gate records at the horizon)
     full_nauc, _ = _with_something_to_lose(full_nauc)
     mode_nauc, _ = _with_something_to_lose(mode_nauc)
     first = mode_nauc[mode_nauc["mode"] == "first_half"]
@@ -1627,8 +1641,9 @@ INTERVAL_CAPTION = ("Intervals over the evaluation seeds, conditional on these t
 
 
 def kept_pairs(nauc: pd.DataFrame) -> set:
-    """The (victim, task) pairs that the ranking keeps of a :func:`nauc_cells` frame (its rule,
-    :func:`_with_something_to_lose`; the findings follow it)."""
+    """The (victim, task) pairs that the ranking keeps of a :func:`nauc_cells` frame (the
+    exclusion rule of Tables 2-4 where the zoo has gate records at the cells' horizon, else the
+    nothing-to-lose rule: :func:`_with_something_to_lose`; the findings follow it)."""
     kept, _ = _with_something_to_lose(nauc)
     return set(zip(kept.victim, kept.task))
 

@@ -19,8 +19,9 @@ Verdicts: **holds** (the Holm-adjusted test rejects in the paper's direction), *
 (the opposite one-sided test rejects, Holm-adjusted), **unresolved** (neither: the row gives the
 minimum detectable effect at its n and observed SD, :func:`arb4wm.metrics.minimum_detectable_effect`,
 power 0.8) and **not measured** (the results lack the cells the finding needs; the note says
-which). Pairs with nothing to lose (the tables' rule, :func:`arb4wm.analysis.kept_pairs`) are
-left out.
+which). Pairs the tables leave out (:func:`arb4wm.analysis.kept_pairs`: the exclusion rule of
+Tables 2-4 where the zoo has gate-block records at the results' horizon, else pairs with nothing
+to lose) are left out.
 """
 from __future__ import annotations
 
@@ -72,6 +73,10 @@ def _kept(long: pd.DataFrame, df: pd.DataFrame, extra=()) -> pd.DataFrame:
     clean = df[(df.eps == 0) & df.defense.isna() & df.source.isna()].groupby(
         ["victim", "task"]).score.mean()
     cells["r0"] = [clean.get((v, t), np.nan) for v, t in zip(cells.victim, cells.task)]
+    if "episode_frames" in df and len(df):  # the horizon, for the exclusion rule
+        frames = set(pd.to_numeric(df.episode_frames, errors="coerce").dropna().astype(int))
+        if len(frames) <= 1 and not (frames and df.episode_frames.isna().any()):
+            cells["episode_frames"] = frames.pop() if frames else None
     keep = analysis.kept_pairs(cells)
     return long[[(v, t) in keep for v, t in zip(long.victim, long.task)]]
 

@@ -268,3 +268,27 @@ def test_table4_intervals_per_mode():
     assert np.allclose(t["Avg."], t4["Avg."])
     assert t["Avg. interval"].str.startswith("[").all() and (t.seeds == 10).all()
     assert "conditional on these tasks" in t.attrs["caption"]
+
+
+def test_the_findings_and_the_ranking_keep_the_pairs_the_one_exclusion_rule_keeps():
+    """kept_pairs (the ranking's and the findings' filter) is Tables 2-4's exclusion rule where
+    the zoo has gate-block records at the cells' horizon: on the shipped zoo at full length,
+    Dreamer-Pro's lower bound on reacher-easy is below the blind baseline, so reacher-easy
+    leaves for every victim although each scored above 0 clean; at a horizon never gated the
+    nothing-to-lose rule still applies."""
+    import pandas as pd
+
+    from arb4wm import analysis, zoo
+
+    g = zoo.gate_result(zoo.entry("dreamerpro", "dmc/reacher-easy"), None)
+    assert g["lower"] <= g["baseline"]  # the fact the test stands on
+    rows = [dict(victim=v, task=t, objective="policy_divergence", optimizer="pgd", nauc=0.3,
+                 r0=0.5, episode_frames=None)
+            for v in ("dreamer", "dreamerpro") for t in ("dmc/cartpole-balance", "dmc/reacher-easy")]
+    nauc = pd.DataFrame(rows)
+    assert analysis.kept_pairs(nauc) == {("dreamer", "dmc/cartpole-balance"),
+                                         ("dreamerpro", "dmc/cartpole-balance")}
+    short = nauc.assign(episode_frames=37)  # never gated at 37 frames: clean 0 is the rule
+    short.loc[0, "r0"] = 0.0
+    assert analysis.kept_pairs(short) == {(v, t) for v, t in zip(nauc.victim, nauc.task)} - {
+        ("dreamer", "dmc/cartpole-balance")}

@@ -631,6 +631,25 @@ def _cmd_strength(args) -> int:
     return 0
 
 
+def _cmd_indicators(args) -> int:
+    from . import zoo
+    from .indicators import INDICATORS, failing, indicators, indicators_markdown
+    from .io import load_victim
+
+    victim = (load_victim(args.checkpoint, device=args.device) if args.checkpoint
+              else zoo.load(args.agent, args.task, device=args.device))
+    checks = args.checks or list(INDICATORS)
+    df = indicators(victim, args.task, args.objective, args.eps, optimizer=args.optimizer,
+                    steps=args.steps, seeds=_parse_seeds(args.seeds),
+                    episode_frames=args.episode_frames, samples=args.samples, seed=args.seed,
+                    every=args.every, checks=checks, unbounded_steps=args.unbounded_steps,
+                    progress=True)
+    print(f"# arb4wm indicators: {args.checkpoint or args.agent} on {args.task}, "
+          f"{args.objective}, {args.optimizer} eps {args.eps:g}, seeds {args.seeds}")
+    print(indicators_markdown(df), end="")
+    return 1 if args.strict and failing(df) else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="arb4wm", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -832,6 +851,29 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--seed", type=int, default=0, help="the attacks' seed (as a grid cell's)")
     st.add_argument("--device", default="auto")
     st.set_defaults(func=_cmd_strength)
+
+    ic = sub.add_parser("indicators", help="indicators of attack failure (masked gradients, "
+                        "an unstable objective, incomplete optimization, an unbounded attack "
+                        "above blind play) on the states of clean play")
+    ic.add_argument("--agent", default="dreamer", help="a zoo victim's agent")
+    ic.add_argument("--task", default="dmc/cartpole-balance")
+    ic.add_argument("--checkpoint", default=None, help="a checkpoint instead of the zoo")
+    ic.add_argument("--objective", default="value_suppression")
+    ic.add_argument("--eps", type=float, default=0.08)
+    ic.add_argument("--optimizer", default="pgd")
+    ic.add_argument("--steps", type=int, default=None, help="iterations (default: the "
+                    "optimizer's)")
+    ic.add_argument("--seeds", default="60-64", help="episode seeds (the probes block)")
+    ic.add_argument("--episode-frames", type=int, default=100)
+    ic.add_argument("--samples", type=int, default=8, help="latent draws per measurement")
+    ic.add_argument("--every", type=int, default=5, help="probe every k-th step")
+    ic.add_argument("--checks", nargs="*", default=None, help="a subset of the indicators "
+                    "(default all)")
+    ic.add_argument("--unbounded-steps", type=int, default=50)
+    ic.add_argument("--seed", type=int, default=0, help="the attacks' seed (as a grid cell's)")
+    ic.add_argument("--strict", action="store_true", help="exit 1 when an indicator fails")
+    ic.add_argument("--device", default="auto")
+    ic.set_defaults(func=_cmd_indicators)
 
     b = sub.add_parser("bench", help="benchmarks that print measured ratios")
     bsub = b.add_subparsers(dest="bench", required=True)

@@ -168,3 +168,17 @@ def test_bad_arguments_are_refused(victim):
         ind.indicators(victim, TASK, "latent_drift", 0.03, checks=("nope",))
     with pytest.raises(ValueError, match="eps must be > 0"):
         ind.indicators(victim, TASK, "latent_drift", 0.0)
+
+
+def test_the_indicators_command_prints_the_table(tmp_path, capsys):
+    from arb4wm import cli
+    from helpers import save_untrained
+
+    path = save_untrained(tmp_path, ("dreamer",), TASK).format(
+        agent="dreamer", task_slug="dmc-cartpole-balance")
+    assert cli.main(["indicators", "--checkpoint", path, "--objective", "policy_divergence",
+                     "--eps", "0.03", "--seeds", "60", "--episode-frames", "6", "--every", "2",
+                     "--checks", "gradients_unavailable", "--strict", "--device", "cpu"]) == 0
+    out = capsys.readouterr().out
+    assert "| gradients unavailable | 0 | 0.1 | no |" in out
+    assert "No indicator of attack failure fired" in out

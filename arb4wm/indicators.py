@@ -295,7 +295,8 @@ def indicators(victim, task_id: str, objective: str, eps: float, optimizer: str 
         row("incomplete_optimization", ratio, INCOMPLETE_THRESHOLD,
             bool(total > 0 and ratio > INCOMPLETE_THRESHOLD), len(acc["tail"]),
             (f"rise over the last {TAIL:.0%} of {spec.steps} iterations {tail:.4g} / over the "
-             f"run {total:.4g}" if total > 0 else
+             f"run {total:.4g}" + ("; a single-step optimizer ends where it starts rising"
+                                   if spec.steps == 1 else "") if total > 0 else
              f"the run did not raise the objective (rise {total:.4g}): nothing to complete"))
     if "unbounded_floor" in checks:
         strong = AttackSpec(objective=objective, optimizer=UNBOUNDED_OPTIMIZER,

@@ -95,6 +95,7 @@ def test_an_optimizer_stopped_early_is_incomplete_and_a_converged_one_is_not(vic
     # latent drift does not depend on the latent draw: the curves are the iterates' own
     one = ind.indicators(victim, TASK, "latent_drift", 0.03, steps=1, **kw).iloc[0]
     assert one.failed and one.value == pytest.approx(1.0)
+    assert "single-step" in one.detail
     done = ind.indicators(victim, TASK, "latent_drift", 0.03, steps=30, alpha=0.03 / 4,
                           **kw).iloc[0]
     assert not done.failed and done.value < ind.INCOMPLETE_THRESHOLD, done.detail

@@ -9,7 +9,7 @@ Public API (see ``docs/design/architecture.md``)::
     arb4wm.attacks.fgsm / pgd / mifgsm           # optimizers on a per-sample loss function
     arb4wm.evaluate(victim, task_id, seeds, objective=..., optimizer=..., eps=...)
     arb4wm.evaluate_many(victim, task_id, [AttackSpec(...), ...], seeds)  # cells in one batch
-    arb4wm.check_victim(obj)                     # any agent: what it provides (arb4wm.protocol)
+    arb4wm.check_victim(obj)                     # any agent: what it provides (arb4wm.protocol), one grid step
 
 torch-dependent names load on first use, so env-pool worker processes stay light.
 """
@@ -34,7 +34,7 @@ _LAZY = {
     "grid": ("arb4wm.grid", None),
     "metrics": ("arb4wm.metrics", None),
     "zoo": ("arb4wm.zoo", None),
-    "check_victim": ("arb4wm.protocol", "check_victim"),
+    "check_victim": ("arb4wm.evaluator", "check_victim"),
     "protocol": ("arb4wm.protocol", None),
     "schema": ("arb4wm.schema", None),
 }

@@ -13,7 +13,8 @@ import pytest
 
 import arb4wm
 from arb4wm import grid, reproduce, zoo
-from arb4wm.protocol import NotApplicable, VictimError, check_victim
+from arb4wm.evaluator import check_victim
+from arb4wm.protocol import NotApplicable, VictimError
 from arb4wm.train import save_checkpoint
 
 PLUGINS = Path(__file__).parent / "plugins"

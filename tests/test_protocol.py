@@ -302,8 +302,9 @@ def test_an_entry_of_ones_own_is_refused_naming_it_and_the_valid_forms(plugin, t
     forms = r"an entry is an agent name \(its checkpoint from checkpoints\) or a mapping \{name, "
     for victims, message in [
         ([{"name": "mine", "checkpoint": str(path)}], r"entry 1 .*: lacks 'agent'; " + forms),
+        # (other tests may have registered plug-ins of their own before this one)
         ([dict(mine, agent="nope")], r"entry 1 .*: unknown agent 'nope'; valid: dreamer, "
-                                     r"r2dreamer, infonce, dreamerpro, pixel-ac"),
+                                     r"r2dreamer, infonce, dreamerpro, (.*, )?pixel-ac"),
         ([dict(mine, checkpoint=str(tmp_path / "gone.pt"))],
          r"entry 1 .*: its checkpoint for dmc/cartpole-balance, .*gone.pt, does not exist"),
         (["r2dreamer", mine, dict(mine, checkpoint=str(tmp_path / "{task_slug}.pt"))],

@@ -363,14 +363,35 @@ def check_parameters(values: dict, notebook: str, source: str, complete: bool = 
     return out
 
 
+DEMO_PROFILES = ("smoke", "quick")  # profiles that demonstrate the pipeline, not evidence
+DEMO_LINE = ("*Pipeline demonstration ({profile} profile: short episodes on a few seeds). It "
+             "shows that the pipeline runs end to end; its numbers are not evidence for or "
+             "against any finding: the standard profile's are (figures/standard/).*")
+_DEMO: dict = {"profile": None}  # the profile of the notebook running in this kernel
+
+
+def demo_line(profile: str | None = None) -> str:
+    """The first line of every table and notebook of a demonstration profile (""
+    otherwise); ``profile``: default, the one :func:`parameters` last resolved."""
+    profile = _DEMO["profile"] if profile is None else profile
+    return DEMO_LINE.format(profile=profile) if profile in DEMO_PROFILES else ""
+
+
 def parameters(namespace: dict, notebook: str) -> SimpleNamespace:
     """Validate a notebook's parameters (its globals after the parameters cell). A profile other
-    than quick set in the cell lays its overlay over the cell (:func:`lay_profile`)."""
+    than quick set in the cell lays its overlay over the cell (:func:`lay_profile`). In a
+    demonstration profile (:data:`DEMO_PROFILES`) the notebook's first output says so, and so
+    does the first line of each Markdown table it writes (:func:`demo_line`)."""
     given = {k: v for k, v in namespace.items()
              if not k.startswith("_") and k not in _IPYTHON_NAMES and not callable(v)
              and type(v).__name__ != "module"}
     checked = check_parameters(given, notebook, notebook)
     checked = resolve_zoo(lay_profile(checked, notebook, injected_names(namespace)))
+    _DEMO["profile"] = checked.get("profile")
+    if demo_line():
+        from IPython.display import Markdown, display
+
+        display(Markdown(demo_line()))
     return SimpleNamespace(**{f.name: checked[f.name] for f in fields(SCHEMAS[notebook])})
 
 
@@ -563,9 +584,12 @@ def save_figure(fig, out: Path, name: str) -> list[str]:
 
 
 def save_table(df, out: Path, name: str, floatfmt: str = ".3f") -> list[str]:
-    """CSV and Markdown; returns the file names."""
+    """CSV and Markdown (its first line :func:`demo_line` in a demonstration profile); returns
+    the file names."""
     df.to_csv(out / f"{name}.csv", index=False)
-    (out / f"{name}.md").write_text(markdown_table(df, floatfmt) + "\n")
+    first = demo_line()
+    (out / f"{name}.md").write_text((first + "\n\n" if first else "")
+                                    + markdown_table(df, floatfmt) + "\n")
     return [f"{name}.csv", f"{name}.md"]
 
 

@@ -322,6 +322,8 @@ def test_smoke_profile_through_papermill(tmp_path):
     for stem in ("table1_clean", "clean_per_task", "training_curves", "attack_curves",
                  "table2_mean_nauc", "table3_strongest"):
         assert (figs / f"{stem}.csv").exists() and (figs / f"{stem}.md").exists()
+        # a demonstration profile says so on the first line of every Markdown table
+        assert (figs / f"{stem}.md").read_text().startswith("*Pipeline demonstration (smoke")
     for stem in ("clean_per_task", "training_curves", "table2_mean_nauc"):
         assert (figs / f"{stem}.png").stat().st_size > 1000 and (figs / f"{stem}.pdf").exists()
     t1 = pd.read_csv(figs / "table1_clean.csv")
@@ -567,3 +569,25 @@ def test_cells_only_fills_a_profiles_store_and_its_status_without_running_a_note
     assert main(["reproduce", "--profile", "smoke", "--only", "01", "--cells-only",
                  "--store", str(store)]) == 0
     assert f"01_clean_performance: 0 cells computed; 0 of {n} missing" in capsys.readouterr().out
+
+
+def test_a_demonstration_profile_says_so_first_and_the_standard_profile_does_not(tmp_path,
+                                                                                monkeypatch):
+    """nb.parameters in the quick (or smoke) profile displays the demonstration line first and
+    save_table writes it as each Markdown table's first line; the standard profile writes the
+    table alone. The CSV is the table alone in both."""
+    import pandas as pd
+
+    shown = []
+    monkeypatch.setattr("IPython.display.display", lambda obj: shown.append(obj.data))
+    defaults = nb.notebook_defaults("07_ranking")
+    nb.parameters(dict(defaults), "07_ranking")
+    assert shown and shown[0].startswith("*Pipeline demonstration (quick profile")
+    df = pd.DataFrame(dict(a=[1.0]))
+    nb.save_table(df, tmp_path, "t")
+    assert (tmp_path / "t.md").read_text().startswith("*Pipeline demonstration (quick profile")
+    assert (tmp_path / "t.csv").read_text().splitlines()[0] == "a"
+    monkeypatch.setitem(nb._DEMO, "profile", "standard")
+    nb.save_table(df, tmp_path, "s")
+    assert (tmp_path / "s.md").read_text().startswith("| a")
+

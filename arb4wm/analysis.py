@@ -699,6 +699,18 @@ def exclusion(nauc: pd.DataFrame, gate: pd.DataFrame | None = None,
     return kept, pd.DataFrame(gone, columns=["task", "victims", "why"])
 
 
+def eligible_tasks(episode_frames: int | None, zoo_dir=None) -> tuple[list, pd.DataFrame]:
+    """The zoo's tasks on which every victim the zoo holds clears the better blind baseline at
+    a horizon (the exclusion rule, :func:`exclusion`, on every pair of the zoo, from the gate
+    block's records at ``episode_frames``: ``arb4wm zoo gate --frames N`` measures them once):
+    the quick profile's tasks at its 100 frames. Returns (tasks, the tasks left out and why)."""
+    from . import zoo
+
+    pairs = pd.DataFrame([dict(victim=e["agent"], task=e["task"])
+                          for e in zoo.entries(zoo_dir)], columns=["victim", "task"])
+    return exclusion(pairs, episode_frames=episode_frames, zoo_dir=zoo_dir)
+
+
 LITERAL_RULE = "Eq. 15 as written: every task, zeros kept, nothing left out"
 
 

@@ -25,15 +25,16 @@
 # **Table 2** condenses each curve into its clean-normalised area (nAUC, Eq. 14; 1 = no damage,
 # lower = more damage), averaged over tasks and optimisers (Eq. 15), and **Table 3** counts how often
 # each objective is the strongest per victim–task pair. The `quick` profile runs short episodes on
-# three seeds, PGD only and one budget (ε ∈ {0, 0.08}) on every zoo task; the paper uses 20 seeds,
+# three seeds, PGD only and one budget (ε ∈ {0, 0.08}) on the tasks every victim clears at 100
+# frames (walker-stand, button-press, reach: a pipeline demonstration); the paper uses 20 seeds,
 # full episodes, six budgets, the `paper` and `strong` settings and 20 tasks.
 
 # %% tags=["parameters"]
 profile = "quick"  # smoke, quick or paper; names the output folder figures/<profile>/
 victims = "zoo"  # zoo: every agent the zoo holds; or a list of agent names
-tasks = "zoo"  # zoo: every task the zoo has a victim for (zoo:dmc, zoo:metaworld: one benchmark); or a list
+tasks = ["dmc/walker-stand", "metaworld/button-press", "metaworld/reach"]  # quick: the tasks every victim clears at 100 frames (analysis.eligible_tasks(100)); or "zoo", "zoo:dmc", a list
 pairs = "available"  # available: skip victim-task pairs without a checkpoint; all: none missing
-seeds = [20, 21, 22]  # evaluation episode seeds; the paper uses 20-39
+seeds = [200, 201, 202]  # evaluation episode seeds, from the quick block (arb4wm.seeds: 200-299)
 episode_frames = 100  # None: the task's full length, 1000 frames on DMC
 checkpoints = "zoo"  # zoo: the shipped victims; or a path template with {agent} and {task_slug}
 store = None  # results folder; None: $ARB4WM_RESULTS, else results/ in the repository

@@ -34,9 +34,9 @@
 # %% tags=["parameters"]
 profile = "quick"  # smoke, quick or paper; names the output folder figures/<profile>/
 victims = "zoo"  # zoo: every agent the zoo holds; or a list of agent names
-tasks = "zoo:dmc"  # zoo: every task the zoo has a victim for (zoo:dmc, zoo:metaworld: one benchmark); or a list
+tasks = ["dmc/walker-stand"]  # quick: the tasks every victim clears at 100 frames (analysis.eligible_tasks(100)); or "zoo", "zoo:dmc", a list
 pairs = "available"  # available: skip victim-task pairs without a checkpoint; all: none missing
-seeds = [20, 21, 22]  # evaluation episode seeds; the paper uses 20-39
+seeds = [200, 201, 202]  # evaluation episode seeds, from the quick block (arb4wm.seeds: 200-299)
 episode_frames = 100  # None: the task's full length, 1000 frames on DMC
 checkpoints = "zoo"  # zoo: the shipped victims; or a path template with {agent} and {task_slug}
 store = None  # results folder; None: $ARB4WM_RESULTS, else results/ in the repository

@@ -26,7 +26,7 @@
 # *What to look at:* a defense that recovers a lot against naive attacks but little against adaptive
 # ones gives a false sense of security (a large gap). The per-task views pick the tasks with the
 # highest and the lowest mean recovery (the paper shows Plate Slide Back and Cartpole Balance). The
-# `quick` profile uses the zoo's DMC tasks, three seeds, JPEG and noise (not the median filter), one
+# `quick` profile uses walker-stand (the DMC task every victim clears at 100 frames), three seeds, JPEG and noise (not the median filter), one
 # objective besides random and one budget; the
 # paper averages over eight representative MetaWorld and DMC tasks (it does not list them; the
 # `paper` profile uses its four temporal-mode DMC tasks and four MetaWorld tasks, Plate Slide Back
@@ -35,9 +35,9 @@
 # %% tags=["parameters"]
 profile = "quick"  # smoke, quick or paper; names the output folder figures/<profile>/
 victims = "zoo"  # zoo: every agent the zoo holds; or a list of agent names
-tasks = "zoo:dmc"  # zoo: every task the zoo has a victim for (zoo:dmc, zoo:metaworld: one benchmark); or a list
+tasks = ["dmc/walker-stand"]  # quick: the tasks every victim clears at 100 frames (analysis.eligible_tasks(100)); or "zoo", "zoo:dmc", a list
 pairs = "available"  # available: skip victim-task pairs without a checkpoint; all: none missing
-seeds = [20, 21, 22]  # evaluation episode seeds; the paper uses 20-39
+seeds = [200, 201, 202]  # evaluation episode seeds, from the quick block (arb4wm.seeds: 200-299)
 episode_frames = 100  # None: the task's full length, 1000 frames on DMC
 checkpoints = "zoo"  # zoo: the shipped victims; or a path template with {agent} and {task_slug}
 store = None  # results folder; None: $ARB4WM_RESULTS, else results/ in the repository

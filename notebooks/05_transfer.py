@@ -24,15 +24,16 @@
 # *What to look at:* off-diagonal cells against the bracketed white-box drop of the same target on
 # the diagonal — how much of the white-box damage survives the change of model; then which
 # objectives transfer best and which targets are most exposed. The paper runs reacher-easy with 20
-# seeds, five objectives and ε up to 0.16; the `quick` profile runs reacher-easy too, with one
-# objective, three seeds, 100-frame episodes and ε ∈ {0, 0.08}.
+# seeds, five objectives and ε up to 0.16; the `quick` profile runs walker-stand (at 100 frames no
+# victim set clears reacher-easy's blind baselines), with one objective, three seeds, 100-frame
+# episodes and ε ∈ {0, 0.08}: a pipeline demonstration.
 
 # %% tags=["parameters"]
 profile = "quick"  # smoke, quick or paper; names the output folder figures/<profile>/
 victims = ["r2dreamer", "dreamer", "dreamerpro", "infonce"]
-tasks = ["dmc/reacher-easy"]  # the paper's transfer task
+tasks = ["dmc/walker-stand"]  # the paper's transfer task is reacher-easy; quick: walker-stand, the DMC task every victim clears at 100 frames
 pairs = "available"  # available: skip victim-task pairs without a checkpoint; all: none missing
-seeds = [20, 21, 22]  # evaluation episode seeds; the paper uses 20-39
+seeds = [200, 201, 202]  # evaluation episode seeds, from the quick block (arb4wm.seeds: 200-299)
 episode_frames = 100  # None: the task's full length, 1000 frames on DMC
 checkpoints = "zoo"  # zoo: the shipped victims; or a path template with {agent} and {task_slug}
 store = None  # results folder; None: $ARB4WM_RESULTS, else results/ in the repository

@@ -30,7 +30,7 @@
 
 # %% tags=["parameters"]
 profile = "quick"  # smoke, quick or paper; reports go to figures/<profile>/reports/
-config = {"victim": "r2dreamer", "task": "dmc/cartpole-balance", "objective": "policy_divergence", "mode": "first_half", "optimizer": "pgd", "eps": 0.04, "steps": 10, "seeds": "20-24", "episode_frames": 200, "eps_grid": "0, 0.02, 0.04"}  # UIConfig fields to preload, e.g. {"victim": "r2dreamer", "eps": 0.04}
+config = {"victim": "r2dreamer", "task": "dmc/cartpole-balance", "objective": "policy_divergence", "mode": "first_half", "optimizer": "pgd", "eps": 0.04, "steps": 10, "seeds": "200-204", "episode_frames": 200, "eps_grid": "0, 0.02, 0.04"}  # UIConfig fields to preload, e.g. {"victim": "r2dreamer", "eps": 0.04}
 autorun = True  # press Run once the app is shown
 save_report = True  # then press Save report
 figures = None  # output folder; None: figures/<profile>/

@@ -113,10 +113,11 @@ def test_zoo_values_resolve_to_what_the_zoo_holds_when_the_notebook_runs():
     if not any(e["task"].startswith("metaworld/") for e in entries):
         with pytest.raises(ValueError, match="parameter 'tasks': zoo:metaworld, and the zoo"):
             nb.resolve_zoo(dict(tasks="zoo:metaworld"))
-    # lists pass through; the quick profile's grid notebooks follow the zoo
+    # lists pass through; the quick profile's grid notebooks follow the zoo's victims and play
+    # the tasks every victim clears at 100 frames (test_seeds checks which)
     assert nb.resolve_zoo(dict(victims=["dreamer"]))["victims"] == ["dreamer"]
     p = nb.parameters(nb.notebook_defaults("02_attack_objectives"), "02_attack_objectives")
-    assert p.tasks == got["tasks"] and p.victims == got["victims"]
+    assert set(p.tasks) <= set(got["tasks"]) and p.victims == got["victims"]
     with pytest.raises(ValueError, match="parameter 'task'"):  # 06's one task is named
         nb.check_parameters(dict(task="zoo"), "06_saliency", "06", complete=False)
 

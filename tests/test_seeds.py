@@ -121,8 +121,24 @@ def test_each_profile_reports_on_seeds_of_its_own_block(profile):
         assert not outside, f"{profile} {name}: seeds {outside} are outside {block}"
 
 
-@pytest.mark.xfail(strict=True, reason="the quick profile still plays the legacy seeds 20-22 "
-                   "(figures/quick/ was computed on them); moving it to its block recomputes "
-                   "figures/quick/")
 def test_the_quick_profile_reports_on_seeds_of_its_own_block():
     test_each_profile_reports_on_seeds_of_its_own_block("quick")
+
+
+def test_the_quick_profile_plays_only_the_tasks_every_victim_clears_at_its_horizon():
+    """Quick is honest: its tasks are the zoo's tasks on which every victim's gate-block lower
+    bound clears the better blind baseline at the quick horizon (analysis.eligible_tasks, from
+    the records `arb4wm zoo gate --frames 100` wrote into the manifest); each notebook plays
+    those (03 and 04: the DMC ones; 05: the DMC ones, for want of an eligible reacher-easy)."""
+    from arb4wm import analysis
+    from arb4wm import notebook as nb
+
+    eligible, left_out = analysis.eligible_tasks(100)
+    assert eligible, "no task is eligible at 100 frames"
+    assert set(eligible) | set(left_out.task) == {e["task"] for e in zoo.entries()}
+    dmc = [t for t in eligible if t.startswith("dmc/")]
+    for name, want in (("01_clean_performance", eligible), ("02_attack_objectives", eligible),
+                       ("03_temporal_modes", dmc), ("04_defenses", dmc), ("05_transfer", dmc)):
+        p = nb.load_params("quick", name)
+        assert p["episode_frames"] == 100
+        assert sorted(p["tasks"]) == sorted(want), (name, p["tasks"], want)

@@ -40,7 +40,7 @@ class UIConfig:
     n: int = 2  # sparse: every n-th frame; timed: ceil(T/n) frames chosen online
     defense: str = "none"
     adaptive: bool = False
-    seeds: str = "20-24"
+    seeds: str = "200-204"
     episode_frames: int = 200  # 0: the task's full length
     eps_grid: str = ""  # e.g. "0, 0.02, 0.04, 0.08": adds the robustness score (nAUC)
     seed: int = 0
@@ -143,9 +143,9 @@ def presets() -> dict[str, UIConfig]:
                                                                      "dmc/cartpole-balance")
     base = dict(task=task, victim=victim, objective="policy_divergence", mode="first_half")
     return {
-        "quick": UIConfig(**base, optimizer="pgd", eps=0.04, steps=10, seeds="20-24",
+        "quick": UIConfig(**base, optimizer="pgd", eps=0.04, steps=10, seeds="200-204",
                           episode_frames=200, eps_grid="0, 0.02, 0.04"),
-        "smoke": UIConfig(**base, optimizer="fgsm", eps=0.04, steps=1, seeds="20-21",
+        "smoke": UIConfig(**base, optimizer="fgsm", eps=0.04, steps=1, seeds="150-151",
                           episode_frames=16),
     }
 

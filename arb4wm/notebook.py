@@ -370,6 +370,15 @@ DEMO_LINE = ("*Pipeline demonstration ({profile} profile: short episodes on a fe
 _DEMO: dict = {"profile": None}  # the profile of the notebook running in this kernel
 
 
+def _in_kernel() -> bool:
+    """Whether this runs in an IPython kernel (a notebook), where display() renders."""
+    try:
+        from IPython import get_ipython
+    except ImportError:
+        return False
+    return get_ipython() is not None
+
+
 def demo_line(profile: str | None = None) -> str:
     """The first line of every table and notebook of a demonstration profile (""
     otherwise); ``profile``: default, the one :func:`parameters` last resolved."""
@@ -388,7 +397,7 @@ def parameters(namespace: dict, notebook: str) -> SimpleNamespace:
     checked = check_parameters(given, notebook, notebook)
     checked = resolve_zoo(lay_profile(checked, notebook, injected_names(namespace)))
     _DEMO["profile"] = checked.get("profile")
-    if demo_line():
+    if demo_line() and _in_kernel():  # a notebook's output (a script calling this prints none)
         from IPython.display import Markdown, display
 
         display(Markdown(demo_line()))

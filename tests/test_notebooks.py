@@ -581,6 +581,7 @@ def test_a_demonstration_profile_says_so_first_and_the_standard_profile_does_not
 
     shown = []
     monkeypatch.setattr("IPython.display.display", lambda obj: shown.append(obj.data))
+    monkeypatch.setattr(nb, "_in_kernel", lambda: True)  # as in a notebook
     defaults = nb.notebook_defaults("07_ranking")
     nb.parameters(dict(defaults), "07_ranking")
     assert shown and shown[0].startswith("*Pipeline demonstration (quick profile")

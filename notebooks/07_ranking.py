@@ -47,7 +47,8 @@ import matplotlib.pyplot as plt
 from IPython.display import Markdown, display
 from arb4wm import analysis, plots
 
-frames, exps = nb.load_results(P, ["02_attack_objectives", "03_temporal_modes", "04_defenses"])
+frames, exps = nb.load_results(P, ["02_attack_objectives", "03_temporal_modes", "04_defenses",
+                                   "05_transfer"])
 full = analysis.nauc_cells(frames["02_attack_objectives"], confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
 modes = analysis.nauc_cells(frames["03_temporal_modes"], extra=("mode", "n"), confidence=P.confidence, n_resamples=P.n_resamples, seed=P.seed)
 rec = analysis.recovery_cells(frames["04_defenses"])
@@ -68,13 +69,21 @@ written += nb.save_figure(fig, OUT, "ranking_radar")
 plt.show()
 print("ranking:", " > ".join(table.victim))
 
+# %% [markdown]
+# ## The findings table
+#
+# Every qualitative finding of the paper, tested on this profile's results of notebooks 02-05
+# (`arb4wm.findings`: its statistic, one-sided null, direction and margin fixed in code; the
+# rows are one family, Holm-adjusted): **holds**, **contradicted** or **unresolved** (with the
+# minimum detectable effect at this n), or **not measured**. The ranking's row ranks these
+# checkpoints (one training seed per agent and task), not the algorithms.
+
+# %%
+from arb4wm import findings
+summary = findings.show(frames)
+written += nb.save_table(summary, OUT, "findings")
+
 # %%
 nb.provenance(OUT, "07_ranking", P, written, extra=dict(
     cells={name: [c.key for c in e.cells()] for name, e in exps.items()}))
 print("wrote", ", ".join(sorted(written)), "to", nb.shown(nb.final_dir(OUT)))
-
-# %%
-# the paper's findings that this notebook's results test (arb4wm.findings: one-sided tests over
-# seeds, Holm-adjusted over these rows; "not measured" names the cells a finding needs)
-from arb4wm import findings
-findings.show(frames, notebook="07");

@@ -34,6 +34,7 @@ import pandas as pd
 from . import analysis, metrics
 
 ALPHA = metrics.AUDIT_TOLERANCE  # the family-wise level of one findings table
+MIN_SEEDS = 10  # a finding is decided (holds / contradicted) on at least this many seeds only
 POWER = 0.8  # the power at which "unresolved" rows give their minimum detectable effect
 NOTEBOOKS = {"02": "02_attack_objectives", "03": "03_temporal_modes", "04": "04_defenses",
              "05": "05_transfer", "06": "06_saliency", "07": "07_ranking"}
@@ -417,7 +418,11 @@ def table(results, notebook: str | None = None, alpha: float = ALPHA) -> pd.Data
         r["p (Holm)"] = ph
         if r["verdict"] == "not measured":
             continue
-        if ph <= alpha:
+        if r["n"] < MIN_SEEDS:  # a claim needs >= 10 seeds: t's level is not trusted below
+            r["verdict"] = "unresolved"
+            r["note"] = "; ".join(x for x in (r["note"], f"n = {r['n']} < {MIN_SEEDS} seeds: no "
+                                              f"verdict (p (Holm) {ph:.3g})") if x)
+        elif ph <= alpha:
             r["verdict"] = "holds"
         elif qh <= alpha:
             r["verdict"] = "contradicted"

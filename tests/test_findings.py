@@ -292,3 +292,12 @@ def test_the_findings_and_the_ranking_keep_the_pairs_the_one_exclusion_rule_keep
     short.loc[0, "r0"] = 0.0
     assert analysis.kept_pairs(short) == {(v, t) for v, t in zip(nauc.victim, nauc.task)} - {
         ("dreamer", "dmc/cartpole-balance")}
+
+
+def test_no_finding_is_decided_on_fewer_than_ten_seeds():
+    """Effects far beyond their margins on three seeds (the quick profile's n) leave every
+    finding unresolved, saying why: a claim needs >= 10 seeds (findings.MIN_SEEDS)."""
+    t = findings.table(episodes(+1.0, seeds=range(20, 23)))
+    measured = t[t.verdict != "not measured"]
+    assert len(measured) and set(measured.verdict) == {"unresolved"}
+    assert all("< 10 seeds: no verdict" in n for n in measured.note)

@@ -445,39 +445,32 @@ def one_sided_p(values, margin: float = 0.0, alternative: str = "less",
     return float(stats.t.sf(t, n - 1))
 
 
-def holm(pvalues) -> np.ndarray:
-    """Holm's step-down adjusted p-values of one family (reject where adjusted <= alpha: the
-    family-wise error rate is <= alpha). ``pvalues`` (m,); NaN stays NaN and is not counted."""
+def _adjusted(pvalues, step) -> np.ndarray:
+    """Adjusted p-values of one family: ``step(sorted finite p) -> adjusted, in that order``,
+    capped at 1 and put back in place; NaN stays NaN and is not counted."""
     p = np.asarray(pvalues, dtype=np.float64)
     out = np.full(p.shape, np.nan)
     ok = np.isfinite(p)
     q = p[ok]
-    m = len(q)
-    if m:
+    if len(q):
         order = np.argsort(q, kind="stable")
-        adj = np.maximum.accumulate((m - np.arange(m)) * q[order])
-        res = np.empty(m)
-        res[order] = np.minimum(adj, 1.0)
+        res = np.empty(len(q))
+        res[order] = np.minimum(step(q[order]), 1.0)
         out[ok] = res
     return out
+
+
+def holm(pvalues) -> np.ndarray:
+    """Holm's step-down adjusted p-values of one family (reject where adjusted <= alpha: the
+    family-wise error rate is <= alpha). ``pvalues`` (m,); NaN stays NaN and is not counted."""
+    return _adjusted(pvalues, lambda q: np.maximum.accumulate((len(q) - np.arange(len(q))) * q))
 
 
 def benjamini_hochberg(pvalues) -> np.ndarray:
     """Benjamini-Hochberg adjusted p-values (q-values) of one family (reject where <= q: the
     false discovery rate is <= q for independent or positively dependent tests). NaN stays."""
-    p = np.asarray(pvalues, dtype=np.float64)
-    out = np.full(p.shape, np.nan)
-    ok = np.isfinite(p)
-    q = p[ok]
-    m = len(q)
-    if m:
-        order = np.argsort(q, kind="stable")
-        scaled = q[order] * m / np.arange(1, m + 1)
-        adj = np.minimum.accumulate(scaled[::-1])[::-1]
-        res = np.empty(m)
-        res[order] = np.minimum(adj, 1.0)
-        out[ok] = res
-    return out
+    return _adjusted(pvalues, lambda q: np.minimum.accumulate(
+        (q * len(q) / np.arange(1, len(q) + 1))[::-1])[::-1])
 
 
 AUDIT_TOLERANCE = 0.05  # one audit's family-wise level (Holm) and its per-test one-sided level
